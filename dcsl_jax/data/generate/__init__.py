@@ -1,0 +1,126 @@
+"""Offline dataset generators: a name -> a seeded function that writes a D4RL-layout file.
+
+The registry is lazy on purpose: `GENERATORS` names a module and a function as strings,
+so importing this package (as every `load_dataset` call does) imports no simulator;
+gymnasium / mujoco / metaworld load only when a dataset is actually generated.
+
+A generator function has the signature
+
+    generate(*, episodes: int | None, seed: int, progress: bool, **kwargs)
+        -> (arrays in the write_d4rl layout incl. `timeouts`, metadata incl. success stats)
+
+and must be deterministic given `seed` and show a tqdm bar when `progress` is True.
+`generate(name, path, ...)` adds the generic metadata and writes the file atomically;
+`ensure_dataset(name, ...)` is the cache in front of it.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import importlib
+import os
+from pathlib import Path
+from typing import Any
+
+GENERATORS: dict[str, tuple[str, str, dict[str, Any]]] = {
+    "pointmaze-medium": ("dcsl_jax.data.generate.pointmaze", "generate", {"maze": "medium"}),
+    "pointmaze-large": ("dcsl_jax.data.generate.pointmaze", "generate", {"maze": "large"}),
+    "antmaze-medium": ("dcsl_jax.data.generate.antmaze", "generate", {"maze": "medium"}),
+    "antmaze-large": ("dcsl_jax.data.generate.antmaze", "generate", {"maze": "large"}),
+    **{f"{short}-{quality}": ("dcsl_jax.data.generate.metaworld", "generate",
+                              {"task": task, "quality": quality})
+       for short, task in (("pickplace", "pick-place-v3"), ("peginsert", "peg-insert-side-v3"))
+       for quality in ("me", "mr", "rp")},
+}
+
+
+class UnknownGeneratorError(ValueError):
+    """A dataset name that is not in GENERATORS; the message lists the known names."""
+
+
+def generator_spec(name: str) -> tuple[str, str, dict[str, Any]]:
+    """The registry entry of `name`, or UnknownGeneratorError listing the known names."""
+    try:
+        return GENERATORS[name]
+    except KeyError:
+        raise UnknownGeneratorError(
+            f"unknown dataset generator {name!r}; known: {', '.join(sorted(GENERATORS))}"
+        ) from None
+
+
+def load_generator(name: str):
+    """(function, registry kwargs, module) of `name`; imports the generator module now."""
+    module_name, function_name, kwargs = generator_spec(name)
+    module = importlib.import_module(module_name)
+    return getattr(module, function_name), dict(kwargs), module
+
+
+def package_version() -> str:
+    """The installed dcsl_jax version, else the source tree's `__version__`."""
+    try:
+        from importlib.metadata import version
+        return version("dcsl_jax")
+    except Exception:
+        import sys
+        return str(getattr(sys.modules.get("dcsl_jax"), "__version__", "unknown"))
+
+
+def generic_metadata(name: str, module, seed: int, episodes: int | None,
+                     kwargs: dict[str, Any]) -> dict[str, Any]:
+    """What every generated file records besides the generator's own statistics."""
+    return {
+        "generator": name,
+        "generator_module": module.__name__,
+        "generator_version": getattr(module, "VERSION", None),
+        "dcsl_jax_version": package_version(),
+        "seed": seed,
+        "parameters": {"episodes": episodes, **kwargs},
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def generate(name: str, path: str | os.PathLike, *, episodes: int | None = None,
+             seed: int = 0, progress: bool = True) -> Path:
+    """Run generator `name` and write its dataset to `path` (D4RL layout, atomic).
+
+    The metadata JSON next to the file holds the generic fields (generator, version,
+    seed, parameters, created) and the generator's own (success statistics, sizes);
+    the generator's values win on a clash of keys except for the generic ones.
+    """
+    from dcsl_jax.data.d4rl import write_d4rl
+    function, kwargs, module = load_generator(name)
+    arrays, own = function(episodes=episodes, seed=seed, progress=progress, **kwargs)
+    metadata = {**own, **generic_metadata(name, module, seed, episodes, kwargs)}
+    return write_d4rl(path, arrays, metadata)
+
+
+def default_data_dir() -> Path:
+    """$DCSL_DATA if set, else ~/.cache/dcsl_jax/data."""
+    env = os.environ.get("DCSL_DATA")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "dcsl_jax" / "data"
+
+
+def dataset_filename(name: str, episodes: int | None, seed: int) -> str:
+    """`<name>[-n<episodes>]-s<seed>.hdf5`: one cached file per (generator, size, seed)."""
+    size = "" if episodes is None else f"-n{episodes}"
+    return f"{name}{size}-s{seed}.hdf5"
+
+
+def ensure_dataset(name: str, data_dir: str | os.PathLike | None = None, *,
+                   episodes: int | None = None, seed: int = 0, progress: bool = True) -> Path:
+    """The cached dataset of generator `name`, generated first if it is not there.
+
+    The cache key is the file name alone (generator, episode count, seed); a file is
+    trusted once present because it only ever appears through an atomic rename. Change
+    a generator's procedure -> bump its VERSION and delete the cache (the version is
+    recorded in the metadata, not in the name, so that users' paths stay stable).
+    """
+    generator_spec(name)                       # unknown names fail before any work
+    folder = Path(data_dir).expanduser() if data_dir is not None else default_data_dir()
+    path = folder / dataset_filename(name, episodes, seed)
+    if path.exists():
+        return path
+    return generate(name, path, episodes=episodes, seed=seed, progress=progress)
+
+
+__all__ = ["GENERATORS", "UnknownGeneratorError", "default_data_dir", "dataset_filename",
+           "ensure_dataset", "generate", "generator_spec", "load_generator"]
