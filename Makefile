@@ -1,0 +1,35 @@
+# dcsl_jax — every target works on a fresh clone (each depends on setup).
+#   make extract [ENV=pointmaze-medium] [STEPS=..] [RUN=dir] [SEED=0] [DATASET=file] [DATA=dir]
+#   make data    [ENV=pointmaze-medium] [N=episodes] [DATA=dir]
+#   make test
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+ENV    ?= pointmaze-medium
+SEED   ?= 0
+
+opt = $(if $(2),$(1) $(2))
+
+.PHONY: setup test extract data bench-cpu clean-runs
+setup: $(STAMP)
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+test: setup
+	$(PY) -m pytest tests
+
+extract: setup
+	$(PY) -m dcsl_jax extract --env $(ENV) --seed $(SEED) $(call opt,--steps,$(STEPS)) \
+	  $(call opt,--run,$(RUN)) $(call opt,--dataset,$(DATASET)) $(call opt,--data-dir,$(DATA)) \
+	  $(if $(RESUME),--resume)
+
+data: setup
+	$(PY) -m dcsl_jax data --env $(ENV) $(call opt,--episodes,$(N)) $(call opt,--data-dir,$(DATA))
+
+bench-cpu: setup
+	$(PY) bench/relabel_speed.py --quick
+	$(PY) bench/extract_speed.py --quick

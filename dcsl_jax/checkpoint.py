@@ -1,0 +1,54 @@
+"""Orbax checkpoints of a stage: the whole train state pytree plus its Config as JSON.
+
+Saves are asynchronous (training continues while the previous save is written); the
+manager keeps the last `keep` steps. Restoring needs an abstract target (shapes/dtypes),
+which the caller builds with `jax.eval_shape` of its own init, so a checkpoint from a
+different config fails loudly instead of loading into the wrong shapes.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+import jax
+import orbax.checkpoint as ocp
+
+
+def manager(directory, keep: int = 3, async_save: bool = True) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True,
+                                           enable_async_checkpointing=async_save)
+    return ocp.CheckpointManager(Path(directory).absolute(), options=options)
+
+
+def save(mngr: ocp.CheckpointManager, step: int, state, config_json: str) -> None:
+    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                            config=ocp.args.JsonSave(json.loads(config_json))))
+
+
+def latest_step(mngr: ocp.CheckpointManager) -> Optional[int]:
+    return mngr.latest_step()
+
+
+def restore(mngr: ocp.CheckpointManager, abstract_state, step: Optional[int] = None):
+    """(state, config dict) at `step` (default: the latest)."""
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"{mngr.directory}: no checkpoint to restore")
+    out = mngr.restore(step, args=ocp.args.Composite(
+        state=ocp.args.StandardRestore(abstract_state), config=ocp.args.JsonRestore()))
+    return out.state, out.config
+
+
+def abstract_of(tree) -> Any:
+    """ShapeDtypeStructs of a pytree (restore target)."""
+    return jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, tree)
+
+
+def load_stage(directory, init_fn, step: Optional[int] = None):
+    """Restore a finished stage from `<run>/checkpoints`: init_fn() builds the target shapes."""
+    mngr = manager(directory, async_save=False)
+    try:
+        return restore(mngr, jax.eval_shape(init_fn), step)
+    finally:
+        mngr.close()

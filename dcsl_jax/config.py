@@ -1,0 +1,165 @@
+"""Configuration: one frozen dataclass, and PRESETS = the paper's hyperparameter table.
+
+`Config` is hashable, so it is passed as a *static* argument to every jitted function
+(`jax.jit(f, static_argnames="cfg")`). Changing a field recompiles; nothing else does.
+
+The values of the paper's table (appendix C.2) are the defaults. Every decision the paper
+leaves open is a field here with a comment naming the choice; the docstrings of the code
+that uses a field say why.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Config:
+    # --- which data -------------------------------------------------------------------
+    env: str = "pointmaze-medium"
+    obs_dim: int = 4                      # after obs_slice; checked against the dataset
+    action_dim: int = 2
+    obs_slice: int | None = None          # keep obs[:obs_slice] (kitchen 30, pick-place 18)
+    minari_obs_keys: tuple[str, ...] = ("observation",)   # dict-obs keys, concatenated in order
+    generator: str | None = "pointmaze-medium"            # offline generator when no file is given
+    generator_episodes: int | None = None                  # None = the generator's default
+
+    # --- the paper's hyperparameter table -----------------------------------------------
+    batch_size: int = 256
+    steps: int = 100_000
+    skill_dim: int = 5
+    init_length: int = 10                 # initial skill length H
+    relabel_every: int = 20_000           # T_relabel
+    eps: float = 0.0                      # relabeling threshold epsilon
+    delta_min: int = 4
+    delta_max: int = 30
+    lambda_bc: float = 2.0
+    lambda_sp: float = 1.0
+    lambda_cl: float = 1.0
+    lambda_re: float = 1.0
+    lambda_st: float = 2.0
+    # beta is "small" in the paper, no value given; SPiRL's 5e-4 (which the paper builds on).
+    beta: float = 5e-4
+    lr: float = 3e-4
+    termination_dims: tuple[int, ...] = (0, 1)
+    termination_threshold: float = 0.1
+
+    # --- networks (appendix C.1) --------------------------------------------------------
+    hidden: int = 256                     # q, pi, p, O, T: "4-layer MLP, hidden 256, ELU"
+    mlp_layers: int = 4                   # "n-layer" = n Dense layers (n-1 hidden + output)
+    rep_hidden: int = 128                 # phi, psi: "2-layer MLP, hidden 128, ReLU"
+    rep_layers: int = 2
+    rep_dim: int = 16
+    state_latent: int = 128               # E: "LSTM, hidden 128"
+    skill_encoder: str = "lstm"           # "lstm" (sec. 4.1) | "mlp" (appendix: 4-layer MLP)
+    state_encoder: str = "lstm_cell"      # "lstm_cell" (one LSTM step) | "mlp"
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    # --- decisions the paper leaves open (see losses.py / data/dataset.py) ---------------
+    bc_scope: str = "window"              # "window": every step t..t+H_t-1 | "key_states"
+    target_stop_grad: bool = False        # sg on E(s_{t+H}) in L_target (paper: none)
+    relabel_z: str = "mean"               # z_t at relabel: "mean" of q (deterministic)
+
+    # --- ablation switches ---------------------------------------------------------------
+    use_relabel: bool = True              # False = fixed-length skills ("w/o relabel")
+    use_contrastive: bool = True          # False = no L_contrastive ("w/o sim")
+    num_key_states: int = 4               # 4 in the paper; 10 in its key-state ablation
+
+    # --- engineering ---------------------------------------------------------------------
+    seed: int = 0
+    scan_steps: int = 1000                # train steps per jitted host call (lax.scan)
+    relabel_chunk: int = 16384            # states per lax.map chunk in relabel
+    checkpoint_every: int = 10_000
+    keep_checkpoints: int = 3
+
+    def __post_init__(self):
+        problems = []
+        if not 1 <= self.delta_min <= self.init_length <= self.delta_max:
+            problems.append("need 1 <= delta_min <= init_length <= delta_max")
+        if self.num_key_states < 2:
+            problems.append("num_key_states must be >= 2")
+        if self.delta_min < self.num_key_states:
+            problems.append("delta_min must be >= num_key_states (key states are distinct)")
+        for name in ("batch_size", "steps", "scan_steps", "relabel_every", "relabel_chunk",
+                     "checkpoint_every", "skill_dim"):
+            if getattr(self, name) <= 0:
+                problems.append(f"{name} must be > 0")
+        if self.batch_size < 2:
+            problems.append("batch_size must be >= 2 (in-batch negatives)")
+        if self.skill_encoder not in ("lstm", "mlp"):
+            problems.append("skill_encoder must be 'lstm' or 'mlp'")
+        if self.state_encoder not in ("lstm_cell", "mlp"):
+            problems.append("state_encoder must be 'lstm_cell' or 'mlp'")
+        if self.bc_scope not in ("window", "key_states"):
+            problems.append("bc_scope must be 'window' or 'key_states'")
+        if any(d < 0 or d >= self.obs_dim for d in self.termination_dims):
+            problems.append("termination_dims must index the observation")
+        if problems:
+            raise ValueError("invalid Config: " + "; ".join(problems))
+
+    @property
+    def chunk_steps(self) -> int:
+        """Steps per jitted call: divides relabel_every, so relabels fall on chunk ends."""
+        import math
+        return math.gcd(self.scan_steps, self.relabel_every, self.checkpoint_every)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "Config":
+        raw = json.loads(text)
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for key, value in raw.items():
+            if key not in known:
+                continue
+            kwargs[key] = tuple(value) if isinstance(value, list) else value
+        return cls(**kwargs)
+
+
+# Termination dims (appendix C.1). AntMaze: the paper says "14 dimensions" but names x, y,
+# torso z, the quaternion (4) and one hip angle per leg (4) = 11; we follow the named list
+# (D4RL obs: qpos = x y z qw qx qy qz hip1 ankle1 hip2 ankle2 hip3 ankle3 hip4 ankle4).
+# Kitchen: "9 joint positions and velocities (18)", but obs[:30] holds no velocities; we
+# take obs[:18] (robot qpos + the first object qpos), the first 18 dims of the kept state.
+# Pick-place: hand xyz + gripper opening = metaworld obs[0:4].
+_ANT_TERMINATION = (0, 1, 2, 3, 4, 5, 6, 7, 9, 11, 13)
+
+_ANTMAZE = dict(obs_dim=29, action_dim=8, batch_size=256, skill_dim=5,
+                termination_dims=_ANT_TERMINATION, termination_threshold=0.5,
+                minari_obs_keys=("achieved_goal", "observation"))
+_PICKPLACE = dict(obs_dim=18, action_dim=4, obs_slice=18, batch_size=128, skill_dim=2,
+                  termination_dims=(0, 1, 2, 3), termination_threshold=0.02)
+
+PRESETS: dict[str, dict] = {
+    "pointmaze-medium": dict(env="pointmaze-medium", generator="pointmaze-medium", obs_dim=4,
+                             action_dim=2, batch_size=256, skill_dim=5, termination_dims=(0, 1),
+                             termination_threshold=0.1, minari_obs_keys=("observation",)),
+    "pointmaze-large": dict(env="pointmaze-large", generator="pointmaze-large", obs_dim=4,
+                            action_dim=2, batch_size=256, skill_dim=5, termination_dims=(0, 1),
+                            termination_threshold=0.1, minari_obs_keys=("observation",)),
+    "antmaze-medium": dict(env="antmaze-medium", generator="antmaze-medium", **_ANTMAZE),
+    "antmaze-large": dict(env="antmaze-large", generator="antmaze-large", **_ANTMAZE),
+    "kitchen": dict(env="kitchen", generator=None, obs_dim=30, action_dim=9, obs_slice=30,
+                    batch_size=256, skill_dim=5, termination_dims=tuple(range(18)),
+                    termination_threshold=0.1),
+    **{f"pickplace-{q}": dict(env=f"pickplace-{q}", generator=f"pickplace-{q}", **_PICKPLACE)
+       for q in ("me", "mr", "rp")},
+    **{f"peginsert-{q}": dict(env=f"peginsert-{q}", generator=f"peginsert-{q}", **_PICKPLACE)
+       for q in ("me", "mr", "rp")},
+}
+DEFAULT_PRESET = "pointmaze-medium"
+
+
+def get_config(preset: str = DEFAULT_PRESET, **overrides) -> Config:
+    """The preset's Config with `overrides` applied (`get_config("antmaze-large", steps=500)`)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
+    fields = {f.name for f in dataclasses.fields(Config)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown Config fields: {', '.join(unknown)}")
+    return Config(**{**PRESETS[preset], **overrides})

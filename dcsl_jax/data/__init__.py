@@ -1,0 +1,38 @@
+"""Data: the Dataset pytree, readers for D4RL / Minari / our generated files, generators.
+
+`load_dataset(path, cfg)` is the one entry point: a file or Minari folder the user names,
+or (path=None) the preset's offline generator's cached dataset, generated on first use.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from dcsl_jax.data.dataset import Dataset, from_arrays
+
+
+def resolve_dataset_path(path, cfg, data_dir=None, progress: bool = True) -> Path:
+    """The user's file, or the preset generator's cached file (generated if missing)."""
+    if path is not None:
+        return Path(path)
+    from dcsl_jax.data.errors import DatasetError
+    from dcsl_jax.data.generate import ensure_dataset
+    if cfg.generator is None:
+        raise DatasetError(f"{cfg.env}: no offline generator for this preset; pass a "
+                           "D4RL .hdf5 file or Minari dataset folder with --dataset")
+    return ensure_dataset(cfg.generator, data_dir, episodes=cfg.generator_episodes,
+                          seed=0, progress=progress)
+
+
+def load_dataset(path=None, cfg=None, data_dir=None, progress: bool = True) -> Dataset:
+    """Read, validate and put a dataset on device for preset `cfg` (default preset if None)."""
+    from dcsl_jax.config import get_config
+    from dcsl_jax.data.loader import load_arrays
+    cfg = cfg or get_config()
+    file = resolve_dataset_path(path, cfg, data_dir, progress)
+    arrays = load_arrays(file, obs_dim=cfg.obs_dim, action_dim=cfg.action_dim,
+                         obs_slice=cfg.obs_slice, obs_keys=cfg.minari_obs_keys,
+                         min_episode_length=cfg.delta_min + 1)
+    return from_arrays(arrays)
+
+
+__all__ = ["Dataset", "from_arrays", "load_dataset", "resolve_dataset_path"]

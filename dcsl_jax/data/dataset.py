@@ -1,0 +1,170 @@
+"""The Dataset pytree and the sampling of skill windows (pure jnp, jit-able).
+
+A Dataset holds N transitions as flat device arrays; episodes are contiguous and
+`episode_end[t]` is the index of the last step of the episode that holds t. Skill lengths
+`H_t` are *not* part of it: they change at every relabel and live in the train state.
+
+A start t is valid iff t + H_t <= episode_end[t]: the window s_t..s_{t+H_t-1} and the
+skill target state s_{t+H_t} (used by L_target) all lie in t's episode.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+@struct.dataclass
+class Dataset:
+    observations: jax.Array            # [N, D] f32
+    actions: jax.Array                 # [N, A] f32
+    episode_end: jax.Array             # [N] i32: index of the last step of t's episode
+    rewards: Optional[jax.Array] = None
+    terminals: Optional[jax.Array] = None
+    goals: Optional[jax.Array] = None
+
+    @property
+    def size(self) -> int:
+        return self.observations.shape[0]
+
+    @property
+    def obs_dim(self) -> int:
+        return self.observations.shape[1]
+
+    @property
+    def action_dim(self) -> int:
+        return self.actions.shape[1]
+
+
+def episode_end_from_timeouts(timeouts: np.ndarray) -> np.ndarray:
+    """episode_end[t] = index of the first timeout at or after t (the last index ends one)."""
+    timeouts = np.asarray(timeouts, bool).copy()
+    timeouts[-1] = True
+    ends = np.flatnonzero(timeouts)
+    return ends[np.searchsorted(ends, np.arange(len(timeouts)))].astype(np.int32)
+
+
+def from_arrays(arrays: dict) -> Dataset:
+    """A device Dataset from the loader's numpy dict (keys as in data/d4rl.py)."""
+    opt = lambda k, dt: None if arrays.get(k) is None else jnp.asarray(arrays[k], dt)
+    return Dataset(
+        observations=jnp.asarray(arrays["observations"], jnp.float32),
+        actions=jnp.asarray(arrays["actions"], jnp.float32),
+        episode_end=jnp.asarray(episode_end_from_timeouts(arrays["timeouts"])),
+        rewards=opt("rewards", jnp.float32),
+        terminals=opt("terminals", jnp.bool_),
+        goals=opt("goals", jnp.float32),
+    )
+
+
+def steps_left(dataset: Dataset) -> jax.Array:
+    """[N] number of states after t in its episode: H_t may be at most this."""
+    return dataset.episode_end - jnp.arange(dataset.size, dtype=jnp.int32)
+
+
+def initial_lengths(dataset: Dataset, cfg) -> jax.Array:
+    """H_t = init_length everywhere it fits, else the longest that fits (>= delta_min).
+
+    The paper sets every initial length to the same H. Near episode ends that H would not
+    fit; keeping it would make the last H - delta_min starts of every episode unusable
+    until the first relabel, so we shorten those (never below delta_min; starts with
+    fewer than delta_min steps left are simply invalid).
+    """
+    left = steps_left(dataset)
+    return jnp.clip(jnp.minimum(cfg.init_length, left), cfg.delta_min).astype(jnp.int32)
+
+
+def valid_starts(dataset: Dataset, lengths: jax.Array) -> jax.Array:
+    """[N] bool: t + H_t <= episode_end[t]."""
+    return lengths <= steps_left(dataset)
+
+
+def start_table(valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Indices of valid starts packed to the front (static size N) and their count.
+
+    Built once per chunk of training steps (lengths only change at relabel, which falls on
+    chunk boundaries), so each step samples in O(batch) instead of O(N).
+    """
+    (idx,) = jnp.nonzero(valid, size=valid.shape[0], fill_value=0)
+    return idx.astype(jnp.int32), jnp.sum(valid).astype(jnp.int32)
+
+
+def random_key_offsets(rng: jax.Array, length: jax.Array, num_key_states: int,
+                       max_length: int) -> jax.Array:
+    """Sorted offsets [K] of the key states of one window of `length` states.
+
+    Offsets 0 and length-1 (s_t and s_{t+H_t-1}), plus K-2 distinct intermediate offsets
+    drawn uniformly without replacement from 1..length-2 (the paper's 0 < a < b < H_t-1).
+    Drawn as the K-2 smallest of i.i.d. uniform scores over the allowed positions, so one
+    function serves every K (the key-state ablation uses 10).
+    """
+    pos = jnp.arange(max_length)
+    scores = jax.random.uniform(rng, (max_length,))
+    scores = jnp.where((pos >= 1) & (pos <= length - 2), scores, jnp.inf)
+    middle = jnp.sort(jnp.argsort(scores)[: num_key_states - 2])
+    return jnp.concatenate([jnp.zeros(1, middle.dtype), middle,
+                            (length - 1)[None].astype(middle.dtype)])
+
+
+def even_key_offsets(length: jax.Array, num_key_states: int) -> jax.Array:
+    """Deterministic key offsets for relabeling: round(i (H-1) / (K-1)), i = 0..K-1.
+
+    The paper draws a, b at random in training and does not say what relabel uses; we
+    use evenly spaced ones so that relabel is a deterministic function of (params, H).
+    Distinct whenever H >= K (Config enforces delta_min >= K).
+    """
+    i = jnp.arange(num_key_states)
+    return jnp.round(i * (length - 1) / (num_key_states - 1)).astype(jnp.int32)
+
+
+@chex.dataclass(frozen=True)
+class SkillBatch:
+    """One batch of skill windows (B windows, W = delta_max padded steps)."""
+    index: jax.Array          # [B] start t
+    length: jax.Array         # [B] H_t
+    key_states: jax.Array     # [B, K, D]
+    key_offsets: jax.Array    # [B, K]
+    window_obs: jax.Array     # [B, W, D] s_t .. s_{t+W-1} (clipped at the dataset end)
+    window_actions: jax.Array  # [B, W, A]
+    key_actions: jax.Array    # [B, K, A]
+    window_mask: jax.Array    # [B, W] f32: 1 for offsets < H_t
+    target_state: jax.Array   # [B, D] s_{t+H_t}
+    positive_state: jax.Array  # [B, D] s_{t+b}: the last intermediate key state
+
+
+def sample_batch(rng: jax.Array, dataset: Dataset, lengths: jax.Array,
+                 starts: jax.Array, num_starts: jax.Array, cfg) -> SkillBatch:
+    """Sample `cfg.batch_size` skill windows uniformly from the valid starts."""
+    rng_idx, rng_key = jax.random.split(rng)
+    pick = jax.random.randint(rng_idx, (cfg.batch_size,), 0, jnp.maximum(num_starts, 1))
+    index = starts[pick]
+    length = lengths[index]
+    offsets = jax.vmap(random_key_offsets, in_axes=(0, 0, None, None))(
+        jax.random.split(rng_key, cfg.batch_size), length, cfg.num_key_states, cfg.delta_max)
+    return gather_windows(dataset, index, length, offsets, cfg.delta_max)
+
+
+def gather_windows(dataset: Dataset, index: jax.Array, length: jax.Array,
+                   key_offsets: jax.Array, window: int) -> SkillBatch:
+    """Gather everything the losses need for starts `index` with lengths `length`."""
+    last = dataset.size - 1
+    obs, act = dataset.observations, dataset.actions
+    steps = jnp.arange(window)
+    window_idx = jnp.minimum(index[:, None] + steps[None, :], last)
+    key_idx = jnp.minimum(index[:, None] + key_offsets, last)
+    return SkillBatch(
+        index=index,
+        length=length,
+        key_states=obs[key_idx],
+        key_offsets=key_offsets,
+        window_obs=obs[window_idx],
+        window_actions=act[window_idx],
+        key_actions=act[key_idx],
+        window_mask=(steps[None, :] < length[:, None]).astype(jnp.float32),
+        target_state=obs[jnp.minimum(index + length, last)],
+        positive_state=obs[key_idx[:, -2]],
+    )

@@ -1,0 +1,146 @@
+"""DCSL's losses as pure functions `(params, batch, rng, cfg) -> (loss, metrics)`.
+
+  L_embedding   = lambda_BC * (-log pi(a | s, z))  over the window (masked by H_t)
+                + beta      * KL(q(z|key states) || tanh N(0, I))
+                + lambda_SP * KL(sg(q) || p(z | s_t))                      (eq. 2)
+  L_contrastive = lambda_CL * [ -log sigma(f(s_t, z, s_{t+b}))
+                                - mean_{j != i} log(1 - sigma(f(s_t, z, s^-_j))) ]  (eq. 4)
+  L_target      = lambda_RE * ||s_t - O(E(s_t))||^2
+                + lambda_ST * ||T(E(s_t), z) - E(s_{t+H_t})||^2              (eq. 5)
+  L_total       = L_embedding + L_contrastive + L_target                    (eq. 6)
+
+Decisions the paper leaves open:
+  * z is one reparameterised sample z = tanh(mu + sigma * eps) per window, shared by all
+    three losses (the paper's E_q[...]); gradients of every term reach q through it.
+  * BC covers every step t..t+H_t-1 of the window (cfg.bc_scope="window"), averaged per
+    window then over the batch; "key_states" uses only the K key states' actions.
+  * KL terms of tanh-Gaussians are the closed-form KL of the pre-tanh Gaussians (tanh is a
+    bijection, KL is invariant under it). The skill prior is fitted to sg(q) (eq. 2).
+  * Negatives (eq. 3) are in-batch: for window i, the positive states s_{t_j+b_j} of the
+    other windows j != i, i.e. states of other skills' trajectories.
+  * ||.||^2 is the squared L2 norm summed over dimensions, averaged over the batch.
+  * E(s_{t+H}) is not stop-gradded (the paper writes none); cfg.target_stop_grad=True adds it.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dcsl_jax.data.dataset import SkillBatch
+from dcsl_jax.model import apply
+from dcsl_jax.nets import gaussian_log_prob, kl_tanh_gaussians
+
+
+class Skill(NamedTuple):
+    mean: jax.Array       # [B, Z] pre-tanh
+    log_std: jax.Array    # [B, Z]
+    z: jax.Array          # [B, Z] tanh-squashed sample
+
+
+def encode_skill(params, batch: SkillBatch, rng: jax.Array, cfg) -> Skill:
+    mean, log_std = apply(cfg, params, "skill_encoder", batch.key_states)
+    eps = jax.random.normal(rng, mean.shape)
+    return Skill(mean, log_std, jnp.tanh(mean + jnp.exp(log_std) * eps))
+
+
+def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean over the last axis counting only mask == 1 entries, then mean over the batch."""
+    per_row = jnp.sum(x * mask, -1) / jnp.maximum(jnp.sum(mask, -1), 1.0)
+    return jnp.mean(per_row)
+
+
+# ---------------------------------------------------------------- L_embedding
+def embedding_terms(params, batch: SkillBatch, skill: Skill, cfg):
+    if cfg.bc_scope == "window":
+        obs, act, mask = batch.window_obs, batch.window_actions, batch.window_mask
+    else:
+        obs, act = batch.key_states, batch.key_actions
+        mask = jnp.ones(act.shape[:2], jnp.float32)
+    z = jnp.broadcast_to(skill.z[:, None, :], obs.shape[:2] + skill.z.shape[-1:])
+    a_mean, a_log_std = apply(cfg, params, "skill_decoder", obs, z)
+    bc = masked_mean(-gaussian_log_prob(act, a_mean, a_log_std), mask)
+
+    zeros = jnp.zeros_like(skill.mean)
+    kl_reg = jnp.mean(kl_tanh_gaussians(skill.mean, skill.log_std, zeros, zeros))
+    p_mean, p_log_std = apply(cfg, params, "skill_prior", batch.key_states[:, 0])
+    q_sg = jax.lax.stop_gradient((skill.mean, skill.log_std))
+    kl_prior = jnp.mean(kl_tanh_gaussians(*q_sg, p_mean, p_log_std))
+
+    loss = cfg.lambda_bc * bc + cfg.beta * kl_reg + cfg.lambda_sp * kl_prior
+    return loss, {"bc_nll": bc, "kl_q_prior": kl_reg, "kl_skill_prior": kl_prior,
+                  "action_mse": masked_mean(jnp.sum((a_mean - act) ** 2, -1), mask)}
+
+
+# ---------------------------------------------------------------- L_contrastive
+def contrastive_logits(params, batch: SkillBatch, skill: Skill, cfg) -> jax.Array:
+    """[B, B] f(s_t^i, z^i, s^j): the diagonal holds positives, the rest negatives."""
+    phi = apply(cfg, params, "skill_state_rep", batch.key_states[:, 0], skill.z)
+    psi = apply(cfg, params, "state_rep", batch.positive_state)
+    return phi @ psi.T
+
+
+def nce_binary_loss(logits: jax.Array) -> jax.Array:
+    """-log s(f_ii) - mean_{j != i} log(1 - s(f_ij)), averaged over rows i."""
+    b = logits.shape[0]
+    eye = jnp.eye(b, dtype=bool)
+    positive = -jax.nn.log_sigmoid(jnp.diagonal(logits))
+    negative = -jnp.sum(jnp.where(eye, 0.0, jax.nn.log_sigmoid(-logits)), -1) / (b - 1)
+    return jnp.mean(positive + negative)
+
+
+def contrastive_terms(params, batch: SkillBatch, skill: Skill, cfg):
+    logits = contrastive_logits(params, batch, skill, cfg)
+    eye = jnp.eye(logits.shape[0], dtype=bool)
+    nce = nce_binary_loss(logits)
+    metrics = {"nce": nce,
+               "sim_positive": jnp.mean(jnp.diagonal(logits)),
+               "sim_negative": jnp.sum(jnp.where(eye, 0.0, logits)) / jnp.sum(~eye),
+               "contrastive_acc": jnp.mean(jnp.argmax(logits, -1) == jnp.arange(logits.shape[0]))}
+    weight = cfg.lambda_cl if cfg.use_contrastive else 0.0
+    return weight * nce, metrics
+
+
+# ---------------------------------------------------------------- L_target
+def target_terms(params, batch: SkillBatch, skill: Skill, cfg):
+    s_t = batch.key_states[:, 0]
+    both = apply(cfg, params, "state_encoder", jnp.stack([s_t, batch.target_state]))
+    h_t, h_target = both[0], both[1]
+    if cfg.target_stop_grad:
+        h_target = jax.lax.stop_gradient(h_target)
+    recon = jnp.mean(jnp.sum((s_t - apply(cfg, params, "obs_decoder", h_t)) ** 2, -1))
+    pred = apply(cfg, params, "target_predictor", h_t, skill.z)
+    target = jnp.mean(jnp.sum((pred - h_target) ** 2, -1))
+    loss = cfg.lambda_re * recon + cfg.lambda_st * target
+    return loss, {"reconstruction": recon, "target_prediction": target}
+
+
+# ---------------------------------------------------------------- public losses
+def _single(terms):
+    def loss_fn(params, batch: SkillBatch, rng: jax.Array, cfg):
+        return terms(params, batch, encode_skill(params, batch, rng, cfg), cfg)
+    loss_fn.__name__ = terms.__name__.replace("_terms", "_loss")
+    loss_fn.__doc__ = f"`{terms.__name__}` with z sampled from q using `rng`."
+    return loss_fn
+
+
+embedding_loss = _single(embedding_terms)
+contrastive_loss = _single(contrastive_terms)
+target_loss = _single(target_terms)
+
+
+def total_loss(params, batch: SkillBatch, rng: jax.Array, cfg):
+    """L_total with one skill sample shared by the three terms."""
+    skill = encode_skill(params, batch, rng, cfg)
+    metrics = {}
+    total = 0.0
+    for name, terms in (("embedding", embedding_terms), ("contrastive", contrastive_terms),
+                        ("target", target_terms)):
+        loss, m = terms(params, batch, skill, cfg)
+        total = total + loss
+        metrics[f"loss_{name}"] = loss
+        metrics.update(m)
+    metrics["loss_total"] = total
+    metrics["skill_std"] = jnp.mean(jnp.exp(skill.log_std))
+    return total, metrics
