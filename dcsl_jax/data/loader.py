@@ -151,9 +151,9 @@ def load_arrays(path: str | os.PathLike, *, obs_dim: int | None = None,
     """Read, check and clean a dataset; raise one DatasetError on the first problem.
 
     Checks, in order: the path exists and is HDF5 (or a Minari folder); required keys;
-    ranks and equal lengths; obs/action dims for the preset (after obs_slice); no NaN/inf;
-    not empty; then drops too-short episodes (one counted warning) and checks it is
-    still not empty. `min_episode_length` is δmin+1 for a preset (default 5 for δmin=4).
+    ranks and equal lengths; not empty; obs/action dims for the preset (after
+    obs_slice); no NaN/inf; then drops too-short episodes (one counted warning) and
+    checks it is still not empty. `min_episode_length` is δmin+1 for a preset (default 5 for δmin=4).
     Returned arrays: observations f32 [N, D], actions f32 [N, A], timeouts bool [N]
     (True at N-1), and rewards f32 [N] / terminals bool [N] / goals f32 [N, G] if present.
     """
