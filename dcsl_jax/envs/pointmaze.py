@@ -1,0 +1,146 @@
+"""PointMaze medium / large (gymnasium-robotics 1.4.2) as functional MJX / plain-MuJoCo envs.
+
+The model is gymnasium-robotics' own: ``Maze.make_maze`` (``envs/maze/maze_v4.py``) writes
+the maze walls (one box per wall cell, size 1 x 1 x 0.4, contype/conaffinity 1) into
+``assets/point/point.xml`` (a 0.1 m sphere on two slide joints, timestep 0.01, Euler,
+no gravity, joint damping 1, motors with gear 100, condim 1 contacts); we call it and
+load the XML it writes, unchanged. MJX loads it as is (sphere-plane and sphere-box
+collisions exist), so no contact change is needed.
+
+Dynamics as ``PointEnv.step``: the velocity is clipped to [-5, 5] *before* the step
+(``_clip_velocity``), the action is clipped to [-1, 1], frame_skip 1 (10 ms per step is
+``dt``; gymnasium's docstring "10 Hz" is wrong for this XML, we follow the code).
+
+Observation: the env's ``observation`` = ``[qpos x, qpos y, qvel x, qvel y]`` (4) after the
+step. The goal (``desired_goal``) lives in ``info["goal"]``.
+
+Task: ``PointMaze_Medium-v3`` / ``PointMaze_Large-v3`` defaults: maps MEDIUM_MAZE /
+LARGE_MAZE (no "g"/"r" cells, so every free cell can be goal or start); reset draws a goal
+cell uniformly, adds U(-0.25, 0.25) noise per axis, then a start cell uniformly among the
+cells whose centre is more than 0.5 from the noisy goal (gymnasium's rejection loop draws
+uniformly from exactly that set), plus its own noise; qvel = 0. ``continuing_task=True``,
+``reset_target=False``: reaching the goal ends nothing (``done`` stays 0). Sparse reward
+and ``info["success"]``: ``|xy - goal| <= 0.45``. Episode lengths (registry): 600 / 800.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from dcsl_jax.envs.core import MjEnv, State
+
+__all__ = ["PointMaze", "make", "maze_xml", "SUCCESS_DISTANCE", "EPISODE_LENGTHS"]
+
+SUCCESS_DISTANCE = 0.45
+POSITION_NOISE = 0.25
+MAX_SPEED = 5.0
+EPISODE_LENGTHS = {"medium": 600, "large": 800}
+
+
+def _maze_map(maze: str):
+    from gymnasium_robotics.envs.maze import maps
+
+    try:
+        return {"medium": maps.MEDIUM_MAZE, "large": maps.LARGE_MAZE}[maze]
+    except KeyError:
+        raise ValueError(f"maze must be 'medium' or 'large', got {maze!r}") from None
+
+
+def maze_xml(maze: str) -> tuple[str, np.ndarray, list]:
+    """(MJCF text, free-cell centres [K, 2], maze map) from gymnasium-robotics' generator.
+
+    ``make_maze`` writes a temporary XML file; we read it and delete it.
+    """
+    import gymnasium_robotics
+    from gymnasium_robotics.envs.maze.maze_v4 import Maze
+
+    maze_map = _maze_map(maze)
+    agent = os.path.join(os.path.dirname(gymnasium_robotics.__file__), "envs", "assets",
+                         "point", "point.xml")
+    info, path = Maze.make_maze(agent, maze_map, maze_size_scaling=1, maze_height=0.4)
+    try:
+        with open(path) as f:
+            xml = f.read()
+    finally:
+        os.remove(path)
+    # No "g"/"r"/"c" cells in these maps: goals and resets both range over all free cells.
+    cells = np.array(info.unique_goal_locations, np.float64)
+    return xml, cells, maze_map
+
+
+class PointMaze(MjEnv):
+    """Functional PointMaze (see module docstring). ``info``: ``success``, ``goal`` [2]."""
+
+    def __init__(self, maze: str = "medium", backend: str = "mjx"):
+        xml, cells, maze_map = maze_xml(maze)
+        super().__init__(mujoco.MjModel.from_xml_string(xml), backend=backend, frame_skip=1)
+        self.maze = maze
+        self.maze_map = maze_map
+        self.cells = cells
+        self.episode_length = EPISODE_LENGTHS[maze]
+
+    @property
+    def observation_size(self) -> int:
+        return 4
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    def sample_goal_and_start(self, rng):
+        """(goal xy, start xy) with gymnasium-robotics' reset distribution (pure jnp)."""
+        cells = jnp.asarray(self.cells)
+        k_goal, k_gnoise, k_start, k_snoise = jax.random.split(rng, 4)
+        goal = cells[jax.random.randint(k_goal, (), 0, cells.shape[0])]
+        goal = goal + jax.random.uniform(k_gnoise, (2,), minval=-POSITION_NOISE,
+                                         maxval=POSITION_NOISE)
+        ok = jnp.linalg.norm(cells - goal, axis=-1) > 0.5
+        start = cells[jax.random.choice(k_start, cells.shape[0], p=ok / ok.sum())]
+        start = start + jax.random.uniform(k_snoise, (2,), minval=-POSITION_NOISE,
+                                           maxval=POSITION_NOISE)
+        return goal, start
+
+    def reset(self, rng) -> State:
+        goal, start = self.sample_goal_and_start(rng)
+        if self.backend == "mujoco":
+            goal, start = np.asarray(goal, np.float64), np.asarray(start, np.float64)
+        return self.reset_to(start, goal)
+
+    def reset_to(self, start_xy, goal_xy) -> State:
+        """Start at ``start_xy`` (zero velocity) with goal ``goal_xy``."""
+        xp = self.xp
+        data = self.pipeline_init(xp.asarray(start_xy), xp.zeros(2))
+        goal = xp.asarray(goal_xy, xp.float32)
+        obs = self._obs(data)
+        success = self._success(obs, goal)
+        return State(data=data, obs=obs, reward=success, done=xp.float32(0.0),
+                     info={"success": success, "goal": goal})
+
+    def step(self, state: State, action) -> State:
+        xp = self.xp
+        data = state.data
+        data = data.replace(qvel=xp.clip(data.qvel, -MAX_SPEED, MAX_SPEED))
+        ctrl = xp.clip(xp.asarray(action), -1.0, 1.0)
+        data = self.pipeline_step(data, ctrl)
+        obs = self._obs(data)
+        success = self._success(obs, state.info["goal"])
+        return state.replace(data=data, obs=obs, reward=success, done=xp.float32(0.0),
+                             info=dict(state.info, success=success))
+
+    def _obs(self, data):
+        xp = self.xp
+        return xp.concatenate([data.qpos, data.qvel]).astype(xp.float32)
+
+    def _success(self, obs, goal):
+        xp = self.xp
+        return (xp.linalg.norm(obs[:2] - goal) <= SUCCESS_DISTANCE).astype(xp.float32)
+
+
+def make(name: str = "medium", backend: str = "mjx", **kwargs) -> PointMaze:
+    """``make("pointmaze-large")`` or ``make("large")``."""
+    return PointMaze(maze=name.removeprefix("pointmaze-"), backend=backend, **kwargs)
