@@ -69,7 +69,9 @@ class Config:
 
     # --- engineering ---------------------------------------------------------------------
     seed: int = 0
-    scan_steps: int = 1000                # train steps per jitted host call (lax.scan)
+    # Train steps per jitted host call (one lax.scan). Results do not depend on it: the
+    # chunk only sets how often metrics are logged and the host is visited.
+    scan_steps: int = 100
     relabel_chunk: int = 16384            # states per lax.map chunk in relabel
     checkpoint_every: int = 10_000
     keep_checkpoints: int = 3
@@ -101,9 +103,11 @@ class Config:
 
     @property
     def chunk_steps(self) -> int:
-        """Steps per jitted call: divides relabel_every, so relabels fall on chunk ends."""
+        """Steps per jitted call: divides relabel_every and checkpoint_every, so relabels and
+        checkpoints fall on chunk ends; never more than the run's steps."""
         import math
-        return math.gcd(self.scan_steps, self.relabel_every, self.checkpoint_every)
+        return min(math.gcd(self.scan_steps, self.relabel_every, self.checkpoint_every),
+                   self.steps)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)

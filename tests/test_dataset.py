@@ -1,0 +1,67 @@
+"""Dataset contract, valid starts and key-state sampling."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcsl_jax.data.dataset import (episode_end_from_timeouts, even_key_offsets, from_arrays,
+                                   initial_lengths, random_key_offsets, sample_batch,
+                                   start_table, steps_left, valid_starts)
+from tests.conftest import tiny_config
+
+
+def test_episode_end_from_timeouts():
+    t = np.array([0, 0, 1, 0, 1, 0, 0], bool)        # last step forced to end an episode
+    assert episode_end_from_timeouts(t).tolist() == [2, 2, 2, 4, 4, 6, 6]
+
+
+def test_initial_lengths_fit_their_episode(dataset, cfg):
+    lengths = np.asarray(initial_lengths(dataset, cfg))
+    left = np.asarray(steps_left(dataset))
+    valid = np.asarray(valid_starts(dataset, jnp.asarray(lengths)))
+    assert np.all(lengths[left >= cfg.init_length] == cfg.init_length)
+    assert np.all(valid == (left >= cfg.delta_min))
+    assert np.all((lengths >= cfg.delta_min) & (lengths <= cfg.init_length))
+
+
+@pytest.mark.parametrize("k", [4, 10])
+def test_random_key_offsets(k):
+    for seed, length in enumerate([k, k + 1, 13, 30]):
+        off = np.asarray(random_key_offsets(jax.random.PRNGKey(seed), jnp.int32(length), k, 30))
+        assert off[0] == 0 and off[-1] == length - 1 and len(off) == k
+        assert np.all(np.diff(off) > 0), off                     # 0 < a < b < H-1, distinct
+
+
+def test_random_key_offsets_cover_all_pairs():
+    """With H=6 the intermediate pair (a, b) takes all C(4, 2) = 6 values, uniformly."""
+    keys = jax.random.split(jax.random.PRNGKey(0), 3000)
+    off = np.asarray(jax.vmap(lambda r: random_key_offsets(r, jnp.int32(6), 4, 12))(keys))
+    pairs, counts = np.unique(off[:, 1:3], axis=0, return_counts=True)
+    assert len(pairs) == 6 and counts.min() > 400
+
+
+def test_even_key_offsets_known_values():
+    assert even_key_offsets(jnp.int32(10), 4).tolist() == [0, 3, 6, 9]
+    assert even_key_offsets(jnp.int32(4), 4).tolist() == [0, 1, 2, 3]
+
+
+def test_sample_batch_windows(dataset, arrays, cfg):
+    lengths = initial_lengths(dataset, cfg)
+    starts, count = start_table(valid_starts(dataset, lengths))
+    b = sample_batch(jax.random.PRNGKey(0), dataset, lengths, starts, count, cfg)
+    idx, h = np.asarray(b.index), np.asarray(b.length)
+    end = np.asarray(dataset.episode_end)
+    obs = arrays["observations"]
+    assert np.all(idx + h <= end[idx])
+    np.testing.assert_array_equal(np.asarray(b.window_mask).sum(1), h)
+    np.testing.assert_allclose(np.asarray(b.target_state), obs[idx + h])
+    np.testing.assert_allclose(np.asarray(b.key_states)[:, 0], obs[idx])
+    np.testing.assert_allclose(np.asarray(b.key_states)[:, -1], obs[idx + h - 1])
+    np.testing.assert_allclose(np.asarray(b.positive_state), obs[idx + np.asarray(b.key_offsets)[:, -2]])
+    np.testing.assert_allclose(np.asarray(b.window_actions)[:, 0], arrays["actions"][idx])
+
+
+def test_from_arrays_optional_fields(arrays):
+    ds = from_arrays({k: v for k, v in arrays.items() if k != "rewards"})
+    assert ds.rewards is None and ds.observations.dtype == jnp.float32
+    assert ds.episode_end.dtype == jnp.int32

@@ -1,0 +1,110 @@
+"""Training loop: one compile, learning happens, run directory, checkpoints and resume."""
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcsl_jax.extract import (RunDirError, extract, init_train_state, relabel_state,
+                              train_chunk, train_step)
+from dcsl_jax.checkpoint import load_stage
+from tests.conftest import tiny_config
+
+
+def _leaves_equal(a, b):
+    return all(np.array_equal(np.asarray(x), np.asarray(y))
+               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def test_train_chunk_compiles_once_and_masks_surplus_steps(dataset, cfg):
+    state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
+    before = train_chunk._cache_size()
+    s1, _ = train_chunk(state, dataset, cfg, jnp.int32(cfg.chunk_steps))
+    s2, _ = train_chunk(s1, dataset, cfg, jnp.int32(2))          # a partial last chunk
+    s3, _ = train_chunk(s2, dataset, cfg, jnp.int32(cfg.chunk_steps))
+    assert train_chunk._cache_size() - before == 1
+    assert int(s1.step) == cfg.chunk_steps and int(s2.step) == cfg.chunk_steps + 2
+    # the masked chunk equals two single steps
+    ref = s1
+    for _ in range(2):
+        ref, _ = train_step(ref, dataset, cfg)
+    assert _leaves_equal(ref.params, s2.params) and _leaves_equal(ref.rng, s2.rng)
+
+
+def test_training_reduces_the_loss(dataset):
+    cfg = tiny_config(scan_steps=50, steps=150, relabel_every=150, checkpoint_every=150)
+    state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
+    state, first = train_chunk(state, dataset, cfg, jnp.int32(50))
+    for _ in range(2):
+        state, last = train_chunk(state, dataset, cfg, jnp.int32(50))
+    assert float(last["loss_total"]) < float(first["loss_total"])
+    assert float(last["bc_nll"]) < float(first["bc_nll"])
+
+
+def test_relabel_state_changes_only_lengths(dataset, cfg):
+    state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
+    new = relabel_state(state, dataset, cfg)
+    assert _leaves_equal(new.params, state.params) and int(new.step) == int(state.step)
+    assert not np.array_equal(np.asarray(new.lengths), np.asarray(state.lengths))
+
+
+RUN_CFG = dict(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)
+
+
+def test_extract_writes_the_run_directory(tmp_path, dataset):
+    cfg = tiny_config(**RUN_CFG)
+    state, summary = extract(cfg, tmp_path / "run", dataset=dataset, progress=False)
+    run = tmp_path / "run"
+    for name in ("config.json", "metrics.csv", "skill_lengths.png", "training_curves.png",
+                 "summary.txt", "skill_lengths.npy"):
+        assert (run / name).stat().st_size > 0, name
+    assert sorted(os.listdir(run / "checkpoints")) == ["10", "20"]
+    header = (run / "metrics.csv").read_text().splitlines()[0].split(",")
+    for col in ("step", "loss_total", "loss_embedding", "loss_contrastive", "loss_target",
+                "grad_norm", "H_mean", "H_p5", "H_p50", "H_p95", "steps_per_s"):
+        assert col in header, col
+    assert len((run / "metrics.csv").read_text().splitlines()) == 1 + 4
+    assert json.loads((run / "config.json").read_text())["steps"] == 20
+    restored, saved_cfg = load_stage(run / "checkpoints",
+                                     lambda: init_train_state(jax.random.PRNGKey(0), cfg, dataset))
+    assert _leaves_equal(restored.params, state.params) and saved_cfg["steps"] == 20
+    assert summary["steps"] == 20 and summary["lengths"]["valid_starts"] > 0
+
+
+class Killed(Exception):
+    pass
+
+
+def test_resume_after_a_kill_is_bit_identical(tmp_path, dataset):
+    cfg = tiny_config(**RUN_CFG)
+    full, _ = extract(cfg, tmp_path / "full", dataset=dataset, progress=False)
+
+    def kill_at_15(step, state):
+        if step == 15:
+            raise Killed()
+    with pytest.raises(Killed):
+        extract(cfg, tmp_path / "cut", dataset=dataset, progress=False, on_chunk=kill_at_15)
+    steps_saved = sorted(int(s) for s in os.listdir(tmp_path / "cut" / "checkpoints"))
+    assert steps_saved[-1] == 15                      # the interrupted state was kept
+    resumed, _ = extract(cfg, tmp_path / "cut", dataset=dataset, progress=False, resume=True)
+    assert int(resumed.step) == 20
+    assert _leaves_equal(full.params, resumed.params)
+    assert _leaves_equal(full.opt_state, resumed.opt_state)
+    np.testing.assert_array_equal(full.lengths, resumed.lengths)
+    rows = (tmp_path / "cut" / "metrics.csv").read_text().splitlines()[1:]
+    assert [int(float(r.split(",")[0])) for r in rows] == [5, 10, 15, 20]
+
+
+def test_occupied_run_dir_is_not_overwritten(tmp_path, dataset):
+    cfg = tiny_config(**{**RUN_CFG, "steps": 5})
+    extract(cfg, tmp_path / "run", dataset=dataset, progress=False)
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*") if p.is_file()}
+    with pytest.raises(RunDirError, match="already holds a run"):
+        extract(cfg, tmp_path / "run", dataset=dataset, progress=False)
+    with pytest.raises(RunDirError, match="differs in"):
+        extract(tiny_config(**{**RUN_CFG, "steps": 5, "lr": 1e-3}), tmp_path / "run", dataset=dataset,
+                progress=False, resume=True)
+    after = {p: p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*") if p.is_file()}
+    assert before == after

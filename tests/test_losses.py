@@ -1,0 +1,119 @@
+"""Each loss term against values computed by hand or by an independent formula."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcsl_jax import losses
+from dcsl_jax.data.dataset import initial_lengths, sample_batch, start_table, valid_starts
+from dcsl_jax.model import apply
+from dcsl_jax.nets import kl_tanh_gaussians
+from tests.conftest import tiny_config
+
+
+@pytest.fixture(scope="module")
+def batch(dataset, cfg):
+    lengths = initial_lengths(dataset, cfg)
+    starts, count = start_table(valid_starts(dataset, lengths))
+    return sample_batch(jax.random.PRNGKey(3), dataset, lengths, starts, count, cfg)
+
+
+def test_kl_of_identical_gaussians_is_zero():
+    mean = jnp.array([[0.3, -1.0, 2.0]])
+    log_std = jnp.array([[-0.5, 0.0, 0.7]])
+    assert float(kl_tanh_gaussians(mean, log_std, mean, log_std)[0]) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_kl_matches_closed_form():
+    m1, s1, m2, s2 = 0.5, 0.8, -0.2, 1.3
+    expected = np.log(s2 / s1) + (s1 ** 2 + (m1 - m2) ** 2) / (2 * s2 ** 2) - 0.5
+    got = kl_tanh_gaussians(jnp.array([[m1]]), jnp.log(jnp.array([[s1]])),
+                            jnp.array([[m2]]), jnp.log(jnp.array([[s2]])))
+    assert float(got[0]) == pytest.approx(expected, rel=1e-5)
+
+
+def test_nce_perfectly_separated_logits_give_zero_loss():
+    logits = jnp.where(jnp.eye(8, dtype=bool), 50.0, -50.0)
+    assert float(losses.nce_binary_loss(logits)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_nce_uninformative_logits_give_two_log_two():
+    assert float(losses.nce_binary_loss(jnp.zeros((5, 5)))) == pytest.approx(2 * np.log(2), rel=1e-6)
+
+
+def test_nce_matches_explicit_formula():
+    logits = jax.random.normal(jax.random.PRNGKey(0), (6, 6))
+    sig = lambda x: 1 / (1 + np.exp(-x))
+    L = np.asarray(logits, np.float64)
+    expected = np.mean([-np.log(sig(L[i, i]))
+                        - np.mean([np.log(1 - sig(L[i, j])) for j in range(6) if j != i])
+                        for i in range(6)])
+    assert float(losses.nce_binary_loss(logits)) == pytest.approx(expected, rel=1e-5)
+
+
+def test_contrastive_negatives_are_other_windows(params, batch, cfg):
+    """Column j of the logits depends only on window j's positive state."""
+    skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), cfg)
+    base = losses.contrastive_logits(params, batch, skill, cfg)
+    moved = batch.replace(positive_state=batch.positive_state.at[2].add(1.0))
+    new = losses.contrastive_logits(params, moved, skill, cfg)
+    changed = np.any(np.abs(np.asarray(new - base)) > 1e-7, axis=0)
+    assert changed[2] and not changed[np.arange(len(changed)) != 2].any()
+
+
+def test_bc_ignores_steps_past_the_skill_length(params, batch, cfg):
+    rng = jax.random.PRNGKey(5)
+    loss, _ = losses.embedding_loss(params, batch, rng, cfg)
+    past = batch.window_mask == 0
+    assert past.any()
+    junk = batch.replace(window_actions=jnp.where(past[..., None], 99.0, batch.window_actions))
+    loss_junk, _ = losses.embedding_loss(params, junk, rng, cfg)
+    assert float(loss_junk) == pytest.approx(float(loss), rel=1e-6)
+    inside = batch.replace(window_actions=batch.window_actions.at[:, 0].add(0.5))
+    assert float(losses.embedding_loss(params, inside, rng, cfg)[0]) != pytest.approx(float(loss))
+
+
+def test_target_loss_matches_hand_computation(params, batch, cfg):
+    skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), cfg)
+    loss, m = losses.target_terms(params, batch, skill, cfg)
+    s_t = batch.key_states[:, 0]
+    h_t = apply(cfg, params, "state_encoder", s_t)
+    h_T = apply(cfg, params, "state_encoder", batch.target_state)
+    recon = np.mean(np.sum(np.square(s_t - apply(cfg, params, "obs_decoder", h_t)), -1))
+    pred = np.mean(np.sum(np.square(apply(cfg, params, "target_predictor", h_t, skill.z) - h_T), -1))
+    assert float(m["reconstruction"]) == pytest.approx(recon, rel=1e-5)
+    assert float(loss) == pytest.approx(cfg.lambda_re * recon + cfg.lambda_st * pred, rel=1e-5)
+
+
+def test_total_is_the_sum_of_the_terms(params, batch, cfg):
+    total, m = losses.total_loss(params, batch, jax.random.PRNGKey(0), cfg)
+    parts = m["loss_embedding"] + m["loss_contrastive"] + m["loss_target"]
+    assert float(total) == pytest.approx(float(parts), rel=1e-6)
+    for single in (losses.embedding_loss, losses.contrastive_loss, losses.target_loss):
+        name = single.__name__.replace("_loss", "")
+        assert float(single(params, batch, jax.random.PRNGKey(0), cfg)[0]) == pytest.approx(
+            float(m[f"loss_{name}"]), rel=1e-5)
+
+
+def test_skill_prior_term_does_not_train_the_encoder(params, batch):
+    """KL(sg(q) || p): with every other weight 0, q's parameters get no gradient."""
+    only_prior = tiny_config(lambda_bc=0.0, beta=0.0, lambda_cl=0.0, lambda_re=0.0, lambda_st=0.0)
+    grads = jax.grad(lambda p: losses.total_loss(p, batch, jax.random.PRNGKey(0), only_prior)[0])(params)
+    g = grads["params"]
+    norm = lambda tree: float(sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(tree)))
+    assert norm(g["skill_encoder_head"]) == 0.0 and norm(g["key_state_lstm"]) == 0.0
+    assert norm(g["skill_prior_head"]) > 0.0
+
+
+def test_contrastive_switch_removes_the_term(params, batch):
+    off = tiny_config(use_contrastive=False)
+    _, m = losses.total_loss(params, batch, jax.random.PRNGKey(0), off)
+    assert float(m["loss_contrastive"]) == 0.0 and float(m["nce"]) > 0.0
+
+
+def test_key_state_bc_scope_uses_only_key_actions(params, batch):
+    cfg_keys = tiny_config(bc_scope="key_states")
+    rng = jax.random.PRNGKey(2)
+    loss, _ = losses.embedding_loss(params, batch, rng, cfg_keys)
+    junk = batch.replace(window_actions=batch.window_actions + 5.0)
+    assert float(losses.embedding_loss(params, junk, rng, cfg_keys)[0]) == pytest.approx(float(loss))
