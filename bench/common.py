@@ -1,0 +1,54 @@
+"""Shared benchmark helpers: timing of jitted calls, result tables, JSON output."""
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import jax
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', d)}"
+
+
+def timed(fn, *args, repeats: int = 5):
+    """(first call seconds incl. compile, median seconds of `repeats` further calls, output)."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return first, statistics.median(times), out
+
+
+def write_results(name: str, rows: list[dict], extra: dict | None = None) -> Path:
+    """Print a table and write JSON to $OUT (device tool) or bench/results/."""
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    widths = {k: max(len(k), *(len(_fmt(r.get(k))) for r in rows)) for k in keys}
+    print("  ".join(k.ljust(widths[k]) for k in keys))
+    for r in rows:
+        print("  ".join(_fmt(r.get(k)).ljust(widths[k]) for k in keys))
+    out_dir = Path(os.environ.get("OUT") or Path(__file__).parent / "results")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{name}.json"
+    meta = {"benchmark": name, "device": device_name(), "jax": jax.__version__,
+            "python": platform.python_version(), "host_cpus": os.cpu_count(),
+            "date": datetime.date.today().isoformat(), **(extra or {})}
+    path.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    print(f"-> {path}  ({meta['device']}, jax {meta['jax']}, {meta['date']})")
+    return path
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return "" if v is None else str(v)
