@@ -79,7 +79,7 @@ import numpy as np
 
 from dcsl_jax.envs.core import MjEnv, MjSnapshot, MjxBackend, MujocoBackend, State
 
-__all__ = ["MetaWorld", "make", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH",
+__all__ = ["MetaWorld", "make", "scripted_policy", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH",
            "OBS_SIZE", "contact_census"]
 
 EPISODE_LENGTH = 200
@@ -517,6 +517,42 @@ class MetaWorld(MjEnv):
         reward = xp.where(obj_to_target <= 0.07, 10.0, reward)
         return reward, {"obj_to_target": obj_to_target, "near_object": tcp_to_obj <= 0.03,
                         "grasp_reward": grasped, "in_place_reward": in_place}
+
+
+# --------------------------------------------------------------------------- policies
+def scripted_policy(task: str, xp=jnp):
+    """A pure ``obs -> action`` port of metaworld's scripted policy for ``task``.
+
+    ``SawyerPickPlaceV3Policy`` / ``SawyerPegInsertionSideV3Policy`` line by line (same
+    branches, gains 10 / 25, no clipping -- the env clips), in ``xp`` (jnp: jit/vmap-able
+    for batched MJX evaluation; numpy also works). Tested against the originals.
+    """
+    def pick_place(obs):
+        hand, gap, puck, goal = obs[:3], obs[3], obs[4:7], obs[-3:]
+        target_puck = puck + xp.asarray([-0.005, 0.0, 0.0])
+        far_xy = xp.linalg.norm(hand[:2] - target_puck[:2]) > 0.02
+        above = (xp.abs(hand[2] - target_puck[2]) > 0.05) & (target_puck[-1] < 0.04)
+        desired = xp.where(far_xy, target_puck + xp.asarray([0.0, 0.0, 0.1]),
+                           xp.where(above, target_puck + xp.asarray([0.0, 0.0, 0.03]),
+                                    xp.where(gap > 0.73, hand, goal)))
+        grab = xp.where(xp.linalg.norm(hand - puck) < 0.07, 1.0, 0.0)
+        return xp.concatenate([10.0 * (desired - hand), xp.reshape(grab, (1,))])
+
+    def peg_insert(obs):
+        hand, peg, goal = obs[:3], obs[4:7], obs[-3:]
+        hole = xp.stack([xp.asarray(-0.35, obs.dtype), goal[1], xp.asarray(0.16, obs.dtype)])
+        far_xy = xp.linalg.norm(hand[:2] - peg[:2]) > 0.04
+        far_z = xp.abs(hand[2] - peg[2]) > 0.025
+        unaligned = xp.linalg.norm(peg[1:] - hole[1:]) > 0.03
+        desired = xp.where(far_xy, peg + xp.asarray([0.0, 0.0, 0.3]),
+                           xp.where(far_z, peg,
+                                    xp.where(unaligned, hole + xp.asarray([0.4, 0.0, 0.0]),
+                                             hole)))
+        release = far_xy | (xp.abs(hand[2] - peg[2]) > 0.15)
+        grab = xp.where(release, -1.0, 0.6)
+        return xp.concatenate([25.0 * (desired - hand), xp.reshape(grab, (1,))])
+
+    return {"pick-place-v3": pick_place, "peg-insert-side-v3": peg_insert}[task]
 
 
 def make(name: str = "pick-place-v3", backend: str = "mjx", **kwargs) -> MetaWorld:

@@ -1,0 +1,150 @@
+"""Scripted-policy success in our batched MJX Meta-World envs vs metaworld's CPU env.
+
+For each task (pick-place-v3, peg-insert-side-v3): the seeded MT1 tasks (50 per seed;
+``--tasks`` > 50 adds MT1 seeds 1, 2, ...) are reset together in one ``vmap``ed MJX env,
+the scripted policy (a pure jnp port of metaworld's, ``dcsl_jax.envs.metaworld.
+scripted_policy``) acts for 200 steps inside one jitted ``lax.scan``, and an episode counts
+as a success if any step succeeds. The same tasks run in metaworld's own CPU env with its
+numpy policy. Also records compile time, batched env steps/s, and (``--sweep``) the
+throughput with other solver settings.
+
+Prints a table and writes JSON to ``$OUT/metaworld_policy_success.json`` (or ``--out``).
+GPU (lead):  source bench/gpu_env.sh && python bench/metaworld_policy_success.py
+CPU smoke:   python bench/metaworld_policy_success.py --tasks 2 --steps 20 --skip-cpu
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import warnings
+
+import numpy as np
+
+
+def mt1_tasks(task: str, n: int) -> np.ndarray:
+    from dcsl_jax.envs.metaworld import mt1_rand_vecs
+
+    vecs, seed = [], 0
+    while sum(len(v) for v in vecs) < n:
+        vecs.append(mt1_rand_vecs(task, seed))
+        seed += 1
+    return np.concatenate(vecs)[:n]
+
+
+def run_mjx(task: str, rand_vecs: np.ndarray, steps: int, **env_kwargs) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from dcsl_jax.envs.metaworld import MetaWorld, scripted_policy
+
+    t0 = time.perf_counter()
+    env = MetaWorld(task, backend="mjx", **env_kwargs)
+    build_s = time.perf_counter() - t0
+    policy = scripted_policy(task)
+
+    def episode(rv):
+        s = jax.vmap(env.reset_to_task)(rv)
+
+        def body(s, _):
+            a = jax.vmap(policy)(s.obs)
+            s = jax.vmap(env.step)(s, a)
+            return s, (s.info["success"], s.reward)
+
+        s, (succ, rew) = jax.lax.scan(body, s, None, length=steps)
+        return succ.max(0), rew.sum(0), jnp.isfinite(s.obs).all()
+
+    fn = jax.jit(episode)
+    rv = jnp.asarray(rand_vecs, jnp.float32)
+    t0 = time.perf_counter()
+    compiled = fn.lower(rv).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    succ, ret, finite = jax.block_until_ready(compiled(rv))
+    run_s = time.perf_counter() - t0
+    n = len(rand_vecs)
+    return {"success_rate": float(np.mean(succ)), "per_task_success": np.asarray(succ).tolist(),
+            "return_mean": float(np.mean(ret)), "all_finite": bool(finite),
+            "build_s": round(build_s, 2), "compile_s": round(compile_s, 2),
+            "run_s": round(run_s, 3), "batch": n, "steps": steps,
+            "env_steps_per_s": round(n * steps / run_s, 1)}
+
+
+def run_cpu(task: str, rand_vecs: np.ndarray, steps: int) -> dict:
+    from dcsl_jax.data.generate.metaworld import make_task_env, set_task
+    from metaworld import policies
+
+    pol = {"pick-place-v3": policies.SawyerPickPlaceV3Policy,
+           "peg-insert-side-v3": policies.SawyerPegInsertionSideV3Policy}[task]()
+    env, wins, rets = make_task_env(task), [], []
+    t0 = time.perf_counter()
+    for rv in rand_vecs:
+        set_task(env, task, rv)
+        o, _ = env.reset()
+        won, ret = 0.0, 0.0
+        for _ in range(steps):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                a = pol.get_action(o)
+            o, r, _, _, info = env.step(a)
+            won, ret = max(won, info["success"]), ret + r
+        wins.append(won)
+        rets.append(ret)
+    run_s = time.perf_counter() - t0
+    return {"success_rate": float(np.mean(wins)), "per_task_success": wins,
+            "return_mean": float(np.mean(rets)), "run_s": round(run_s, 2),
+            "env_steps_per_s": round(len(rand_vecs) * steps / run_s, 1)}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", type=int, default=50, help="seeded MT1 tasks per env (>= 50 on GPU)")
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--envs", default="pick-place-v3,peg-insert-side-v3")
+    p.add_argument("--skip-cpu", action="store_true", help="skip metaworld's CPU reference")
+    p.add_argument("--sweep", action="store_true",
+                   help="also time solver variants (ls_iterations=4; iterations=4) -- extra compiles")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+
+    import jax
+
+    result = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
+              "jax": jax.__version__, "tasks": args.tasks, "steps": args.steps, "envs": {}}
+    t_all = time.perf_counter()
+    for task in args.envs.split(","):
+        rv = mt1_tasks(task, args.tasks)
+        entry = {"mjx": run_mjx(task, rv, args.steps)}
+        if not args.skip_cpu:
+            entry["metaworld_cpu"] = run_cpu(task, rv, args.steps)
+            entry["success_gap_points"] = round(
+                100 * (entry["mjx"]["success_rate"] - entry["metaworld_cpu"]["success_rate"]), 1)
+        if args.sweep:
+            for name, kw in (("ls_iterations=4", {"ls_iterations": 4}),
+                             ("iterations=4,ls_iterations=4", {"solver_iterations": 4, "ls_iterations": 4})):
+                entry[f"mjx[{name}]"] = run_mjx(task, rv, args.steps, **kw)
+        result["envs"][task] = entry
+        print(task, json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "per_task_success"}
+                                if isinstance(v, dict) else v for k, v in entry.items()}), flush=True)
+    result["total_s"] = round(time.perf_counter() - t_all, 1)
+
+    print(f"\n{'env':22s} {'MJX success':>12s} {'CPU success':>12s} {'gap pts':>8s} "
+          f"{'compile s':>10s} {'MJX steps/s':>12s}")
+    for task, e in result["envs"].items():
+        cpu = e.get("metaworld_cpu", {}).get("success_rate", float("nan"))
+        print(f"{task:22s} {e['mjx']['success_rate']:12.3f} {cpu:12.3f} "
+              f"{e.get('success_gap_points', float('nan')):8.1f} {e['mjx']['compile_s']:10.1f} "
+              f"{e['mjx']['env_steps_per_s']:12.1f}")
+    out = args.out or (os.path.join(os.environ["OUT"], "metaworld_policy_success.json")
+                       if os.environ.get("OUT") else None)
+    if out:
+        with open(out, "w") as f:
+            json.dump(result, f, indent=1)
+        print("wrote", out)
+    return result
+
+
+if __name__ == "__main__":
+    main()

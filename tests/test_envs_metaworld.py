@@ -1,0 +1,177 @@
+"""Meta-World env (dcsl_jax.envs.metaworld) against metaworld's own CPU env.
+
+Tolerances (measured, docs/envs_metaworld.md):
+* peg-insert-side: our model differs from metaworld's only in pruned contact masks and a
+  mocap box; on the plain-MuJoCo backend, obs equal metaworld's to 1e-5 (float32 cast)
+  over a full 200-step scripted episode, rewards to 1e-4.
+* pick-place: the puck is a box stand-in for the cylinder, so obs agree to 1e-3 only
+  until the gripper touches the puck (first ~20 steps); afterwards the gripper opening
+  (obs 3/21, pads close on flat faces), the puck quaternion (obs 7:11, the box cannot spin
+  about its axis in the grasp) and positions drift within the bounds asserted below.
+* MJX (float32) vs plain MuJoCo (float64) on the same model and actions: 2e-3 over
+  10 steps.
+"""
+
+import warnings
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+jax = pytest.importorskip("jax")
+import jax.numpy as jnp  # noqa: E402
+
+from dcsl_jax.envs import metaworld as mw  # noqa: E402
+
+warnings.filterwarnings("ignore", message=".*Constant.*")
+
+
+def _policy(task):
+    from metaworld import policies
+
+    return {"pick-place-v3": policies.SawyerPickPlaceV3Policy,
+            "peg-insert-side-v3": policies.SawyerPegInsertionSideV3Policy}[task]()
+
+
+def _reference(task, seed=0):
+    import metaworld
+
+    mt = metaworld.MT1(task, seed=seed)
+    return mt, mt.train_classes[task]()
+
+
+@pytest.fixture(scope="module", params=list(mw.TASKS))
+def cpu(request):
+    return mw.MetaWorld(request.param, backend="mujoco")
+
+
+def test_model_changes():
+    import mujoco
+    from mujoco import mjx
+
+    pp = mw.build_model("pick-place-v3")
+    assert pp.geom("objGeom").type == mujoco.mjtGeom.mjGEOM_BOX
+    peg = mw.build_model("peg-insert-side-v3")
+    assert peg.body("box").mocapid[0] >= 0
+    for m in (pp, peg):
+        mjx.put_model(m)  # loads (the original pick-place raises NotImplementedError)
+        assert not m.geom("floor").contype and not m.geom("floor").conaffinity
+
+
+def test_open_loop_matches_metaworld(cpu):
+    """Same task, metaworld's scripted actions (computed on metaworld's obs) in both."""
+    task = cpu.task
+    mt, ref = _reference(task)
+    pol = _policy(task)
+    ref.set_task(mt.train_tasks[0])
+    o_ref, _ = ref.reset()
+    s = cpu.reset_to_task(cpu.rand_vecs[0])
+    np.testing.assert_allclose(s.obs, o_ref, atol=1e-3)
+    diffs, rdiff = [], []
+    for t in range(200):
+        a = pol.get_action(o_ref)
+        o_ref, r, _, _, info = ref.step(a)
+        s = cpu.step(s, a)
+        diffs.append(np.abs(s.obs - o_ref))
+        rdiff.append(abs(float(s.reward) - r))
+        assert s.obs.shape == (39,)
+    d = np.stack(diffs)
+    if task == "peg-insert-side-v3":
+        assert d.max() < 1e-5 and max(rdiff) < 1e-4
+    else:
+        assert d[:15].max() < 1e-3
+        pos = np.r_[0:3, 4:7, 18:21, 22:25]
+        assert d[:, pos].max() < 0.03, d[:, pos].max()
+        assert d[:, [3, 21]].max() < 0.1
+        assert d[:, np.r_[7:11, 25:29]].max() < 0.3
+        assert d[:, -3:].max() < 1e-6  # goal (float32 cast)
+    assert float(s.info["success"]) == info["success"] == 1.0
+
+
+def _success_rate_ours(env, policy, rand_vecs):
+    wins = []
+    for rv in rand_vecs:
+        s, won = env.reset_to_task(rv), 0.0
+        for _ in range(mw.EPISODE_LENGTH):
+            s = env.step(s, policy.get_action(np.asarray(s.obs, np.float64)))
+            won = max(won, float(s.info["success"]))
+        wins.append(won)
+    return float(np.mean(wins))
+
+
+def _success_rate_metaworld(task, n):
+    mt, ref = _reference(task)
+    pol, wins = _policy(task), []
+    for t in mt.train_tasks[:n]:
+        ref.set_task(t)
+        o, _ = ref.reset()
+        won = 0.0
+        for _ in range(mw.EPISODE_LENGTH):
+            o, _, _, _, info = ref.step(pol.get_action(o))
+            won = max(won, info["success"])
+        wins.append(won)
+    return float(np.mean(wins))
+
+
+def test_scripted_policy_success_close_to_metaworld(cpu):
+    """Closed loop (the policy reads *our* obs), 10 seeded MT1 tasks: within 10 points."""
+    n = 10
+    ours = _success_rate_ours(cpu, _policy(cpu.task), cpu.rand_vecs[:n])
+    theirs = _success_rate_metaworld(cpu.task, n)
+    assert abs(ours - theirs) <= 0.1 + 1e-9, (ours, theirs)
+    assert ours >= 0.7
+
+
+def test_reset_picks_mt1_tasks(cpu):
+    s = cpu.reset(jax.random.PRNGKey(3))
+    i = int(s.info["task_index"])
+    np.testing.assert_allclose(s.info["obj_init_pos"], cpu.rand_vecs[i][:3], atol=1e-6)
+    assert set(s.info) == set(cpu.step(s, np.zeros(4)).info)
+
+
+@pytest.mark.slow
+def test_mjx_short_check():
+    """Tiny MJX check (CPU compile ~1-2 min): pick-place (the changed model) against the
+    plain-MuJoCo backend for 10 steps, then the scripted policy closed loop in MJX on one
+    task must succeed within 200 steps."""
+    task = "pick-place-v3"
+    mj = mw.MetaWorld(task, backend="mjx")
+    cpu = mw.MetaWorld(task, backend="mujoco")
+    step = jax.jit(mj.step)
+    pol = _policy(task)
+    s_m = jax.jit(mj.reset_to_task)(jnp.asarray(mj.rand_vecs[1]))
+    s_c = cpu.reset_to_task(cpu.rand_vecs[1])
+    won = 0.0
+    for t in range(mw.EPISODE_LENGTH):
+        a = pol.get_action(np.asarray(s_m.obs, np.float64))
+        s_m = step(s_m, jnp.asarray(a, jnp.float32))
+        if t < 10:
+            s_c = cpu.step(s_c, a)
+            np.testing.assert_allclose(np.asarray(s_m.obs), s_c.obs, atol=2e-3)
+            assert abs(float(s_m.reward) - float(s_c.reward)) < 1e-2
+        won = max(won, float(s_m.info["success"]))
+        if won:
+            break
+    assert won == 1.0
+
+
+@pytest.mark.parametrize("task", list(mw.TASKS))
+def test_scripted_policy_port_matches_metaworld(task):
+    """The jnp port used by the GPU benchmark = metaworld's numpy policy (random obs
+    around the task's workspace and real episode obs)."""
+    pol = _policy(task)
+    port = jax.jit(mw.scripted_policy(task))
+    port_np = mw.scripted_policy(task, xp=np)
+    mt, ref = _reference(task)
+    ref.set_task(mt.train_tasks[2])
+    o, _ = ref.reset()
+    obs = []
+    for _ in range(200):
+        obs.append(o)
+        o, *_ = ref.step(pol.get_action(o))
+    rng = np.random.default_rng(0)
+    rand = np.array(obs) + rng.normal(0, 0.03, (200, 39))
+    for o in np.concatenate([np.array(obs), rand]):
+        want = pol.get_action(o)
+        np.testing.assert_allclose(port_np(o), want, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(port(jnp.asarray(o, jnp.float32))), want, atol=2e-3)
