@@ -1,0 +1,81 @@
+"""The command line: a tiny end-to-end extract on a real HDF5 file, and clear errors."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dcsl_jax.config import PRESETS, get_config
+from dcsl_jax.data.d4rl import write_d4rl
+from tests.conftest import TINY, random_arrays
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "dcsl_jax", *args], cwd=cwd, text=True,
+                          capture_output=True, env={"JAX_PLATFORMS": "cpu", "MPLBACKEND": "Agg",
+                                                    "PATH": "/usr/bin:/bin", "HOME": "/tmp"},
+                          timeout=600)
+
+
+def _tiny_sets(**extra):
+    sets = []
+    for k, v in {**TINY, **extra}.items():
+        sets += ["--set", f"{k}={v!r}"]
+    return sets
+
+
+def test_extract_cli_end_to_end(tmp_path):
+    data = write_d4rl(tmp_path / "mine.hdf5", random_arrays(0, n=400, episode_lengths=[200, 200]), {})
+    run = tmp_path / "run"
+    out = _cli("extract", "--dataset", str(data), "--run", str(run), "--steps", "10",
+               "--no-progress", *_tiny_sets(steps=10))
+    assert out.returncode == 0, out.stderr
+    assert "skill length H" in out.stdout
+    for name in ("config.json", "metrics.csv", "skill_lengths.png", "summary.txt"):
+        assert (run / name).exists(), name
+    again = _cli("extract", "--dataset", str(data), "--run", str(run), "--steps", "10",
+                 "--no-progress", *_tiny_sets(steps=10))
+    assert again.returncode == 2 and "already holds a run" in again.stderr
+
+
+def test_extract_cli_bad_dataset_is_one_clear_error(tmp_path):
+    bad = tmp_path / "broken.hdf5"
+    bad.write_bytes(b"not an hdf5 file")
+    out = _cli("extract", "--dataset", str(bad), "--run", str(tmp_path / "r"), "--no-progress")
+    assert out.returncode == 2
+    assert out.stderr.startswith("error: ") and str(bad) in out.stderr
+    assert "Traceback" not in out.stderr
+    assert bad.read_bytes() == b"not an hdf5 file" and not (tmp_path / "r" / "metrics.csv").exists()
+
+
+def test_wrong_dims_for_preset_is_rejected(tmp_path):
+    data = write_d4rl(tmp_path / "ant.hdf5", random_arrays(0, n=300, obs_dim=7), {})
+    out = _cli("extract", "--env", "pointmaze-medium", "--dataset", str(data),
+               "--run", str(tmp_path / "r"), "--no-progress")
+    assert out.returncode == 2 and str(data) in out.stderr
+
+
+def test_presets_follow_the_paper_table():
+    for name in PRESETS:
+        cfg = get_config(name)
+        assert (cfg.steps, cfg.init_length, cfg.relabel_every, cfg.eps, cfg.delta_min,
+                cfg.delta_max) == (100_000, 10, 20_000, 0.0, 4, 30)
+        assert (cfg.lambda_bc, cfg.lambda_sp, cfg.lambda_cl, cfg.lambda_re, cfg.lambda_st) == (2, 1, 1, 1, 2)
+        assert cfg.lr == 3e-4
+    assert get_config("antmaze-large").skill_dim == 5 and get_config("kitchen").skill_dim == 5
+    assert get_config("pickplace-rp").skill_dim == 2 and get_config("pickplace-me").batch_size == 128
+    assert get_config("antmaze-medium").termination_threshold == 0.5
+    assert get_config("kitchen").termination_threshold == 0.1 and get_config("kitchen").obs_slice == 30
+    assert get_config("pickplace-mr").termination_dims == (0, 1, 2, 3)
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="delta_min"):
+        get_config(delta_min=12, init_length=10)
+    with pytest.raises(ValueError, match="unknown Config fields"):
+        get_config(bogus=1)
+    with pytest.raises(ValueError, match="unknown preset"):
+        get_config("antmaze-huge")
