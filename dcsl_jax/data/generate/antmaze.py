@@ -1,0 +1,280 @@
+"""antmaze-{medium,large}-diverse-like offline data, generated with our own controller.
+
+D4RL's procedure (scripts/generation/generate_ant_maze_datasets.py + maze_env.py, read
+from the D4RL source) and what we do for each step of it:
+
+* Start: ``non_zero_reset`` (``--multi_start``) puts the ant in a uniformly random free
+  cell plus ``U(0, 0.5) * 0.5 * s`` = U(0, 1) m per coordinate. Same here, plus D4RL's
+  ``qpos0 + U(-0.1, 0.1)`` / ``0.1 N(0,1)`` joint noise.
+* Goal: ``goal_sampler`` picks one of the *training* map's G cells (BIG_MAZE: 3,
+  HARDEST_MAZE: 7; :data:`dcsl_jax.envs.antmaze.DATASET_GOAL_CELLS`) plus the v2 noise
+  (U(0, 1) + U(0, 0.5) m). ``goal_cells="any"`` draws any free cell instead.
+* Waypoints: BFS over the 4-connected free cells toward the goal cell; the waypoint is
+  the next cell's centre (the goal itself in the goal cell). D4RL redraws U(0, 1) noise
+  on the waypoint every step; we draw one waypoint offset per episode (smoother data,
+  still diverse). We precompute a next-cell table for every (goal, cell) pair so the
+  lookup is a pure gather (numpy or jnp).
+* Low-level controller: D4RL used a trained goal-reaching SAC policy; none is available
+  offline, so we built a steerable CPG trot (:func:`controller_action`): sinusoidal
+  joint targets tracked by PD torques; four headings (body +x, +y, -x, -y) obtained by
+  permuting the legs (the ant is 4-fold symmetric about z); each step the heading
+  nearest to the waypoint direction in the body frame is chosen. Gait parameters
+  (frequency, amplitudes, PD gains) are drawn per episode for diversity.
+* Noise: ``N(0, 0.2^2)`` added to the action, clipped to [-1, 1] (``--noisy``).
+* 1000 steps per episode, ``timeouts`` True at each episode's last step; the episode
+  does not end at the goal (D4RL's generation env has ``eval=False``: the ant keeps
+  hovering at the goal). ``rewards`` sparse (1 within 0.5 m), ``terminals`` all False
+  as in D4RL's antmaze files. ``infos/goal``, ``infos/qpos``, ``infos/qvel`` stored.
+* Observations: 29 dims (qpos[:15] + qvel[:14]) as in the -v2 env (``s[:-2]``).
+
+Parallelism: episodes are independent and seeded by ``(seed, episode index)``, so the
+result is identical for any number of worker processes; workers run plain MuJoCo (one
+process per CPU core, ``processes=`` overrides).
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import time
+from collections import deque
+
+import numpy as np
+
+GENERATOR_VERSION = "1"
+ACTION_NOISE = 0.2
+EPISODE_STEPS = 1000
+
+
+# ----------------------------------------------------------------------------- maze
+def next_cell_table(walls: np.ndarray) -> np.ndarray:
+    """[R, C, R, C, 2] int32: for goal (gr, gc) and cell (r, c), the next cell on a shortest
+    4-connected path (the cell itself at the goal or where unreachable). BFS from the goal."""
+    rows, cols = walls.shape
+    table = np.zeros((rows, cols, rows, cols, 2), np.int32)
+    table[..., 0] = np.arange(rows)[None, None, :, None]
+    table[..., 1] = np.arange(cols)[None, None, None, :]
+    for gr in range(rows):
+        for gc in range(cols):
+            if walls[gr, gc]:
+                continue
+            dist = np.full((rows, cols), -1)
+            dist[gr, gc] = 0
+            q = deque([(gr, gc)])
+            while q:
+                r, c = q.popleft()
+                for dr, dc in ((0, -1), (0, 1), (1, 0), (-1, 0)):
+                    nr, nc = r + dr, c + dc
+                    if 0 <= nr < rows and 0 <= nc < cols and not walls[nr, nc] and dist[nr, nc] < 0:
+                        dist[nr, nc] = dist[r, c] + 1
+                        table[gr, gc, nr, nc] = (r, c)
+                        q.append((nr, nc))
+    return table
+
+
+# ----------------------------------------------------------------------------- controller
+# Canonical trot for heading body +x, legs in model order 1 (+x+y), 2 (-x+y), 3 (-x-y),
+# 4 (+x-y). PUSH: sign of the hip angle change that moves that leg's foot toward -x
+# (tangent of a leg at angle theta is (-sin theta, cos theta)). ANKLE_DOWN: sign of the
+# ankle angle that presses the foot down (from each ankle's axis; 30..70 deg or -70..-30).
+PUSH = np.array([1.0, 1.0, -1.0, -1.0], np.float32)
+ANKLE_DOWN = np.array([1.0, -1.0, -1.0, 1.0], np.float32)
+PHASE = np.array([0.0, math.pi, 0.0, math.pi], np.float32)  # diagonal pairs (1,3), (2,4)
+# ctrl order is hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3
+QPOS_TO_CTRL = np.array([6, 7, 0, 1, 2, 3, 4, 5])
+
+# Tuned by a random search (2 x 35 gaits, plain MuJoCo, 0.2 action noise, 300 steps toward
+# a far target along body +x and +y, score = the worse signed progress): the best made
+# 17.7 m (0.59 m/s) in both directions; the ranges are a +-10 % box around it. (A first
+# search scored |displacement| and picked gaits that walk backwards -- a lesson kept here.)
+DEFAULT_GAIT = dict(freq=1.0, hip_amp=0.32, ankle_mid=1.06, ankle_amp=0.44, kp=93.0, kd=4.15)
+GAIT_RANGES = dict(freq=(0.92, 1.08), hip_amp=(0.29, 0.35), ankle_mid=(1.0, 1.1),
+                   ankle_amp=(0.40, 0.48), kp=(85.0, 100.0), kd=(3.7, 4.6))
+
+
+def sample_gait(rng: np.random.Generator) -> dict:
+    """Per-episode gait parameters, uniform in GAIT_RANGES (diversity of the data)."""
+    return {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in GAIT_RANGES.items()}
+
+
+def yaw_of(quat, xp=np):
+    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
+    return xp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+HYSTERESIS = math.radians(20.0)
+
+
+def choose_heading(beta, prev_k, xp=np):
+    """Nearest of the 4 body headings to angle ``beta``, keeping ``prev_k`` unless the
+    target is more than 45 + 20 deg away from it. Decision: without hysteresis the ant
+    dithered between two headings near 45 deg (each switch jumps the trot phase by pi)
+    and stalled in 4 of 6 test episodes."""
+    nearest = xp.round(beta / (math.pi / 2)).astype(xp.int32) % 4
+    off = xp.abs((beta - prev_k * (math.pi / 2) + math.pi) % (2 * math.pi) - math.pi)
+    return xp.where(off > math.pi / 4 + HYSTERESIS, nearest, prev_k).astype(xp.int32)
+
+
+def controller_action(gait: dict, qpos, qvel, t, target_xy, prev_k=None, xp=np):
+    """Steerable CPG trot toward ``target_xy``. Pure; returns (action in [-1,1]^8 in ctrl
+    order, heading index k to pass back as ``prev_k`` next step).
+
+    ``gait`` values may be floats or (batched) arrays; ``t`` is the env step index;
+    ``xp`` is numpy or jax.numpy, so the same function drives plain MuJoCo and MJX.
+    """
+    d = target_xy - qpos[:2]
+    beta = xp.arctan2(d[1], d[0]) - yaw_of(qpos[3:7], xp)        # waypoint angle, body frame
+    nearest = xp.round(beta / (math.pi / 2)).astype(xp.int32) % 4
+    k = nearest if prev_k is None else choose_heading(beta, prev_k, xp)
+    idx = (xp.arange(4) - k) % 4                                 # leg j plays template leg j-k
+    phi = 2 * math.pi * gait["freq"] * 0.1 * t + xp.asarray(PHASE)[idx]
+    # Slow down near the target (shorter strides) so the ant settles within 0.5 m of the
+    # goal instead of overshooting it by a stride.
+    slow = xp.clip(xp.sqrt(xp.sum(d * d)) / 1.5, 0.25, 1.0)
+    hip = xp.asarray(PUSH)[idx] * gait["hip_amp"] * slow * (-xp.cos(phi))
+    lift = xp.maximum(0.0, -xp.sin(phi))
+    ankle = xp.asarray(ANKLE_DOWN) * (gait["ankle_mid"] - gait["ankle_amp"] * lift)
+    target = xp.stack([hip, ankle], -1).reshape(8)               # qpos order hip_1, ankle_1, ...
+    q, qd = qpos[7:15], qvel[6:14]
+    torque = gait["kp"] * (target - q) - gait["kd"] * qd
+    return xp.clip(torque[xp.asarray(QPOS_TO_CTRL)] / 30.0, -1.0, 1.0), k
+
+
+# ----------------------------------------------------------------------------- episodes
+def _episode_rng(seed: int, episode: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), int(episode), 0xA17])
+
+
+def sample_task(maze: str, rng: np.random.Generator, goal_cells: str = "d4rl"):
+    """Random start xy (free cell + U(0,1)), goal xy (G cell + v2 noise), waypoint offset."""
+    from dcsl_jax.envs import antmaze as am
+
+    walls = am.maze_walls(maze)
+    free = np.argwhere(~walls)
+    start_cell = free[rng.integers(len(free))]
+    start = am.cell_to_xy(maze, start_cell) + rng.uniform(0, 0.5, 2) * 0.5 * am.MAZE_SIZE_SCALING
+    cells = (np.array(am.DATASET_GOAL_CELLS[maze]) if goal_cells == "d4rl" else free)
+    gcell = cells[rng.integers(len(cells))]
+    goal = (am.cell_to_xy(maze, gcell) + rng.uniform(0, am.MAZE_SIZE_SCALING * 0.25, 2)
+            + rng.uniform(0, 0.5, 2) * 0.25 * am.MAZE_SIZE_SCALING)
+    goal = np.maximum(goal, 0) if goal_cells == "d4rl" else goal
+    # D4RL's max(., 0) keeps goals in the positive quadrant; every G cell is there anyway.
+    wp_offset = rng.uniform(-0.5, 0.5, 2)
+    return start.astype(np.float32), goal.astype(np.float32), wp_offset.astype(np.float32)
+
+
+def waypoint(maze: str, table: np.ndarray, xy, goal, wp_offset, xp=np):
+    """Next BFS cell centre (+ per-episode offset) toward ``goal``; the goal in its cell."""
+    from dcsl_jax.envs import antmaze as am
+
+    cell = am.xy_to_cell(maze, xy, xp)
+    gcell = am.xy_to_cell(maze, goal, xp)
+    nxt = xp.asarray(table)[gcell[0], gcell[1], cell[0], cell[1]]
+    at_goal = xp.all(cell == gcell)
+    return xp.where(at_goal, goal, am.cell_to_xy(maze, nxt, xp) + wp_offset)
+
+
+def run_episode(env, table, seed: int, episode: int, steps: int = EPISODE_STEPS,
+                noise: float = ACTION_NOISE, goal_cells: str = "d4rl") -> dict:
+    """One plain-MuJoCo episode; returns per-step arrays and whether the goal was reached."""
+    import jax
+
+    rng = _episode_rng(seed, episode)
+    start, goal, wp_offset = sample_task(env.maze, rng, goal_cells)
+    gait = sample_gait(rng)
+    qpos = env.init_qpos + rng.uniform(-0.1, 0.1, 15).astype(np.float32)
+    qpos[:2] = start
+    qvel = (0.1 * rng.standard_normal(14)).astype(np.float32)
+    state = env.reset_to(qpos, qvel, goal)
+    obs = np.empty((steps, 29), np.float32); act = np.empty((steps, 8), np.float32)
+    rew = np.empty(steps, np.float32); qp = np.empty((steps, 15), np.float32)
+    qv = np.empty((steps, 14), np.float32)
+    first_success = -1
+    k = None
+    for t in range(steps):
+        d = state.data
+        obs[t], qp[t], qv[t] = state.obs, d.qpos, d.qvel
+        target = waypoint(env.maze, table, d.qpos[:2], goal, wp_offset)
+        a, k = controller_action(gait, d.qpos, d.qvel, t, target, k)
+        a = np.clip(a + noise * rng.standard_normal(8), -1.0, 1.0).astype(np.float32)
+        act[t] = a
+        state = env.step(state, a)
+        rew[t] = state.reward
+        if first_success < 0 and state.reward > 0:
+            first_success = t
+    del jax
+    return dict(observations=obs, actions=act, rewards=rew, qpos=qp, qvel=qv,
+                goal=np.broadcast_to(goal, (steps, 2)).astype(np.float32),
+                success=first_success >= 0, first_success=first_success,
+                finite=bool(np.isfinite(obs).all()))
+
+
+_WORKER = {}
+
+
+def _worker_init(maze, walls):
+    from dcsl_jax.envs.antmaze import AntMaze, maze_walls
+
+    _WORKER["env"] = AntMaze(maze, "mujoco", walls=walls, terminate_on_success=False)
+    _WORKER["table"] = next_cell_table(maze_walls(maze))
+
+
+def _worker_run(args):
+    seed, episode, steps, noise, goal_cells = args
+    return episode, run_episode(_WORKER["env"], _WORKER["table"], seed, episode, steps, noise,
+                                goal_cells)
+
+
+def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = True,
+             maze: str = "large", steps: int = EPISODE_STEPS, noise: float = ACTION_NOISE,
+             goal_cells: str = "d4rl", walls: str = "quadrant", processes: int | None = None):
+    """Generate an antmaze-``maze``-diverse-like dataset (contract generator signature).
+
+    Returns (arrays in the write_d4rl layout, metadata with the goal-reaching rate).
+    Deterministic in ``seed`` for any ``processes``. ``walls`` only picks the physics
+    design ("quadrant" proxies are exact and equal to "full" in plain MuJoCo).
+    """
+    from tqdm import tqdm
+
+    episodes = 1000 if episodes is None else int(episodes)
+    processes = processes or min(os.cpu_count() or 1, max(episodes, 1))
+    jobs = [(seed, e, steps, noise, goal_cells) for e in range(episodes)]
+    results: list = [None] * episodes
+    t0 = time.time()
+    bar = tqdm(total=episodes, disable=not progress, desc=f"antmaze-{maze}", unit="ep")
+    if processes <= 1:
+        _worker_init(maze, walls)
+        for job in jobs:
+            e, r = _worker_run(job)
+            results[e] = r
+            bar.update(1)
+    else:
+        ctx = mp.get_context("spawn")  # fork after jax init is unsafe
+        with ctx.Pool(processes, initializer=_worker_init, initargs=(maze, walls)) as pool:
+            for e, r in pool.imap_unordered(_worker_run, jobs):
+                results[e] = r
+                bar.update(1)
+    bar.close()
+    seconds = time.time() - t0
+    cat = lambda k: np.concatenate([r[k] for r in results])
+    n = episodes * steps
+    timeouts = np.zeros(n, bool)
+    timeouts[steps - 1::steps] = True
+    arrays = {
+        "observations": cat("observations"), "actions": cat("actions"),
+        "rewards": cat("rewards"), "terminals": np.zeros(n, bool), "timeouts": timeouts,
+        "infos/goal": cat("goal"), "infos/qpos": cat("qpos"), "infos/qvel": cat("qvel"),
+    }
+    reached = np.array([r["success"] for r in results])
+    first = np.array([r["first_success"] for r in results])
+    metadata = {
+        "env": f"antmaze-{maze}", "generator_version": GENERATOR_VERSION,
+        "episodes": episodes, "steps_per_episode": steps, "action_noise": noise,
+        "goal_cells": goal_cells, "walls": walls, "processes": processes,
+        "goal_reaching_rate": float(reached.mean()) if episodes else 0.0,
+        "mean_steps_to_goal": float(first[reached].mean()) if reached.any() else None,
+        "all_finite": bool(all(r["finite"] for r in results)),
+        "seconds": seconds, "env_steps_per_second": n / max(seconds, 1e-9),
+    }
+    return arrays, metadata

@@ -1,0 +1,397 @@
+"""AntMaze medium / large with D4RL's dynamics, in MJX and plain MuJoCo.
+
+Facts taken from D4RL's source (Farama-Foundation/D4RL, checked by reading the files;
+our own code, nothing copied):
+
+* ``d4rl/locomotion/assets/ant.xml``: ``timestep 0.02``, ``integrator RK4``; joint
+  defaults ``limited armature=1 damping=1``; geom defaults ``condim 3 conaffinity 0
+  margin 0.01 friction "1 0.5 0.5" solref ".02 1" solimp ".8 .8 .01" density 5``; torso a
+  0.25 sphere at z 0.75 with a free joint (armature 0, damping 0); four legs of capsules of
+  radius 0.08 (aux 0.2,0.2 / leg 0.2,0.2 / ankle 0.4,0.4), hip ranges +-30 deg, ankle
+  ranges 30..70 (legs 1, 4) and -70..-30 (legs 2, 3); 8 motors, ``ctrlrange -30 30``, gear
+  1 (default), in the order hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3.
+  The floor is a plane with ``conaffinity 1``. The XML's ``init_qpos`` numeric is *not*
+  used by gym's MujocoEnv (it takes ``init_qpos = qpos0``, torso at z 0.75 and all leg
+  angles 0) -- and in MJX it is the "numeric read by position" trap (MJX 3.3.0 indexes
+  ``numeric_data`` by the numeric's *id*, so a 15-value numeric placed first makes
+  ``max_contact_points`` read 0). We therefore write no numeric at all.
+* ``ant.py``: ``frame_skip 5``; obs with ``expose_all_qpos=True`` (AntMazeEnv's default)
+  is ``qpos[:15] ++ qvel[:14]`` = 29 dims; reset: ``qpos = qpos0 + U(-0.1, 0.1)``,
+  ``qvel = 0.1 N(0, 1)`` (``non_zero_reset=False`` for the registered envs: the ant
+  starts at the R cell = the origin). ``make_ant_maze_env`` wraps in
+  ``NormalizedBoxEnv``, whose ``lb + (a + 1) (ub - lb) / 2`` is ``30 a``, then clipped.
+* ``maze_env.py``: ``BIG_MAZE_TEST`` (medium), ``HARDEST_MAZE_TEST`` (large); each wall
+  cell (i, j) is a box at ``(j s - x_R, i s - y_R, h s / 2)`` with half-size
+  ``(s/2, s/2, h s/2)``, ``s = maze_size_scaling = 4``, ``h = maze_height = 0.5``,
+  ``contype 1 conaffinity 1`` (so walls collide with every ant geom and the floor).
+  Goal (v2, ``v2_resets=True``: resampled at every reset): the G cell's position plus
+  ``U(0, s/4)`` (``add_random_noise``) plus ``U(0, 0.5) * s/4`` per coordinate, then
+  ``max(., 0)``.
+* ``goal_reaching_env.py``: sparse reward ``1`` iff ``|xy - goal| <= 0.5``; with
+  ``eval=True`` (registered envs) the episode *terminates* there (``done=True``) and no
+  goal is appended to the observation.
+* ``__init__.py``: ``antmaze-{medium,large}-diverse-v2``: those maps, ``reward_type
+  sparse``, ``eval True``, ``maze_size_scaling 4``, ``v2_resets True``,
+  ``max_episode_steps 1000`` (our :data:`EPISODE_LENGTH`; apply with EpisodeWrapper).
+
+Walls (the MJX bottleneck) -- ``walls=`` switch
+-----------------------------------------------
+MJX evaluates every candidate geom pair every substep (no broad phase), so D4RL's
+62 (large) wall boxes x 13 ant geoms make the maze several times slower than the open
+floor. Options, all selectable:
+
+``"full"``      D4RL exactly: every wall cell is a static box colliding with all ant geoms.
+``"neighbors"`` 8 mocap *proxy* boxes; before each env step they are moved onto the wall
+                cells among the 8 neighbours of the ant's cell (the others are parked far
+                below the floor). Exact: every ant geom lies within ``ANT_REACH`` = 1.22 m
+                (horizontal) of the torso centre (0.2828 + 0.2828 + 0.5657 m of hip, leg,
+                ankle fully stretched, + 0.08 capsule radius, + 0.01 margin) and a cell
+                is 4 m, so only those 8 cells can be touched.
+``"quadrant"``  3 proxy boxes (default): the torso lies in one quadrant of its cell, and
+                walls on the far sides are then >= 2 m > ``ANT_REACH`` away, so only the
+                3 neighbours toward that quadrant (side, side, diagonal) can be touched.
+                Still exact; when the torso crosses a quadrant line the boxes that move
+                are >= 2 - 1.22 m away from every ant geom.
+
+Static wall geoms stay in the model as visual-only geoms (contype = conaffinity = 0)
+in the proxy modes, for rendering.
+
+``wall_colliders=`` picks which ant geoms collide with the walls: ``"all"`` (D4RL: all
+13) or ``"torso_ankles"`` (the torso sphere and the 4 ankle capsules -- the outermost
+parts: a capsule's deepest point against a wall face is an endpoint; the knee end of
+each upper leg is covered by the ankle capsule that starts there; only the hip end of
+the aux/leg capsules, 0.28-0.36 m from the torso centre, can touch a wall before the
+torso does, so a penetration of at most ~0.1 m is possible in that rare posture).
+Contacts with the floor are D4RL's for every option (all 13 ant geoms).
+
+Solver: D4RL uses MuJoCo's defaults (Newton, 100 iterations, 50 line-search
+iterations, tolerance 1e-8); ``solver_iterations`` / ``ls_iterations`` override them
+(fewer iterations = faster MJX; bench/env_speed.py measures the options).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from dcsl_jax.envs.core import MjEnv, State
+
+R, G = "r", "g"
+
+# d4rl/locomotion/maze_env.py BIG_MAZE_TEST and HARDEST_MAZE_TEST (evaluation maps of the
+# registered -diverse-v2 envs) and the training maps BIG_MAZE / HARDEST_MAZE whose G cells
+# are the goals of D4RL's -diverse datasets (same walls, several G cells).
+MAZES: dict[str, list[list]] = {
+    "medium": [[1, 1, 1, 1, 1, 1, 1, 1],
+               [1, R, 0, 1, 1, 0, 0, 1],
+               [1, 0, 0, 1, 0, 0, 0, 1],
+               [1, 1, 0, 0, 0, 1, 1, 1],
+               [1, 0, 0, 1, 0, 0, 0, 1],
+               [1, 0, 1, 0, 0, 1, 0, 1],
+               [1, 0, 0, 0, 1, 0, G, 1],
+               [1, 1, 1, 1, 1, 1, 1, 1]],
+    "large": [[1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1],
+              [1, R, 0, 0, 0, 1, 0, 0, 0, 0, 0, 1],
+              [1, 0, 1, 1, 0, 1, 0, 1, 0, 1, 0, 1],
+              [1, 0, 0, 0, 0, 0, 0, 1, 0, 0, 0, 1],
+              [1, 0, 1, 1, 1, 1, 0, 1, 1, 1, 0, 1],
+              [1, 0, 0, 1, 0, 1, 0, 0, 0, 0, 0, 1],
+              [1, 1, 0, 1, 0, 1, 0, 1, 0, 1, 1, 1],
+              [1, 0, 0, 1, 0, 0, 0, 1, 0, G, 0, 1],
+              [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]],
+}
+# G cells of D4RL's dataset-generation maps BIG_MAZE / HARDEST_MAZE (row, col).
+DATASET_GOAL_CELLS: dict[str, tuple[tuple[int, int], ...]] = {
+    "medium": ((2, 6), (5, 1), (6, 5)),
+    "large": ((1, 6), (3, 5), (3, 10), (5, 2), (7, 4), (7, 6), (7, 9)),
+}
+
+MAZE_SIZE_SCALING = 4.0
+MAZE_HEIGHT = 0.5
+FRAME_SKIP = 5
+EPISODE_LENGTH = 1000
+ACTION_SCALE = 30.0          # NormalizedBoxEnv: a in [-1, 1] -> 30 a
+GOAL_RADIUS = 0.5
+ANT_REACH = 1.22             # see module docstring
+OBS_SIZE = 29
+PARK_Z = -50.0               # parked proxy boxes: far below the floor, out of reach
+WALL_MODES = ("full", "neighbors", "quadrant")
+COLLIDER_MODES = ("all", "torso_ankles")
+
+# Joint order in qpos[7:15]: hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3, hip_4, ankle_4.
+# Actuator order (ctrl): hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3.
+CTRL_TO_QPOS_JOINT = (6, 7, 0, 1, 2, 3, 4, 5)  # ctrl k drives joint CTRL_TO_QPOS_JOINT[k]
+
+_LEGS = (  # (body name, aux dir, leg geom, ankle geom, ankle axis, ankle range)
+    ("front_left_leg", (1, 1), "left_leg_geom", "left_ankle_geom", "-1 1 0", "30 70"),
+    ("front_right_leg", (-1, 1), "right_leg_geom", "right_ankle_geom", "1 1 0", "-70 -30"),
+    ("back_leg", (-1, -1), "back_leg_geom", "third_ankle_geom", "-1 1 0", "-70 -30"),
+    ("right_back_leg", (1, -1), "rightback_leg_geom", "fourth_ankle_geom", "1 1 0", "30 70"),
+)
+
+
+def maze_walls(maze: str) -> np.ndarray:
+    """[rows, cols] bool array, True where the cell is a wall."""
+    return np.array([[c == 1 for c in row] for row in MAZES[maze]], bool)
+
+
+def reset_cell(maze: str) -> tuple[int, int]:
+    """(row, col) of the R cell: the origin of the world frame."""
+    for i, row in enumerate(MAZES[maze]):
+        for j, c in enumerate(row):
+            if c == R:
+                return i, j
+    raise ValueError(f"maze {maze!r} has no R cell")
+
+
+def goal_cell(maze: str) -> tuple[int, int]:
+    """(row, col) of the evaluation G cell."""
+    for i, row in enumerate(MAZES[maze]):
+        for j, c in enumerate(row):
+            if c == G:
+                return i, j
+    raise ValueError(f"maze {maze!r} has no G cell")
+
+
+def cell_to_xy(maze: str, rowcol, xp=np):
+    """World xy of a cell's centre (D4RL's ``_rowcol_to_xy`` without noise)."""
+    r0, c0 = reset_cell(maze)
+    rowcol = xp.asarray(rowcol)
+    return xp.stack([(rowcol[..., 1] - c0) * MAZE_SIZE_SCALING,
+                     (rowcol[..., 0] - r0) * MAZE_SIZE_SCALING], -1).astype(xp.float32)
+
+
+def xy_to_cell(maze: str, xy, xp=np):
+    """(row, col) of the cell containing ``xy`` (nearest cell centre).
+
+    Decision: D4RL's ``_xy_to_rowcol`` floors ``1 + xy / s``, which is offset by half a
+    cell from the cell boxes; we round to the cell that actually contains the point.
+    """
+    r0, c0 = reset_cell(maze)
+    xy = xp.asarray(xy)
+    col = xp.round(xy[..., 0] / MAZE_SIZE_SCALING).astype(xp.int32) + c0
+    row = xp.round(xy[..., 1] / MAZE_SIZE_SCALING).astype(xp.int32) + r0
+    return xp.stack([row, col], -1)
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{x:.6g}" for x in v)
+
+
+def ant_maze_xml(maze: str, walls: str = "quadrant", wall_colliders: str = "all",
+                 solver_iterations: int | None = None, ls_iterations: int | None = None) -> str:
+    """MJCF of D4RL's ant in ``maze`` with the chosen wall design (see module docstring).
+
+    Collision bits: floor contype 1 / conaffinity 1 (D4RL); ant geoms contype 1,
+    conaffinity 0 (D4RL: no self-collision) plus bit 2 in contype for wall colliders;
+    walls contype 0 / conaffinity 2 -- so walls touch only the chosen ant geoms. In
+    "full" mode with "all" colliders this is D4RL's filter exactly (walls contype 1 /
+    conaffinity 1 made walls-floor pairs too, but both are static, so MuJoCo drops them).
+    """
+    if walls not in WALL_MODES:
+        raise ValueError(f"walls must be one of {WALL_MODES}, got {walls!r}")
+    if wall_colliders not in COLLIDER_MODES:
+        raise ValueError(f"wall_colliders must be one of {COLLIDER_MODES}, got {wall_colliders!r}")
+    wall_geoms = ({"torso_geom"} | {leg[3] for leg in _LEGS}
+                  if wall_colliders == "torso_ankles" else None)
+
+    def ct(name):  # contype for an ant geom
+        return 3 if (wall_geoms is None or name in wall_geoms) else 1
+
+    s, h = MAZE_SIZE_SCALING, MAZE_HEIGHT
+    opt = ['timestep="0.02"', 'integrator="RK4"']
+    if solver_iterations is not None:
+        opt.append(f'iterations="{int(solver_iterations)}"')
+    if ls_iterations is not None:
+        opt.append(f'ls_iterations="{int(ls_iterations)}"')
+    legs = []
+    for body, (dx, dy), leg_geom, ankle_geom, axis, rng in _LEGS:
+        i = len(legs) + 1
+        aux = (0.2 * dx, 0.2 * dy, 0.0)
+        legs.append(f"""
+      <body name="{body}" pos="0 0 0">
+        <geom name="aux_{i}_geom" type="capsule" size="0.08" fromto="0 0 0 {_fmt(aux)}" contype="{ct(f'aux_{i}_geom')}"/>
+        <body name="aux_{i}" pos="{_fmt(aux)}">
+          <joint name="hip_{i}" type="hinge" pos="0 0 0" axis="0 0 1" range="-30 30"/>
+          <geom name="{leg_geom}" type="capsule" size="0.08" fromto="0 0 0 {_fmt(aux)}" contype="{ct(leg_geom)}"/>
+          <body pos="{_fmt(aux)}">
+            <joint name="ankle_{i}" type="hinge" pos="0 0 0" axis="{axis}" range="{rng}"/>
+            <geom name="{ankle_geom}" type="capsule" size="0.08" fromto="0 0 0 {0.4 * dx:.6g} {0.4 * dy:.6g} 0" contype="{ct(ankle_geom)}"/>
+          </body>
+        </body>
+      </body>""")
+    wall_mask = maze_walls(maze)
+    r0, c0 = reset_cell(maze)
+    static = []
+    collide_static = walls == "full"
+    for i, j in zip(*np.nonzero(wall_mask)):
+        pos = ((j - c0) * s, (i - r0) * s, h / 2 * s)
+        bits = 'contype="0" conaffinity="2"' if collide_static else 'contype="0" conaffinity="0"'
+        static.append(f'    <geom name="block_{i}_{j}" type="box" pos="{_fmt(pos)}" '
+                      f'size="{_fmt((s / 2, s / 2, h / 2 * s))}" {bits} rgba="0.7 0.5 0.3 1"/>')
+    proxies = []
+    n_proxy = {"full": 0, "neighbors": 8, "quadrant": 3}[walls]
+    for k in range(n_proxy):
+        proxies.append(f"""    <body name="proxy_{k}" mocap="true" pos="0 0 {PARK_Z}">
+      <geom name="proxy_wall_{k}" type="box" size="{_fmt((s / 2, s / 2, h / 2 * s))}" contype="0" conaffinity="2" rgba="0.9 0.2 0.2 0.3"/>
+    </body>""")
+    return f"""<mujoco model="d4rl_ant_maze_{maze}_{walls}">
+  <compiler inertiafromgeom="true" angle="degree" coordinate="local"/>
+  <option {' '.join(opt)}/>
+  <default>
+    <joint limited="true" armature="1" damping="1"/>
+    <geom condim="3" conaffinity="0" margin="0.01" friction="1 0.5 0.5" solref=".02 1" solimp=".8 .8 .01" rgba="0.8 0.6 0.4 1" density="5.0"/>
+  </default>
+  <worldbody>
+    <light directional="true" diffuse="1 1 1" specular=".1 .1 .1" pos="0 0 1.3" dir="0 0 -1.3"/>
+    <geom name="floor" pos="0 0 0" size="40 40 40" type="plane" contype="1" conaffinity="1" condim="3" rgba="0.8 0.9 0.8 1"/>
+{chr(10).join(static)}
+{chr(10).join(proxies)}
+    <body name="torso" pos="0 0 0.75">
+      <geom name="torso_geom" type="sphere" size="0.25" pos="0 0 0" contype="{ct('torso_geom')}" rgba="0.3 0.9 0.5 1"/>
+      <joint name="root" type="free" limited="false" pos="0 0 0" axis="0 0 1" margin="0.01" armature="0" damping="0"/>{''.join(legs)}
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="hip_4" ctrlrange="-30 30" ctrllimited="true"/>
+    <motor joint="ankle_4" ctrlrange="-30 30" ctrllimited="true"/>
+    <motor joint="hip_1" ctrlrange="-30 30" ctrllimited="true"/>
+    <motor joint="ankle_1" ctrlrange="-30 30" ctrllimited="true"/>
+    <motor joint="hip_2" ctrlrange="-30 30" ctrllimited="true"/>
+    <motor joint="ankle_2" ctrlrange="-30 30" ctrllimited="true"/>
+    <motor joint="hip_3" ctrlrange="-30 30" ctrllimited="true"/>
+    <motor joint="ankle_3" ctrlrange="-30 30" ctrllimited="true"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def _proxy_offsets(walls: str) -> np.ndarray:
+    if walls == "neighbors":
+        return np.array([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)
+                         if (dr, dc) != (0, 0)], np.int32)
+    return np.zeros((0, 2), np.int32)
+
+
+def proxy_positions(maze: str, walls: str, xy, xp=np):
+    """[n_proxy, 3] mocap positions of the proxy wall boxes for a torso at ``xy``.
+
+    Pure (numpy or jnp via ``xp``). Non-wall neighbour cells get a parked box at
+    ``PARK_Z`` (below the floor, > ANT_REACH from the ant) so shapes stay static.
+    """
+    wall_mask = xp.asarray(maze_walls(maze))
+    rows, cols = wall_mask.shape
+    cell = xy_to_cell(maze, xy, xp)
+    center = cell_to_xy(maze, cell, xp)
+    if walls == "quadrant":
+        sign = xp.where(xp.asarray(xy) >= center, 1, -1).astype(xp.int32)  # (sx, sy)
+        offsets = xp.stack([xp.stack([0 * sign[1], sign[0]]),      # side in x: (row, col+sx)
+                            xp.stack([sign[1], 0 * sign[0]]),      # side in y: (row+sy, col)
+                            xp.stack([sign[1], sign[0]])])         # diagonal
+    else:
+        offsets = xp.asarray(_proxy_offsets(walls))
+    nb = cell[None, :] + offsets
+    nb = xp.stack([xp.clip(nb[:, 0], 0, rows - 1), xp.clip(nb[:, 1], 0, cols - 1)], -1)
+    is_wall = wall_mask[nb[:, 0], nb[:, 1]]
+    nb_xy = cell_to_xy(maze, nb, xp)
+    z = xp.where(is_wall, MAZE_HEIGHT / 2 * MAZE_SIZE_SCALING, PARK_Z)
+    return xp.concatenate([nb_xy, z[:, None].astype(xp.float32)], -1)
+
+
+class AntMaze(MjEnv):
+    """D4RL ``antmaze-{medium,large}-diverse-v2`` as a functional env.
+
+    Args:
+      maze: "medium" | "large".
+      backend: "mjx" | "mujoco".
+      walls, wall_colliders, solver_iterations, ls_iterations: physics design switches
+        (module docstring).
+      terminate_on_success: D4RL's eval envs end the episode when the goal is reached
+        (``done``); False keeps going (data generation, D4RL's ``eval=False``).
+      goal_noise: True = v2 per-episode goal noise; False = the G cell centre exactly.
+
+    State.info: ``success`` (1.0 within 0.5 m), ``goal`` [2] (this episode's goal).
+    Actions are in [-1, 1] (D4RL dataset convention) and scaled by 30 to motor torques.
+    """
+
+    def __init__(self, maze: str = "large", backend: str = "mjx", *, walls: str = "quadrant",
+                 wall_colliders: str = "all", solver_iterations: int | None = None,
+                 ls_iterations: int | None = None, terminate_on_success: bool = True,
+                 goal_noise: bool = True):
+        if maze not in MAZES:
+            raise ValueError(f"maze must be one of {tuple(MAZES)}, got {maze!r}")
+        xml = ant_maze_xml(maze, walls, wall_colliders, solver_iterations, ls_iterations)
+        super().__init__(mujoco.MjModel.from_xml_string(xml), backend=backend,
+                         frame_skip=FRAME_SKIP)
+        self.maze, self.walls, self.wall_colliders = maze, walls, wall_colliders
+        self.terminate_on_success = bool(terminate_on_success)
+        self.goal_noise = bool(goal_noise)
+        self.init_qpos = np.array(self.mj_model.qpos0, np.float32)  # gym: qpos0, not the numeric
+        self.eval_goal_cell = goal_cell(maze)
+        self.n_proxy = {"full": 0, "neighbors": 8, "quadrant": 3}[walls]
+        assert self.mj_model.nq == 15 and self.mj_model.nv == 14 and self.mj_model.nu == 8
+
+    observation_size = OBS_SIZE
+    action_size = 8
+
+    # ---- pieces (pure; xp-generic) ----
+    def _obs(self, data):
+        xp = self.xp
+        return xp.concatenate([data.qpos[:15], data.qvel[:14]]).astype(xp.float32)
+
+    def _mocap(self, xy):
+        if self.n_proxy == 0:
+            return {}
+        return {"mocap_pos": proxy_positions(self.maze, self.walls, xy, self.xp)}
+
+    def sample_goal(self, rng):
+        """v2 goal: G cell + U(0, s/4) + U(0, 0.5) s/4 per coordinate, then max(., 0)."""
+        xp = self.xp
+        base = cell_to_xy(self.maze, np.array(self.eval_goal_cell), np)
+        if not self.goal_noise:
+            return xp.asarray(base)
+        k1, k2 = jax.random.split(rng)
+        noise = (jax.random.uniform(k1, (2,), maxval=MAZE_SIZE_SCALING * 0.25)
+                 + jax.random.uniform(k2, (2,), maxval=0.5) * 0.25 * MAZE_SIZE_SCALING)
+        return xp.maximum(xp.asarray(base) + xp.asarray(noise), 0).astype(xp.float32)
+
+    def reset(self, rng) -> State:
+        """D4RL reset at the origin (qpos0 + U(-.1,.1), qvel 0.1 N(0,1)) and a v2 goal."""
+        k_goal, k_pos, k_vel = jax.random.split(rng, 3)
+        qpos = self.init_qpos + jax.random.uniform(k_pos, (15,), minval=-0.1, maxval=0.1)
+        qvel = 0.1 * jax.random.normal(k_vel, (14,))
+        return self.reset_to(qpos, qvel, self.sample_goal(k_goal))
+
+    def reset_to(self, qpos, qvel, goal) -> State:
+        """Start from a given state and goal (generators place the ant in any cell)."""
+        xp = self.xp
+        qpos, qvel, goal = (xp.asarray(qpos, xp.float32), xp.asarray(qvel, xp.float32),
+                            xp.asarray(goal, xp.float32))
+        # D4RL adds U(-.1,.1) to the quaternion too. Plain MuJoCo's mj_forward normalises
+        # it in place, MJX does not: normalise here so both backends (and the recorded
+        # observation) start from the same, valid state.
+        quat = qpos[3:7] / xp.sqrt(xp.sum(qpos[3:7] ** 2))
+        qpos = xp.concatenate([qpos[:3], quat, qpos[7:]])
+        data = self.pipeline_init(qpos, qvel, **self._mocap(qpos[:2]))
+        success = self._success(data, goal)
+        return State(data=data, obs=self._obs(data), reward=xp.float32(0), done=xp.float32(0),
+                     info={"success": success, "goal": goal})
+
+    def _success(self, data, goal):
+        xp = self.xp
+        dist = xp.sqrt(xp.sum((data.qpos[:2] - goal) ** 2))
+        return (dist <= GOAL_RADIUS).astype(xp.float32)
+
+    def step(self, state: State, action) -> State:
+        xp = self.xp
+        ctrl = xp.clip(xp.asarray(action, xp.float32), -1.0, 1.0) * ACTION_SCALE
+        data = self.pipeline_step(state.data, ctrl, **self._mocap(state.data.qpos[:2]))
+        success = self._success(data, state.info["goal"])
+        done = success if self.terminate_on_success else xp.float32(0)
+        return state.replace(data=data, obs=self._obs(data), reward=success,
+                             done=xp.asarray(done, xp.float32),
+                             info=dict(state.info, success=success))
