@@ -1,0 +1,190 @@
+"""Env steps/s for every registered env: MJX batched (jit(vmap) in a lax.scan), plain
+MuJoCo single process, and a Gymnasium AsyncVectorEnv over all CPU cores; compile time.
+
+Usage (GPU, the lead):   source bench/gpu_env.sh && python bench/env_speed.py
+CPU smoke run:           python bench/env_speed.py --quick
+AntMaze wall designs:    --antmaze-variants "quadrant,all;quadrant,torso_ankles;neighbors,all;full,all;quadrant,all,4,8"
+  (walls,wall_colliders[,solver_iterations,ls_iterations]); a "nowalls" variant (all
+  proxies parked) is the wall-free reference of the issue's 80 % goal.
+Envs whose module is missing are skipped (reported). Prints a table; writes JSON to
+$OUT/env_speed.json if $OUT is set, else bench/results/env_speed.json.
+Random actions in [-1, 1]; episodes never reset (steady-state physics cost).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _mjx_rate(env, batch: int, steps: int, seed: int = 0):
+    import jax
+    import jax.numpy as jnp
+
+    reset = jax.jit(jax.vmap(env.reset))
+    lo, hi = env.action_bounds
+
+    def rollout(state, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (batch, env.action_size), minval=lo, maxval=hi)
+            return jax.vmap(env.step)(s, a), None
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state
+
+    rollout = jax.jit(rollout)
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    t0 = time.time()
+    state = reset(keys)
+    state = rollout(state, jax.random.PRNGKey(1))
+    jax.block_until_ready(state.obs)
+    compile_s = time.time() - t0
+    t0 = time.time()
+    state = rollout(state, jax.random.PRNGKey(2))
+    jax.block_until_ready(state.obs)
+    dt = time.time() - t0
+    obs = np.asarray(state.obs)
+    return {"steps_per_s": batch * steps / dt, "compile_s": compile_s,
+            "finite": bool(np.isfinite(obs).all()),
+            "torso_z_min": float(np.asarray(state.data.qpos)[:, 2].min())}
+
+
+def _cpu_rate(make, steps: int):
+    import jax
+
+    env = make()
+    s = env.reset(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    lo, hi = env.action_bounds
+    acts = rng.uniform(lo, hi, (steps, env.action_size)).astype(np.float32)
+    t0 = time.time()
+    for a in acts:
+        s = env.step(s, a)
+    return {"steps_per_s": steps / (time.time() - t0)}
+
+
+class _MakeGym:
+    """Picklable env_fn for AsyncVectorEnv workers."""
+
+    def __init__(self, name, kwargs):
+        self.name, self.kwargs = name, kwargs
+
+    def __call__(self):
+        from dcsl_jax.envs import make_env
+        from dcsl_jax.envs.core import GymnasiumEnv
+        return GymnasiumEnv(lambda: make_env(self.name, backend="mujoco", **self.kwargs))
+
+
+def _vector_rate(name, kwargs, steps: int, n: int):
+    import gymnasium
+
+    venv = gymnasium.vector.AsyncVectorEnv([_MakeGym(name, kwargs) for _ in range(n)],
+                                           context="spawn")
+    venv.reset(seed=0)
+    for _ in range(3):
+        venv.step(venv.action_space.sample())
+    t0 = time.time()
+    for _ in range(steps):
+        venv.step(venv.action_space.sample())
+    dt = time.time() - t0
+    venv.close()
+    return {"steps_per_s": n * steps / dt, "workers": n}
+
+
+def _variants(spec: str):
+    out = []
+    for item in filter(None, spec.split(";")):
+        p = item.split(",")
+        if p[0] == "nowalls":
+            out.append(("nowalls", {"walls": "quadrant", "wall_colliders": "all",
+                                    "_park": True}))
+            continue
+        kw = {"walls": p[0], "wall_colliders": p[1] if len(p) > 1 else "all"}
+        if len(p) > 2:
+            kw["solver_iterations"] = int(p[2])
+        if len(p) > 3:
+            kw["ls_iterations"] = int(p[3])
+        out.append((item, kw))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="CPU smoke run: tiny batches/steps")
+    ap.add_argument("--envs", default="antmaze-medium,antmaze-large,pointmaze-medium,"
+                    "pointmaze-large,pickplace,peginsert")
+    ap.add_argument("--batches", default=None, help="comma list (default 1,128,1024,4096)")
+    ap.add_argument("--steps", type=int, default=None, help="scan length per timed rollout")
+    ap.add_argument("--antmaze-variants", default="quadrant,all;quadrant,torso_ankles;"
+                    "quadrant,all,4,8;quadrant,torso_ankles,1,4;full,all;nowalls")
+    ap.add_argument("--variant-batch", type=int, default=4096)
+    ap.add_argument("--no-vector", action="store_true")
+    ap.add_argument("--budget-s", type=float, default=330.0,
+                    help="skip remaining MJX measurements once this much time has passed")
+    args = ap.parse_args()
+    import jax
+    from dcsl_jax.envs import ENVS, make_env
+
+    batches = [int(b) for b in (args.batches or ("1,8" if args.quick else "1,128,1024,4096")).split(",")]
+    steps = args.steps or (5 if args.quick else 100)
+    cpu_steps = 50 if args.quick else 1000
+    ncpu = os.cpu_count() or 1
+    t_start = time.time()
+    rows, results = [], {"device": str(jax.devices()[0]), "jax": jax.__version__,
+                         "cpu_count": ncpu, "envs": {}}
+    for name in args.envs.split(","):
+        module = ENVS[name][0]
+        try:
+            importlib.import_module(module)
+        except ImportError as e:
+            results["envs"][name] = {"skipped": f"{module}: {e}"}
+            print(f"skip {name}: {e}")
+            continue
+        r = results["envs"][name] = {}
+        env = make_env(name, backend="mjx")
+        for b in batches:
+            if time.time() - t_start > args.budget_s:
+                r[f"mjx_{b}"] = {"skipped": "time budget"}; continue
+            r[f"mjx_{b}"] = _mjx_rate(env, b, steps)
+            rows.append((name, f"mjx x{b}", r[f"mjx_{b}"]["steps_per_s"], r[f"mjx_{b}"]["compile_s"]))
+            print(rows[-1], flush=True)
+        r["mujoco_1proc"] = _cpu_rate(lambda: make_env(name, backend="mujoco"), cpu_steps)
+        rows.append((name, "mujoco 1 proc", r["mujoco_1proc"]["steps_per_s"], 0.0))
+        if not args.no_vector:
+            n = 2 if args.quick else ncpu
+            r["gym_vector"] = _vector_rate(name, {}, 20 if args.quick else 300, n)
+            rows.append((name, f"gym vector x{n}", r["gym_vector"]["steps_per_s"], 0.0))
+        best = max((v["steps_per_s"] for k, v in r.items() if k.startswith("mjx_") and "steps_per_s" in v), default=None)
+        if best and "gym_vector" in r:
+            r["mjx_best_over_vector"] = best / r["gym_vector"]["steps_per_s"]
+        if name == "antmaze-large":
+            vb = 8 if args.quick else args.variant_batch
+            for label, kw in _variants(args.antmaze_variants):
+                if time.time() - t_start > args.budget_s:
+                    r[f"variant[{label}]"] = {"skipped": "time budget"}; continue
+                kw = dict(kw)
+                park = kw.pop("_park", False)
+                venv = make_env(name, backend="mjx", **kw)
+                if park:  # wall-free reference: proxies always parked
+                    venv._mocap = lambda xy, _e=venv: {"mocap_pos": _e.xp.tile(
+                        _e.xp.asarray([[0.0, 0.0, -50.0]]), (_e.n_proxy, 1))}
+                r[f"variant[{label}]"] = _mjx_rate(venv, vb, steps)
+                rows.append((name, f"mjx x{vb} [{label}]", r[f"variant[{label}]"]["steps_per_s"],
+                             r[f"variant[{label}]"]["compile_s"]))
+                print(rows[-1], flush=True)
+    print(f"\n{'env':18s} {'mode':34s} {'steps/s':>12s} {'compile s':>10s}")
+    for n, mode, sps, c in rows:
+        print(f"{n:18s} {mode:34s} {sps:12.0f} {c:10.1f}")
+    out = Path(os.environ["OUT"]) if os.environ.get("OUT") else Path(__file__).parent / "results"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "env_speed.json").write_text(json.dumps(results, indent=2))
+    print("wrote", out / "env_speed.json", f"({time.time() - t_start:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
