@@ -10,7 +10,9 @@ throughput with other solver settings.
 
 Prints a table and writes JSON to ``$OUT/metaworld_policy_success.json`` (or ``--out``).
 GPU (lead):  source bench/gpu_env.sh && python bench/metaworld_policy_success.py
-CPU smoke:   python bench/metaworld_policy_success.py --tasks 2 --steps 20 --skip-cpu
+Solver sweep (one env per call):  ... --envs pick-place-v3 --sweep --skip-cpu
+Throughput at a larger batch:     ... --tasks 1024 --skip-cpu   (MT1 seeds 0..20)
+CPU smoke:   python bench/metaworld_policy_success.py --tasks 2 --steps 5
 """
 
 from __future__ import annotations
@@ -105,7 +107,8 @@ def main(argv=None):
     p.add_argument("--envs", default="pick-place-v3,peg-insert-side-v3")
     p.add_argument("--skip-cpu", action="store_true", help="skip metaworld's CPU reference")
     p.add_argument("--sweep", action="store_true",
-                   help="also time solver variants (ls_iterations=4; iterations=4) -- extra compiles")
+                   help="also run solver variants (tolerance=1e-6; ls_iterations=4; iterations=4 + "
+                        "ls_iterations=4): 3 extra compiles per env, run it per env")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
 
@@ -122,7 +125,8 @@ def main(argv=None):
             entry["success_gap_points"] = round(
                 100 * (entry["mjx"]["success_rate"] - entry["metaworld_cpu"]["success_rate"]), 1)
         if args.sweep:
-            for name, kw in (("ls_iterations=4", {"ls_iterations": 4}),
+            for name, kw in (("tolerance=1e-6", {"tolerance": 1e-6}),
+                             ("ls_iterations=4", {"ls_iterations": 4}),
                              ("iterations=4,ls_iterations=4", {"solver_iterations": 4, "ls_iterations": 4})):
                 entry[f"mjx[{name}]"] = run_mjx(task, rv, args.steps, **kw)
         result["envs"][task] = entry
