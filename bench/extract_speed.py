@@ -39,22 +39,29 @@ def main():
     ap.add_argument("--chunk", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--n", type=int, default=1_000_000, help="dataset size")
+    ap.add_argument("--variants", default="flat",
+                    help="comma list of: plain (per-leaf Adam), flat (flattened Adam, default "
+                         "config), flat-unroll4, plain-unroll4")
     ap.add_argument("--quick", action="store_true", help="CPU smoke run: tiny chunk and data")
     args = ap.parse_args()
     if args.quick:
         args.chunk, args.repeats, args.n = 20, 2, 20_000
     rows = []
     for preset in args.presets.split(","):
-        cfg = get_config(preset, scan_steps=args.chunk, relabel_every=args.chunk,
-                         checkpoint_every=args.chunk, steps=10 * args.chunk)
-        ds = synthetic(cfg, args.n)
-        state = init_train_state(jax.random.PRNGKey(0), cfg, ds)
-        fn = lambda s: train_chunk(s, ds, cfg, jnp.int32(cfg.chunk_steps))
-        first, med, _ = timed(fn, state, repeats=args.repeats)
-        rows.append({"preset": preset, "batch": cfg.batch_size, "obs_dim": cfg.obs_dim,
-                     "chunk": cfg.chunk_steps, "steps_per_s": cfg.chunk_steps / med,
-                     "ms_per_step": 1e3 * med / cfg.chunk_steps, "first_call_s": first})
-        print(rows[-1], flush=True)
+        for variant in args.variants.split(","):
+            flat, _, unroll = variant.partition("-unroll")
+            cfg = get_config(preset, scan_steps=args.chunk, relabel_every=args.chunk,
+                             checkpoint_every=args.chunk, steps=10 * args.chunk,
+                             flat_optimizer=flat == "flat", scan_unroll=int(unroll or 1))
+            ds = synthetic(cfg, args.n)
+            state = init_train_state(jax.random.PRNGKey(0), cfg, ds)
+            fn = lambda s: train_chunk(s, ds, cfg, jnp.int32(cfg.chunk_steps))
+            first, med, _ = timed(fn, state, repeats=args.repeats)
+            rows.append({"preset": preset, "variant": variant, "batch": cfg.batch_size,
+                         "obs_dim": cfg.obs_dim, "chunk": cfg.chunk_steps,
+                         "steps_per_s": cfg.chunk_steps / med,
+                         "ms_per_step": 1e3 * med / cfg.chunk_steps, "first_call_s": first})
+            print(rows[-1], flush=True)
     write_results("extract_speed", rows, {"dataset_size": args.n})
 
 

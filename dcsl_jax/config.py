@@ -72,7 +72,11 @@ class Config:
     # Train steps per jitted host call (one lax.scan). Results do not depend on it: the
     # chunk only sets how often metrics are logged and the host is visited.
     scan_steps: int = 100
-    relabel_chunk: int = 16384            # states per lax.map chunk in relabel
+    relabel_chunk: int = 65536            # states per lax.map chunk in relabel
+    # Speed switches that leave the math unchanged (Adam is elementwise, so one flat
+    # vector gives the same update; unrolling only changes the loop structure).
+    flat_optimizer: bool = True           # optax.flatten: Adam on one vector, fewer kernels
+    scan_unroll: int = 1                  # lax.scan(unroll=...) of the train chunk
     checkpoint_every: int = 10_000
     keep_checkpoints: int = 3
 

@@ -43,7 +43,10 @@ class TrainState(struct.PyTreeNode):
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
-    return optax.adam(cfg.lr)
+    """Adam(lr) as in the paper; with cfg.flat_optimizer the ~60 parameter leaves are
+    updated as one flat vector (same arithmetic, far fewer GPU kernel launches)."""
+    adam = optax.adam(cfg.lr)
+    return optax.flatten(adam) if cfg.flat_optimizer else adam
 
 
 def init_train_state(rng: jax.Array, cfg: Config, dataset: Dataset) -> TrainState:
@@ -85,7 +88,8 @@ def _train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
         carry = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, carry)
         return carry, jax.tree_util.tree_map(lambda m: jnp.where(active, m, 0.0), metrics)
 
-    state, metrics = jax.lax.scan(body, state, jnp.arange(cfg.chunk_steps))
+    state, metrics = jax.lax.scan(body, state, jnp.arange(cfg.chunk_steps),
+                                  unroll=cfg.scan_unroll)
     count = jnp.maximum(jnp.minimum(num_active, cfg.chunk_steps), 1).astype(jnp.float32)
     return state, jax.tree_util.tree_map(lambda m: jnp.sum(m, 0) / count, metrics)
 

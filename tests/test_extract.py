@@ -108,3 +108,16 @@ def test_occupied_run_dir_is_not_overwritten(tmp_path, dataset):
                 progress=False, resume=True)
     after = {p: p.stat().st_mtime_ns for p in (tmp_path / "run").rglob("*") if p.is_file()}
     assert before == after
+
+
+def test_speed_switches_do_not_change_the_math(dataset):
+    """Flattened Adam and an unrolled scan give the same parameters as the plain loop."""
+    results = []
+    for flat, unroll in ((False, 1), (True, 1), (True, 5)):
+        cfg = tiny_config(flat_optimizer=flat, scan_unroll=unroll)
+        state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
+        state, _ = train_chunk(state, dataset, cfg, jnp.int32(cfg.chunk_steps))
+        results.append(state.params)
+    for other in results[1:]:
+        for a, b in zip(jax.tree_util.tree_leaves(results[0]), jax.tree_util.tree_leaves(other)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
