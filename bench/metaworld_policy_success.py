@@ -18,6 +18,8 @@ CPU smoke:   python bench/metaworld_policy_success.py --tasks 2 --steps 5
 from __future__ import annotations
 
 import argparse
+import contextlib
+import threading
 import json
 import os
 import time
@@ -36,14 +38,16 @@ def mt1_tasks(task: str, n: int) -> np.ndarray:
     return np.concatenate(vecs)[:n]
 
 
-def run_mjx(task: str, rand_vecs: np.ndarray, steps: int, **env_kwargs) -> dict:
+def run_mjx(task: str, rand_vecs: np.ndarray, steps: int, run_lock=None, **env_kwargs) -> dict:
+    """Build + compile (may overlap with other threads), then run alone under
+    ``run_lock`` so that the timed GPU run shares the device with nobody."""
     import jax
     import jax.numpy as jnp
 
     from dcsl_jax.envs.metaworld import MetaWorld, scripted_policy
 
     t0 = time.perf_counter()
-    env = MetaWorld(task, backend="mjx", **env_kwargs)
+    env = MetaWorld(task, backend="mjx", rand_vecs=rand_vecs, **env_kwargs)
     build_s = time.perf_counter() - t0
     policy = scripted_policy(task)
 
@@ -63,9 +67,10 @@ def run_mjx(task: str, rand_vecs: np.ndarray, steps: int, **env_kwargs) -> dict:
     t0 = time.perf_counter()
     compiled = fn.lower(rv).compile()
     compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    succ, ret, finite = jax.block_until_ready(compiled(rv))
-    run_s = time.perf_counter() - t0
+    with run_lock or contextlib.nullcontext():
+        t0 = time.perf_counter()
+        succ, ret, finite = jax.block_until_ready(compiled(rv))
+        run_s = time.perf_counter() - t0
     n = len(rand_vecs)
     return {"success_rate": float(np.mean(succ)), "per_task_success": np.asarray(succ).tolist(),
             "return_mean": float(np.mean(ret)), "all_finite": bool(finite),
@@ -87,9 +92,7 @@ def run_cpu(task: str, rand_vecs: np.ndarray, steps: int) -> dict:
         o, _ = env.reset()
         won, ret = 0.0, 0.0
         for _ in range(steps):
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                a = pol.get_action(o)
+            a = pol.get_action(o)
             o, r, _, _, info = env.step(a)
             won, ret = max(won, info["success"]), ret + r
         wins.append(won)
@@ -109,27 +112,44 @@ def main(argv=None):
     p.add_argument("--sweep", action="store_true",
                    help="also run solver variants (tolerance=1e-6; ls_iterations=4; iterations=4 + "
                         "ls_iterations=4): 3 extra compiles per env, run it per env")
+    p.add_argument("--serial", action="store_true", help="no overlapping of compiles/CPU runs")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
 
     import jax
 
+    # metaworld's policies warn "Constant(s) may be too high" every step (thread-safe
+    # global filter; catch_warnings is not thread-safe).
+    warnings.filterwarnings("ignore", message=".*Constant.*")
+    lock = threading.Lock()
     result = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
               "jax": jax.__version__, "tasks": args.tasks, "steps": args.steps, "envs": {}}
     t_all = time.perf_counter()
-    for task in args.envs.split(","):
-        rv = mt1_tasks(task, args.tasks)
-        entry = {"mjx": run_mjx(task, rv, args.steps)}
-        if not args.skip_cpu:
-            entry["metaworld_cpu"] = run_cpu(task, rv, args.steps)
+    tasks = args.envs.split(",")
+    vecs = {task: mt1_tasks(task, args.tasks) for task in tasks}
+    # Compiles (XLA, C++, GIL released) of both envs and the CPU references overlap in
+    # threads: the GPU run of one scan is a single dispatch, so overlap barely touches it.
+    from concurrent.futures import ThreadPoolExecutor
+
+    jobs = {}
+    with ThreadPoolExecutor(max_workers=1 if args.serial else 8) as pool:
+        for task in tasks:
+            jobs[(task, "mjx")] = pool.submit(run_mjx, task, vecs[task], args.steps, lock)
+            if not args.skip_cpu:
+                jobs[(task, "metaworld_cpu")] = pool.submit(run_cpu, task, vecs[task], args.steps)
+            if args.sweep:
+                for name, kw in (("tolerance=1e-6", {"tolerance": 1e-6}),
+                                 ("ls_iterations=4", {"ls_iterations": 4}),
+                                 ("iterations=4,ls_iterations=4",
+                                  {"solver_iterations": 4, "ls_iterations": 4})):
+                    jobs[(task, f"mjx[{name}]")] = pool.submit(run_mjx, task, vecs[task],
+                                                               args.steps, lock, **kw)
+        for (task, key), fut in jobs.items():
+            result["envs"].setdefault(task, {})[key] = fut.result()
+    for task, entry in result["envs"].items():
+        if "metaworld_cpu" in entry:
             entry["success_gap_points"] = round(
                 100 * (entry["mjx"]["success_rate"] - entry["metaworld_cpu"]["success_rate"]), 1)
-        if args.sweep:
-            for name, kw in (("tolerance=1e-6", {"tolerance": 1e-6}),
-                             ("ls_iterations=4", {"ls_iterations": 4}),
-                             ("iterations=4,ls_iterations=4", {"solver_iterations": 4, "ls_iterations": 4})):
-                entry[f"mjx[{name}]"] = run_mjx(task, rv, args.steps, **kw)
-        result["envs"][task] = entry
         print(task, json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "per_task_success"}
                                 if isinstance(v, dict) else v for k, v in entry.items()}), flush=True)
     result["total_s"] = round(time.perf_counter() - t_all, 1)

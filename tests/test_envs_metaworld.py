@@ -175,3 +175,16 @@ def test_scripted_policy_port_matches_metaworld(task):
         want = pol.get_action(o)
         np.testing.assert_allclose(port_np(o), want, atol=1e-5)
         np.testing.assert_allclose(np.asarray(port(jnp.asarray(o, jnp.float32))), want, atol=2e-3)
+
+
+def test_registry_make_and_episode_wrapper():
+    from dcsl_jax.envs import EPISODE_LENGTHS, EpisodeWrapper, make_env
+
+    env = make_env("peginsert", backend="mujoco")
+    assert env.task == "peg-insert-side-v3" and env.observation_size == 39
+    assert EPISODE_LENGTHS["peginsert"] == mw.EPISODE_LENGTH == 200
+    wrapped = EpisodeWrapper(env, mw.EPISODE_LENGTH)
+    s = wrapped.reset(jax.random.PRNGKey(0))
+    for _ in range(mw.EPISODE_LENGTH):
+        s = wrapped.step(s, np.zeros(4, np.float32))
+    assert float(s.done) == 1.0 and float(s.info["truncation"]) == 1.0

@@ -197,7 +197,12 @@ def build_model(task: str, *, contacts: str = "pruned", solver_iterations: int |
 
 
 def mt1_rand_vecs(task: str, seed: int = 0) -> np.ndarray:
-    """The ``rand_vec`` (obj xyz, goal-or-box xyz) of metaworld's 50 MT1 tasks, [50, 6]."""
+    """The ``rand_vec`` (obj xyz, goal-or-box xyz) of metaworld's 50 MT1 tasks, [50, 6].
+
+    ``metaworld.MT1`` seeds and restores numpy's *global* RNG: not thread-safe (two
+    threads building MT1 at once get wrong tasks or its "48 unique goals" assertion).
+    Build envs in threads with ``MetaWorld(..., rand_vecs=...)`` computed beforehand.
+    """
     import metaworld
 
     mt = metaworld.MT1(task, seed=seed)
