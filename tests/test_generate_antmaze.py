@@ -50,3 +50,67 @@ def test_next_cell_table_follows_bfs():
         path.append(tuple(table[goal][path[-1]]))
     assert path[-1] == goal and all(not walls[c] for c in path)
     assert all(abs(a[0] - b[0]) + abs(a[1] - b[1]) == 1 for a, b in zip(path, path[1:]))
+
+
+def test_fast_loop_matches_env_step():
+    """run_episode steps mujoco directly; the stored data must be what env.step produces."""
+    from dcsl_jax.data.generate import antmaze as gen
+
+    env = AntMaze("medium", "mujoco", terminate_on_success=False)
+    table = next_cell_table(maze_walls("medium"))
+    r = gen.run_episode(env, table, 0, 1, steps=60)
+    rng = gen._episode_rng(0, 1)
+    start, goal, _ = gen.sample_task("medium", rng)
+    gen.sample_gait(rng)
+    qpos = env.init_qpos + rng.uniform(-0.1, 0.1, 15).astype(np.float32)
+    qpos[:2] = start
+    qvel = (0.1 * rng.standard_normal(14)).astype(np.float32)
+    s = env.reset_to(qpos, qvel, goal)
+    for t in range(60):
+        np.testing.assert_array_equal(s.obs, r["observations"][t])
+        s = env.step(s, r["actions"][t])
+        assert s.reward == r["rewards"][t]
+
+
+def test_controller_regression_two_cells_with_corner():
+    """Bad-regression guard: with 0.2 action noise the ant follows the BFS path around a
+    corner in the medium maze, (1,1) -> (2,1) -> (2,2), i.e. 4 m south then 4 m east
+    (world: +y then +x), and reaches the goal within 250 steps (it takes ~100 now)."""
+    from dcsl_jax.data.generate import antmaze as gen
+
+    env = AntMaze("medium", "mujoco", terminate_on_success=False)
+    table = next_cell_table(maze_walls("medium"))
+    goal = np.array([4.0, 4.0], np.float32)
+    points = gen.path_points("medium", table, goal, np.zeros(2, np.float32))
+    rng = np.random.default_rng(0)
+    s = env.reset_to(np.r_[0.0, 0.0, 0.75, 1, 0, 0, 0, np.zeros(8)], np.zeros(14), goal)
+    k = None
+    for t in range(250):
+        target = gen.waypoint("medium", points, s.data.qpos[:2])
+        a, k = controller_action(DEFAULT_GAIT, s.data.qpos, s.data.qvel, t, target, k)
+        a = np.clip(a + 0.2 * rng.standard_normal(8), -1, 1).astype(np.float32)
+        s = env.step(s, a)
+        if s.info["success"] > 0:
+            break
+    assert s.info["success"] > 0, (t, s.data.qpos[:2])
+
+
+def test_controller_and_waypoint_run_in_jnp():
+    import jax.numpy as jnp
+
+    from dcsl_jax.data.generate import antmaze as gen
+
+    table = next_cell_table(maze_walls("medium"))
+    goal = np.array([4.0, 4.0], np.float32)
+    off = np.zeros(2, np.float32)
+    qpos = np.r_[0.3, 0.2, 0.75, 1, 0, 0, 0, np.zeros(8)].astype(np.float32)
+    qvel = np.zeros(14, np.float32)
+    for xp in (np, jnp):
+        pts = gen.path_points("medium", table, xp.asarray(goal), xp.asarray(off), xp)
+        tgt = gen.waypoint("medium", pts, xp.asarray(qpos[:2]), xp)
+        a, k = controller_action(DEFAULT_GAIT, xp.asarray(qpos), xp.asarray(qvel), 3, tgt, 0, xp)
+        if xp is np:
+            ref = (np.asarray(tgt), np.asarray(a))
+        else:
+            np.testing.assert_allclose(np.asarray(tgt), ref[0], atol=1e-5)
+            np.testing.assert_allclose(np.asarray(a), ref[1], atol=1e-4)

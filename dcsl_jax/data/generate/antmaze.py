@@ -42,7 +42,7 @@ from collections import deque
 
 import numpy as np
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 ACTION_NOISE = 0.2
 EPISODE_STEPS = 1000
 
@@ -88,9 +88,11 @@ QPOS_TO_CTRL = np.array([6, 7, 0, 1, 2, 3, 4, 5])
 # a far target along body +x and +y, score = the worse signed progress): the best made
 # 17.7 m (0.59 m/s) in both directions; the ranges are a +-10 % box around it. (A first
 # search scored |displacement| and picked gaits that walk backwards -- a lesson kept here.)
-DEFAULT_GAIT = dict(freq=1.0, hip_amp=0.32, ankle_mid=1.06, ankle_amp=0.44, kp=93.0, kd=4.15)
+DEFAULT_GAIT = dict(freq=1.0, hip_amp=0.32, ankle_mid=1.06, ankle_amp=0.44, kp=93.0, kd=4.15,
+                    turn_gain=1.0, turn_amp=-0.1)
 GAIT_RANGES = dict(freq=(0.92, 1.08), hip_amp=(0.29, 0.35), ankle_mid=(1.0, 1.1),
-                   ankle_amp=(0.40, 0.48), kp=(85.0, 100.0), kd=(3.7, 4.6))
+                   ankle_amp=(0.40, 0.48), kp=(85.0, 100.0), kd=(3.7, 4.6),
+                   turn_gain=(0.8, 1.2), turn_amp=(-0.12, -0.08))
 
 
 def sample_gait(rng: np.random.Generator) -> dict:
@@ -132,7 +134,12 @@ def controller_action(gait: dict, qpos, qvel, t, target_xy, prev_k=None, xp=np):
     # Slow down near the target (shorter strides) so the ant settles within 0.5 m of the
     # goal instead of overshooting it by a stride.
     slow = xp.clip(xp.sqrt(xp.sum(d * d)) / 1.5, 0.25, 1.0)
-    hip = xp.asarray(PUSH)[idx] * gait["hip_amp"] * slow * (-xp.cos(phi))
+    # Yaw steering: rotate the body so the chosen leg axis turns toward the target
+    # (err = target angle relative to heading k). Every hip sweeping the same way during
+    # its stance turns the body; the stance half of each leg is where lift == 0.
+    err = (beta - k * (math.pi / 2) + math.pi) % (2 * math.pi) - math.pi
+    turn = xp.clip(gait.get("turn_gain", 0.0) * err, -1.0, 1.0) * gait.get("turn_amp", 0.0)
+    hip = (xp.asarray(PUSH)[idx] * gait["hip_amp"] * slow + turn) * (-xp.cos(phi))
     lift = xp.maximum(0.0, -xp.sin(phi))
     ankle = xp.asarray(ANKLE_DOWN) * (gait["ankle_mid"] - gait["ankle_amp"] * lift)
     target = xp.stack([hip, ankle], -1).reshape(8)               # qpos order hip_1, ankle_1, ...
@@ -164,21 +171,80 @@ def sample_task(maze: str, rng: np.random.Generator, goal_cells: str = "d4rl"):
     return start.astype(np.float32), goal.astype(np.float32), wp_offset.astype(np.float32)
 
 
-def waypoint(maze: str, table: np.ndarray, xy, goal, wp_offset, xp=np):
-    """Next BFS cell centre (+ per-episode offset) toward ``goal``; the goal in its cell."""
+LOOKAHEAD = 2.0  # m along the BFS polyline (pure pursuit); see waypoint()
+
+
+def path_points(maze: str, table: np.ndarray, goal, wp_offset, xp=np):
+    """[R, C, 3, 2] float32: for each cell, the polyline p0 -> p1 -> p2 of the cell's centre
+    and the next two BFS cells' centres toward ``goal`` (+ the per-episode offset; the goal
+    itself replaces a centre in the goal cell). Computed once per episode. Pure."""
     from dcsl_jax.envs import antmaze as am
 
-    cell = am.xy_to_cell(maze, xy, xp)
+    tab = xp.asarray(table)
+    rows, cols = tab.shape[:2]
     gcell = am.xy_to_cell(maze, goal, xp)
-    nxt = xp.asarray(table)[gcell[0], gcell[1], cell[0], cell[1]]
-    at_goal = xp.all(cell == gcell)
-    return xp.where(at_goal, goal, am.cell_to_xy(maze, nxt, xp) + wp_offset)
+    nxt = tab[gcell[0], gcell[1]]                                  # [R, C, 2]
+    grid = xp.stack(xp.meshgrid(xp.arange(rows), xp.arange(cols), indexing="ij"), -1)
+    n1 = nxt
+    n2 = nxt[n1[..., 0], n1[..., 1]]
+
+    def point(c):
+        is_goal = xp.all(c == gcell, -1, keepdims=True)
+        return xp.where(is_goal, goal, am.cell_to_xy(maze, c, xp) + wp_offset)
+
+    return xp.stack([point(grid), point(n1), point(n2)], -2).astype(xp.float32)
+
+
+def waypoint(maze: str, points, xy, xp=np, lookahead=None):
+    """Pure-pursuit target on the BFS path (``points`` from :func:`path_points`). Pure.
+
+    The ant's position is projected onto p0 -> p1 of its cell and the target is the point
+    ``lookahead`` m further along p0 -> p1 -> p2: on straight runs it aims ahead along the
+    corridor axis; at corners it cuts the corner by a bounded amount instead of aiming
+    diagonally at the next cell's centre from the cell's edge (which clipped wall
+    corners and slowed the ant down in every cell). In the goal cell p0 = p1 = p2 = goal.
+    """
+    from dcsl_jax.envs import antmaze as am
+
+    lookahead = LOOKAHEAD if lookahead is None else lookahead
+    r0, c0 = _reset_cell(maze)
+    col = xp.round(xy[0] / am.MAZE_SIZE_SCALING).astype(xp.int32) + c0
+    row = xp.round(xy[1] / am.MAZE_SIZE_SCALING).astype(xp.int32) + r0
+    p = points[row, col]
+    p0, p1, p2 = p[0], p[1], p[2]
+    seg1, seg2 = p1 - p0, p2 - p1
+    len1 = xp.sqrt(xp.sum(seg1 * seg1)); len2 = xp.sqrt(xp.sum(seg2 * seg2))
+    u1 = seg1 / xp.maximum(len1, 1e-6); u2 = seg2 / xp.maximum(len2, 1e-6)
+    s = xp.clip(xp.sum((xy - p0) * u1), 0.0, len1) + lookahead   # arc length of the target
+    return xp.where(s <= len1, p0 + u1 * xp.minimum(s, len1),
+                    p1 + u2 * xp.clip(s - len1, 0.0, len2))
+
+
+_RESET_CELLS: dict = {}
+
+
+def _reset_cell(maze: str):
+    if maze not in _RESET_CELLS:
+        from dcsl_jax.envs import antmaze as am
+
+        _RESET_CELLS[maze] = am.reset_cell(maze)
+    return _RESET_CELLS[maze]
 
 
 def run_episode(env, table, seed: int, episode: int, steps: int = EPISODE_STEPS,
                 noise: float = ACTION_NOISE, goal_cells: str = "d4rl") -> dict:
-    """One plain-MuJoCo episode; returns per-step arrays and whether the goal was reached."""
-    import jax
+    """One plain-MuJoCo episode; returns per-step arrays and whether the goal was reached.
+
+    Speed: ``env.step`` costs ~2/3 of an env step in Python (snapshots of MjData, proxy
+    box maths) on top of ``mj_step``. We reset through ``env.reset_to`` and then step
+    ``mujoco`` directly on our own ``MjData`` with exactly what ``env.step`` does (ctrl =
+    30 * clip(a) in float32, the proxy walls' mocap positions -- a function of the torso's
+    cell and quadrant, cached -- and ``mj_step(nstep=frame_skip)``), so the stored arrays
+    are bit-identical to an ``env.step`` loop (tests/test_generate_antmaze.py checks it).
+    """
+    import mujoco
+
+    from dcsl_jax.envs import antmaze as am
 
     rng = _episode_rng(seed, episode)
     start, goal, wp_offset = sample_task(env.maze, rng, goal_cells)
@@ -187,27 +253,55 @@ def run_episode(env, table, seed: int, episode: int, steps: int = EPISODE_STEPS,
     qpos[:2] = start
     qvel = (0.1 * rng.standard_normal(14)).astype(np.float32)
     state = env.reset_to(qpos, qvel, goal)
+    goal = np.asarray(state.info["goal"], np.float32)
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.time = float(state.data.time)
+    for k in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qacc_warmstart"):
+        getattr(d, k)[...] = np.asarray(getattr(state.data, k))
+    noise_all = rng.standard_normal((steps, 8))
     obs = np.empty((steps, 29), np.float32); act = np.empty((steps, 8), np.float32)
-    rew = np.empty(steps, np.float32); qp = np.empty((steps, 15), np.float32)
-    qv = np.empty((steps, 14), np.float32)
+    rew = np.empty(steps, np.float32)
+    mocap_cache: dict = {}
+    points = path_points(env.maze, table, goal, wp_offset)
     first_success = -1
     k = None
+    scale = np.float32(am.ACTION_SCALE)
+    qpos_v, qvel_v = d.qpos, d.qvel
     for t in range(steps):
-        d = state.data
-        obs[t], qp[t], qv[t] = state.obs, d.qpos, d.qvel
-        target = waypoint(env.maze, table, d.qpos[:2], goal, wp_offset)
-        a, k = controller_action(gait, d.qpos, d.qvel, t, target, k)
-        a = np.clip(a + noise * rng.standard_normal(8), -1.0, 1.0).astype(np.float32)
+        obs[t, :15] = qpos_v
+        obs[t, 15:] = qvel_v
+        xy = qpos_v[:2].copy()
+        target = waypoint(env.maze, points, xy)
+        a, k = controller_action(gait, qpos_v, qvel_v, t, target, k)
+        a = np.clip(a + noise * noise_all[t], -1.0, 1.0).astype(np.float32)
         act[t] = a
-        state = env.step(state, a)
-        rew[t] = state.reward
-        if first_success < 0 and state.reward > 0:
+        if env.n_proxy:
+            key = _mocap_key(env.maze, xy)
+            mp = mocap_cache.get(key)
+            if mp is None:
+                mp = mocap_cache[key] = am.proxy_positions(env.maze, env.walls, xy)
+            d.mocap_pos[...] = mp
+        d.ctrl[:] = np.clip(a, -1.0, 1.0) * scale
+        mujoco.mj_step(m, d, nstep=env.frame_skip)
+        dist = math.sqrt((qpos_v[0] - goal[0]) ** 2 + (qpos_v[1] - goal[1]) ** 2)
+        rew[t] = 1.0 if dist <= am.GOAL_RADIUS else 0.0
+        if first_success < 0 and rew[t] > 0:
             first_success = t
-    del jax
-    return dict(observations=obs, actions=act, rewards=rew, qpos=qp, qvel=qv,
+    return dict(observations=obs, actions=act, rewards=rew, qpos=obs[:, :15], qvel=obs[:, 15:],
                 goal=np.broadcast_to(goal, (steps, 2)).astype(np.float32),
                 success=first_success >= 0, first_success=first_success,
                 finite=bool(np.isfinite(obs).all()))
+
+
+def _mocap_key(maze: str, xy) -> tuple:
+    """What :func:`proxy_positions` depends on: the torso's cell and quadrant of it."""
+    from dcsl_jax.envs import antmaze as am
+
+    s = am.MAZE_SIZE_SCALING
+    r0, c0 = am.reset_cell(maze)
+    col = int(np.round(xy[0] / s)); row = int(np.round(xy[1] / s))
+    return row, col, bool(xy[0] >= np.float32(col * s)), bool(xy[1] >= np.float32(row * s))
 
 
 _WORKER = {}
