@@ -161,8 +161,8 @@ def _geom_group(m: mujoco.MjModel, g: int) -> int:
 
 
 def build_model(task: str, *, contacts: str = "pruned", solver_iterations: int | None = None,
-                ls_iterations: int | None = None, tolerance: float | None = None
-                ) -> mujoco.MjModel:
+                ls_iterations: int | None = None, tolerance: float | None = None,
+                peg_vs_box: str = "box") -> mujoco.MjModel:
     """Metaworld's MJCF for ``task`` with the MJX changes of the module docstring.
 
     contacts: "pruned" (default, masks from the contact census) or "original"
@@ -176,6 +176,13 @@ def build_model(task: str, *, contacts: str = "pruned", solver_iterations: int |
         g.size = [0.02, 0.02, 0.02]
     if task == "peg-insert-side-v3":
         spec.body("box").mocap = True
+        if peg_vs_box == "capsule":
+            # EXPERIMENT (not default): the peg meets the hole block through a capsule of
+            # the peg's length and half-width; the box peg keeps gripper/table contacts.
+            # The body's explicit <inertial> keeps mass and inertia unchanged.
+            spec.body("peg").add_geom(name="peg_hole_proxy", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                                      size=[0.015, 0.105, 0], quat=[0.70738827, 0, 0.70682518, 0],
+                                      rgba=[0, 0, 0, 0], contype=1, conaffinity=1)
     if solver_iterations is not None:
         spec.option.iterations = int(solver_iterations)
     if ls_iterations is not None:
@@ -191,6 +198,11 @@ def build_model(task: str, *, contacts: str = "pruned", solver_iterations: int |
             grp = _geom_group(m, g)
             m.geom_contype[g] = grp
             m.geom_conaffinity[g] = PARTNERS.get(grp, 0)
+        if peg_vs_box == "capsule":
+            peg = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "peg")
+            proxy = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "peg_hole_proxy")
+            m.geom_conaffinity[peg] = PARTNERS[OBJECT] & ~BOX
+            m.geom_contype[proxy], m.geom_conaffinity[proxy] = OBJECT, BOX
     elif contacts != "original":
         raise ValueError(f"contacts must be 'pruned' or 'original', got {contacts!r}")
     return m
@@ -291,13 +303,14 @@ class MetaWorld(MjEnv):
     def __init__(self, task: str = "pick-place-v3", backend: str = "mjx", *,
                  contacts: str = "pruned", task_seed: int = 0,
                  rand_vecs: np.ndarray | None = None, solver_iterations: int | None = None,
-                 ls_iterations: int | None = None, tolerance: float | None = None):
+                 ls_iterations: int | None = None, tolerance: float | None = None,
+                 peg_vs_box: str = "box"):
         if task not in TASKS:
             raise ValueError(f"unknown metaworld task {task!r}; known: {', '.join(TASKS)}")
         self.task = task
         self.spec = TASKS[task]
         m = build_model(task, contacts=contacts, solver_iterations=solver_iterations,
-                        ls_iterations=ls_iterations, tolerance=tolerance)
+                        ls_iterations=ls_iterations, tolerance=tolerance, peg_vs_box=peg_vs_box)
         # MjEnv.__init__ would build the stock backend; ours adds the kinematics pass.
         self.mj_model = m
         self.frame_skip = FRAME_SKIP
