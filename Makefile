@@ -1,6 +1,6 @@
 # dcsl_jax — every target works on a fresh clone (each depends on setup).
 #   make extract [ENV=pointmaze-medium] [STEPS=..] [RUN=dir] [SEED=0] [DATASET=file] [DATA=dir]
-#                [RELABEL_EVERY=..] [RESUME=1]
+#                [RELABEL_EVERY=..] [N=generated episodes] [RESUME=1]
 #   make data    [ENV=pointmaze-medium] [N=episodes] [DATA=dir]
 #   make test
 PYTHON ?= python3
@@ -26,7 +26,8 @@ test: setup
 extract: setup
 	$(PY) -m dcsl_jax extract --env $(ENV) --seed $(SEED) $(call opt,--steps,$(STEPS)) \
 	  $(call opt,--run,$(RUN)) $(call opt,--dataset,$(DATASET)) $(call opt,--data-dir,$(DATA)) \
-	  $(if $(RELABEL_EVERY),--set relabel_every=$(RELABEL_EVERY)) $(if $(RESUME),--resume)
+	  $(if $(RELABEL_EVERY),--set relabel_every=$(RELABEL_EVERY)) $(if $(N),--set generator_episodes=$(N)) \
+	  $(if $(RESUME),--resume)
 
 data: setup
 	$(PY) -m dcsl_jax data --env $(ENV) $(call opt,--episodes,$(N)) $(call opt,--data-dir,$(DATA))

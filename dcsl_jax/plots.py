@@ -23,22 +23,24 @@ def plot_skill_lengths(lengths: np.ndarray, cfg, path: Path) -> None:
     ax.set_xlabel("skill length H_t")
     ax.set_ylabel("starts")
     mean = float(np.mean(lengths)) if len(lengths) else float("nan")
-    ax.set_title(f"{cfg.env}: relabeled skill lengths (mean {mean:.1f}, n={len(lengths)})")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(f"{cfg.env}: relabeled skill lengths\n(mean {mean:.1f} over {len(lengths)} valid starts)",
+                 fontsize=9)
+    ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
 
 
-CURVES = (("loss_total", "L_total"), ("bc_nll", "BC -log pi"), ("nce", "contrastive NCE"),
+CURVES = (("loss_total", "L_total"), ("bc_nll", "BC -log pi"),
+          ("kl_skill_prior", "KL(sg(q) || p(z|s))"), ("nce", "contrastive NCE"),
           ("loss_target", "L_target"), ("contrastive_acc", "contrastive top-1 acc"),
-          ("H_mean", "mean H"))
+          ("grad_norm", "grad norm"), ("H_mean", "mean H (valid starts)"))
 
 
 def plot_training_curves(rows: list[dict], cfg, path: Path) -> None:
     """Loss terms and mean skill length against training step."""
     plt = _pyplot()
-    fig, axes = plt.subplots(2, 3, figsize=(11, 5.5), dpi=110)
+    fig, axes = plt.subplots(2, 4, figsize=(13, 5.5), dpi=110)
     steps = np.array([float(r["step"]) for r in rows]) if rows else np.zeros(0)
     for ax, (key, title) in zip(axes.flat, CURVES):
         values = np.array([float(r.get(key, np.nan)) for r in rows]) if rows else np.zeros(0)
