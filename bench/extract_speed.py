@@ -33,6 +33,20 @@ def synthetic(cfg, n: int, episode: int = 1000, seed: int = 0):
                             actions=rng.uniform(-1, 1, (n, cfg.action_dim)).astype(np.float32)))
 
 
+def variant_overrides(variant: str) -> dict:
+    out = {"flat_optimizer": True}
+    for token in variant.split("-"):
+        if token in ("flat", "plain"):
+            out["flat_optimizer"] = token == "flat"
+        elif token.startswith("unroll"):
+            out["scan_unroll"] = int(token[len("unroll"):])
+        elif token == "mlpenc":
+            out["skill_encoder"] = "mlp"
+        else:
+            raise SystemExit(f"unknown variant token {token!r}")
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--presets", default="antmaze-large,antmaze-medium,kitchen,pickplace-rp,pointmaze-medium")
@@ -40,8 +54,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--n", type=int, default=1_000_000, help="dataset size")
     ap.add_argument("--variants", default="flat",
-                    help="comma list of: plain (per-leaf Adam), flat (flattened Adam, default "
-                         "config), flat-unroll4, plain-unroll4")
+                    help="comma list of variants, each '-'-joined tokens: plain (per-leaf Adam) "
+                         "| flat (flattened Adam, the default), unrollN (scan unroll N), "
+                         "mlpenc (skill_encoder='mlp'); e.g. flat,flat-unroll4,flat-mlpenc")
     ap.add_argument("--quick", action="store_true", help="CPU smoke run: tiny chunk and data")
     args = ap.parse_args()
     if args.quick:
@@ -49,10 +64,9 @@ def main():
     rows = []
     for preset in args.presets.split(","):
         for variant in args.variants.split(","):
-            flat, _, unroll = variant.partition("-unroll")
             cfg = get_config(preset, scan_steps=args.chunk, relabel_every=args.chunk,
                              checkpoint_every=args.chunk, steps=10 * args.chunk,
-                             flat_optimizer=flat == "flat", scan_unroll=int(unroll or 1))
+                             **variant_overrides(variant))
             ds = synthetic(cfg, args.n)
             state = init_train_state(jax.random.PRNGKey(0), cfg, ds)
             fn = lambda s: train_chunk(s, ds, cfg, jnp.int32(cfg.chunk_steps))
