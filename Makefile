@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: setup
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests --durations=10
 
 extract: setup
 	$(PY) -m dcsl_jax extract --env $(ENV) --seed $(SEED) $(call opt,--steps,$(STEPS)) \

@@ -144,17 +144,20 @@ def _write_json(path: Path, text: str) -> None:
 
 
 class MetricsLog:
-    """metrics.csv: one row per chunk; on resume, rows past the restored step are dropped."""
+    """metrics.csv: one row per chunk; on resume, rows past the restored step are dropped.
+    With path None the rows are only kept in memory (for the summary)."""
 
-    def __init__(self, path: Path, keep_until: Optional[int]):
+    def __init__(self, path: Optional[Path], keep_until: Optional[int]):
         self.path = path
         self.rows: list[dict] = []
-        if keep_until is not None and path.exists():
+        if path is not None and keep_until is not None and path.exists():
             with path.open() as f:
                 self.rows = [r for r in csv.DictReader(f) if int(float(r["step"])) <= keep_until]
 
     def append(self, row: dict) -> None:
         self.rows.append(row)
+        if self.path is None:
+            return
         fields = list(dict.fromkeys(k for r in self.rows for k in r))
         tmp = self.path.with_suffix(".csv.tmp")
         with tmp.open("w", newline="") as f:
@@ -202,7 +205,7 @@ def extract(cfg: Config, run_dir=None, *, dataset: Optional[Dataset] = None,
         start = int(state.step)
     if state is None:
         state = init()
-    log = MetricsLog(run_dir / "metrics.csv", keep_until=start) if run_dir else None
+    log = MetricsLog(run_dir / "metrics.csv" if run_dir else None, keep_until=start)
 
     def advance(state, n):
         state, metrics = train_chunk(state, dataset, cfg, jnp.int32(n))
@@ -227,8 +230,7 @@ def extract(cfg: Config, run_dir=None, *, dataset: Optional[Dataset] = None,
                 compile_s = dt
             row = {"step": step, **row, "steps_per_s": n / dt,
                    "wall_s": time.perf_counter() - t_start}
-            if log:
-                log.append(row)
+            log.append(row)
             if mngr and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
                 ckpt.save(mngr, step, state, cfg.to_json())
                 saved_step = step
@@ -246,7 +248,7 @@ def extract(cfg: Config, run_dir=None, *, dataset: Optional[Dataset] = None,
         if mngr:
             mngr.wait_until_finished()
             mngr.close()
-    summary = _summarize(cfg, state, dataset, log.rows if log else [], compile_s, run_dir)
+    summary = _summarize(cfg, state, dataset, log.rows, compile_s, run_dir)
     if run_dir:
         _write_artifacts(run_dir, cfg, state, dataset, log.rows, summary)
     return state, summary

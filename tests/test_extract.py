@@ -121,3 +121,13 @@ def test_speed_switches_do_not_change_the_math(dataset):
     for other in results[1:]:
         for a, b in zip(jax.tree_util.tree_leaves(results[0]), jax.tree_util.tree_leaves(other)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_ablations_fixed_length_and_ten_key_states(dataset):
+    """use_relabel=False keeps H fixed across a relabel boundary; K=10 key states train."""
+    cfg = tiny_config(use_relabel=False, num_key_states=10, delta_min=10, init_length=10,
+                      **{**RUN_CFG, "steps": 10})
+    state, summary = extract(cfg, None, dataset=dataset, progress=False)
+    start = init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset)
+    np.testing.assert_array_equal(state.lengths, start.lengths)
+    assert int(state.step) == 10 and np.isfinite(summary["final"]["loss_total"])
