@@ -88,11 +88,9 @@ QPOS_TO_CTRL = np.array([6, 7, 0, 1, 2, 3, 4, 5])
 # a far target along body +x and +y, score = the worse signed progress): the best made
 # 17.7 m (0.59 m/s) in both directions; the ranges are a +-10 % box around it. (A first
 # search scored |displacement| and picked gaits that walk backwards -- a lesson kept here.)
-DEFAULT_GAIT = dict(freq=1.0, hip_amp=0.32, ankle_mid=1.06, ankle_amp=0.44, kp=93.0, kd=4.15,
-                    turn_gain=1.0, turn_amp=-0.1)
-GAIT_RANGES = dict(freq=(0.92, 1.08), hip_amp=(0.29, 0.35), ankle_mid=(1.0, 1.1),
-                   ankle_amp=(0.40, 0.48), kp=(85.0, 100.0), kd=(3.7, 4.6),
-                   turn_gain=(0.8, 1.2), turn_amp=(-0.12, -0.08))
+DEFAULT_GAIT = dict(freq=1.064, hip_amp=0.225, ankle_mid=0.69, ankle_amp=0.403, kp=72.4,
+                    kd=2.29, turn_gain=2.15, turn_amp=-0.099)
+GAIT_RANGES = {k: tuple(sorted((v * 0.92, v * 1.08))) for k, v in DEFAULT_GAIT.items()}
 
 
 def sample_gait(rng: np.random.Generator) -> dict:
