@@ -9,17 +9,22 @@ from the D4RL source) and what we do for each step of it:
 * Goal: ``goal_sampler`` picks one of the *training* map's G cells (BIG_MAZE: 3,
   HARDEST_MAZE: 7; :data:`dcsl_jax.envs.antmaze.DATASET_GOAL_CELLS`) plus the v2 noise
   (U(0, 1) + U(0, 0.5) m). ``goal_cells="any"`` draws any free cell instead.
-* Waypoints: BFS over the 4-connected free cells toward the goal cell; the waypoint is
-  the next cell's centre (the goal itself in the goal cell). D4RL redraws U(0, 1) noise
-  on the waypoint every step; we draw one waypoint offset per episode (smoother data,
-  still diverse). We precompute a next-cell table for every (goal, cell) pair so the
-  lookup is a pure gather (numpy or jnp).
+* Waypoints: BFS over the 4-connected free cells toward the goal cell. D4RL steers at
+  the next cell's centre; we follow the polyline of the current and next two BFS cell
+  centres by pure pursuit (:func:`waypoint`, ``LOOKAHEAD`` = 2 m ahead of the ant's
+  projection on it; the goal itself in the goal cell), which cuts corners by a bounded
+  amount and never slows the ant in mid-corridor. D4RL redraws U(0, 1) noise on the
+  waypoint every step; we draw one offset of the path per episode (smoother data, still
+  diverse). A next-cell table for every (goal, cell) pair and a per-episode [R, C, 3, 2]
+  table of path points (:func:`path_points`) make the lookup a pure gather (numpy or jnp).
 * Low-level controller: D4RL used a trained goal-reaching SAC policy; none is available
   offline, so we built a steerable CPG trot (:func:`controller_action`): sinusoidal
   joint targets tracked by PD torques; four headings (body +x, +y, -x, -y) obtained by
   permuting the legs (the ant is 4-fold symmetric about z); each step the heading
-  nearest to the waypoint direction in the body frame is chosen. Gait parameters
-  (frequency, amplitudes, PD gains) are drawn per episode for diversity.
+  nearest to the waypoint direction in the body frame is chosen (with hysteresis); a yaw
+  steering term (all hips sweeping the same way in stance) turns the body so the chosen
+  leg axis points at the target. Gait parameters (frequency, amplitudes, PD gains,
+  steering gain) are drawn per episode (+-8 %) for diversity.
 * Noise: ``N(0, 0.2^2)`` added to the action, clipped to [-1, 1] (``--noisy``).
 * 1000 steps per episode, ``timeouts`` True at each episode's last step; the episode
   does not end at the goal (D4RL's generation env has ``eval=False``: the ant keeps
@@ -27,7 +32,8 @@ from the D4RL source) and what we do for each step of it:
   as in D4RL's antmaze files. ``infos/goal``, ``infos/qpos``, ``infos/qvel`` stored.
 * Observations: 29 dims (qpos[:15] + qvel[:14]) as in the -v2 env (``s[:-2]``).
 
-Parallelism: episodes are independent and seeded by ``(seed, episode index)``, so the
+Speed: :func:`run_episode` steps ``mujoco`` directly (bit-identical to ``env.step``; see
+its docstring). Parallelism: episodes are independent and seeded by ``(seed, episode index)``, so the
 result is identical for any number of worker processes; workers run plain MuJoCo (one
 process per CPU core, ``processes=`` overrides).
 """
@@ -84,10 +90,15 @@ PHASE = np.array([0.0, math.pi, 0.0, math.pi], np.float32)  # diagonal pairs (1,
 # ctrl order is hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3
 QPOS_TO_CTRL = np.array([6, 7, 0, 1, 2, 3, 4, 5])
 
-# Tuned by a random search (2 x 35 gaits, plain MuJoCo, 0.2 action noise, 300 steps toward
-# a far target along body +x and +y, score = the worse signed progress): the best made
-# 17.7 m (0.59 m/s) in both directions; the ranges are a +-10 % box around it. (A first
-# search scored |displacement| and picked gaits that walk backwards -- a lesson kept here.)
+# Tuned by random searches (log-normal perturbations, 60-70 gaits each; plain MuJoCo on the
+# open floor, 0.2 action noise, 250 steps toward far targets in 5 directions with various
+# start yaws; score = mean + 0.5 min of the signed progress), then the top candidates were
+# compared on whole maze episodes (50 episodes of antmaze-large, seed 0): the gait below
+# (open floor ~18 m / 250 steps = 0.73 m/s in every direction) reached 96 % where the
+# open-floor winner (freq 1.19, ankle_mid 1.21) reached 78-80 %; v1's gait made 0.59 m/s.
+# ankle_mid - ankle_amp lies below the ankle's 30 deg limit: the lifted foot is held at the
+# limit (longer, flatter strides). The ranges are a +-8 % box around it (data diversity).
+# (A first search of v1 scored |displacement| and picked gaits that walk backwards.)
 DEFAULT_GAIT = dict(freq=1.064, hip_amp=0.225, ankle_mid=0.69, ankle_amp=0.403, kp=72.4,
                     kd=2.29, turn_gain=2.15, turn_amp=-0.099)
 GAIT_RANGES = {k: tuple(sorted((v * 0.92, v * 1.08))) for k, v in DEFAULT_GAIT.items()}
@@ -103,14 +114,16 @@ def yaw_of(quat, xp=np):
     return xp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-HYSTERESIS = math.radians(20.0)
+HYSTERESIS = math.radians(30.0)
 
 
 def choose_heading(beta, prev_k, xp=np):
     """Nearest of the 4 body headings to angle ``beta``, keeping ``prev_k`` unless the
-    target is more than 45 + 20 deg away from it. Decision: without hysteresis the ant
+    target is more than 45 + 30 deg away from it. Decision: without hysteresis the ant
     dithered between two headings near 45 deg (each switch jumps the trot phase by pi)
-    and stalled in 4 of 6 test episodes."""
+    and stalled in 4 of 6 test episodes; 30 deg beat 20 deg and 10 deg on the large maze
+    (98 % vs 96 % / 78 %, 50 episodes) now that yaw steering turns the body toward the
+    target."""
     nearest = xp.round(beta / (math.pi / 2)).astype(xp.int32) % 4
     off = xp.abs((beta - prev_k * (math.pi / 2) + math.pi) % (2 * math.pi) - math.pi)
     return xp.where(off > math.pi / 4 + HYSTERESIS, nearest, prev_k).astype(xp.int32)
