@@ -121,9 +121,8 @@ def choose_heading(beta, prev_k, xp=np):
     """Nearest of the 4 body headings to angle ``beta``, keeping ``prev_k`` unless the
     target is more than 45 + 30 deg away from it. Decision: without hysteresis the ant
     dithered between two headings near 45 deg (each switch jumps the trot phase by pi)
-    and stalled in 4 of 6 test episodes; 30 deg beat 20 deg and 10 deg on the large maze
-    (98 % vs 96 % / 78 %, 50 episodes) now that yaw steering turns the body toward the
-    target."""
+    and stalled in 4 of 6 test episodes; with yaw steering, 30 deg beat 20 deg on the
+    large maze (98 % vs 96 % goal rate, 50 episodes, both for seed 0 and for seed 1)."""
     nearest = xp.round(beta / (math.pi / 2)).astype(xp.int32) % 4
     off = xp.abs((beta - prev_k * (math.pi / 2) + math.pi) % (2 * math.pi) - math.pi)
     return xp.where(off > math.pi / 4 + HYSTERESIS, nearest, prev_k).astype(xp.int32)
