@@ -309,7 +309,6 @@ def _mocap_key(maze: str, xy) -> tuple:
     from dcsl_jax.envs import antmaze as am
 
     s = am.MAZE_SIZE_SCALING
-    r0, c0 = am.reset_cell(maze)
     col = int(np.round(xy[0] / s)); row = int(np.round(xy[1] / s))
     return row, col, bool(xy[0] >= np.float32(col * s)), bool(xy[1] >= np.float32(row * s))
 
