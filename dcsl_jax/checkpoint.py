@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional
 
 import jax
 import orbax.checkpoint as ocp
@@ -26,10 +26,6 @@ def save(mngr: ocp.CheckpointManager, step: int, state, config_json: str) -> Non
                                             config=ocp.args.JsonSave(json.loads(config_json))))
 
 
-def latest_step(mngr: ocp.CheckpointManager) -> Optional[int]:
-    return mngr.latest_step()
-
-
 def restore(mngr: ocp.CheckpointManager, abstract_state, step: Optional[int] = None):
     """(state, config dict) at `step` (default: the latest)."""
     step = mngr.latest_step() if step is None else step
@@ -38,11 +34,6 @@ def restore(mngr: ocp.CheckpointManager, abstract_state, step: Optional[int] = N
     out = mngr.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(abstract_state), config=ocp.args.JsonRestore()))
     return out.state, out.config
-
-
-def abstract_of(tree) -> Any:
-    """ShapeDtypeStructs of a pytree (restore target)."""
-    return jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, tree)
 
 
 def load_stage(directory, init_fn, step: Optional[int] = None):

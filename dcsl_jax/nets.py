@@ -5,7 +5,7 @@ of width h with the activation, then a linear output layer.
 """
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Callable
 
 import distrax
 import flax.linen as nn
@@ -62,11 +62,6 @@ def normal(mean, log_std) -> distrax.MultivariateNormalDiag:
     return distrax.MultivariateNormalDiag(mean, jnp.exp(log_std))
 
 
-def tanh_normal(mean, log_std) -> distrax.Transformed:
-    """The paper's skill distributions: z = tanh(u), u ~ N(mean, diag(std^2))."""
-    return distrax.Transformed(normal(mean, log_std), distrax.Block(distrax.Tanh(), ndims=1))
-
-
 def kl_tanh_gaussians(mean_p, log_std_p, mean_q, log_std_q) -> jax.Array:
     """KL(tanh N_p || tanh N_q) = KL(N_p || N_q): KL is invariant under the bijection tanh."""
     return normal(mean_p, log_std_p).kl_divergence(normal(mean_q, log_std_q))
@@ -76,8 +71,3 @@ def gaussian_log_prob(x, mean, log_std) -> jax.Array:
     """log N(x; mean, diag(exp(log_std)^2)), summed over the last axis."""
     return normal(mean, log_std).log_prob(x)
 
-
-def flatten_leading(x, n: int = 2):
-    """[a, b, ..., D] -> [a*b*..., D] for the first n axes; returns the inverse too."""
-    lead: Sequence[int] = x.shape[:n]
-    return x.reshape((-1,) + x.shape[n:]), lambda y: y.reshape(tuple(lead) + y.shape[1:])

@@ -117,3 +117,10 @@ def test_key_state_bc_scope_uses_only_key_actions(params, batch):
     loss, _ = losses.embedding_loss(params, batch, rng, cfg_keys)
     junk = batch.replace(window_actions=batch.window_actions + 5.0)
     assert float(losses.embedding_loss(params, junk, rng, cfg_keys)[0]) == pytest.approx(float(loss))
+
+
+def test_predicted_target_state_has_the_observation_shape(params, batch, cfg):
+    from dcsl_jax.model import predicted_target_state
+    z = jnp.zeros((batch.key_states.shape[0], cfg.skill_dim))
+    pred = predicted_target_state(cfg, params, batch.key_states[:, 0], z)
+    assert pred.shape == batch.key_states[:, 0].shape and bool(jnp.all(jnp.isfinite(pred)))
