@@ -131,3 +131,9 @@ def test_ablations_fixed_length_and_ten_key_states(dataset):
     start = init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset)
     np.testing.assert_array_equal(state.lengths, start.lengths)
     assert int(state.step) == 10 and np.isfinite(summary["final"]["loss_total"])
+
+
+def test_only_the_last_k_checkpoints_are_kept(tmp_path, dataset):
+    cfg = tiny_config(**{**RUN_CFG, "steps": 30, "keep_checkpoints": 2})
+    extract(cfg, tmp_path / "run", dataset=dataset, progress=False)
+    assert sorted(int(s) for s in os.listdir(tmp_path / "run" / "checkpoints")) == [20, 30]
