@@ -162,7 +162,10 @@ class MjxBackend:
 
     ``mjx.put_model`` is done once here (the model is a constant of the env, closed over
     by jitted code). Substeps run in a ``lax.fori_loop`` so that the compiled graph holds
-    one physics step, not ``frame_skip`` copies (compile time).
+    one physics step, not ``frame_skip`` copies (compile time). Before the first model is
+    put, MJX's plane-capsule contact frame is replaced by MuJoCo C's
+    (``envs/mjx_fixes.py``), so that MJX and the plain-MuJoCo backend solve the same
+    contact problem.
     """
 
     name = "mjx"
@@ -171,6 +174,8 @@ class MjxBackend:
     def __init__(self, mj_model, frame_skip: int):
         from mujoco import mjx  # local import: importing the envs package stays cheap
 
+        from dcsl_jax.envs.mjx_fixes import install_c_contact_frames
+        install_c_contact_frames()
         self._mjx = mjx
         self.mj_model = mj_model
         self.model = mjx.put_model(mj_model)

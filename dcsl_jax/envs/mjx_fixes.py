@@ -1,0 +1,67 @@
+"""A fix of mujoco-mjx 3.3.0 so that MJX contacts match MuJoCo C (used by MjxBackend).
+
+Plane-capsule contact frame. C (`mjc_PlaneCapsule` + `mju_makeFrame`) takes the capsule
+axis as the frame's tangent hint and only falls back to a fixed (0,1,0)/(0,0,1) tangent
+when the *unprojected* axis is shorter than 0.5 -- never, for a unit axis -- then projects
+it onto the plane and normalises. MJX 3.3.0 applies that fallback *after* projecting, so
+whenever a capsule is within 30 degrees of the plane normal it uses a fixed tangent
+instead of the capsule's direction. With a pyramidal friction cone (D4RL's ant, MuJoCo's
+default) a different tangent frame is a different friction pyramid: this alone made MJX
+and C AntMaze rollouts diverge from the ant's first ground contact (max |dqpos| 5e-3 one
+env step later); with it fixed and jax_enable_x64, MJX matches C to ~1e-15 over 12 env
+steps (docs/envs_antmaze.md; tests/test_envs_mjx_fixes.py).
+
+The fix replaces one entry of MJX's private collision table, so it is applied only to
+mujoco-mjx 3.3.x (the pinned version) and is idempotent; other versions are left alone
+with a warning, since their collider may already be fixed or laid out differently.
+"""
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+
+_INSTALLED = {"plane_capsule": False}
+
+
+def _c_frame(normal, tangent_hint):
+    """mju_makeFrame: project the hint onto the plane; (1,0,0) if it vanishes."""
+    b = tangent_hint - normal * jnp.dot(normal, tangent_hint)
+    norm = jnp.linalg.norm(b)
+    b = jnp.where(norm < 1e-15, jnp.array([1.0, 0.0, 0.0], b.dtype), b / jnp.maximum(norm, 1e-15))
+    return jnp.array([[normal, b, jnp.cross(normal, b)]])
+
+
+def _make_plane_capsule(collider, plane_sphere):
+    @collider(ncon=2)
+    def plane_capsule(plane, cap):
+        """Two contacts between a capsule and a plane, with C's contact frame."""
+        n, axis = plane.mat[:, 2], cap.mat[:, 2]
+        frame = _c_frame(n, axis)
+        segment = axis * cap.size[1]
+        collisions = []
+        for offset in (segment, -segment):
+            dist, pos = plane_sphere(n, plane.pos, cap.pos + offset, cap.size[0])
+            collisions.append((dist[None], pos[None], frame))
+        return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *collisions)
+
+    return plane_capsule
+
+
+def install_c_contact_frames() -> bool:
+    """Install the fixed plane-capsule collider into MJX; True if it is in place."""
+    if _INSTALLED["plane_capsule"]:
+        return True
+    import mujoco
+    if not mujoco.__version__.startswith("3.3."):
+        warnings.warn(f"dcsl_jax: MJX contact-frame fix is written for mujoco-mjx 3.3.x, "
+                      f"found {mujoco.__version__}; not applied")
+        return False
+    from mujoco.mjx._src import collision_driver, collision_primitive
+    from mujoco.mjx._src.types import GeomType
+    key = (GeomType.PLANE, GeomType.CAPSULE)
+    collision_driver._COLLISION_FUNC[key] = _make_plane_capsule(
+        collision_primitive.collider, collision_primitive._plane_sphere)
+    _INSTALLED["plane_capsule"] = True
+    return True

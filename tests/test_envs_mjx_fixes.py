@@ -1,0 +1,102 @@
+"""MJX's plane-capsule contact frame equals MuJoCo C's (dcsl_jax/envs/mjx_fixes.py)."""
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from dcsl_jax.envs.mjx_fixes import install_c_contact_frames
+
+TILTED_CAPSULE = """
+<mujoco>
+  <worldbody>
+    <geom name="floor" type="plane" size="5 5 .1"/>
+    <body pos="0 0 0.09" euler="20 10 0">
+      <freejoint/>
+      <geom name="cap" type="capsule" size="0.05 0.05"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _c_frames(m, d):
+    mujoco.mj_forward(m, d)
+    return np.array([d.contact.frame[i].reshape(3, 3) for i in range(d.ncon)])
+
+
+def test_fixed_collider_gives_c_frames_where_stock_mjx_does_not():
+    from mujoco.mjx._src import collision_primitive as cp
+    from mujoco.mjx._src.types import GeomType
+    from mujoco.mjx._src import collision_driver
+    m = mujoco.MjModel.from_xml_string(TILTED_CAPSULE)
+    d = mujoco.MjData(m)
+    c = _c_frames(m, d)
+    assert d.ncon >= 1
+    mujoco.mj_kinematics(m, d)
+    geoms = jnp.array([[0, 1]])
+
+    class M:  # the collider wrappers read only geom_size from the model and poses from data
+        geom_size = jnp.asarray(m.geom_size)
+
+    class D:
+        geom_xpos = jnp.asarray(d.geom_xpos)
+        geom_xmat = jnp.asarray(d.geom_xmat.reshape(-1, 3, 3))
+
+    stock = np.asarray(cp.plane_capsule(M, D, None, geoms)[2])
+    assert install_c_contact_frames()
+    fixed_fn = collision_driver._COLLISION_FUNC[(GeomType.PLANE, GeomType.CAPSULE)]
+    fixed = np.asarray(fixed_fn(M, D, None, geoms)[2])
+    np.testing.assert_allclose(fixed[0], c[0], atol=1e-5)
+    assert np.abs(stock[0] - c[0]).max() > 0.1      # the bug this fixes is real here
+
+
+def test_mjx_forward_uses_the_fixed_frames():
+    from mujoco import mjx
+    install_c_contact_frames()
+    m = mujoco.MjModel.from_xml_string(TILTED_CAPSULE)
+    d = mujoco.MjData(m)
+    c = _c_frames(m, d)
+    md = jax.jit(mjx.forward)(mjx.put_model(m), mjx.put_data(m, d))
+    dist = np.asarray(md.contact.dist)
+    frames = np.asarray(md.contact.frame)[dist < 0]
+    assert len(frames) == d.ncon
+    for f in frames:
+        assert min(np.abs(f - cf).max() for cf in c) < 1e-5
+
+
+ANT_PARITY = textwrap.dedent("""
+    import jax, jax.numpy as jnp, mujoco, numpy as np
+    from mujoco import mjx
+    from dcsl_jax.envs.antmaze import ant_maze_xml
+    from dcsl_jax.envs.mjx_fixes import install_c_contact_frames
+    install_c_contact_frames()
+    m = mujoco.MjModel.from_xml_string(ant_maze_xml("medium", "quadrant", "all", None, None))
+    d = mujoco.MjData(m); mujoco.mj_forward(m, d)
+    mm, md = mjx.put_model(m), mjx.put_data(m, d)
+    step = jax.jit(mjx.step)
+    acts = np.random.default_rng(0).uniform(-1, 1, (12, 8)) * 30
+    worst = 0.0
+    for a in acts:
+        d.ctrl[:] = a; md = md.replace(ctrl=jnp.asarray(a))
+        for _ in range(5):
+            mujoco.mj_step(m, d); md = step(mm, md)
+        worst = max(worst, float(np.max(np.abs(np.asarray(md.qpos) - d.qpos))))
+    print(worst)
+""")
+
+
+def test_ant_mjx_matches_c_in_x64_through_ground_contacts():
+    """12 env steps (60 substeps) of the D4RL ant falling and kicking: C vs MJX in x64."""
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", ANT_PARITY], cwd=root, capture_output=True,
+                         text=True, timeout=900,
+                         env={"JAX_ENABLE_X64": "1", "JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin",
+                              "HOME": "/tmp"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert float(out.stdout.strip().splitlines()[-1]) < 1e-9
