@@ -60,7 +60,6 @@ class Config:
     # --- decisions the paper leaves open (see losses.py / data/dataset.py) ---------------
     bc_scope: str = "window"              # "window": every step t..t+H_t-1 | "key_states"
     target_stop_grad: bool = False        # sg on E(s_{t+H}) in L_target (paper: none)
-    relabel_z: str = "mean"               # z_t at relabel: "mean" of q (deterministic)
 
     # --- ablation switches ---------------------------------------------------------------
     use_relabel: bool = True              # False = fixed-length skills ("w/o relabel")

@@ -11,7 +11,7 @@ Decisions:
     more than the equation gives. We follow the equation with the consecutive reading
     (count the run of alpha >= 1 before the first failure), as Algorithm 2's break does.
   * z_t is the mean of q (tanh of the pre-tanh mean) on key states at evenly spaced
-    offsets of the current H_t (cfg.relabel_z="mean"): relabel is deterministic.
+    offsets of the current H_t: relabel is deterministic (no sampled z).
   * Only alpha <= delta_max - 1 can matter (H' <= delta_max), and alpha never leaves the
     episode. Starts with fewer than delta_min states left cannot hold a skill; they are
     set to delta_min and stay invalid (see data.dataset.valid_starts).

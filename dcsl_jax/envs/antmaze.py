@@ -139,22 +139,22 @@ def maze_walls(maze: str) -> np.ndarray:
     return np.array([[c == 1 for c in row] for row in MAZES[maze]], bool)
 
 
-def reset_cell(maze: str) -> tuple[int, int]:
-    """(row, col) of the R cell: the origin of the world frame."""
+def _find_cell(maze: str, marker, name: str) -> tuple[int, int]:
     for i, row in enumerate(MAZES[maze]):
         for j, c in enumerate(row):
-            if c == R:
+            if c == marker:
                 return i, j
-    raise ValueError(f"maze {maze!r} has no R cell")
+    raise ValueError(f"maze {maze!r} has no {name} cell")
+
+
+def reset_cell(maze: str) -> tuple[int, int]:
+    """(row, col) of the R cell: the origin of the world frame."""
+    return _find_cell(maze, R, "R")
 
 
 def goal_cell(maze: str) -> tuple[int, int]:
     """(row, col) of the evaluation G cell."""
-    for i, row in enumerate(MAZES[maze]):
-        for j, c in enumerate(row):
-            if c == G:
-                return i, j
-    raise ValueError(f"maze {maze!r} has no G cell")
+    return _find_cell(maze, G, "G")
 
 
 def cell_to_xy(maze: str, rowcol, xp=np):
