@@ -3,9 +3,11 @@ MuJoCo single process, and a Gymnasium AsyncVectorEnv over all CPU cores; compil
 
 Usage (GPU, the lead):   source bench/gpu_env.sh && python bench/env_speed.py
 CPU smoke run:           python bench/env_speed.py --quick
-AntMaze wall designs:    --antmaze-variants "quadrant,all;quadrant,torso_ankles;neighbors,all;full,all;quadrant,all,4,8"
-  (walls,wall_colliders[,solver_iterations,ls_iterations]); a "nowalls" variant (all
-  proxies parked) is the wall-free reference of the issue's 80 % goal.
+AntMaze wall designs:    --antmaze-variants "none;quadrant,all;quadrant,torso_ankles;full,all;quadrant,all,100,50"
+  (walls,wall_colliders[,solver_iterations,ls_iterations]; solver default = the MJX cap of
+  dcsl_jax.envs.antmaze.MJX_SOLVER; 100,50 = D4RL's settings uncapped); "none" is the
+  open-floor ant, the wall-free reference of the issue's 80 % goal.
+Compile time is split into trace+lower and XLA compile (``jit(f).lower(...).compile()``).
 Envs whose module is missing are skipped (reported). Prints a table; writes JSON to
 $OUT/env_speed.json if $OUT is set, else bench/results/env_speed.json.
 Random actions in [-1, 1]; episodes never reset (steady-state physics cost).
@@ -37,21 +39,23 @@ def _mjx_rate(env, batch: int, steps: int, seed: int = 0):
         state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
         return state
 
-    rollout = jax.jit(rollout)
     keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    state = jax.block_until_ready(reset(keys))
     t0 = time.time()
-    state = reset(keys)
-    state = rollout(state, jax.random.PRNGKey(1))
-    jax.block_until_ready(state.obs)
-    compile_s = time.time() - t0
-    t0 = time.time()
-    state = rollout(state, jax.random.PRNGKey(2))
-    jax.block_until_ready(state.obs)
-    dt = time.time() - t0
+    lowered = jax.jit(rollout).lower(state, jax.random.PRNGKey(1))
+    t1 = time.time()
+    compiled = lowered.compile()
+    t2 = time.time()
+    state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(1)))  # first run: load
+    t3 = time.time()
+    state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2)))
+    dt = time.time() - t3
     obs = np.asarray(state.obs)
-    return {"steps_per_s": batch * steps / dt, "compile_s": compile_s,
+    return {"steps_per_s": batch * steps / dt, "compile_s": t2 - t0, "lower_s": t1 - t0,
+            "xla_compile_s": t2 - t1, "first_run_s": t3 - t2,
             "finite": bool(np.isfinite(obs).all()),
-            "torso_z_min": float(np.asarray(state.data.qpos)[:, 2].min())}
+            "torso_z_min": float(np.asarray(state.data.qpos)[:, 2].min()),
+            "torso_z_max": float(np.asarray(state.data.qpos)[:, 2].max())}
 
 
 def _cpu_rate(make, steps: int):
@@ -100,10 +104,6 @@ def _variants(spec: str):
     out = []
     for item in filter(None, spec.split(";")):
         p = item.split(",")
-        if p[0] == "nowalls":
-            out.append(("nowalls", {"walls": "quadrant", "wall_colliders": "all",
-                                    "_park": True}))
-            continue
         kw = {"walls": p[0], "wall_colliders": p[1] if len(p) > 1 else "all"}
         if len(p) > 2:
             kw["solver_iterations"] = int(p[2])
@@ -120,8 +120,10 @@ def main():
                     "pointmaze-large,pickplace,peginsert")
     ap.add_argument("--batches", default=None, help="comma list (default 1,128,1024,4096)")
     ap.add_argument("--steps", type=int, default=None, help="scan length per timed rollout")
-    ap.add_argument("--antmaze-variants", default="quadrant,all;quadrant,torso_ankles;"
-                    "quadrant,all,4,8;quadrant,torso_ankles,1,4;full,all;nowalls")
+    ap.add_argument("--antmaze-variants", default="none;quadrant,torso_ankles;"
+                    "full,all;quadrant,all,100,50",
+                    help="';'-separated; the default design (quadrant,all, capped) is the "
+                         "mjx_<batch> rows")
     ap.add_argument("--variant-batch", type=int, default=4096)
     ap.add_argument("--no-vector", action="store_true")
     ap.add_argument("--budget-s", type=float, default=330.0,
@@ -137,6 +139,11 @@ def main():
     t_start = time.time()
     rows, results = [], {"device": str(jax.devices()[0]), "jax": jax.__version__,
                          "cpu_count": ncpu, "envs": {}}
+    out = Path(os.environ["OUT"]) if os.environ.get("OUT") else Path(__file__).parent / "results"
+    out.mkdir(parents=True, exist_ok=True)
+
+    def save():  # after every measurement: a run cut off by a time limit keeps its rows
+        (out / "env_speed.json").write_text(json.dumps(results, indent=2))
     for name in args.envs.split(","):
         module = ENVS[name][0]
         try:
@@ -152,7 +159,7 @@ def main():
                 r[f"mjx_{b}"] = {"skipped": "time budget"}; continue
             r[f"mjx_{b}"] = _mjx_rate(env, b, steps)
             rows.append((name, f"mjx x{b}", r[f"mjx_{b}"]["steps_per_s"], r[f"mjx_{b}"]["compile_s"]))
-            print(rows[-1], flush=True)
+            print(rows[-1], flush=True); save()
         r["mujoco_1proc"] = _cpu_rate(lambda: make_env(name, backend="mujoco"), cpu_steps)
         rows.append((name, "mujoco 1 proc", r["mujoco_1proc"]["steps_per_s"], 0.0))
         if not args.no_vector:
@@ -167,22 +174,15 @@ def main():
             for label, kw in _variants(args.antmaze_variants):
                 if time.time() - t_start > args.budget_s:
                     r[f"variant[{label}]"] = {"skipped": "time budget"}; continue
-                kw = dict(kw)
-                park = kw.pop("_park", False)
                 venv = make_env(name, backend="mjx", **kw)
-                if park:  # wall-free reference: proxies always parked
-                    venv._mocap = lambda xy, _e=venv: {"mocap_pos": _e.xp.tile(
-                        _e.xp.asarray([[0.0, 0.0, -50.0]]), (_e.n_proxy, 1))}
                 r[f"variant[{label}]"] = _mjx_rate(venv, vb, steps)
                 rows.append((name, f"mjx x{vb} [{label}]", r[f"variant[{label}]"]["steps_per_s"],
                              r[f"variant[{label}]"]["compile_s"]))
-                print(rows[-1], flush=True)
+                print(rows[-1], flush=True); save()
     print(f"\n{'env':18s} {'mode':34s} {'steps/s':>12s} {'compile s':>10s}")
     for n, mode, sps, c in rows:
         print(f"{n:18s} {mode:34s} {sps:12.0f} {c:10.1f}")
-    out = Path(os.environ["OUT"]) if os.environ.get("OUT") else Path(__file__).parent / "results"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "env_speed.json").write_text(json.dumps(results, indent=2))
+    save()
     print("wrote", out / "env_speed.json", f"({time.time() - t_start:.0f} s)")
 
 

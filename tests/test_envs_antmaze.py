@@ -73,6 +73,39 @@ def test_wall_not_crossed_plain_mujoco():
     assert -2.0 + 0.25 - 0.05 < ymin < -1.0  # reached the wall, torso stays 0.25 m off it
 
 
+def test_open_floor_has_no_walls():
+    """walls="none" (the benchmarks' wall-free reference): the same drive crosses the face."""
+    env = AntMaze("medium", "mujoco", walls="none")
+    assert env.n_proxy == 0 and _drive_into_wall(env, 300) < -2.5
+
+
+def _one_step_qvel_errors(iterations, ls_iterations, steps=400):
+    """Max |dqvel| after one env step with a capped solver, from each state of a rollout
+    with D4RL's solver settings (plain MuJoCo, random actions, large maze)."""
+    ref = AntMaze("large", "mujoco")
+    cap = AntMaze("large", "mujoco", solver_iterations=iterations, ls_iterations=ls_iterations)
+    s = ref.reset(jax.random.PRNGKey(3))
+    rng = np.random.default_rng(3)
+    errs = []
+    for _ in range(steps):
+        a = rng.uniform(-1, 1, 8).astype(np.float32)
+        nxt, capped = ref.step(s, a), cap.step(s, a)
+        errs.append(np.abs(capped.data.qvel - nxt.data.qvel).max())
+        s = nxt
+    return np.array(errs)
+
+
+def test_mjx_solver_cap_is_exact_in_plain_mujoco():
+    """The MJX backend's cap (MJX_SOLVER = 6 Newton / 10 line-search iterations) changes
+    nothing on this model in double precision, while a smaller cap does (so the check is
+    sensitive): the evidence behind the cap's docstring."""
+    from dcsl_jax.envs.antmaze import MJX_SOLVER
+    assert AntMaze("large", "mjx").mj_model.opt.iterations == MJX_SOLVER[0]
+    assert AntMaze("large", "mujoco").mj_model.opt.iterations == 100  # D4RL's default
+    assert _one_step_qvel_errors(*MJX_SOLVER).max() < 1e-12
+    assert _one_step_qvel_errors(2, 4).max() > 1e-3
+
+
 def test_long_random_rollout_physical_plain_mujoco():
     env = AntMaze("large", "mujoco")
     s = env.reset(jax.random.PRNGKey(0))

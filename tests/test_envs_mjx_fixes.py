@@ -73,14 +73,17 @@ def test_mjx_forward_uses_the_fixed_frames():
 ANT_PARITY = textwrap.dedent("""
     import jax, jax.numpy as jnp, mujoco, numpy as np
     from mujoco import mjx
-    from dcsl_jax.envs.antmaze import ant_maze_xml
+    from dcsl_jax.envs.antmaze import MJX_SOLVER, ant_maze_xml
     from dcsl_jax.envs.mjx_fixes import install_c_contact_frames
     install_c_contact_frames()
+    # C with D4RL's solver settings; MJX with the backend's iteration cap (6 / 10)
     m = mujoco.MjModel.from_xml_string(ant_maze_xml("medium", "quadrant", "all", None, None))
+    mx = mujoco.MjModel.from_xml_string(ant_maze_xml("medium", "quadrant", "all", *MJX_SOLVER))
+    assert (m.opt.iterations, mx.opt.iterations, mx.opt.ls_iterations) == (100, 6, 10)
     d = mujoco.MjData(m); mujoco.mj_forward(m, d)
-    mm, md = mjx.put_model(m), mjx.put_data(m, d)
+    mm, md = mjx.put_model(mx), mjx.put_data(mx, d)
     step = jax.jit(mjx.step)
-    acts = np.random.default_rng(0).uniform(-1, 1, (12, 8)) * 30
+    acts = np.random.default_rng(0).uniform(-1, 1, (20, 8)) * 30
     worst = 0.0
     for a in acts:
         d.ctrl[:] = a; md = md.replace(ctrl=jnp.asarray(a))
@@ -92,7 +95,9 @@ ANT_PARITY = textwrap.dedent("""
 
 
 def test_ant_mjx_matches_c_in_x64_through_ground_contacts():
-    """12 env steps (60 substeps) of the D4RL ant falling and kicking: C vs MJX in x64."""
+    """20 env steps (100 substeps) of the D4RL ant falling and kicking: C with D4RL's
+    solver settings vs MJX in x64 with the MJX backend's iteration cap (antmaze.MJX_SOLVER):
+    the patched contact frame and the cap together leave only rounding differences."""
     root = Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, "-c", ANT_PARITY], cwd=root, capture_output=True,
                          text=True, timeout=900,

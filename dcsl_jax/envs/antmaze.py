@@ -53,8 +53,12 @@ floor. Options, all selectable:
                 Still exact; when the torso crosses a quadrant line the boxes that move
                 are >= 2 - 1.22 m away from every ant geom.
 
+``"none"``      the open floor: no wall collides (the static walls stay visual-only). Not
+                a maze; the wall-free reference of the benchmarks (bench/env_speed.py)
+                and the arena of controller tuning.
+
 Static wall geoms stay in the model as visual-only geoms (contype = conaffinity = 0)
-in the proxy modes, for rendering.
+in the proxy and "none" modes, for rendering.
 
 ``wall_colliders=`` picks which ant geoms collide with the walls: ``"all"`` (D4RL: all
 13) or ``"torso_ankles"`` (the torso sphere and the 4 ankle capsules -- the outermost
@@ -64,9 +68,22 @@ the aux/leg capsules, 0.28-0.36 m from the torso centre, can touch a wall before
 torso does, so a penetration of at most ~0.1 m is possible in that rare posture).
 Contacts with the floor are D4RL's for every option (all 13 ant geoms).
 
-Solver: D4RL uses MuJoCo's defaults (Newton, 100 iterations, 50 line-search
-iterations, tolerance 1e-8); ``solver_iterations`` / ``ls_iterations`` override them
-(fewer iterations = faster MJX; bench/env_speed.py measures the options).
+Solver -- ``solver_iterations`` / ``ls_iterations``
+--------------------------------------------------
+D4RL uses MuJoCo's defaults: Newton, up to 100 iterations with up to 50 line-search
+iterations each, tolerance 1e-8. Plain MuJoCo (double) stops as soon as the tolerance is
+met; measured on this model (30k substeps of generator episodes in the large maze and
+25k of random actions) it needs at most 6 Newton iterations (mean 2.3) and at most 13
+cost evaluations per line search. MJX in float32 cannot reach a 1e-8 tolerance, and under
+``vmap`` its ``while_loop`` runs until the slowest env stops -- so with D4RL's caps a
+batch pays ~100 iterations per substep. Decision: with ``None`` (default) the plain-MuJoCo
+backend keeps D4RL's settings and the MJX backend is capped at :data:`MJX_SOLVER`
+= 6 Newton / 10 line-search iterations. Evidence that the cap changes nothing: plain
+MuJoCo capped at (6, 10) differs from D4RL's settings by <= 9e-16 in qvel after every
+one of 2000 random env steps, while (4, 8) differs by up to 0.57 and (1, 4) by up to
+3.2 (so fewer iterations are *not* exact); MJX capped at (6, 10) in x64 equals plain
+MuJoCo with D4RL's settings to 1e-15 over 30 env steps (tests/test_envs_mjx_fixes.py).
+Explicit values apply to both backends (e.g. for speed/fidelity sweeps).
 """
 
 from __future__ import annotations
@@ -119,7 +136,9 @@ GOAL_RADIUS = 0.5
 ANT_REACH = 1.22             # see module docstring
 OBS_SIZE = 29
 PARK_Z = -50.0               # parked proxy boxes: far below the floor, out of reach
-WALL_MODES = ("full", "neighbors", "quadrant")
+WALL_MODES = ("full", "neighbors", "quadrant", "none")
+N_PROXY = {"full": 0, "neighbors": 8, "quadrant": 3, "none": 0}
+MJX_SOLVER = (6, 10)           # MJX caps (Newton, line-search iterations); see docstring
 COLLIDER_MODES = ("all", "torso_ankles")
 
 # Joint order in qpos[7:15]: hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3, hip_4, ankle_4.
@@ -234,8 +253,7 @@ def ant_maze_xml(maze: str, walls: str = "quadrant", wall_colliders: str = "all"
         static.append(f'    <geom name="block_{i}_{j}" type="box" pos="{_fmt(pos)}" '
                       f'size="{_fmt((s / 2, s / 2, h / 2 * s))}" {bits} rgba="0.7 0.5 0.3 1"/>')
     proxies = []
-    n_proxy = {"full": 0, "neighbors": 8, "quadrant": 3}[walls]
-    for k in range(n_proxy):
+    for k in range(N_PROXY[walls]):
         proxies.append(f"""    <body name="proxy_{k}" mocap="true" pos="0 0 {PARK_Z}">
       <geom name="proxy_wall_{k}" type="box" size="{_fmt((s / 2, s / 2, h / 2 * s))}" contype="0" conaffinity="2" rgba="0.9 0.2 0.2 0.3"/>
     </body>""")
@@ -309,7 +327,8 @@ class AntMaze(MjEnv):
       maze: "medium" | "large".
       backend: "mjx" | "mujoco".
       walls, wall_colliders, solver_iterations, ls_iterations: physics design switches
-        (module docstring).
+        (module docstring); solver ``None`` = D4RL's settings in plain MuJoCo, the
+        :data:`MJX_SOLVER` cap in MJX.
       terminate_on_success: D4RL's eval envs end the episode when the goal is reached
         (``done``); False keeps going (data generation, D4RL's ``eval=False``).
       goal_noise: True = v2 per-episode goal noise; False = the G cell centre exactly.
@@ -324,6 +343,9 @@ class AntMaze(MjEnv):
                  goal_noise: bool = True):
         if maze not in MAZES:
             raise ValueError(f"maze must be one of {tuple(MAZES)}, got {maze!r}")
+        if backend == "mjx":  # None = the MJX cap (module docstring, "Solver")
+            solver_iterations = MJX_SOLVER[0] if solver_iterations is None else solver_iterations
+            ls_iterations = MJX_SOLVER[1] if ls_iterations is None else ls_iterations
         xml = ant_maze_xml(maze, walls, wall_colliders, solver_iterations, ls_iterations)
         super().__init__(mujoco.MjModel.from_xml_string(xml), backend=backend,
                          frame_skip=FRAME_SKIP)
@@ -332,7 +354,7 @@ class AntMaze(MjEnv):
         self.goal_noise = bool(goal_noise)
         self.init_qpos = np.array(self.mj_model.qpos0, np.float32)  # gym: qpos0, not the numeric
         self.eval_goal_cell = goal_cell(maze)
-        self.n_proxy = {"full": 0, "neighbors": 8, "quadrant": 3}[walls]
+        self.n_proxy = N_PROXY[walls]
         assert self.mj_model.nq == 15 and self.mj_model.nv == 14 and self.mj_model.nu == 8
 
     observation_size = OBS_SIZE
