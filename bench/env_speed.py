@@ -126,11 +126,16 @@ def main():
                          "mjx_<batch> rows")
     ap.add_argument("--variant-batch", type=int, default=4096)
     ap.add_argument("--no-vector", action="store_true")
+    ap.add_argument("--stock-rk4", action="store_true",
+                    help="skip the rolled-RK4 patch (envs/mjx_fixes.py): compare compile times")
     ap.add_argument("--budget-s", type=float, default=330.0,
                     help="skip remaining MJX measurements once this much time has passed")
     args = ap.parse_args()
     import jax
     from dcsl_jax.envs import ENVS, make_env
+    if args.stock_rk4:
+        from dcsl_jax.envs import mjx_fixes
+        mjx_fixes._INSTALLED["rolled_rk4"] = True  # pretend installed: MJX stays stock
 
     batches = [int(b) for b in (args.batches or ("1,8" if args.quick else "1,128,1024,4096")).split(",")]
     steps = args.steps or (5 if args.quick else 100)
@@ -138,12 +143,13 @@ def main():
     ncpu = os.cpu_count() or 1
     t_start = time.time()
     rows, results = [], {"device": str(jax.devices()[0]), "jax": jax.__version__,
-                         "cpu_count": ncpu, "envs": {}}
+                         "cpu_count": ncpu, "rk4": "stock" if args.stock_rk4 else "rolled",
+                         "envs": {}}
     out = Path(os.environ["OUT"]) if os.environ.get("OUT") else Path(__file__).parent / "results"
     out.mkdir(parents=True, exist_ok=True)
 
     def save():  # after every measurement: a run cut off by a time limit keeps its rows
-        (out / "env_speed.json").write_text(json.dumps(results, indent=2))
+        (out / f"env_speed{'_stockrk4' if args.stock_rk4 else ''}.json").write_text(json.dumps(results, indent=2))
     for name in args.envs.split(","):
         module = ENVS[name][0]
         try:

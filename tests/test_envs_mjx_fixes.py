@@ -105,3 +105,33 @@ def test_ant_mjx_matches_c_in_x64_through_ground_contacts():
                               "HOME": "/tmp"})
     assert out.returncode == 0, out.stderr[-2000:]
     assert float(out.stdout.strip().splitlines()[-1]) < 1e-9
+
+
+def test_rolled_rk4_same_steps_half_the_graph(monkeypatch):
+    """The rolled RK4 patch leaves mjx.step's results alone and shrinks its graph."""
+    from mujoco import mjx
+    from mujoco.mjx._src import forward
+
+    from dcsl_jax.envs.antmaze import MJX_SOLVER, ant_maze_xml
+    from dcsl_jax.envs.mjx_fixes import _JaxWithRolledScan, install_rolled_rk4
+    assert install_rolled_rk4() and isinstance(forward.jax, _JaxWithRolledScan)
+    m = mujoco.MjModel.from_xml_string(ant_maze_xml("medium", "quadrant", "all", *MJX_SOLVER))
+    d = mujoco.MjData(m)
+    d.ctrl[:] = np.linspace(-30, 30, 8)
+    mm, md = mjx.put_model(m), mjx.put_data(m, d)
+
+    def run():
+        jax.clear_caches()  # jit caches traces by function: retrace under each setting
+        step = jax.jit(mjx.step).lower(mm, md).compile()
+        text = step.as_text()  # the optimised HLO: what XLA compiled
+        out = md
+        for _ in range(3):
+            out = step(mm, out)
+        return len(text), np.asarray(out.qpos), np.asarray(out.qvel)
+
+    rolled = run()
+    monkeypatch.setattr(forward, "jax", jax)  # stock MJX: unroll=3
+    stock = run()
+    np.testing.assert_allclose(rolled[1], stock[1], atol=1e-6)
+    np.testing.assert_allclose(rolled[2], stock[2], atol=1e-5)
+    assert stock[0] > 1.4 * rolled[0]  # measured 7.0M vs 4.0M characters

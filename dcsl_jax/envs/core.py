@@ -165,7 +165,8 @@ class MjxBackend:
     one physics step, not ``frame_skip`` copies (compile time). Before the first model is
     put, MJX's plane-capsule contact frame is replaced by MuJoCo C's
     (``envs/mjx_fixes.py``), so that MJX and the plain-MuJoCo backend solve the same
-    contact problem.
+    contact problem, and MJX's RK4 stages become a rolled scan (two copies of
+    ``mjx.forward`` per compiled step instead of four; same arithmetic).
     """
 
     name = "mjx"
@@ -174,8 +175,9 @@ class MjxBackend:
     def __init__(self, mj_model, frame_skip: int):
         from mujoco import mjx  # local import: importing the envs package stays cheap
 
-        from dcsl_jax.envs.mjx_fixes import install_c_contact_frames
+        from dcsl_jax.envs.mjx_fixes import install_c_contact_frames, install_rolled_rk4
         install_c_contact_frames()
+        install_rolled_rk4()
         self._mjx = mjx
         self.mj_model = mj_model
         self.model = mjx.put_model(mj_model)

@@ -14,6 +14,13 @@ steps (docs/envs_antmaze.md; tests/test_envs_mjx_fixes.py).
 The fix replaces one entry of MJX's private collision table, so it is applied only to
 mujoco-mjx 3.3.x (the pinned version) and is idempotent; other versions are left alone
 with a warning, since their collider may already be fixed or laid out differently.
+
+RK4 compile time (:func:`install_rolled_rk4`). MJX 3.3.0's ``rungekutta4`` runs the
+three later stages in ``lax.scan(..., unroll=3)``, i.e. it inlines three copies of
+``mjx.forward`` (collision, constraints, solver) after the step's first one: four
+copies in every compiled env step. Rolled (``unroll=1``) the graph holds two, with the
+same arithmetic. The patch hands MJX's ``forward`` module a view of ``jax`` whose
+``lax.scan`` ignores ``unroll``; nothing of MJX is copied. Same version guard.
 """
 from __future__ import annotations
 
@@ -22,7 +29,7 @@ import warnings
 import jax
 import jax.numpy as jnp
 
-_INSTALLED = {"plane_capsule": False}
+_INSTALLED = {"plane_capsule": False, "rolled_rk4": False}
 
 
 def _c_frame(normal, tangent_hint):
@@ -53,10 +60,7 @@ def install_c_contact_frames() -> bool:
     """Install the fixed plane-capsule collider into MJX; True if it is in place."""
     if _INSTALLED["plane_capsule"]:
         return True
-    import mujoco
-    if not mujoco.__version__.startswith("3.3."):
-        warnings.warn(f"dcsl_jax: MJX contact-frame fix is written for mujoco-mjx 3.3.x, "
-                      f"found {mujoco.__version__}; not applied")
+    if not _pinned_mjx("contact-frame fix"):
         return False
     from mujoco.mjx._src import collision_driver, collision_primitive
     from mujoco.mjx._src.types import GeomType
@@ -64,4 +68,45 @@ def install_c_contact_frames() -> bool:
     collision_driver._COLLISION_FUNC[key] = _make_plane_capsule(
         collision_primitive.collider, collision_primitive._plane_sphere)
     _INSTALLED["plane_capsule"] = True
+    return True
+
+
+def _pinned_mjx(what: str) -> bool:
+    import mujoco
+    if mujoco.__version__.startswith("3.3."):
+        return True
+    warnings.warn(f"dcsl_jax: MJX {what} is written for mujoco-mjx 3.3.x, found "
+                  f"{mujoco.__version__}; not applied")
+    return False
+
+
+class _RolledScanLax:
+    """``jax.lax`` with ``scan``'s ``unroll`` forced to 1 (everything else delegated)."""
+
+    def __getattr__(self, name):
+        return getattr(jax.lax, name)
+
+    @staticmethod
+    def scan(f, init, xs=None, length=None, reverse=False, unroll=1, **kwargs):
+        return jax.lax.scan(f, init, xs, length, reverse=reverse, unroll=1, **kwargs)
+
+
+class _JaxWithRolledScan:
+    """The ``jax`` namespace as MJX's forward module sees it after the patch."""
+
+    lax = _RolledScanLax()
+
+    def __getattr__(self, name):
+        return getattr(jax, name)
+
+
+def install_rolled_rk4() -> bool:
+    """Make MJX's RK4 stages a rolled scan (compile time; module docstring)."""
+    if _INSTALLED["rolled_rk4"]:
+        return True
+    if not _pinned_mjx("rolled-RK4 patch"):
+        return False
+    from mujoco.mjx._src import forward
+    forward.jax = _JaxWithRolledScan()
+    _INSTALLED["rolled_rk4"] = True
     return True
