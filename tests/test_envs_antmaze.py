@@ -7,7 +7,7 @@ import pytest
 
 from dcsl_jax.envs import make_env
 from dcsl_jax.envs.antmaze import (AntMaze, cell_to_xy, goal_cell, maze_walls,
-                                   proxy_positions, xy_to_cell)
+                                   proxy_poses, xy_to_cell)
 
 
 def test_d4rl_constants():
@@ -67,10 +67,43 @@ def _drive_into_wall(env, steps, step_fn=None):
     return ymin
 
 
-def test_wall_not_crossed_plain_mujoco():
-    env = AntMaze("medium", "mujoco")
+@pytest.mark.parametrize("walls", ["quadrant", "halfspace"])
+def test_wall_not_crossed_plain_mujoco(walls):
+    env = AntMaze("medium", "mujoco", walls=walls)
     ymin = _drive_into_wall(env, 300)
     assert -2.0 + 0.25 - 0.05 < ymin < -1.0  # reached the wall, torso stays 0.25 m off it
+
+
+def test_halfspace_poses_cover_every_neighbour_case():
+    """All 8 wall patterns of (X, Y, D) around a quadrant: planes where the wall within
+    reach is straight, one box for a lone convex corner (module docstring)."""
+    from dcsl_jax.envs.antmaze import PARK_Z, _halfspace_poses
+    walls = maze_walls("large")
+    seen = set()
+    for r, c in zip(*np.nonzero(~walls)):
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                xy = cell_to_xy("large", np.array([r, c])) + 0.5 * np.array([sx, sy])
+                wx, wy, wd = walls[r, c + sx], walls[r + sy, c], walls[r + sy, c + sx]
+                seen.add((wx, wy, wd))
+                pos, quat = _halfspace_poses("large", xy, np)
+                jpos, jquat = _halfspace_poses("large", jax.numpy.asarray(xy), jax.numpy)
+                np.testing.assert_allclose(np.asarray(jpos), pos, atol=1e-6)
+                np.testing.assert_allclose(np.asarray(jquat), quat, atol=1e-6)
+                parked = pos[:, 2] == PARK_Z
+                assert parked[0] == (not (wx and (wy or wd)))
+                assert parked[1] == (not (wy and (wx or wd)))
+                assert parked[2] == (int(wx) + int(wy) + int(wd) != 1)
+                for k, (axis, sign) in enumerate(((0, sx), (1, sy))):
+                    if not parked[k]:  # plane on the shared face, normal toward the ant
+                        normal = np.zeros(3)
+                        mujoco.mju_rotVecQuat(normal, np.array([0.0, 0, 1]), quat[k].astype(float))
+                        expect = np.zeros(3); expect[axis] = -sign
+                        np.testing.assert_allclose(normal, expect, atol=1e-6)
+                        assert pos[k, axis] == pytest.approx(xy[axis] - 0.5 * sign + 2 * sign)
+                if not parked[2]:
+                    assert walls[tuple(xy_to_cell("large", pos[2, :2]))]
+    assert len(seen) >= 6  # the large maze has most patterns
 
 
 def test_open_floor_has_no_walls():
@@ -141,8 +174,8 @@ def test_mjx_matches_mujoco_short_horizon():
 def test_proxy_positions_pure_and_exact_neighbourhood():
     walls = maze_walls("large")
     for xy in [np.array([0.3, -0.4]), np.array([9.1, 3.7]), np.array([20.0, 12.2])]:
-        pos = proxy_positions("large", "quadrant", xy)
-        pos_j = np.asarray(proxy_positions("large", "quadrant", jax.numpy.asarray(xy), jax.numpy))
+        pos = proxy_poses("large", "quadrant", xy)[0]
+        pos_j = np.asarray(proxy_poses("large", "quadrant", jax.numpy.asarray(xy), jax.numpy)[0])
         np.testing.assert_allclose(pos, pos_j)
         for p in pos:
             if p[2] > 0:

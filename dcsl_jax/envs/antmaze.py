@@ -53,6 +53,17 @@ floor. Options, all selectable:
                 Still exact; when the torso crosses a quadrant line the boxes that move
                 are >= 2 - 1.22 m away from every ant geom.
 
+``"halfspace"`` 2 mocap proxy *planes* + 1 proxy box, from the same 3 quadrant neighbours
+                X (side in x), Y (side in y), D (diagonal): where the wall within reach is
+                straight, a plane (a half-space: MJX's cheap plane collider, as for the
+                floor) is the same surface as the boxes; only a free-standing convex
+                corner needs a box. Per case: X and (Y or D) -> plane at the X face;
+                Y and (X or D) -> plane at the Y face; exactly one of X, Y, D -> a box on
+                that cell. Exact: (X, D) covers the X face for y in [cy-2, cy+6] and the
+                ant reaches [cy-1.22, cy+3.22]; with X and Y both walls (D open) D is
+                unreachable (a body would have to pass through the shared edge), so the
+                two planes bound the same free region. Parked planes lie 50 m below the
+                floor facing up.
 ``"none"``      the open floor: no wall collides (the static walls stay visual-only). Not
                 a maze; the wall-free reference of the benchmarks (bench/env_speed.py)
                 and the arena of controller tuning.
@@ -136,8 +147,8 @@ GOAL_RADIUS = 0.5
 ANT_REACH = 1.22             # see module docstring
 OBS_SIZE = 29
 PARK_Z = -50.0               # parked proxy boxes: far below the floor, out of reach
-WALL_MODES = ("full", "neighbors", "quadrant", "none")
-N_PROXY = {"full": 0, "neighbors": 8, "quadrant": 3, "none": 0}
+WALL_MODES = ("full", "neighbors", "quadrant", "halfspace", "none")
+N_PROXY = {"full": 0, "neighbors": 8, "quadrant": 3, "halfspace": 3, "none": 0}
 MJX_SOLVER = (6, 10)           # MJX caps (Newton, line-search iterations); see docstring
 COLLIDER_MODES = ("all", "torso_ankles")
 
@@ -253,7 +264,12 @@ def ant_maze_xml(maze: str, walls: str = "quadrant", wall_colliders: str = "all"
         static.append(f'    <geom name="block_{i}_{j}" type="box" pos="{_fmt(pos)}" '
                       f'size="{_fmt((s / 2, s / 2, h / 2 * s))}" {bits} rgba="0.7 0.5 0.3 1"/>')
     proxies = []
-    for k in range(N_PROXY[walls]):
+    plane_slots = 2 if walls == "halfspace" else 0
+    for k in range(plane_slots):  # planes' own size only matters for rendering
+        proxies.append(f"""    <body name="proxy_{k}" mocap="true" pos="0 0 {PARK_Z}">
+      <geom name="proxy_wall_{k}" type="plane" size="{_fmt((s / 2, h / 2 * s, 0.1))}" contype="0" conaffinity="2" rgba="0.9 0.2 0.2 0.3"/>
+    </body>""")
+    for k in range(plane_slots, N_PROXY[walls]):
         proxies.append(f"""    <body name="proxy_{k}" mocap="true" pos="0 0 {PARK_Z}">
       <geom name="proxy_wall_{k}" type="box" size="{_fmt((s / 2, s / 2, h / 2 * s))}" contype="0" conaffinity="2" rgba="0.9 0.2 0.2 0.3"/>
     </body>""")
@@ -295,18 +311,58 @@ def _proxy_offsets(walls: str) -> np.ndarray:
     return np.zeros((0, 2), np.int32)
 
 
-def proxy_positions(maze: str, walls: str, xy, xp=np):
-    """[n_proxy, 3] mocap positions of the proxy wall boxes for a torso at ``xy``.
+_C45 = math.sqrt(0.5)
 
-    Pure (numpy or jnp via ``xp``). Non-wall neighbour cells get a parked box at
-    ``PARK_Z`` (below the floor, > ANT_REACH from the ant) so shapes stay static.
+
+def proxy_poses(maze: str, walls: str, xy, xp=np):
+    """(mocap_pos [n_proxy, 3], mocap_quat [n_proxy, 4]) of the proxy walls for a torso at ``xy``.
+
+    Pure (numpy or jnp via ``xp``). Unused proxies are parked at ``PARK_Z`` (below the
+    floor, > ANT_REACH from the ant) so shapes stay static.
     """
-    wall_mask = xp.asarray(maze_walls(maze))
-    rows, cols = wall_mask.shape
+    if walls == "halfspace":
+        return _halfspace_poses(maze, xy, xp)
+    pos = _proxy_box_positions(maze, walls, xy, xp)
+    quat = xp.tile(xp.asarray([[1.0, 0.0, 0.0, 0.0]], xp.float32), (pos.shape[0], 1))
+    return pos, quat
+
+
+def _quadrant(maze: str, xy, xp):
+    """The torso's cell, its centre and the quadrant signs (sx, sy) in {-1, +1}."""
     cell = xy_to_cell(maze, xy, xp)
     center = cell_to_xy(maze, cell, xp)
+    sign = xp.where(xp.asarray(xy) >= center, 1, -1).astype(xp.int32)
+    return cell, center, sign
+
+
+def _halfspace_poses(maze: str, xy, xp):
+    wall_mask = xp.asarray(maze_walls(maze))
+    (r, c), center, (sx, sy) = _quadrant(maze, xy, xp)
+    wx, wy, wd = wall_mask[r, c + sx], wall_mask[r + sy, c], wall_mask[r + sy, c + sx]
+    half = MAZE_SIZE_SCALING / 2
+    f32 = lambda v: xp.asarray(v, xp.float32)  # noqa: E731
+    z = f32(MAZE_HEIGHT / 2 * MAZE_SIZE_SCALING)
+    park_pos, up = f32([0.0, 0.0, PARK_Z]), f32([1.0, 0.0, 0.0, 0.0])
+    # plane normals (-sx, 0, 0) and (0, -sy, 0): the plane's z axis turned about y / x by 90 deg
+    on_x, on_y = wx & (wy | wd), wy & (wx | wd)
+    plane_x = xp.where(on_x, xp.stack([center[0] + sx * half, center[1], z]), park_pos)
+    quat_x = xp.where(on_x, f32([_C45, 0, 0, 0]) + f32([0, 0, -_C45, 0]) * sx, up)
+    plane_y = xp.where(on_y, xp.stack([center[0], center[1] + sy * half, z]), park_pos)
+    quat_y = xp.where(on_y, f32([_C45, 0, 0, 0]) + f32([0, _C45, 0, 0]) * sy, up)
+    alone = (wx.astype(xp.int32) + wy.astype(xp.int32) + wd.astype(xp.int32)) == 1
+    dr = xp.where(wx, 0, sy)  # the one wall cell: X = (0, sx), Y = (sy, 0), D = (sy, sx)
+    dc = xp.where(wy, 0, sx)
+    box_xy = cell_to_xy(maze, xp.stack([r + dr, c + dc]), xp)
+    box = xp.where(alone, xp.concatenate([box_xy, z[None]]), park_pos)
+    return (xp.stack([plane_x, plane_y, box]).astype(xp.float32),
+            xp.stack([quat_x, quat_y, up]).astype(xp.float32))
+
+
+def _proxy_box_positions(maze: str, walls: str, xy, xp):
+    wall_mask = xp.asarray(maze_walls(maze))
+    rows, cols = wall_mask.shape
+    cell, _, sign = _quadrant(maze, xy, xp)
     if walls == "quadrant":
-        sign = xp.where(xp.asarray(xy) >= center, 1, -1).astype(xp.int32)  # (sx, sy)
         offsets = xp.stack([xp.stack([0 * sign[1], sign[0]]),      # side in x: (row, col+sx)
                             xp.stack([sign[1], 0 * sign[0]]),      # side in y: (row+sy, col)
                             xp.stack([sign[1], sign[0]])])         # diagonal
@@ -368,7 +424,8 @@ class AntMaze(MjEnv):
     def _mocap(self, xy):
         if self.n_proxy == 0:
             return {}
-        return {"mocap_pos": proxy_positions(self.maze, self.walls, xy, self.xp)}
+        pos, quat = proxy_poses(self.maze, self.walls, xy, self.xp)
+        return {"mocap_pos": pos, "mocap_quat": quat}
 
     def sample_goal(self, rng):
         """v2 goal: G cell + U(0, s/4) + U(0, 0.5) s/4 per coordinate, then max(., 0)."""

@@ -288,10 +288,10 @@ def run_episode(env, table, seed: int, episode: int, steps: int = EPISODE_STEPS,
         act[t] = a
         if env.n_proxy:
             key = _mocap_key(env.maze, xy)
-            mp = mocap_cache.get(key)
-            if mp is None:
-                mp = mocap_cache[key] = am.proxy_positions(env.maze, env.walls, xy)
-            d.mocap_pos[...] = mp
+            poses = mocap_cache.get(key)
+            if poses is None:
+                poses = mocap_cache[key] = am.proxy_poses(env.maze, env.walls, xy)
+            d.mocap_pos[...], d.mocap_quat[...] = poses
         d.ctrl[:] = np.clip(a, -1.0, 1.0) * scale
         mujoco.mj_step(m, d, nstep=env.frame_skip)
         dist = math.sqrt((qpos_v[0] - goal[0]) ** 2 + (qpos_v[1] - goal[1]) ** 2)
@@ -305,7 +305,7 @@ def run_episode(env, table, seed: int, episode: int, steps: int = EPISODE_STEPS,
 
 
 def _mocap_key(maze: str, xy) -> tuple:
-    """What :func:`proxy_positions` depends on: the torso's cell and quadrant of it."""
+    """What :func:`~dcsl_jax.envs.antmaze.proxy_poses` depends on: the torso's cell and quadrant of it."""
     from dcsl_jax.envs import antmaze as am
 
     s = am.MAZE_SIZE_SCALING
