@@ -152,6 +152,31 @@ def test_long_random_rollout_physical_plain_mujoco():
 
 
 @pytest.mark.slow
+def test_long_random_rollout_physical_mjx():
+    """float32 MJX with the solver cap, 4 envs x 1000 random-action steps in one scan:
+    no NaN, the torso never sinks through the floor (the issue's pair-only-contacts probe
+    fell below it by step 50) nor flies off."""
+    env = AntMaze("large", "mjx")
+    batch = 4
+
+    def rollout(key):
+        s = jax.vmap(env.reset)(jax.random.split(key, batch))
+
+        def body(s, k):
+            a = jax.random.uniform(k, (batch, 8), minval=-1.0, maxval=1.0)
+            s = jax.vmap(env.step)(s, a)
+            return s, s.data.qpos[:, 2]
+
+        s, z = jax.lax.scan(body, s, jax.random.split(jax.random.fold_in(key, 1), 1000))
+        return s.obs, z
+
+    obs, z = jax.jit(rollout)(jax.random.PRNGKey(0))
+    z = np.asarray(z)
+    assert np.isfinite(np.asarray(obs)).all() and np.isfinite(z).all()
+    assert z.min() > 0.2 and z.max() < 1.5
+
+
+@pytest.mark.slow
 def test_mjx_matches_mujoco_short_horizon():
     """Same model, same actions. Tolerance recorded in docs/envs_antmaze.md: exact to
     ~1e-6 until the first ground contact; after it MJX's contact solve differs (measured
