@@ -4,8 +4,9 @@ MuJoCo single process, and a Gymnasium AsyncVectorEnv over all CPU cores; compil
 Usage (GPU, the lead):   source bench/gpu_env.sh && python bench/env_speed.py
 CPU smoke run:           python bench/env_speed.py --quick
 AntMaze wall designs:    --antmaze-variants "none;quadrant,all;quadrant,torso_ankles;full,all;quadrant,all,100,50"
-  (walls,wall_colliders[,solver_iterations,ls_iterations]; solver default = the MJX cap of
-  dcsl_jax.envs.antmaze.MJX_SOLVER; 100,50 = D4RL's settings uncapped); "none" is the
+  (walls,wall_colliders[,solver_iterations,ls_iterations[,max_contacts]]; empty = the MJX
+  defaults of dcsl_jax.envs.antmaze: MJX_SOLVER, MJX_MAX_CONTACTS; "quadrant,all,100,50,0" =
+  D4RL's solver settings and every contact slot, the 2026-12-13 design); "none" is the
   open-floor ant, the wall-free reference of the issue's 80 % goal.
 Compile time is split into trace+lower and XLA compile (``jit(f).lower(...).compile()``).
 Envs whose module is missing are skipped (reported). Prints a table; writes JSON to
@@ -105,10 +106,9 @@ def _variants(spec: str):
     for item in filter(None, spec.split(";")):
         p = item.split(",")
         kw = {"walls": p[0], "wall_colliders": p[1] if len(p) > 1 else "all"}
-        if len(p) > 2:
-            kw["solver_iterations"] = int(p[2])
-        if len(p) > 3:
-            kw["ls_iterations"] = int(p[3])
+        for key, v in zip(("solver_iterations", "ls_iterations", "max_contacts"), p[2:]):
+            if v:
+                kw[key] = int(v)
         out.append((item, kw))
     return out
 
@@ -120,8 +120,8 @@ def main():
                     "pointmaze-large,pickplace,peginsert")
     ap.add_argument("--batches", default=None, help="comma list (default 1,128,1024,4096)")
     ap.add_argument("--steps", type=int, default=None, help="scan length per timed rollout")
-    ap.add_argument("--antmaze-variants", default="none;quadrant,torso_ankles;"
-                    "full,all;quadrant,all,100,50",
+    ap.add_argument("--antmaze-variants", default="none;halfspace,all;quadrant,all,,,0;"
+                    "quadrant,all,100,50,0;none,all,,,0",
                     help="';'-separated; the default design (quadrant,all, capped) is the "
                          "mjx_<batch> rows")
     ap.add_argument("--variant-batch", type=int, default=4096)

@@ -18,7 +18,9 @@ def test_d4rl_constants():
     assert m.nq == 15 and m.nv == 14 and m.nu == 8 and env.observation_size == 29
     np.testing.assert_allclose(m.actuator_ctrlrange, [[-30, 30]] * 8)
     np.testing.assert_allclose(m.actuator_gear[:, 0], 1)
-    assert m.nnumeric == 0  # no numeric: MJX reads max_contact_points by id (trap)
+    assert m.nnumeric == 0  # no init_qpos numeric: MJX reads max_contact_points by id (trap)
+    mx = AntMaze("large", "mjx").mj_model  # the MJX model's only numeric: its contact slots
+    assert mx.nnumeric == 1 and mx.numeric("max_contact_points").data[0] == 16
     torso = m.geom("torso_geom")
     assert torso.size[0] == pytest.approx(0.25)
     np.testing.assert_allclose(torso.solref, [0.02, 1]); np.testing.assert_allclose(torso.solimp[:3], [.8, .8, .01])

@@ -73,15 +73,18 @@ def test_mjx_forward_uses_the_fixed_frames():
 ANT_PARITY = textwrap.dedent("""
     import jax, jax.numpy as jnp, mujoco, numpy as np
     from mujoco import mjx
-    from dcsl_jax.envs.antmaze import MJX_SOLVER, ant_maze_xml
+    from dcsl_jax.envs.antmaze import MJX_MAX_CONTACTS, MJX_SOLVER, ant_maze_xml
     from dcsl_jax.envs.mjx_fixes import install_c_contact_frames
     install_c_contact_frames()
-    # C with D4RL's solver settings; MJX with the backend's iteration cap (6 / 10)
+    # C with D4RL's solver settings; MJX with the backend's iteration cap (6 / 10) and
+    # contact slots (16 deepest)
     m = mujoco.MjModel.from_xml_string(ant_maze_xml("medium", "quadrant", "all", None, None))
-    mx = mujoco.MjModel.from_xml_string(ant_maze_xml("medium", "quadrant", "all", *MJX_SOLVER))
+    mx = mujoco.MjModel.from_xml_string(ant_maze_xml("medium", "quadrant", "all", *MJX_SOLVER,
+                                                     MJX_MAX_CONTACTS))
     assert (m.opt.iterations, mx.opt.iterations, mx.opt.ls_iterations) == (100, 6, 10)
     d = mujoco.MjData(m); mujoco.mj_forward(m, d)
     mm, md = mjx.put_model(mx), mjx.put_data(mx, d)
+    assert md.ncon == MJX_MAX_CONTACTS  # the numeric is read (100 slots without it)
     step = jax.jit(mjx.step)
     acts = np.random.default_rng(0).uniform(-1, 1, (20, 8)) * 30
     worst = 0.0
@@ -96,8 +99,9 @@ ANT_PARITY = textwrap.dedent("""
 
 def test_ant_mjx_matches_c_in_x64_through_ground_contacts():
     """20 env steps (100 substeps) of the D4RL ant falling and kicking: C with D4RL's
-    solver settings vs MJX in x64 with the MJX backend's iteration cap (antmaze.MJX_SOLVER):
-    the patched contact frame and the cap together leave only rounding differences."""
+    solver settings vs MJX in x64 with the MJX backend's iteration cap and contact-slot
+    limit (antmaze.MJX_SOLVER, MJX_MAX_CONTACTS): with the patched contact frame, only
+    rounding differences remain."""
     root = Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, "-c", ANT_PARITY], cwd=root, capture_output=True,
                          text=True, timeout=900,

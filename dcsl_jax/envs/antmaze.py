@@ -14,7 +14,8 @@ our own code, nothing copied):
   used by gym's MujocoEnv (it takes ``init_qpos = qpos0``, torso at z 0.75 and all leg
   angles 0) -- and in MJX it is the "numeric read by position" trap (MJX 3.3.0 indexes
   ``numeric_data`` by the numeric's *id*, so a 15-value numeric placed first makes
-  ``max_contact_points`` read 0). We therefore write no numeric at all.
+  ``max_contact_points`` read 0). We write no ``init_qpos`` numeric; the model's only
+  numeric is MJX's ``max_contact_points`` (section "Contact slots" below).
 * ``ant.py``: ``frame_skip 5``; obs with ``expose_all_qpos=True`` (AntMazeEnv's default)
   is ``qpos[:15] ++ qvel[:14]`` = 29 dims; reset: ``qpos = qpos0 + U(-0.1, 0.1)``,
   ``qvel = 0.1 N(0, 1)`` (``non_zero_reset=False`` for the registered envs: the ant
@@ -95,6 +96,23 @@ one of 2000 random env steps, while (4, 8) differs by up to 0.57 and (1, 4) by u
 3.2 (so fewer iterations are *not* exact); MJX capped at (6, 10) in x64 equals plain
 MuJoCo with D4RL's settings to 1e-15 over 30 env steps (tests/test_envs_mjx_fixes.py).
 Explicit values apply to both backends (e.g. for speed/fidelity sweeps).
+
+Contact slots in MJX -- ``max_contacts``
+----------------------------------------
+MJX gives every geom pair that *could* touch a fixed number of contact slots (2 per
+capsule pair, 1 per sphere pair) and every slot 4 rows of the pyramidal constraint
+problem, active or not: the floor alone is 25 slots (100 rows), with the 3 proxy boxes
+100 slots (400 rows), so the walls quadrupled the solver's work although at most a few
+contacts are ever active. MJX's ``max_contact_points`` numeric keeps only the k deepest
+contacts (smallest distance) after collision. It is exact whenever at most k contacts
+are within their margin, i.e. whenever plain MuJoCo's ``ncon`` <= k: measured on this
+model, ``ncon`` never exceeded 5 (100k substeps of random actions with D4RL's full walls
+in both mazes, 30k of generator episodes). Decision: the MJX backend keeps
+:data:`MJX_MAX_CONTACTS` = 16 (an ant on its back with all legs on the floor could reach
+~17; beyond 16 the deepest 16 are kept). ``None`` (default) = that in MJX, unlimited in
+plain MuJoCo (which only ever builds active contacts); ``0`` = unlimited in MJX too.
+The numeric is the model's only one: MJX 3.3.0 reads it by numeric id (the trap
+described above), which is right only when every numeric before it has one value.
 """
 
 from __future__ import annotations
@@ -150,6 +168,7 @@ PARK_Z = -50.0               # parked proxy boxes: far below the floor, out of r
 WALL_MODES = ("full", "neighbors", "quadrant", "halfspace", "none")
 N_PROXY = {"full": 0, "neighbors": 8, "quadrant": 3, "halfspace": 3, "none": 0}
 MJX_SOLVER = (6, 10)           # MJX caps (Newton, line-search iterations); see docstring
+MJX_MAX_CONTACTS = 16          # MJX contact slots kept (deepest first); see docstring
 COLLIDER_MODES = ("all", "torso_ankles")
 
 # Joint order in qpos[7:15]: hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3, hip_4, ankle_4.
@@ -213,7 +232,8 @@ def _fmt(v) -> str:
 
 
 def ant_maze_xml(maze: str, walls: str = "quadrant", wall_colliders: str = "all",
-                 solver_iterations: int | None = None, ls_iterations: int | None = None) -> str:
+                 solver_iterations: int | None = None, ls_iterations: int | None = None,
+                 max_contacts: int | None = None) -> str:
     """MJCF of D4RL's ant in ``maze`` with the chosen wall design (see module docstring).
 
     Collision bits: floor contype 1 / conaffinity 1 (D4RL); ant geoms contype 1,
@@ -273,9 +293,11 @@ def ant_maze_xml(maze: str, walls: str = "quadrant", wall_colliders: str = "all"
         proxies.append(f"""    <body name="proxy_{k}" mocap="true" pos="0 0 {PARK_Z}">
       <geom name="proxy_wall_{k}" type="box" size="{_fmt((s / 2, s / 2, h / 2 * s))}" contype="0" conaffinity="2" rgba="0.9 0.2 0.2 0.3"/>
     </body>""")
+    custom = ("" if not max_contacts else  # MJX-only; plain MuJoCo ignores custom numerics
+              f'\n  <custom><numeric name="max_contact_points" data="{int(max_contacts)}"/></custom>')
     return f"""<mujoco model="d4rl_ant_maze_{maze}_{walls}">
   <compiler inertiafromgeom="true" angle="degree" coordinate="local"/>
-  <option {' '.join(opt)}/>
+  <option {' '.join(opt)}/>{custom}
   <default>
     <joint limited="true" armature="1" damping="1"/>
     <geom condim="3" conaffinity="0" margin="0.01" friction="1 0.5 0.5" solref=".02 1" solimp=".8 .8 .01" rgba="0.8 0.6 0.4 1" density="5.0"/>
@@ -382,9 +404,9 @@ class AntMaze(MjEnv):
     Args:
       maze: "medium" | "large".
       backend: "mjx" | "mujoco".
-      walls, wall_colliders, solver_iterations, ls_iterations: physics design switches
-        (module docstring); solver ``None`` = D4RL's settings in plain MuJoCo, the
-        :data:`MJX_SOLVER` cap in MJX.
+      walls, wall_colliders, solver_iterations, ls_iterations, max_contacts: physics
+        design switches (module docstring); ``None`` = D4RL's settings in plain MuJoCo,
+        :data:`MJX_SOLVER` and :data:`MJX_MAX_CONTACTS` in MJX.
       terminate_on_success: D4RL's eval envs end the episode when the goal is reached
         (``done``); False keeps going (data generation, D4RL's ``eval=False``).
       goal_noise: True = v2 per-episode goal noise; False = the G cell centre exactly.
@@ -395,14 +417,16 @@ class AntMaze(MjEnv):
 
     def __init__(self, maze: str = "large", backend: str = "mjx", *, walls: str = "quadrant",
                  wall_colliders: str = "all", solver_iterations: int | None = None,
-                 ls_iterations: int | None = None, terminate_on_success: bool = True,
-                 goal_noise: bool = True):
+                 ls_iterations: int | None = None, max_contacts: int | None = None,
+                 terminate_on_success: bool = True, goal_noise: bool = True):
         if maze not in MAZES:
             raise ValueError(f"maze must be one of {tuple(MAZES)}, got {maze!r}")
         if backend == "mjx":  # None = the MJX cap (module docstring, "Solver")
             solver_iterations = MJX_SOLVER[0] if solver_iterations is None else solver_iterations
             ls_iterations = MJX_SOLVER[1] if ls_iterations is None else ls_iterations
-        xml = ant_maze_xml(maze, walls, wall_colliders, solver_iterations, ls_iterations)
+            max_contacts = MJX_MAX_CONTACTS if max_contacts is None else max_contacts
+        xml = ant_maze_xml(maze, walls, wall_colliders, solver_iterations, ls_iterations,
+                           max_contacts)
         super().__init__(mujoco.MjModel.from_xml_string(xml), backend=backend,
                          frame_skip=FRAME_SKIP)
         self.maze, self.walls, self.wall_colliders = maze, walls, wall_colliders
