@@ -22,7 +22,9 @@ physics=(mujoco==3.3.0 mujoco-mjx==3.3.0 glfw==2.11.1 pyopengl==3.1.10 etils==1.
 core=(flax==0.12.8 optax==0.2.9 chex==0.1.92 orbax-checkpoint==0.12.13 distrax==0.1.9
       tfp-nightly==0.26.0.dev20261128 dm-tree==0.1.10 gast==0.7.0 decorator==5.3.2
       simplejson==4.3.0 humanize==4.17.0 aiofiles==25.1.0 cloudpickle==3.1.3)
-envs=(gymnasium==1.4.0 gymnasium-robotics==1.4.2 metaworld==3.1.1 farama-notifications==0.0.6 cloudpickle==3.1.3)
+# gymnasium-robotics imports pettingzoo (and imageio, jinja2) at import time, even for PointMaze
+envs=(gymnasium==1.4.0 gymnasium-robotics==1.4.2 metaworld==3.1.1 farama-notifications==0.0.6 cloudpickle==3.1.3
+      pettingzoo==1.27.0 imageio==2.38.2 jinja2==3.1.6 markupsafe==3.0.4)
 case "$group" in
   core) dl "${physics[@]}" "${core[@]}" ;;
   envs) dl "${physics[@]}" "${envs[@]}" ;;

@@ -64,7 +64,8 @@ floor. Options, all selectable:
                 ant reaches [cy-1.22, cy+3.22]; with X and Y both walls (D open) D is
                 unreachable (a body would have to pass through the shared edge), so the
                 two planes bound the same free region. Parked planes lie 50 m below the
-                floor facing up.
+                floor facing up. Measured slower than "quadrant" on the H100 once the
+                contact slots are limited (docs/benchmarks.md), so it is not the default.
 ``"none"``      the open floor: no wall collides (the static walls stay visual-only). Not
                 a maze; the wall-free reference of the benchmarks (bench/env_speed.py)
                 and the arena of controller tuning.
