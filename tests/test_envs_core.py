@@ -111,3 +111,17 @@ def test_gymnasium_adapter():
     for t in range(5):
         obs, r, term, trunc, info = genv.step(genv.action_space.sample() * 0)
     assert trunc and not term
+
+
+def test_with_mjx_numerics_adds_once_and_refuses_existing_numerics():
+    import mujoco
+
+    from dcsl_jax.envs.core import with_mjx_numerics
+    xml = "<mujoco><worldbody><geom type='plane' size='1 1 1'/></worldbody></mujoco>"
+    assert with_mjx_numerics(xml, max_contact_points=None) == xml
+    m = mujoco.MjModel.from_xml_string(with_mjx_numerics(xml, max_contact_points=7, max_geom_pairs=3))
+    assert m.numeric("max_contact_points").data[0] == 7 and m.numeric("max_geom_pairs").data[0] == 3
+    with pytest.raises(ValueError, match="already has numerics"):
+        with_mjx_numerics(with_mjx_numerics(xml, max_geom_pairs=3), max_contact_points=2)
+    with pytest.raises(ValueError, match="unknown"):
+        with_mjx_numerics(xml, max_contacts=2)

@@ -109,3 +109,43 @@ def test_registry_make():
     assert env.observation_size == 4 and env.action_size == 2 and env.maze == "large"
     s = env.reset(jax.random.PRNGKey(0))
     assert s.obs.shape == (4,) and set(s.info) == {"success", "goal"}
+
+
+def test_mjx_settings_and_solver_cap_exact_in_plain_mujoco():
+    """The MJX model culls to the 8 nearest wall boxes and caps the solver; plain MuJoCo
+    with that cap steps exactly like the model's own settings (and a smaller cap does not)."""
+    import mujoco
+    from mujoco import mjx
+
+    m = pm.PointMaze("large", backend="mjx").mj_model
+    assert m.numeric("max_geom_pairs").data[0] == pm.MJX_MAX_GEOM_PAIRS
+    assert (m.opt.iterations, m.opt.ls_iterations) == pm.MJX_SOLVER
+    assert mjx.make_data(mjx.put_model(m)).ncon == 1 + pm.MJX_MAX_GEOM_PAIRS  # floor + 8
+    ref = pm.PointMaze("large", backend="mujoco")
+    assert ref.mj_model.nnumeric == 0 and ref.mj_model.opt.iterations == 20  # gymnasium's
+    xml = pm.maze_xml("large")[0]
+
+    def capped(it, ls):
+        mc = mujoco.MjModel.from_xml_string(xml)
+        mc.opt.iterations, mc.opt.ls_iterations = it, ls
+        return mc, mujoco.MjData(mc)
+
+    m0, d0 = ref.mj_model, mujoco.MjData(ref.mj_model)
+    runs = {c: capped(*c) for c in (pm.MJX_SOLVER, (2, 4))}
+    err = dict.fromkeys(runs, 0.0)
+    rng = np.random.default_rng(0)
+    for ep in range(4):
+        mujoco.mj_resetData(m0, d0)
+        d0.qpos[:2] = ref.cells[rng.integers(len(ref.cells))]
+        for _ in range(500):
+            a = rng.uniform(-1, 1, 2)
+            d0.qvel[:] = np.clip(d0.qvel, -5, 5)
+            d0.ctrl[:] = a
+            for mc, dc in runs.values():
+                dc.qpos[:], dc.qvel[:], dc.ctrl[:] = d0.qpos, d0.qvel, a
+                dc.qacc_warmstart[:] = d0.qacc_warmstart
+                mujoco.mj_step(mc, dc)
+            mujoco.mj_step(m0, d0)
+            for c, (mc, dc) in runs.items():
+                err[c] = max(err[c], float(np.abs(dc.qvel - d0.qvel).max()))
+    assert err[pm.MJX_SOLVER] < 1e-12 and err[(2, 4)] > 1e-3

@@ -125,7 +125,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from dcsl_jax.envs.core import MjEnv, State
+from dcsl_jax.envs.core import MjEnv, State, with_mjx_numerics
 
 R, G = "r", "g"
 
@@ -294,11 +294,9 @@ def ant_maze_xml(maze: str, walls: str = "quadrant", wall_colliders: str = "all"
         proxies.append(f"""    <body name="proxy_{k}" mocap="true" pos="0 0 {PARK_Z}">
       <geom name="proxy_wall_{k}" type="box" size="{_fmt((s / 2, s / 2, h / 2 * s))}" contype="0" conaffinity="2" rgba="0.9 0.2 0.2 0.3"/>
     </body>""")
-    custom = ("" if not max_contacts else  # MJX-only; plain MuJoCo ignores custom numerics
-              f'\n  <custom><numeric name="max_contact_points" data="{int(max_contacts)}"/></custom>')
-    return f"""<mujoco model="d4rl_ant_maze_{maze}_{walls}">
+    return with_mjx_numerics(f"""<mujoco model="d4rl_ant_maze_{maze}_{walls}">
   <compiler inertiafromgeom="true" angle="degree" coordinate="local"/>
-  <option {' '.join(opt)}/>{custom}
+  <option {' '.join(opt)}/>
   <default>
     <joint limited="true" armature="1" damping="1"/>
     <geom condim="3" conaffinity="0" margin="0.01" friction="1 0.5 0.5" solref=".02 1" solimp=".8 .8 .01" rgba="0.8 0.6 0.4 1" density="5.0"/>
@@ -324,7 +322,7 @@ def ant_maze_xml(maze: str, walls: str = "quadrant", wall_colliders: str = "all"
     <motor joint="ankle_3" ctrlrange="-30 30" ctrllimited="true"/>
   </actuator>
 </mujoco>
-"""
+""", max_contact_points=max_contacts or None)  # MJX-only; plain MuJoCo ignores it
 
 
 def _proxy_offsets(walls: str) -> np.ndarray:

@@ -96,6 +96,7 @@ __all__ = [
     "AutoResetWrapper",
     "GymnasiumEnv",
     "wrap_for_training",
+    "with_mjx_numerics",
     "BACKENDS",
 ]
 
@@ -270,6 +271,27 @@ class MujocoBackend:
             d.mocap_quat[...] = np.asarray(mocap_quat)
         mujoco.mj_step(m, d, nstep=self.frame_skip)
         return self._snapshot()
+
+
+def with_mjx_numerics(xml: str, **numerics: int) -> str:
+    """``xml`` with MJX's collision numerics added (``max_contact_points``,
+    ``max_geom_pairs``; ``None`` values are skipped). Plain MuJoCo ignores custom numerics,
+    MJX reads them by name -- but indexes ``numeric_data`` by the numeric's *id* (3.3.0),
+    which is right only if every numeric has one value, so a model that already has
+    numerics is refused rather than silently misread."""
+    items = {k: int(v) for k, v in numerics.items() if v is not None}
+    unknown = set(items) - {"max_contact_points", "max_geom_pairs"}
+    if unknown:
+        raise ValueError(f"unknown MJX numerics {sorted(unknown)}")
+    if not items:
+        return xml
+    if "<numeric" in xml:
+        raise ValueError("model already has numerics: MJX would read them by id, not name")
+    custom = "".join(f'<numeric name="{k}" data="{v}"/>' for k, v in items.items())
+    head, sep, tail = xml.rpartition("</mujoco>")
+    if not sep:
+        raise ValueError("not an MJCF document (no closing </mujoco>)")
+    return f"{head}  <custom>{custom}</custom>\n{sep}{tail}"
 
 
 def make_backend(name: str, mj_model, frame_skip: int):

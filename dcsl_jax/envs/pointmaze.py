@@ -21,6 +21,22 @@ cells whose centre is more than 0.5 from the noisy goal (gymnasium's rejection l
 uniformly from exactly that set), plus its own noise; qvel = 0. ``continuing_task=True``,
 ``reset_target=False``: reaching the goal ends nothing (``done`` stays 0). Sparse reward
 and ``info["success"]``: ``|xy - goal| <= 0.45``. Episode lengths (registry): 600 / 800.
+
+MJX backend settings (plain MuJoCo keeps the model exactly as gymnasium-robotics writes it)
+--------------------------------------------------------------------------------------
+MJX has no broad phase: the ball is collided with every wall box (38 medium / 62 large)
+every step, and each pair is a constraint row. Decision, both exact on this model:
+
+* ``max_geom_pairs`` = :data:`MJX_MAX_GEOM_PAIRS` = 8: MJX keeps the 8 sphere-box pairs
+  with the smallest centre distance minus bounding radii. All walls are equal 1 x 1
+  boxes, so that ranks boxes by centre distance, and a box the 0.1 m ball can touch has
+  its centre within 0.5 sqrt(2) + 0.1 = 0.81 m of the ball's -- at most 4 centres of a
+  unit grid fit in such a disk. (The floor plane is never culled.)
+* solver capped at :data:`MJX_SOLVER` = 4 Newton / 10 line-search iterations (the model
+  says 20 / 50, tolerance 1e-8, which float32 MJX cannot reach, so a vmapped batch would
+  run all 20): plain MuJoCo capped at (4, 10) -- and at (3, 6) -- gives the same qvel as
+  (20, 50) to 0.0 over 10k random-action steps in the large maze (max ``ncon`` 3,
+  Newton iterations <= 2), while (2, 4) differs by 0.28.
 """
 
 from __future__ import annotations
@@ -32,7 +48,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from dcsl_jax.envs.core import MjEnv, State
+from dcsl_jax.envs.core import MjEnv, State, with_mjx_numerics
 
 __all__ = ["PointMaze", "make", "maze_xml", "SUCCESS_DISTANCE", "EPISODE_LENGTHS"]
 
@@ -40,6 +56,8 @@ SUCCESS_DISTANCE = 0.45
 POSITION_NOISE = 0.25
 MAX_SPEED = 5.0
 EPISODE_LENGTHS = {"medium": 600, "large": 800}
+MJX_MAX_GEOM_PAIRS = 8   # sphere-box pairs MJX collides (nearest first); module docstring
+MJX_SOLVER = (4, 10)     # MJX Newton / line-search iteration caps; module docstring
 
 
 def _maze_map(maze: str):
@@ -78,7 +96,12 @@ class PointMaze(MjEnv):
 
     def __init__(self, maze: str = "medium", backend: str = "mjx"):
         xml, cells, maze_map = maze_xml(maze)
-        super().__init__(mujoco.MjModel.from_xml_string(xml), backend=backend, frame_skip=1)
+        if backend == "mjx":  # MJX-only settings, exact on this model (module docstring)
+            xml = with_mjx_numerics(xml, max_geom_pairs=MJX_MAX_GEOM_PAIRS)
+        model = mujoco.MjModel.from_xml_string(xml)
+        if backend == "mjx":
+            model.opt.iterations, model.opt.ls_iterations = MJX_SOLVER
+        super().__init__(model, backend=backend, frame_skip=1)
         self.maze = maze
         self.maze_map = maze_map
         self.cells = cells
