@@ -1,6 +1,7 @@
 """AntMaze generator: determinism, D4RL layout, controller sanity (plain MuJoCo, tiny)."""
 
 import numpy as np
+import pytest
 
 from dcsl_jax.data.generate.antmaze import (DEFAULT_GAIT, controller_action, generate,
                                             next_cell_table)
@@ -114,3 +115,22 @@ def test_controller_and_waypoint_run_in_jnp():
         else:
             np.testing.assert_allclose(np.asarray(tgt), ref[0], atol=1e-5)
             np.testing.assert_allclose(np.asarray(a), ref[1], atol=1e-4)
+
+
+@pytest.mark.slow
+def test_mjx_generator_tracks_the_plain_mujoco_generator():
+    """backend="mjx" (vmapped episodes, padded last batch) draws the same episodes and
+    runs the same controller: same layout and goals, and over 30 steps the trajectories
+    stay within float32 tolerance of the plain-MuJoCo generator's (measured 1.5e-5)."""
+    kw = dict(episodes=3, seed=3, progress=False, maze="medium", steps=30)
+    a, meta = generate(**kw, backend="mjx", batch=2)
+    c, _ = generate(**kw, processes=1)
+    assert meta["backend"] == "mjx" and meta["all_finite"]
+    for k in c:
+        assert a[k].shape == c[k].shape and a[k].dtype == c[k].dtype, k
+    np.testing.assert_array_equal(a["infos/goal"], c["infos/goal"])
+    np.testing.assert_array_equal(a["timeouts"], c["timeouts"])
+    np.testing.assert_allclose(a["observations"], c["observations"], atol=1e-3)
+    np.testing.assert_allclose(a["actions"], c["actions"], atol=1e-3)
+    with pytest.raises(ValueError, match="backend"):
+        generate(**kw, backend="gpu")

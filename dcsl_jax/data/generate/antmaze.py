@@ -241,6 +241,19 @@ def _reset_cell(maze: str):
     return _RESET_CELLS[maze]
 
 
+def episode_plan(env, seed: int, episode: int, steps: int, goal_cells: str) -> dict:
+    """Every random draw of one episode, in the order both backends consume them: start,
+    goal, path offset, gait, initial joint noise, per-step action noise [steps, 8]."""
+    rng = _episode_rng(seed, episode)
+    start, goal, wp_offset = sample_task(env.maze, rng, goal_cells)
+    gait = sample_gait(rng)
+    qpos = env.init_qpos + rng.uniform(-0.1, 0.1, 15).astype(np.float32)
+    qpos[:2] = start
+    qvel = (0.1 * rng.standard_normal(14)).astype(np.float32)
+    return dict(qpos=qpos, qvel=qvel, goal=goal, wp_offset=wp_offset, gait=gait,
+                noise=rng.standard_normal((steps, 8)))
+
+
 def run_episode(env, table, seed: int, episode: int, steps: int = EPISODE_STEPS,
                 noise: float = ACTION_NOISE, goal_cells: str = "d4rl") -> dict:
     """One plain-MuJoCo episode; returns per-step arrays and whether the goal was reached.
@@ -256,20 +269,15 @@ def run_episode(env, table, seed: int, episode: int, steps: int = EPISODE_STEPS,
 
     from dcsl_jax.envs import antmaze as am
 
-    rng = _episode_rng(seed, episode)
-    start, goal, wp_offset = sample_task(env.maze, rng, goal_cells)
-    gait = sample_gait(rng)
-    qpos = env.init_qpos + rng.uniform(-0.1, 0.1, 15).astype(np.float32)
-    qpos[:2] = start
-    qvel = (0.1 * rng.standard_normal(14)).astype(np.float32)
-    state = env.reset_to(qpos, qvel, goal)
+    plan = episode_plan(env, seed, episode, steps, goal_cells)
+    gait, wp_offset, noise_all = plan["gait"], plan["wp_offset"], plan["noise"]
+    state = env.reset_to(plan["qpos"], plan["qvel"], plan["goal"])
     goal = np.asarray(state.info["goal"], np.float32)
     m = env.mj_model
     d = mujoco.MjData(m)
     d.time = float(state.data.time)
     for k in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qacc_warmstart"):
         getattr(d, k)[...] = np.asarray(getattr(state.data, k))
-    noise_all = rng.standard_normal((steps, 8))
     obs = np.empty((steps, 29), np.float32); act = np.empty((steps, 8), np.float32)
     rew = np.empty(steps, np.float32)
     mocap_cache: dict = {}
@@ -329,24 +337,87 @@ def _worker_run(args):
                                 goal_cells)
 
 
+def mjx_episodes(env, table, plans: list, noise: float = ACTION_NOISE):
+    """The episodes of ``plans`` (from :func:`episode_plan`) as one jitted, vmapped MJX
+    rollout: the same controller, waypoints, noise and step order as :func:`run_episode`,
+    with ``env`` an MJX AntMaze (``terminate_on_success=False``). Returns the per-step
+    arrays batched over episodes. Not bit-identical to the plain-MuJoCo path: MJX runs in
+    float32 and the ant's contact dynamics are chaotic (docs/envs_antmaze.md), so the two
+    agree closely for the first steps and are statistically alike afterwards."""
+    import jax
+    import jax.numpy as jnp
+
+    maze, steps = env.maze, plans[0]["noise"].shape[0]
+    stack = lambda key: jnp.asarray(np.stack([p[key] for p in plans]), jnp.float32)  # noqa: E731
+    gait = {k: jnp.asarray([p["gait"][k] for p in plans], jnp.float32) for k in plans[0]["gait"]}
+
+    def episode(qpos, qvel, goal, wp_offset, gait, eps):
+        state = env.reset_to(qpos, qvel, goal)
+        points = path_points(maze, table, state.info["goal"], wp_offset, jnp)
+        target = waypoint(maze, points, state.data.qpos[:2], jnp)
+        _, k0 = controller_action(gait, state.data.qpos, state.data.qvel, 0, target, None, jnp)
+
+        def body(carry, x):
+            state, k = carry
+            t, e = x
+            q, v = state.data.qpos, state.data.qvel
+            a, k = controller_action(gait, q, v, t, waypoint(maze, points, q[:2], jnp), k, jnp)
+            a = jnp.clip(a + noise * e, -1.0, 1.0).astype(jnp.float32)
+            nxt = env.step(state, a)
+            return (nxt, k), (state.obs, a, nxt.reward)
+
+        _, (obs, act, rew) = jax.lax.scan(body, (state, k0), (jnp.arange(steps), eps))
+        return obs, act, rew, state.info["goal"]
+
+    run = jax.jit(jax.vmap(episode))
+    obs, act, rew, goal = run(stack("qpos"), stack("qvel"), stack("goal"), stack("wp_offset"),
+                              gait, stack("noise"))
+    obs, act, rew, goal = (np.asarray(x) for x in (obs, act, rew, goal))
+    hit = rew > 0
+    return [dict(observations=obs[i], actions=act[i], rewards=rew[i], qpos=obs[i, :, :15],
+                 qvel=obs[i, :, 15:], goal=np.broadcast_to(goal[i], (steps, 2)).astype(np.float32),
+                 success=bool(hit[i].any()),
+                 first_success=int(hit[i].argmax()) if hit[i].any() else -1,
+                 finite=bool(np.isfinite(obs[i]).all())) for i in range(len(plans))]
+
+
 def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = True,
              maze: str = "large", steps: int = EPISODE_STEPS, noise: float = ACTION_NOISE,
-             goal_cells: str = "d4rl", walls: str = "quadrant", processes: int | None = None):
+             goal_cells: str = "d4rl", walls: str = "quadrant", processes: int | None = None,
+             backend: str = "mujoco", batch: int = 1000):
     """Generate an antmaze-``maze``-diverse-like dataset (contract generator signature).
 
     Returns (arrays in the write_d4rl layout, metadata with the goal-reaching rate).
-    Deterministic in ``seed`` for any ``processes``. ``walls`` only picks the physics
-    design ("quadrant" proxies are exact and equal to "full" in plain MuJoCo).
+    Deterministic in ``seed`` for any ``processes`` / ``batch``. ``walls`` only picks the
+    physics design ("quadrant" proxies are exact and equal to "full" in plain MuJoCo).
+    ``backend="mujoco"`` (default): plain MuJoCo in worker processes, the reference.
+    ``backend="mjx"``: ``batch`` episodes at a time in one vmapped MJX rollout
+    (:func:`mjx_episodes`; the GPU path): same draws and controller, float32 physics.
     """
     from tqdm import tqdm
 
+    if backend not in ("mujoco", "mjx"):
+        raise ValueError(f"backend must be 'mujoco' or 'mjx', got {backend!r}")
     episodes = 1000 if episodes is None else int(episodes)
     processes = processes or min(os.cpu_count() or 1, max(episodes, 1))
     jobs = [(seed, e, steps, noise, goal_cells) for e in range(episodes)]
     results: list = [None] * episodes
     t0 = time.time()
     bar = tqdm(total=episodes, disable=not progress, desc=f"antmaze-{maze}", unit="ep")
-    if processes <= 1:
+    if backend == "mjx":
+        from dcsl_jax.envs.antmaze import AntMaze, maze_walls
+        env = AntMaze(maze, "mjx", walls=walls, terminate_on_success=False)
+        table = next_cell_table(maze_walls(maze))
+        processes = 0
+        batch = max(1, min(int(batch), episodes))
+        for lo in range(0, episodes, batch):
+            plans = [episode_plan(env, seed, e, steps, goal_cells)
+                     for e in range(lo, min(lo + batch, episodes))]
+            n_real = len(plans)
+            plans += plans[-1:] * (batch - n_real)  # pad the last batch: one compile
+            results[lo:lo + n_real] = mjx_episodes(env, table, plans, noise)[:n_real]
+            bar.update(n_real)
+    elif processes <= 1:
         _worker_init(maze, walls)
         for job in jobs:
             e, r = _worker_run(job)
@@ -374,7 +445,7 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     metadata = {
         "env": f"antmaze-{maze}", "generator_version": GENERATOR_VERSION,
         "episodes": episodes, "steps_per_episode": steps, "action_noise": noise,
-        "goal_cells": goal_cells, "walls": walls, "processes": processes,
+        "goal_cells": goal_cells, "walls": walls, "processes": processes, "backend": backend,
         "goal_reaching_rate": float(reached.mean()) if episodes else 0.0,
         "mean_steps_to_goal": float(first[reached].mean()) if reached.any() else None,
         "all_finite": bool(all(r["finite"] for r in results)),
