@@ -14,7 +14,9 @@ case "$what" in
     run bench/extract_speed.py
     run bench/relabel_speed.py ;;&
   envs|all)
-    [ -f bench/env_speed.py ] && run bench/env_speed.py ;;&
+    run bench/env_speed.py --envs antmaze-large --batches 1,128,1024,4096
+    run bench/env_speed.py --envs antmaze-medium,pointmaze-medium,pointmaze-large,pickplace,peginsert --batches 1,4096 --antmaze-variants ""
+    run bench/generate_speed.py --backend mjx --episodes 1000 ;;&
   metaworld|all)
     [ -f bench/metaworld_policy_success.py ] && run bench/metaworld_policy_success.py ;;
 esac
