@@ -188,3 +188,109 @@ def test_registry_make_and_episode_wrapper():
     for _ in range(mw.EPISODE_LENGTH):
         s = wrapped.step(s, np.zeros(4, np.float32))
     assert float(s.done) == 1.0 and float(s.info["truncation"]) == 1.0
+
+
+# ----------------------------------------------------------------- MJX box-box = MuJoCo C's
+def _peg_grasp_states(n_steps=80, every=7):
+    """C (plain-MuJoCo backend = metaworld) states of scripted peg-insert task 0: the peg on
+    the table, grasped, carried (pad/claw-peg face and edge contacts, condim 4)."""
+    import mujoco
+
+    env = mw.MetaWorld("peg-insert-side-v3", backend="mujoco")
+    pol = _policy(env.task)
+    s, states = env.reset_to_task(env.rand_vecs[0]), []
+    for t in range(n_steps):
+        s = env.step(s, pol.get_action(np.asarray(s.obs, np.float64)))
+        if t % every == 0:
+            states.append(s.data)
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    return m, d, states
+
+
+def test_c_box_box_equals_mujoco_on_peg_grasp():
+    """The JAX port of C's box-box collider reproduces MuJoCo's contacts (count, dist, pos,
+    full frame) on real grasp states to rounding (x64), where MJX 3.3.0's own box-box does
+    not: C reports a face contact's dist as half the penetration, MJX the full one."""
+    import mujoco
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_convex, collision_driver
+    from mujoco.mjx._src.collision_types import FunctionKey
+    from mujoco.mjx._src.types import GeomType
+
+    m, d, states = _peg_grasp_states()
+    box = set(np.where(m.geom_type == mujoco.mjtGeom.mjGEOM_BOX)[0])
+    pairs = np.array([(a, b) for a, b, _ in collision_driver.geom_pairs(m) if a in box and b in box])
+    margin = np.maximum(m.geom_margin[pairs[:, 0]], m.geom_margin[pairs[:, 1]])
+    key = FunctionKey((GeomType.BOX, GeomType.BOX), (-1, -1), 4)
+    n_checked, stock_ratio = 0, []
+    with jax.enable_x64(True):
+        port = jax.jit(jax.vmap(mw._box_box_slots))
+        mx = mjx.put_model(m)
+        for snap in states:
+            for k in ("qpos", "qvel", "mocap_pos", "mocap_quat"):
+                getattr(d, k)[...] = getattr(snap, k)
+            mujoco.mj_forward(m, d)
+            xp, xm = jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat.reshape(-1, 3, 3))
+            g1, g2 = pairs[:, 0], pairs[:, 1]
+            dist, pos, frame = map(np.asarray, port(xp[g1], xm[g1], m.geom_size[g1], xp[g2], xm[g2],
+                                                    m.geom_size[g2], margin))
+            stock = collision_convex.box_box(mx, mjx.put_data(m, d), key, jnp.asarray(pairs))
+            s_dist = np.asarray(stock[0]).reshape(len(pairs), 4)
+            for i, (a, b) in enumerate(pairs):
+                cs = [c for c in d.contact[:d.ncon] if tuple(c.geom) == (a, b)]
+                mine = dist[i] < 1e5
+                assert mine.sum() == len(cs), (a, b, mine.sum(), len(cs))
+                for j, c in enumerate(cs):
+                    assert abs(dist[i, j] - c.dist) < 1e-12
+                    np.testing.assert_allclose(pos[i, j], c.pos, atol=1e-12)
+                    np.testing.assert_allclose(frame[i, j], c.frame.reshape(3, 3), atol=1e-12)
+                    n_checked += 1
+                if cs and m.geom(a).name == "rightpad_geom":
+                    stock_ratio.append(s_dist[i][s_dist[i] < 0].min() / min(c.dist for c in cs))
+    assert n_checked > 50
+    # the finding: where C takes its face path on the right pad (most states; else its edge
+    # path, full depth), stock MJX's depth is twice C's
+    assert sum(np.isclose(r, 2.0, rtol=1e-3) for r in stock_ratio) >= 3, stock_ratio
+
+
+def test_mjx_moves_the_hole_block_with_the_mocap_box():
+    """The hole block's geoms/sites follow the mocap box in MJX as in C (MJX 3.3.0 does not
+    move a mocap body's child bodies, so they are flattened into the box body)."""
+    import mujoco
+    from mujoco import mjx
+
+    env = mw.MetaWorld("peg-insert-side-v3", backend="mujoco")
+    m = env.mj_model
+    box = m.body("box").id
+    assert m.body_mocapid[box] >= 0 and m.body_geomnum[box] == 9
+    assert not any(m.body_parentid[b] == box for b in range(m.nbody))
+    d = mujoco.MjData(m)
+    d.mocap_pos[m.body_mocapid[box]] = env.rand_vecs[3][3:]
+    mujoco.mj_kinematics(m, d)
+    mx = mjx.put_model(m)
+    dx = jax.jit(mjx.kinematics)(mx, mjx.make_data(mx).replace(
+        mocap_pos=jnp.asarray(d.mocap_pos), mocap_quat=jnp.asarray(d.mocap_quat)))
+    geoms = np.where(m.geom_bodyid == box)[0]
+    sites = np.where(m.site_bodyid == box)[0]
+    np.testing.assert_allclose(np.asarray(dx.geom_xpos)[geoms], d.geom_xpos[geoms], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(dx.site_xpos)[sites], d.site_xpos[sites], atol=1e-5)
+    assert np.abs(d.geom_xpos[geoms] - m.geom_pos[geoms] - m.body_pos[box]).max() > 0.01
+
+
+@pytest.mark.slow
+def test_mjx_peg_insert_scripted_succeeds():
+    """MJX (float32) peg-insert task 0, metaworld's scripted policy on MJX's obs: succeeds
+    within 200 steps as in metaworld (step 94 there; 92 measured here). Failed before the
+    mocap-children fix (hole left at the default pose) -- one CPU compile (~2-3 min)."""
+    env = mw.MetaWorld("peg-insert-side-v3", backend="mjx")
+    pol = mw.scripted_policy(env.task)
+    step = jax.jit(lambda s: env.step(s, pol(s.obs)))
+    s = jax.jit(env.reset_to_task)(jnp.asarray(env.rand_vecs[0], jnp.float32))
+    won = 0.0
+    for _ in range(mw.EPISODE_LENGTH):
+        s = step(s)
+        won = max(won, float(s.info["success"]))
+        if won:
+            break
+    assert won == 1.0
