@@ -8,6 +8,10 @@ as a success if any step succeeds. The same tasks run in metaworld's own CPU env
 numpy policy. Also records compile time, batched env steps/s, and (``--sweep``) the
 throughput with other solver settings.
 
+Box-box contacts use MuJoCo C's algorithm in MJX (``MetaWorld(box_box="c")``, the default;
+docs/envs_metaworld.md, "peg-insert in MJX"); ``--box-box mjx`` runs MJX 3.3.0's own collider
+instead (the pre-fix baseline; the choice is process-wide, so it is one per run).
+
 Prints a table and writes JSON to ``$OUT/metaworld_policy_success.json`` (or ``--out``).
 GPU (lead):  source bench/gpu_env.sh && python bench/metaworld_policy_success.py
 Solver sweep (one env per call):  ... --envs pick-place-v3 --sweep --skip-cpu
@@ -113,6 +117,8 @@ def main(argv=None):
                    help="also run solver variants (tolerance=1e-6; ls_iterations=4; iterations=4 + "
                         "ls_iterations=4): 3 extra compiles per env, run it per env")
     p.add_argument("--serial", action="store_true", help="no overlapping of compiles/CPU runs")
+    p.add_argument("--box-box", default="c", choices=("c", "mjx"),
+                   help="MJX box-box collider: C's algorithm (default) or MJX's own")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
 
@@ -123,7 +129,8 @@ def main(argv=None):
     warnings.filterwarnings("ignore", message=".*Constant.*")
     lock = threading.Lock()
     result = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
-              "jax": jax.__version__, "tasks": args.tasks, "steps": args.steps, "envs": {}}
+              "jax": jax.__version__, "tasks": args.tasks, "steps": args.steps,
+              "box_box": args.box_box, "envs": {}}
     t_all = time.perf_counter()
     tasks = args.envs.split(",")
     vecs = {task: mt1_tasks(task, args.tasks) for task in tasks}
@@ -134,7 +141,8 @@ def main(argv=None):
     jobs = {}
     with ThreadPoolExecutor(max_workers=1 if args.serial else 8) as pool:
         for task in tasks:
-            jobs[(task, "mjx")] = pool.submit(run_mjx, task, vecs[task], args.steps, lock)
+            jobs[(task, "mjx")] = pool.submit(run_mjx, task, vecs[task], args.steps, lock,
+                                              box_box=args.box_box)
             if not args.skip_cpu:
                 jobs[(task, "metaworld_cpu")] = pool.submit(run_cpu, task, vecs[task], args.steps)
             if args.sweep:
@@ -143,7 +151,8 @@ def main(argv=None):
                                  ("iterations=4,ls_iterations=4",
                                   {"solver_iterations": 4, "ls_iterations": 4})):
                     jobs[(task, f"mjx[{name}]")] = pool.submit(run_mjx, task, vecs[task],
-                                                               args.steps, lock, **kw)
+                                                               args.steps, lock,
+                                                               box_box=args.box_box, **kw)
         for (task, key), fut in jobs.items():
             result["envs"].setdefault(task, {})[key] = fut.result()
     for task, entry in result["envs"].items():
