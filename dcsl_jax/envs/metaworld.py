@@ -88,6 +88,7 @@ import mujoco
 import numpy as np
 
 from dcsl_jax.envs.core import MjEnv, MjSnapshot, MjxBackend, MujocoBackend, State
+from dcsl_jax.envs.mjx_fixes import _c_frame, _pinned_mjx
 
 __all__ = ["MetaWorld", "make", "scripted_policy", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH",
            "OBS_SIZE", "contact_census", "install_c_box_box", "box_box_collider"]
@@ -539,13 +540,12 @@ def _box_box_c(p1, m1, s1, p2, m2, s2, margin):
 
 
 def _c_frame_from_normal(n):
-    """mju_makeFrame for a normal-only frame: tangent hint (0,1,0), or (0,0,1) if |n_y| >= 0.5."""
+    """mju_makeFrame for a normal-only frame: tangent hint (0,1,0), or (0,0,1) if |n_y| >= 0.5
+    (the projection is mjx_fixes' port of mju_makeFrame)."""
     n = n / jnp.linalg.norm(n)
     hint = jnp.where(jnp.abs(n[1]) < 0.5, jnp.array([0.0, 1.0, 0.0], n.dtype),
                      jnp.array([0.0, 0.0, 1.0], n.dtype))
-    b = hint - n * jnp.dot(n, hint)
-    b = b / jnp.linalg.norm(b)
-    return jnp.stack([n, b, jnp.cross(n, b)])
+    return _c_frame(n, hint)[0]
 
 
 def _box_box_slots(p1, m1, s1, p2, m2, s2, margin, ncon=_BOX_NCON):
@@ -590,11 +590,7 @@ def install_c_box_box() -> bool:
     """
     if _BOX_BOX_INSTALLED["c"]:
         return True
-    if not mujoco.__version__.startswith("3.3."):
-        import warnings
-
-        warnings.warn(f"dcsl_jax: C box-box collider written for mujoco-mjx 3.3.x, found "
-                      f"{mujoco.__version__}; MJX's own box-box is used")
+    if not _pinned_mjx("C box-box collider (MJX's own box-box stays)"):
         return False
     from mujoco.mjx._src import collision_driver
     from mujoco.mjx._src.types import GeomType
