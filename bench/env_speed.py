@@ -10,7 +10,7 @@ AntMaze wall designs:    --antmaze-variants "none;quadrant,all;quadrant,torso_an
   open-floor ant, the wall-free reference of the issue's 80 % goal.
 Compile time is split into trace+lower and XLA compile (``jit(f).lower(...).compile()``).
 Envs whose module is missing are skipped (reported). Prints a table; writes JSON to
-$OUT/env_speed.json if $OUT is set, else bench/results/env_speed.json.
+$OUT/env_speed[_<tag>].json if $OUT is set, else bench/results/.
 Random actions in [-1, 1]; episodes never reset (steady-state physics cost).
 """
 
@@ -26,7 +26,10 @@ from pathlib import Path
 import numpy as np
 
 
-def _mjx_rate(env, batch: int, steps: int, seed: int = 0):
+def _mjx_rate(env, batch: int, steps: int, seed: int = 0, torso_z: bool = False):
+    """Steps/s of ``steps`` random-action steps of ``batch`` vmapped envs (second call of
+    the compiled rollout). ``torso_z``: also report the ant torso's height range (qpos[2];
+    AntMaze only -- other models' qpos[2] is not a height)."""
     import jax
     import jax.numpy as jnp
 
@@ -52,11 +55,13 @@ def _mjx_rate(env, batch: int, steps: int, seed: int = 0):
     state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2)))
     dt = time.time() - t3
     obs = np.asarray(state.obs)
-    return {"steps_per_s": batch * steps / dt, "compile_s": t2 - t0, "lower_s": t1 - t0,
-            "xla_compile_s": t2 - t1, "first_run_s": t3 - t2,
-            "finite": bool(np.isfinite(obs).all()),
-            "torso_z_min": float(np.asarray(state.data.qpos)[:, 2].min()),
-            "torso_z_max": float(np.asarray(state.data.qpos)[:, 2].max())}
+    out = {"steps_per_s": batch * steps / dt, "compile_s": t2 - t0, "lower_s": t1 - t0,
+           "xla_compile_s": t2 - t1, "first_run_s": t3 - t2,
+           "finite": bool(np.isfinite(obs).all())}
+    if torso_z:
+        z = np.asarray(state.data.qpos)[:, 2]
+        out.update(torso_z_min=float(z.min()), torso_z_max=float(z.max()))
+    return out
 
 
 def _cpu_rate(make, steps: int):
@@ -126,6 +131,7 @@ def main():
                          "mjx_<batch> rows")
     ap.add_argument("--variant-batch", type=int, default=4096)
     ap.add_argument("--no-vector", action="store_true")
+    ap.add_argument("--tag", default="", help="JSON file name suffix: env_speed_<tag>.json")
     ap.add_argument("--stock-rk4", action="store_true",
                     help="skip the rolled-RK4 patch (envs/mjx_fixes.py): compare compile times")
     ap.add_argument("--budget-s", type=float, default=330.0,
@@ -149,7 +155,8 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
 
     def save():  # after every measurement: a run cut off by a time limit keeps its rows
-        (out / f"env_speed{'_stockrk4' if args.stock_rk4 else ''}.json").write_text(json.dumps(results, indent=2))
+        path.write_text(json.dumps(results, indent=2))
+    path = out / ("env_speed" + "".join(f"_{t}" for t in (args.tag, "stockrk4" * args.stock_rk4) if t) + ".json")
     for name in args.envs.split(","):
         module = ENVS[name][0]
         try:
@@ -163,7 +170,7 @@ def main():
         for b in batches:
             if time.time() - t_start > args.budget_s:
                 r[f"mjx_{b}"] = {"skipped": "time budget"}; continue
-            r[f"mjx_{b}"] = _mjx_rate(env, b, steps)
+            r[f"mjx_{b}"] = _mjx_rate(env, b, steps, torso_z=name.startswith("antmaze"))
             rows.append((name, f"mjx x{b}", r[f"mjx_{b}"]["steps_per_s"], r[f"mjx_{b}"]["compile_s"]))
             print(rows[-1], flush=True); save()
         r["mujoco_1proc"] = _cpu_rate(lambda: make_env(name, backend="mujoco"), cpu_steps)
@@ -181,7 +188,7 @@ def main():
                 if time.time() - t_start > args.budget_s:
                     r[f"variant[{label}]"] = {"skipped": "time budget"}; continue
                 venv = make_env(name, backend="mjx", **kw)
-                r[f"variant[{label}]"] = _mjx_rate(venv, vb, steps)
+                r[f"variant[{label}]"] = _mjx_rate(venv, vb, steps, torso_z=True)
                 rows.append((name, f"mjx x{vb} [{label}]", r[f"variant[{label}]"]["steps_per_s"],
                              r[f"variant[{label}]"]["compile_s"]))
                 print(rows[-1], flush=True); save()
@@ -189,7 +196,7 @@ def main():
     for n, mode, sps, c in rows:
         print(f"{n:18s} {mode:34s} {sps:12.0f} {c:10.1f}")
     save()
-    print("wrote", out / "env_speed.json", f"({time.time() - t_start:.0f} s)")
+    print("wrote", path, f"({time.time() - t_start:.0f} s)")
 
 
 if __name__ == "__main__":
