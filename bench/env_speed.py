@@ -31,7 +31,6 @@ def _mjx_rate(env, batch: int, steps: int, seed: int = 0, torso_z: bool = False)
     the compiled rollout). ``torso_z``: also report the ant torso's height range (qpos[2];
     AntMaze only -- other models' qpos[2] is not a height)."""
     import jax
-    import jax.numpy as jnp
 
     reset = jax.jit(jax.vmap(env.reset))
     lo, hi = env.action_bounds

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from common import timed, write_results
-from dcsl_jax.config import PRESETS, get_config
+from dcsl_jax.config import get_config
 from dcsl_jax.data.dataset import from_arrays
 from dcsl_jax.extract import init_train_state, train_chunk
 

@@ -42,7 +42,7 @@ def main():
     ds = synthetic(base, args.n)
     params = init_params(jax.random.PRNGKey(0), base)
     lengths = initial_lengths(ds, base)
-    rows, per_state = [], None
+    rows = []
     for chunk in [int(c) for c in args.chunks.split(",")]:
         cfg = get_config(args.preset, relabel_chunk=chunk)
         first, med, out = timed(lambda: relabel(params, ds, lengths, cfg), repeats=5)

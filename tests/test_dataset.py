@@ -7,7 +7,6 @@ import pytest
 from dcsl_jax.data.dataset import (episode_end_from_timeouts, even_key_offsets, from_arrays,
                                    initial_lengths, random_key_offsets, sample_batch,
                                    start_table, steps_left, valid_starts)
-from tests.conftest import tiny_config
 
 
 def test_episode_end_from_timeouts():

@@ -22,6 +22,7 @@ jax = pytest.importorskip("jax")
 import jax.numpy as jnp  # noqa: E402
 
 from dcsl_jax.envs import metaworld as mw  # noqa: E402
+from dcsl_jax.envs.mjx_box_box import _box_box_slots  # noqa: E402
 
 warnings.filterwarnings("ignore", message=".*Constant.*")
 
@@ -225,7 +226,7 @@ def test_c_box_box_equals_mujoco_on_peg_grasp():
     key = FunctionKey((GeomType.BOX, GeomType.BOX), (-1, -1), 4)
     n_checked, stock_ratio = 0, []
     with jax.enable_x64(True):
-        port = jax.jit(jax.vmap(mw._box_box_slots))
+        port = jax.jit(jax.vmap(_box_box_slots))
         mx = mjx.put_model(m)
         for snap in states:
             for k in ("qpos", "qvel", "mocap_pos", "mocap_quat"):

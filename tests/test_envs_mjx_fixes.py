@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-import pytest
 
 from dcsl_jax.envs.mjx_fixes import install_c_contact_frames
 

@@ -121,7 +121,6 @@ from __future__ import annotations
 import math
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 
