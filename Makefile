@@ -1,7 +1,8 @@
 # dcsl_jax — every target works on a fresh clone (each depends on setup).
 #   make extract [ENV=pointmaze-medium] [STEPS=..] [RUN=dir] [SEED=0] [DATASET=file] [DATA=dir]
-#                [RELABEL_EVERY=..] [N=generated episodes] [RESUME=1]
-#   make data    [ENV=pointmaze-medium] [N=episodes] [DATA=dir]
+#                [RELABEL_EVERY=..] [N=generated episodes] [BACKEND=mujoco|mjx] [RESUME=1]
+#   make data    [ENV=pointmaze-medium] [N=episodes] [DATA=dir] [BACKEND=mujoco|mjx]
+#   (BACKEND=mjx: batched MJX generation, antmaze only -- the GPU path)
 #   make test
 PYTHON ?= python3
 VENV   := .venv
@@ -27,10 +28,12 @@ extract: setup
 	$(PY) -m dcsl_jax extract --env $(ENV) --seed $(SEED) $(call opt,--steps,$(STEPS)) \
 	  $(call opt,--run,$(RUN)) $(call opt,--dataset,$(DATASET)) $(call opt,--data-dir,$(DATA)) \
 	  $(if $(RELABEL_EVERY),--set relabel_every=$(RELABEL_EVERY)) $(if $(N),--set generator_episodes=$(N)) \
+	  $(if $(BACKEND),--set generator_backend=$(BACKEND)) \
 	  $(if $(RESUME),--resume)
 
 data: setup
-	$(PY) -m dcsl_jax data --env $(ENV) $(call opt,--episodes,$(N)) $(call opt,--data-dir,$(DATA))
+	$(PY) -m dcsl_jax data --env $(ENV) $(call opt,--episodes,$(N)) $(call opt,--data-dir,$(DATA)) \
+	  $(call opt,--backend,$(BACKEND))
 
 bench-cpu: setup
 	$(PY) bench/relabel_speed.py --quick

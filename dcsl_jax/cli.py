@@ -51,6 +51,9 @@ def _parser() -> argparse.ArgumentParser:
     da.add_argument("--episodes", type=int, help="episodes (default: the generator's)")
     da.add_argument("--seed", type=int, default=0)
     da.add_argument("--data-dir", type=Path)
+    da.add_argument("--backend", choices=("mujoco", "mjx"),
+                    help="simulator: plain MuJoCo on the CPU (default) or batched MJX "
+                         "(antmaze; the GPU path, cached under its own file name)")
     da.add_argument("--no-progress", action="store_true")
     return p
 
@@ -74,7 +77,7 @@ def _data(args) -> int:
     if cfg.generator is None:
         raise ValueError(f"preset {cfg.env} has no offline generator; bring your own file")
     path = ensure_dataset(cfg.generator, args.data_dir, episodes=args.episodes,
-                          seed=args.seed, progress=not args.no_progress)
+                          seed=args.seed, progress=not args.no_progress, backend=args.backend)
     print(path)
     return 0
 

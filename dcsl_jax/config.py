@@ -24,6 +24,8 @@ class Config:
     minari_obs_keys: tuple[str, ...] = ("observation",)   # dict-obs keys, concatenated in order
     generator: str | None = "pointmaze-medium"            # offline generator when no file is given
     generator_episodes: int | None = None                  # None = the generator's default
+    generator_backend: str | None = None                   # None/"mujoco": plain MuJoCo (CPU);
+                                                           # "mjx": batched MJX (antmaze, GPU)
 
     # --- the paper's hyperparameter table -----------------------------------------------
     batch_size: int = 256

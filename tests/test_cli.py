@@ -78,3 +78,11 @@ def test_config_rejects_bad_values():
         get_config(bogus=1)
     with pytest.raises(ValueError, match="unknown preset"):
         get_config("antmaze-huge")
+
+
+def test_data_cli_refuses_mjx_for_a_cpu_only_generator(tmp_path):
+    out = _cli("data", "--env", "pointmaze-medium", "--backend", "mjx", "--episodes", "1",
+               "--data-dir", str(tmp_path), "--no-progress")
+    assert out.returncode == 2 and out.stderr.startswith("error: ")
+    assert "no 'mjx' backend" in out.stderr and "Traceback" not in out.stderr
+    assert list(tmp_path.iterdir()) == []

@@ -183,3 +183,38 @@ def test_interrupted_generation_leaves_no_file(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         gen.ensure_dataset("pointmaze-medium", tmp_path, episodes=1, progress=False)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_generator_backend_names_its_own_cache_file():
+    assert gen.dataset_filename("antmaze-large", None, 0, "mjx") == "antmaze-large-mjx-s0.hdf5"
+    assert gen.dataset_filename("antmaze-large", 20, 1, "mjx") == "antmaze-large-n20-mjx-s1.hdf5"
+    # the default simulator (plain MuJoCo) keeps the users' existing cache names
+    assert gen.dataset_filename("antmaze-large", 20, 1, "mujoco") == "antmaze-large-n20-s1.hdf5"
+    assert gen.normalize_backend("pointmaze-medium", "mujoco") is None
+    assert gen.normalize_backend("antmaze-large", "mjx") == "mjx"
+
+
+def test_generator_without_mjx_backend_is_refused_before_any_work(tmp_path, monkeypatch):
+    def must_not_run(**kwargs):
+        raise AssertionError("generator ran")
+    monkeypatch.setattr(pm, "generate", must_not_run)
+    with pytest.raises(ValueError, match="has no 'mjx' backend.*antmaze-large"):
+        gen.ensure_dataset("pointmaze-medium", tmp_path, episodes=1, backend="mjx")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        gen.ensure_dataset("antmaze-large", tmp_path, episodes=1, backend="warp")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_backend_reaches_the_generator_and_its_metadata(tmp_path, monkeypatch):
+    from dcsl_jax.data.generate import antmaze as am
+    seen = {}
+
+    def fake(*, episodes, seed, progress, maze, backend="mujoco"):
+        seen.update(maze=maze, backend=backend)
+        arrays, meta = pm.generate(episodes=1, seed=seed, progress=False, episode_length=20)
+        return arrays, meta
+    monkeypatch.setattr(am, "generate", fake)
+    path = gen.ensure_dataset("antmaze-medium", tmp_path, episodes=1, backend="mjx", progress=False)
+    assert path.name == "antmaze-medium-n1-mjx-s0.hdf5" and seen == {"maze": "medium", "backend": "mjx"}
+    meta = json.loads(path.with_suffix(".json").read_text())
+    assert meta["parameters"] == {"episodes": 1, "maze": "medium", "backend": "mjx"}

@@ -20,7 +20,7 @@ def resolve_dataset_path(path, cfg, data_dir=None, progress: bool = True) -> Pat
         raise DatasetError(f"{cfg.env}: no offline generator for this preset; pass a "
                            "D4RL .hdf5 file or Minari dataset folder with --dataset")
     return ensure_dataset(cfg.generator, data_dir, episodes=cfg.generator_episodes,
-                          seed=0, progress=progress)
+                          seed=0, progress=progress, backend=cfg.generator_backend)
 
 
 def load_dataset(path=None, cfg=None, data_dir=None, progress: bool = True) -> Dataset:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import importlib
+import inspect
 import os
 from pathlib import Path
 from typing import Any
@@ -78,16 +79,45 @@ def generic_metadata(name: str, module, seed: int, episodes: int | None,
     }
 
 
+BACKENDS = ("mujoco", "mjx")
+
+
+def normalize_backend(name: str, backend: str | None) -> str | None:
+    """None for every generator's default simulator (plain MuJoCo on the CPU, the
+    reference: ``None`` or ``"mujoco"``), else ``"mjx"`` (batched MJX, the GPU path).
+
+    Only generators whose function takes a ``backend`` argument (antmaze) accept ``"mjx"``;
+    others raise ValueError before any work. The MJX generator uses the same draws and
+    controller in float32 physics, so its file is a different dataset: it is cached under
+    its own name (:func:`dataset_filename`).
+    """
+    if backend is None or backend == "mujoco":
+        return None
+    if backend not in BACKENDS:
+        raise ValueError(f"generator backend must be one of {BACKENDS}, got {backend!r}")
+    module_name, function_name, _ = generator_spec(name)
+    function = getattr(importlib.import_module(module_name), function_name)
+    if "backend" not in inspect.signature(function).parameters:
+        mjx_ones = sorted(n for n in GENERATORS if n.startswith("antmaze"))
+        raise ValueError(f"generator {name!r} has no {backend!r} backend (plain MuJoCo only); "
+                         f"batched MJX generation exists for: {', '.join(mjx_ones)}")
+    return backend
+
+
 def generate(name: str, path: str | os.PathLike, *, episodes: int | None = None,
-             seed: int = 0, progress: bool = True) -> Path:
+             seed: int = 0, progress: bool = True, backend: str | None = None) -> Path:
     """Run generator `name` and write its dataset to `path` (D4RL layout, atomic).
 
     The metadata JSON next to the file holds the generic fields (generator, version,
-    seed, parameters, created) and the generator's own (success statistics, sizes);
-    the generator's values win on a clash of keys except for the generic ones.
+    seed, parameters incl. a non-default ``backend``, created) and the generator's own
+    (success statistics, sizes); the generator's values win on a clash of keys except for
+    the generic ones.
     """
     from dcsl_jax.data.d4rl import write_d4rl
+    backend = normalize_backend(name, backend)
     function, kwargs, module = load_generator(name)
+    if backend is not None:
+        kwargs["backend"] = backend
     arrays, own = function(episodes=episodes, seed=seed, progress=progress, **kwargs)
     metadata = {**own, **generic_metadata(name, module, seed, episodes, kwargs)}
     return write_d4rl(path, arrays, metadata)
@@ -99,14 +129,18 @@ def default_data_dir() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "dcsl_jax" / "data"
 
 
-def dataset_filename(name: str, episodes: int | None, seed: int) -> str:
-    """`<name>[-n<episodes>]-s<seed>.hdf5`: one cached file per (generator, size, seed)."""
+def dataset_filename(name: str, episodes: int | None, seed: int,
+                     backend: str | None = None) -> str:
+    """`<name>[-n<episodes>][-<backend>]-s<seed>.hdf5`: one cached file per (generator,
+    size, simulator, seed); the default simulator (plain MuJoCo) adds nothing."""
     size = "" if episodes is None else f"-n{episodes}"
-    return f"{name}{size}-s{seed}.hdf5"
+    sim = "" if backend in (None, "mujoco") else f"-{backend}"
+    return f"{name}{size}{sim}-s{seed}.hdf5"
 
 
 def ensure_dataset(name: str, data_dir: str | os.PathLike | None = None, *,
-                   episodes: int | None = None, seed: int = 0, progress: bool = True) -> Path:
+                   episodes: int | None = None, seed: int = 0, progress: bool = True,
+                   backend: str | None = None) -> Path:
     """The cached dataset of generator `name`, generated first if it is not there.
 
     The cache key is the file name alone (generator, episode count, seed); a file is
@@ -115,12 +149,13 @@ def ensure_dataset(name: str, data_dir: str | os.PathLike | None = None, *,
     recorded in the metadata, not in the name, so that users' paths stay stable).
     """
     generator_spec(name)                       # unknown names fail before any work
+    backend = normalize_backend(name, backend)  # so do backends the generator lacks
     folder = Path(data_dir).expanduser() if data_dir is not None else default_data_dir()
-    path = folder / dataset_filename(name, episodes, seed)
+    path = folder / dataset_filename(name, episodes, seed, backend)
     if path.exists():
         return path
-    return generate(name, path, episodes=episodes, seed=seed, progress=progress)
+    return generate(name, path, episodes=episodes, seed=seed, progress=progress, backend=backend)
 
 
-__all__ = ["GENERATORS", "UnknownGeneratorError", "default_data_dir", "dataset_filename",
+__all__ = ["BACKENDS", "GENERATORS", "UnknownGeneratorError", "normalize_backend", "default_data_dir", "dataset_filename",
            "ensure_dataset", "generate", "generator_spec", "load_generator"]
