@@ -7,10 +7,10 @@
 #   core       extract + relabel speed                                   (~5 min)
 #   mwsuccess  Meta-World scripted-policy success, 50 MT1 tasks per env  (~4-5 min)
 #   pointmaze  pointmaze-medium/large env speed at 1/128/1024/4096 envs  (~2 min)
-#   antmaze    antmaze-large/medium env speed at 1/128/1024/4096 envs    (~5 min)
+#   antmaze    antmaze-large env speed at 1/128/1024/4096 envs, medium at 4096 (~4 min)
 #   antvariants antmaze-large wall/solver designs at 4096 envs           (~4 min)
 #   generator  batched MJX antmaze-large generator, 1000 episodes        (~1-2 min)
-#   mwspeed    pick-place / peg-insert env speed at 1 and 4096 envs      (~6 min)
+#   mwspeed    pick-place / peg-insert env speed at 4096 envs (B=50: mwsuccess) (~5 min)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
@@ -32,10 +32,11 @@ for s in "${sections[@]}"; do
       core)        run bench/extract_speed.py; run bench/relabel_speed.py ;;
       mwsuccess)   run bench/metaworld_policy_success.py ;;
       pointmaze)   run bench/env_speed.py --tag pointmaze --envs pointmaze-medium,pointmaze-large --batches 1,128,1024,4096 ;;
-      antmaze)     run bench/env_speed.py --tag antmaze --envs antmaze-large,antmaze-medium --batches 1,128,1024,4096 --antmaze-variants "" ;;
+      antmaze)     run bench/env_speed.py --tag antmaze --envs antmaze-large --batches 1,128,1024,4096 --antmaze-variants ""
+                   run bench/env_speed.py --tag antmaze_medium --envs antmaze-medium --batches 4096 ;;
       antvariants) run bench/env_speed.py --tag antvariants --envs antmaze-large --batches 4096 --no-vector ;;
       generator)   run bench/generate_speed.py --backend mjx --episodes 1000 ;;
-      mwspeed)     run bench/env_speed.py --tag mwspeed --envs pickplace,peginsert --batches 1,4096 --steps 20 ;;
+      mwspeed)     run bench/env_speed.py --tag mwspeed --envs pickplace,peginsert --batches 4096 --steps 20 ;;
       *) echo "unknown section $what" >&2 ;;
     esac
   done
