@@ -15,6 +15,7 @@ instead (the pre-fix baseline; the choice is process-wide, so it is one per run)
 Prints a table and writes JSON to ``$OUT/metaworld_policy_success.json`` (or ``--out``).
 GPU (lead):  source bench/gpu_env.sh && python bench/metaworld_policy_success.py
 Solver sweep (one env per call):  ... --envs pick-place-v3 --sweep --skip-cpu
+Other solver settings:            ... --variants "solver_iterations=50,ls_iterations=50"
 Throughput at a larger batch:     ... --tasks 1024 --skip-cpu   (MT1 seeds 0..20)
 CPU smoke:   python bench/metaworld_policy_success.py --tasks 2 --steps 5
 """
@@ -107,6 +108,18 @@ def run_cpu(task: str, rand_vecs: np.ndarray, steps: int) -> dict:
             "env_steps_per_s": round(len(rand_vecs) * steps / run_s, 1)}
 
 
+SWEEP = "tolerance=1e-6;ls_iterations=4;solver_iterations=4,ls_iterations=4"
+
+
+def _kwargs(item: str) -> dict:
+    """'solver_iterations=8,ls_iterations=20' -> {"solver_iterations": 8, ...}"""
+    out = {}
+    for part in item.split(","):
+        key, value = part.split("=")
+        out[key.strip()] = float(value) if key.strip() == "tolerance" else int(value)
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", type=int, default=50, help="seeded MT1 tasks per env (>= 50 on GPU)")
@@ -116,6 +129,9 @@ def main(argv=None):
     p.add_argument("--sweep", action="store_true",
                    help="also run solver variants (tolerance=1e-6; ls_iterations=4; iterations=4 + "
                         "ls_iterations=4): 3 extra compiles per env, run it per env")
+    p.add_argument("--variants", default="",
+                   help="';'-separated MetaWorld solver kwargs, each run as an extra MJX "
+                        "compile, e.g. 'solver_iterations=8,ls_iterations=20;tolerance=1e-6'")
     p.add_argument("--serial", action="store_true", help="no overlapping of compiles/CPU runs")
     p.add_argument("--box-box", default="c", choices=("c", "mjx"),
                    help="MJX box-box collider: C's algorithm (default) or MJX's own")
@@ -133,6 +149,10 @@ def main(argv=None):
               "box_box": args.box_box, "envs": {}}
     t_all = time.perf_counter()
     tasks = args.envs.split(",")
+    spec = args.variants
+    if args.sweep:
+        spec = ";".join(filter(None, [spec, SWEEP]))
+    variants = [(item, _kwargs(item)) for item in filter(None, spec.split(";"))]
     vecs = {task: mt1_tasks(task, args.tasks) for task in tasks}
     # Compiles (XLA, C++, GIL released) of both envs and the CPU references overlap in
     # threads: the GPU run of one scan is a single dispatch, so overlap barely touches it.
@@ -145,14 +165,10 @@ def main(argv=None):
                                               box_box=args.box_box)
             if not args.skip_cpu:
                 jobs[(task, "metaworld_cpu")] = pool.submit(run_cpu, task, vecs[task], args.steps)
-            if args.sweep:
-                for name, kw in (("tolerance=1e-6", {"tolerance": 1e-6}),
-                                 ("ls_iterations=4", {"ls_iterations": 4}),
-                                 ("iterations=4,ls_iterations=4",
-                                  {"solver_iterations": 4, "ls_iterations": 4})):
-                    jobs[(task, f"mjx[{name}]")] = pool.submit(run_mjx, task, vecs[task],
-                                                               args.steps, lock,
-                                                               box_box=args.box_box, **kw)
+            for name, kw in variants:
+                jobs[(task, f"mjx[{name}]")] = pool.submit(run_mjx, task, vecs[task],
+                                                           args.steps, lock,
+                                                           box_box=args.box_box, **kw)
         for (task, key), fut in jobs.items():
             result["envs"].setdefault(task, {})[key] = fut.result()
     for task, entry in result["envs"].items():
