@@ -123,6 +123,39 @@ def test_scripted_policy_success_close_to_metaworld(cpu):
     assert ours >= 0.7
 
 
+def _noisy_scripted_obs(env, rand_vec, noise, seed, steps=200):
+    policy, rng = mw.scripted_policy(env.task, xp=np), np.random.default_rng(seed)
+    s, obs = env.reset_to_task(rand_vec), []
+    for _ in range(steps):
+        a = np.clip(policy(np.asarray(s.obs, np.float64)) + noise * rng.normal(size=4), -1, 1)
+        s = env.step(s, a.astype(np.float32))
+        obs.append(np.asarray(s.obs))
+    return np.array(obs)
+
+
+def test_mjx_solver_cap_is_exact_in_plain_mujoco(cpu):
+    """MJX's default iteration cap (MJX_SOLVER) does not change metaworld's physics: plain
+    MuJoCo capped gives the same observations as metaworld's 50 / 50 on noisy scripted
+    episodes (contact-rich: grasps, pushes, drops), while a lower cap does not."""
+    capped = mw.MetaWorld(cpu.task, backend="mujoco", solver_iterations=mw.MJX_SOLVER[0],
+                          ls_iterations=mw.MJX_SOLVER[1])
+    low = mw.MetaWorld(cpu.task, backend="mujoco", solver_iterations=2, ls_iterations=4)
+    worst_capped, worst_low = 0.0, 0.0
+    for i, noise in enumerate((0.0, 1.0)):
+        ref = _noisy_scripted_obs(cpu, cpu.rand_vecs[i], noise, i)
+        worst_capped = max(worst_capped, np.abs(_noisy_scripted_obs(capped, cpu.rand_vecs[i], noise, i) - ref).max())
+        worst_low = max(worst_low, np.abs(_noisy_scripted_obs(low, cpu.rand_vecs[i], noise, i) - ref).max())
+    assert worst_capped <= 1e-6, worst_capped
+    assert worst_low > 1e-4, worst_low  # the check can tell a too-low cap apart
+
+
+def test_mjx_backend_gets_the_solver_cap():
+    m = mw.MetaWorld("pick-place-v3", backend="mjx").mj_model
+    assert (m.opt.iterations, m.opt.ls_iterations) == mw.MJX_SOLVER
+    m = mw.MetaWorld("pick-place-v3", backend="mujoco").mj_model
+    assert (m.opt.iterations, m.opt.ls_iterations) == (50, 50)   # metaworld's own
+
+
 def test_reset_picks_mt1_tasks(cpu):
     s = cpu.reset(jax.random.PRNGKey(3))
     i = int(s.info["task_index"])

@@ -71,8 +71,16 @@ What is changed (and why)
    installed). The plain-MuJoCo backend is unchanged.
 
 Solver: metaworld's options (Newton, 50 iterations, 50 line-search iterations, tolerance
-1e-10, elliptic cones) are kept by default for fidelity; ``solver_iterations``,
-``ls_iterations`` and ``tolerance`` override them (speed experiments, see docs).
+1e-10, elliptic cones). The plain-MuJoCo backend keeps them. MJX only (decision,
+2026-12-14): with ``None`` the iterations are capped at :data:`MJX_SOLVER` = 10 Newton /
+20 line-search. Why: float32 MJX never meets tolerance 1e-10, so without a cap every
+substep runs all 50 x 50, and under ``vmap`` the batch pays the slowest env's count.
+Evidence that the cap changes nothing: plain MuJoCo capped at (10, 20) gives observations
+identical (max |diff| 0.0) to metaworld's settings on all 50 MT1 tasks of each env x 200
+steps under the scripted policy with action noise 0, 0.3 and 1.0 (N(0, sigma^2), clipped);
+(8, 20) differs by 7.5e-9 and (6, 20) by up to 0.12 (pick-place, noise 1.0), so fewer is not
+exact (test ``test_mjx_solver_cap_is_exact_in_plain_mujoco``). ``tolerance`` is kept.
+Explicit ``solver_iterations`` / ``ls_iterations`` / ``tolerance`` apply to both backends.
 """
 
 from __future__ import annotations
@@ -91,9 +99,11 @@ from dcsl_jax.envs.core import MjEnv, MjxBackend, MujocoBackend, State
 from dcsl_jax.envs.mjx_box_box import box_box_collider, c_box_box_installed, install_c_box_box
 
 __all__ = ["MetaWorld", "make", "scripted_policy", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH",
+           "MJX_SOLVER",
            "OBS_SIZE", "contact_census", "install_c_box_box", "box_box_collider"]
 
 EPISODE_LENGTH = 200
+MJX_SOLVER = (10, 20)  # MJX caps (Newton, line-search iterations); module docstring "Solver"
 OBS_SIZE = 39
 FRAME_SKIP = 5
 ACTION_SCALE = 1.0 / 100
@@ -340,6 +350,9 @@ class MetaWorld(MjEnv):
             raise ValueError(f"unknown metaworld task {task!r}; known: {', '.join(TASKS)}")
         self.task = task
         self.spec = TASKS[task]
+        if backend == "mjx":  # None = the MJX cap (module docstring, "Solver")
+            solver_iterations = MJX_SOLVER[0] if solver_iterations is None else solver_iterations
+            ls_iterations = MJX_SOLVER[1] if ls_iterations is None else ls_iterations
         m = build_model(task, contacts=contacts, solver_iterations=solver_iterations,
                         ls_iterations=ls_iterations, tolerance=tolerance, peg_vs_box=peg_vs_box)
         # MjEnv.__init__ would build the stock backend; ours adds the kinematics pass.
