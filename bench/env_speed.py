@@ -130,6 +130,8 @@ def main():
                          "mjx_<batch> rows")
     ap.add_argument("--variant-batch", type=int, default=4096)
     ap.add_argument("--no-vector", action="store_true")
+    ap.add_argument("--cpu-only", action="store_true",
+                    help="only the plain-MuJoCo and vector-env baselines (no MJX rows)")
     ap.add_argument("--tag", default="", help="JSON file name suffix: env_speed_<tag>.json")
     ap.add_argument("--stock-rk4", action="store_true",
                     help="skip the rolled-RK4 patch (envs/mjx_fixes.py): compare compile times")
@@ -165,8 +167,8 @@ def main():
             print(f"skip {name}: {e}")
             continue
         r = results["envs"][name] = {}
-        env = make_env(name, backend="mjx")
-        for b in batches:
+        env = None if args.cpu_only else make_env(name, backend="mjx")
+        for b in ([] if args.cpu_only else batches):
             if time.time() - t_start > args.budget_s:
                 r[f"mjx_{b}"] = {"skipped": "time budget"}; continue
             r[f"mjx_{b}"] = _mjx_rate(env, b, steps, torso_z=name.startswith("antmaze"))
@@ -181,7 +183,7 @@ def main():
         best = max((v["steps_per_s"] for k, v in r.items() if k.startswith("mjx_") and "steps_per_s" in v), default=None)
         if best and "gym_vector" in r:
             r["mjx_best_over_vector"] = best / r["gym_vector"]["steps_per_s"]
-        if name == "antmaze-large":
+        if name == "antmaze-large" and not args.cpu_only:
             vb = 8 if args.quick else args.variant_batch
             for label, kw in _variants(args.antmaze_variants):
                 if time.time() - t_start > args.budget_s:

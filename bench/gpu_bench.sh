@@ -10,14 +10,26 @@
 #   antmaze    antmaze-large env speed at 1/128/1024/4096 envs, medium at 4096 (~4 min)
 #   antvariants antmaze-large wall/solver designs at 4096 envs           (~4 min)
 #   generator  batched MJX antmaze-large generator, 1000 episodes        (~1-2 min)
+#   mwvector   pick-place / peg-insert CPU baselines only (1 proc, vector)  (~1 min)
 #   mwspeed    pick-place / peg-insert env speed at 4096 envs (B=50: mwsuccess) (~5 min)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
+#   e.g. BENCH_DEADLINE=570 bash bench/gpu_bench.sh mwsuccess pointmaze generator mwvector
 set -uo pipefail
 source bench/gpu_env.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-run() { echo "== $*"; timeout "${BENCH_TIMEOUT:-400}" python3 "$@" || echo "!! failed: $*"; }
+# BENCH_DEADLINE (s after this script starts, optional): no run may end later; a run that
+# would have < 20 s is skipped (for a device call's 600 s limit).
+run() {
+  local t=${BENCH_TIMEOUT:-400}
+  if [ -n "${BENCH_DEADLINE:-}" ]; then
+    local left=$((BENCH_DEADLINE - SECONDS))
+    [ "$left" -lt 20 ] && { echo "!! skipped (deadline): $*"; return; }
+    [ "$left" -lt "$t" ] && t=$left
+  fi
+  echo "== $* (timeout ${t}s)"; timeout "$t" python3 "$@" || echo "!! failed: $*"
+}
 sections=("${@:-all}")
 expand() {
   case "$1" in
@@ -36,6 +48,7 @@ for s in "${sections[@]}"; do
                    run bench/env_speed.py --tag antmaze_medium --envs antmaze-medium --batches 4096 ;;
       antvariants) run bench/env_speed.py --tag antvariants --envs antmaze-large --batches 4096 --no-vector ;;
       generator)   run bench/generate_speed.py --backend mjx --episodes 1000 ;;
+      mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
       mwspeed)     run bench/env_speed.py --tag mwspeed --envs pickplace,peginsert --batches 4096 --steps 20 ;;
       *) echo "unknown section $what" >&2 ;;
     esac
