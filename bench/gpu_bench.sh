@@ -10,6 +10,7 @@
 #   antmaze    antmaze-large env speed at 1/128/1024/4096 envs, medium at 4096 (~4 min)
 #   antvariants antmaze-large wall/solver designs at 4096 envs           (~4 min)
 #   generator  batched MJX antmaze-large generator, 1000 episodes        (~1-2 min)
+#   mwhull     peg-insert success + speed with a smaller hand hull (A/B, ×50) (~5 min)
 #   mwvector   pick-place / peg-insert CPU baselines only (1 proc, vector)  (~1 min)
 #   mwspeed    pick-place / peg-insert env speed at 4096 envs (B=50: mwsuccess) (~5 min)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
@@ -48,6 +49,7 @@ for s in "${sections[@]}"; do
                    run bench/env_speed.py --tag antmaze_medium --envs antmaze-medium --batches 4096 ;;
       antvariants) run bench/env_speed.py --tag antvariants --envs antmaze-large --batches 4096 --no-vector ;;
       generator)   run bench/generate_speed.py --backend mjx --episodes 1000 ;;
+      mwhull)      run bench/metaworld_policy_success.py --envs peg-insert-side-v3 --skip-cpu --variants "hand_hull=128;hand_hull=64" ;;
       mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
       mwspeed)     run bench/env_speed.py --tag mwspeed --envs pickplace,peginsert --batches 4096 --steps 20 ;;
       *) echo "unknown section $what" >&2 ;;

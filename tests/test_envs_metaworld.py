@@ -328,3 +328,17 @@ def test_mjx_peg_insert_scripted_succeeds():
         if won:
             break
     assert won == 1.0
+
+
+def test_hand_hull_switch_limits_the_collision_hull():
+    """The hand_hull experiment switch (off by default) shrinks only the hand's hull."""
+    import mujoco
+
+    def hull_vertices(m):
+        g = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and (m.geom_contype[g] | m.geom_conaffinity[g])]
+        assert len(g) == 1
+        return int(m.mesh_graph[m.mesh_graphadr[m.geom_dataid[g[0]]]])
+    default = mw.build_model("peg-insert-side-v3")
+    small = mw.build_model("peg-insert-side-v3", hand_hull=64)
+    assert hull_vertices(default) == 883 and hull_vertices(small) == 64
+    assert default.nmeshvert == small.nmeshvert        # the mesh itself is unchanged

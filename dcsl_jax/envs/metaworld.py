@@ -126,6 +126,7 @@ PARTNERS = {
     HAND: BOX,
     BOX: OBJECT | GRIPPER | HAND,
 }
+HAND_COLLISION_MESH = "eGripperBase"  # the hand's colliding mesh (build_model's hand_hull)
 GRIPPER_GEOMS = ("rightclaw_it", "rightpad_geom", "leftclaw_it", "leftpad_geom")
 
 
@@ -183,14 +184,22 @@ def _geom_group(m: mujoco.MjModel, g: int) -> int:
 
 def build_model(task: str, *, contacts: str = "pruned", solver_iterations: int | None = None,
                 ls_iterations: int | None = None, tolerance: float | None = None,
-                peg_vs_box: str = "box") -> mujoco.MjModel:
+                peg_vs_box: str = "box", hand_hull: int | None = None) -> mujoco.MjModel:
     """Metaworld's MJCF for ``task`` with the MJX changes of the module docstring.
 
     contacts: "pruned" (default, masks from the contact census) or "original"
     (metaworld's masks; pick-place still gets the box stand-in).
+    hand_hull: EXPERIMENT, off by default (None = metaworld's mesh): limit the collision
+    hull of the hand mesh ("eGripperBase", 883 hull vertices) to this many vertices
+    (MuJoCo's ``maxhullvert``; both backends). Its 7 pairs with the peg-insert hole block
+    are ~80 % of that env's MJX collision time on the CPU. Not exact: plain MuJoCo with 64
+    or 128 vertices changed no episode's success on 50 tasks x noise 0 / 0.3 / 1.0, but
+    moved observations by up to 1.8e-3 in 10-40 of 50 episodes (docs/envs_metaworld.md).
     """
     spec_t = TASKS[task]
     spec = mujoco.MjSpec.from_file(_xml_path(spec_t))
+    if hand_hull is not None:
+        spec.mesh(HAND_COLLISION_MESH).maxhullvert = int(hand_hull)
     if task == "pick-place-v3":
         g = spec.geom("objGeom")
         g.type = mujoco.mjtGeom.mjGEOM_BOX
@@ -345,7 +354,7 @@ class MetaWorld(MjEnv):
                  contacts: str = "pruned", task_seed: int = 0,
                  rand_vecs: np.ndarray | None = None, solver_iterations: int | None = None,
                  ls_iterations: int | None = None, tolerance: float | None = None,
-                 peg_vs_box: str = "box", box_box: str = "c"):
+                 peg_vs_box: str = "box", box_box: str = "c", hand_hull: int | None = None):
         if task not in TASKS:
             raise ValueError(f"unknown metaworld task {task!r}; known: {', '.join(TASKS)}")
         self.task = task
@@ -354,7 +363,8 @@ class MetaWorld(MjEnv):
             solver_iterations = MJX_SOLVER[0] if solver_iterations is None else solver_iterations
             ls_iterations = MJX_SOLVER[1] if ls_iterations is None else ls_iterations
         m = build_model(task, contacts=contacts, solver_iterations=solver_iterations,
-                        ls_iterations=ls_iterations, tolerance=tolerance, peg_vs_box=peg_vs_box)
+                        ls_iterations=ls_iterations, tolerance=tolerance, peg_vs_box=peg_vs_box,
+                        hand_hull=hand_hull)
         # MjEnv.__init__ would build the stock backend; ours adds the kinematics pass.
         self.mj_model = m
         self.frame_skip = FRAME_SKIP
