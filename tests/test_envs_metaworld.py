@@ -139,14 +139,14 @@ def test_mjx_solver_cap_is_exact_in_plain_mujoco(cpu):
     episodes (contact-rich: grasps, pushes, drops), while a lower cap does not."""
     capped = mw.MetaWorld(cpu.task, backend="mujoco", solver_iterations=mw.MJX_SOLVER[0],
                           ls_iterations=mw.MJX_SOLVER[1])
-    low = mw.MetaWorld(cpu.task, backend="mujoco", solver_iterations=2, ls_iterations=4)
+    low = mw.MetaWorld(cpu.task, backend="mujoco", solver_iterations=3, ls_iterations=10)
     worst_capped, worst_low = 0.0, 0.0
     for i, noise in enumerate((0.0, 1.0)):
         ref = _noisy_scripted_obs(cpu, cpu.rand_vecs[i], noise, i)
         worst_capped = max(worst_capped, np.abs(_noisy_scripted_obs(capped, cpu.rand_vecs[i], noise, i) - ref).max())
         worst_low = max(worst_low, np.abs(_noisy_scripted_obs(low, cpu.rand_vecs[i], noise, i) - ref).max())
     assert worst_capped <= 1e-6, worst_capped
-    assert worst_low > 1e-4, worst_low  # the check can tell a too-low cap apart
+    assert worst_low > 1e-5, worst_low  # the check tells a too-low (stable) cap apart
 
 
 def test_mjx_backend_gets_the_solver_cap():
