@@ -155,9 +155,11 @@ def main():
     out = Path(os.environ["OUT"]) if os.environ.get("OUT") else Path(__file__).parent / "results"
     out.mkdir(parents=True, exist_ok=True)
 
+    suffix = "".join(f"_{t}" for t in (args.tag, "stockrk4" if args.stock_rk4 else "") if t)
+    path = out / f"env_speed{suffix}.json"
+
     def save():  # after every measurement: a run cut off by a time limit keeps its rows
         path.write_text(json.dumps(results, indent=2))
-    path = out / ("env_speed" + "".join(f"_{t}" for t in (args.tag, "stockrk4" * args.stock_rk4) if t) + ".json")
     for name in args.envs.split(","):
         module = ENVS[name][0]
         try:

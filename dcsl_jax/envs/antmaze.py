@@ -124,7 +124,7 @@ import jax
 import mujoco
 import numpy as np
 
-from dcsl_jax.envs.core import MjEnv, State, with_mjx_numerics
+from dcsl_jax.envs.core import MjEnv, State, solver_iterations_for, with_mjx_numerics
 
 R, G = "r", "g"
 
@@ -419,10 +419,11 @@ class AntMaze(MjEnv):
                  terminate_on_success: bool = True, goal_noise: bool = True):
         if maze not in MAZES:
             raise ValueError(f"maze must be one of {tuple(MAZES)}, got {maze!r}")
-        if backend == "mjx":  # None = the MJX cap (module docstring, "Solver")
-            solver_iterations = MJX_SOLVER[0] if solver_iterations is None else solver_iterations
-            ls_iterations = MJX_SOLVER[1] if ls_iterations is None else ls_iterations
-            max_contacts = MJX_MAX_CONTACTS if max_contacts is None else max_contacts
+        # None = the MJX caps (module docstring, "Solver" and "Contact slots")
+        solver_iterations, ls_iterations = solver_iterations_for(
+            backend, MJX_SOLVER, solver_iterations, ls_iterations)
+        if backend == "mjx" and max_contacts is None:
+            max_contacts = MJX_MAX_CONTACTS
         xml = ant_maze_xml(maze, walls, wall_colliders, solver_iterations, ls_iterations,
                            max_contacts)
         super().__init__(mujoco.MjModel.from_xml_string(xml), backend=backend,

@@ -97,6 +97,7 @@ __all__ = [
     "GymnasiumEnv",
     "wrap_for_training",
     "with_mjx_numerics",
+    "solver_iterations_for",
     "BACKENDS",
 ]
 
@@ -292,6 +293,20 @@ def with_mjx_numerics(xml: str, **numerics: int) -> str:
     if not sep:
         raise ValueError("not an MJCF document (no closing </mujoco>)")
     return f"{head}  <custom>{custom}</custom>\n{sep}{tail}"
+
+
+def solver_iterations_for(backend: str, mjx_cap: tuple[int, int],
+                          solver_iterations: int | None = None,
+                          ls_iterations: int | None = None) -> tuple[int | None, int | None]:
+    """(Newton, line-search) iteration limits for an env's model. Explicit values win on
+    both backends; ``None`` means the env's exact MJX cap under MJX (``mjx_cap``: float32
+    MJX never meets the models' tolerances, so a vmapped batch would run every allowed
+    iteration; each env module documents why its cap is exact) and the model's own
+    setting in plain MuJoCo (``None`` returned)."""
+    if backend != "mjx":
+        return solver_iterations, ls_iterations
+    return (mjx_cap[0] if solver_iterations is None else solver_iterations,
+            mjx_cap[1] if ls_iterations is None else ls_iterations)
 
 
 def make_backend(name: str, mj_model, frame_skip: int):

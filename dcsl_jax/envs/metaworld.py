@@ -95,7 +95,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from dcsl_jax.envs.core import MjEnv, MjxBackend, MujocoBackend, State
+from dcsl_jax.envs.core import MjEnv, MjxBackend, MujocoBackend, State, solver_iterations_for
 from dcsl_jax.envs.mjx_box_box import box_box_collider, c_box_box_installed, install_c_box_box
 
 __all__ = ["MetaWorld", "make", "scripted_policy", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH",
@@ -359,9 +359,8 @@ class MetaWorld(MjEnv):
             raise ValueError(f"unknown metaworld task {task!r}; known: {', '.join(TASKS)}")
         self.task = task
         self.spec = TASKS[task]
-        if backend == "mjx":  # None = the MJX cap (module docstring, "Solver")
-            solver_iterations = MJX_SOLVER[0] if solver_iterations is None else solver_iterations
-            ls_iterations = MJX_SOLVER[1] if ls_iterations is None else ls_iterations
+        solver_iterations, ls_iterations = solver_iterations_for(  # module docstring, "Solver"
+            backend, MJX_SOLVER, solver_iterations, ls_iterations)
         m = build_model(task, contacts=contacts, solver_iterations=solver_iterations,
                         ls_iterations=ls_iterations, tolerance=tolerance, peg_vs_box=peg_vs_box,
                         hand_hull=hand_hull)

@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from dcsl_jax.envs.core import MjEnv, State, with_mjx_numerics
+from dcsl_jax.envs.core import MjEnv, State, solver_iterations_for, with_mjx_numerics
 
 __all__ = ["PointMaze", "make", "maze_xml", "SUCCESS_DISTANCE", "EPISODE_LENGTHS"]
 
@@ -99,8 +99,9 @@ class PointMaze(MjEnv):
         if backend == "mjx":  # MJX-only settings, exact on this model (module docstring)
             xml = with_mjx_numerics(xml, max_geom_pairs=MJX_MAX_GEOM_PAIRS)
         model = mujoco.MjModel.from_xml_string(xml)
-        if backend == "mjx":
-            model.opt.iterations, model.opt.ls_iterations = MJX_SOLVER
+        iterations, ls_iterations = solver_iterations_for(backend, MJX_SOLVER)
+        if iterations is not None:
+            model.opt.iterations, model.opt.ls_iterations = iterations, ls_iterations
         super().__init__(model, backend=backend, frame_skip=1)
         self.maze = maze
         self.maze_map = maze_map

@@ -95,8 +95,7 @@ def normalize_backend(name: str, backend: str | None) -> str | None:
         return None
     if backend not in BACKENDS:
         raise ValueError(f"generator backend must be one of {BACKENDS}, got {backend!r}")
-    module_name, function_name, _ = generator_spec(name)
-    function = getattr(importlib.import_module(module_name), function_name)
+    function, _, _ = load_generator(name)
     if "backend" not in inspect.signature(function).parameters:
         mjx_ones = sorted(n for n in GENERATORS if n.startswith("antmaze"))
         raise ValueError(f"generator {name!r} has no {backend!r} backend (plain MuJoCo only); "
@@ -114,7 +113,7 @@ def generate(name: str, path: str | os.PathLike, *, episodes: int | None = None,
     the generic ones.
     """
     from dcsl_jax.data.d4rl import write_d4rl
-    backend = normalize_backend(name, backend)
+    backend = normalize_backend(name, backend)  # idempotent: ensure_dataset's value passes
     function, kwargs, module = load_generator(name)
     if backend is not None:
         kwargs["backend"] = backend
@@ -157,5 +156,6 @@ def ensure_dataset(name: str, data_dir: str | os.PathLike | None = None, *,
     return generate(name, path, episodes=episodes, seed=seed, progress=progress, backend=backend)
 
 
-__all__ = ["BACKENDS", "GENERATORS", "UnknownGeneratorError", "normalize_backend", "default_data_dir", "dataset_filename",
-           "ensure_dataset", "generate", "generator_spec", "load_generator"]
+__all__ = ["BACKENDS", "GENERATORS", "UnknownGeneratorError", "default_data_dir",
+           "dataset_filename", "ensure_dataset", "generate", "generator_spec",
+           "load_generator", "normalize_backend"]
