@@ -7,12 +7,15 @@
 #   core       extract + relabel speed                                   (~5 min)
 #   mwsuccess  Meta-World scripted-policy success, 50 MT1 tasks per env  (~4-5 min)
 #   pointmaze  pointmaze-medium/large env speed at 1/128/1024/4096 envs  (~2 min)
-#   antmaze    antmaze-large env speed at 1/128/1024/4096 envs, medium at 4096 (~4 min)
+#   antmaze    antmaze-large env speed at 1/128/1024/4096 envs + CPU baselines   (~3-4 min)
+#   antmedium  antmaze-medium env speed at 1/128/1024/4096 envs + CPU baselines (~3-4 min)
 #   antvariants antmaze-large wall/solver designs at 4096 envs           (~4 min)
 #   generator  batched MJX antmaze-large generator, 1000 episodes        (~1-2 min)
 #   mwhull     peg-insert success + speed with a smaller hand hull (A/B, ×50) (~5 min)
 #   mwvector   pick-place / peg-insert CPU baselines only (1 proc, vector)  (~1 min)
-#   mwspeed    pick-place / peg-insert env speed at 4096 envs (B=50: mwsuccess) (~5 min)
+#   pickspeed  pick-place env speed at 1024/4096 envs + CPU baselines       (~3 min)
+#   pegspeed   peg-insert env speed at 4096 envs, 5-step rollouts (slow step) (~3-5 min)
+#   mwspeed    pickspeed pegspeed (B=50: mwsuccess)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
@@ -34,8 +37,9 @@ run() {
 sections=("${@:-all}")
 expand() {
   case "$1" in
-    envs) echo pointmaze antmaze generator mwspeed ;;
-    all)  echo core mwsuccess pointmaze antmaze antvariants generator mwspeed ;;
+    envs)    echo pointmaze antmaze antmedium generator pickspeed pegspeed ;;
+    mwspeed) echo pickspeed pegspeed ;;
+    all)     echo core mwsuccess pointmaze antmaze antmedium antvariants generator pickspeed pegspeed ;;
     *)    echo "$1" ;;
   esac
 }
@@ -45,13 +49,14 @@ for s in "${sections[@]}"; do
       core)        run bench/extract_speed.py; run bench/relabel_speed.py ;;
       mwsuccess)   run bench/metaworld_policy_success.py ;;
       pointmaze)   run bench/env_speed.py --tag pointmaze --envs pointmaze-medium,pointmaze-large --batches 1,128,1024,4096 ;;
-      antmaze)     run bench/env_speed.py --tag antmaze --envs antmaze-large --batches 1,128,1024,4096 --antmaze-variants ""
-                   run bench/env_speed.py --tag antmaze_medium --envs antmaze-medium --batches 4096 ;;
+      antmaze)     run bench/env_speed.py --tag antmaze --envs antmaze-large --batches 1,128,1024,4096 --antmaze-variants "" ;;
       antvariants) run bench/env_speed.py --tag antvariants --envs antmaze-large --batches 4096 --no-vector ;;
       generator)   run bench/generate_speed.py --backend mjx --episodes 1000 ;;
       mwhull)      run bench/metaworld_policy_success.py --envs peg-insert-side-v3 --skip-cpu --variants "hand_hull=128;hand_hull=64" ;;
       mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
-      mwspeed)     run bench/env_speed.py --tag mwspeed --envs pickplace,peginsert --batches 4096 --steps 20 ;;
+      antmedium)   run bench/env_speed.py --tag antmedium --envs antmaze-medium --batches 1,128,1024,4096 ;;
+      pickspeed)   run bench/env_speed.py --tag pickspeed --envs pickplace --batches 1024,4096 --steps 20 ;;
+      pegspeed)    run bench/env_speed.py --tag pegspeed --envs peginsert --batches 4096 --steps 5 --budget-s 600 ;;
       *) echo "unknown section $what" >&2 ;;
     esac
   done
