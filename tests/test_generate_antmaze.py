@@ -119,11 +119,13 @@ def test_controller_and_waypoint_run_in_jnp():
 
 @pytest.mark.slow
 def test_mjx_generator_tracks_the_plain_mujoco_generator():
-    """backend="mjx" (vmapped episodes, padded last batch) draws the same episodes and
-    runs the same controller: same layout and goals, and over 30 steps the trajectories
-    stay within float32 tolerance of the plain-MuJoCo generator's (measured 1.5e-5)."""
+    """backend="mjx" (vmapped episodes, padded last batch, 7-step time chunks with a
+    padded last one) draws the same episodes and runs the same controller: same layout
+    and goals, and over 30 steps the trajectories stay within float32 tolerance of the
+    plain-MuJoCo generator's (measured 1.5e-5), so the state and the controller's clock
+    carry across chunks."""
     kw = dict(episodes=3, seed=3, progress=False, maze="medium", steps=30)
-    a, meta = generate(**kw, backend="mjx", batch=2)
+    a, meta = generate(**kw, backend="mjx", batch=2, chunk=7)
     c, _ = generate(**kw, processes=1)
     assert meta["backend"] == "mjx" and meta["all_finite"]
     for k in c:

@@ -337,26 +337,26 @@ def _worker_run(args):
                                 goal_cells)
 
 
-def mjx_episodes(env, table, plans: list, noise: float = ACTION_NOISE):
-    """The episodes of ``plans`` (from :func:`episode_plan`) as one jitted, vmapped MJX
-    rollout: the same controller, waypoints, noise and step order as :func:`run_episode`,
-    with ``env`` an MJX AntMaze (``terminate_on_success=False``). Returns the per-step
-    arrays batched over episodes. Not bit-identical to the plain-MuJoCo path: MJX runs in
-    float32 and the ant's contact dynamics are chaotic (docs/envs_antmaze.md), so the two
-    agree closely for the first steps and are statistically alike afterwards."""
+def mjx_rollout(env, table, noise: float = ACTION_NOISE):
+    """The jitted, vmapped pieces of the MJX generator for ``env`` (an MJX AntMaze with
+    ``terminate_on_success=False``): ``start(qpos, qvel, goal, wp_offset, gait) -> (carry,
+    points)`` and ``advance(carry, points, gait, t0, eps) -> (carry, (obs, act, rew))``, a
+    ``lax.scan`` over the steps ``t0 + arange(len(eps))``. The same controller, waypoints,
+    noise and step order as :func:`run_episode`. Built once per :func:`generate`, so every
+    batch of episodes reuses one compile."""
     import jax
     import jax.numpy as jnp
 
-    maze, steps = env.maze, plans[0]["noise"].shape[0]
-    stack = lambda key: jnp.asarray(np.stack([p[key] for p in plans]), jnp.float32)  # noqa: E731
-    gait = {k: jnp.asarray([p["gait"][k] for p in plans], jnp.float32) for k in plans[0]["gait"]}
+    maze = env.maze
 
-    def episode(qpos, qvel, goal, wp_offset, gait, eps):
+    def start(qpos, qvel, goal, wp_offset, gait):
         state = env.reset_to(qpos, qvel, goal)
         points = path_points(maze, table, state.info["goal"], wp_offset, jnp)
         target = waypoint(maze, points, state.data.qpos[:2], jnp)
         _, k0 = controller_action(gait, state.data.qpos, state.data.qvel, 0, target, None, jnp)
+        return (state, k0), points
 
+    def advance(carry, points, gait, t0, eps):
         def body(carry, x):
             state, k = carry
             t, e = x
@@ -366,13 +366,41 @@ def mjx_episodes(env, table, plans: list, noise: float = ACTION_NOISE):
             nxt = env.step(state, a)
             return (nxt, k), (state.obs, a, nxt.reward)
 
-        _, (obs, act, rew) = jax.lax.scan(body, (state, k0), (jnp.arange(steps), eps))
-        return obs, act, rew, state.info["goal"]
+        return jax.lax.scan(body, carry, (t0 + jnp.arange(eps.shape[0]), eps))
 
-    run = jax.jit(jax.vmap(episode))
-    obs, act, rew, goal = run(stack("qpos"), stack("qvel"), stack("goal"), stack("wp_offset"),
-                              gait, stack("noise"))
-    obs, act, rew, goal = (np.asarray(x) for x in (obs, act, rew, goal))
+    return jax.jit(jax.vmap(start)), jax.jit(jax.vmap(advance, in_axes=(0, 0, 0, None, 0)))
+
+
+def mjx_episodes(rollout, plans: list, chunk: int = 100, on_chunk=None):
+    """The episodes of ``plans`` (from :func:`episode_plan`) run together by ``rollout``
+    (:func:`mjx_rollout`); returns one dict per episode, as :func:`run_episode` does. Not
+    bit-identical to the plain-MuJoCo path: MJX runs in float32 and the ant's contact
+    dynamics are chaotic (docs/envs_antmaze.md), so the two agree closely for the first
+    steps and are statistically alike afterwards.
+
+    The episodes are scanned ``chunk`` steps per jitted call, the state carried between
+    calls, so ``on_chunk(n_steps)`` can report progress while the GPU works. The last chunk
+    is padded (zero noise, outputs dropped) rather than shorter: one compile for any episode
+    length. Chunking only splits the scan: 7- and 30-step chunks gave data equal within
+    1e-6 (CPU, 2026-12-14)."""
+    import jax.numpy as jnp
+
+    start, advance = rollout
+    steps = plans[0]["noise"].shape[0]
+    chunk = max(1, min(int(chunk), steps))
+    stack = lambda key: jnp.asarray(np.stack([p[key] for p in plans]), jnp.float32)  # noqa: E731
+    gait = {k: jnp.asarray([p["gait"][k] for p in plans], jnp.float32) for k in plans[0]["gait"]}
+    carry, points = start(stack("qpos"), stack("qvel"), stack("goal"), stack("wp_offset"), gait)
+    goal = np.asarray(carry[0].info["goal"])
+    padded = -(-steps // chunk) * chunk
+    noise = jnp.pad(stack("noise"), ((0, 0), (0, padded - steps), (0, 0)))
+    parts = []
+    for t0 in range(0, steps, chunk):
+        carry, out = advance(carry, points, gait, jnp.int32(t0), noise[:, t0:t0 + chunk])
+        parts.append(tuple(np.asarray(x) for x in out))
+        if on_chunk is not None:
+            on_chunk(min(chunk, steps - t0))
+    obs, act, rew = (np.concatenate(x, axis=1)[:, :steps] for x in zip(*parts))
     hit = rew > 0
     return [dict(observations=obs[i], actions=act[i], rewards=rew[i], qpos=obs[i, :, :15],
                  qvel=obs[i, :, 15:], goal=np.broadcast_to(goal[i], (steps, 2)).astype(np.float32),
@@ -384,7 +412,7 @@ def mjx_episodes(env, table, plans: list, noise: float = ACTION_NOISE):
 def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = True,
              maze: str = "large", steps: int = EPISODE_STEPS, noise: float = ACTION_NOISE,
              goal_cells: str = "d4rl", walls: str = "quadrant", processes: int | None = None,
-             backend: str = "mujoco", batch: int = 1000):
+             backend: str = "mujoco", batch: int = 1000, chunk: int = 100):
     """Generate an antmaze-``maze``-diverse-like dataset (contract generator signature).
 
     Returns (arrays in the write_d4rl layout, metadata with the goal-reaching rate).
@@ -392,7 +420,9 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     physics design ("quadrant" proxies are exact and equal to "full" in plain MuJoCo).
     ``backend="mujoco"`` (default): plain MuJoCo in worker processes, the reference.
     ``backend="mjx"``: ``batch`` episodes at a time in one vmapped MJX rollout
-    (:func:`mjx_episodes`; the GPU path): same draws and controller, float32 physics.
+    (:func:`mjx_rollout`, :func:`mjx_episodes`; the GPU path): same draws and controller, float32 physics,
+    scanned ``chunk`` steps per jitted call so the progress bar moves (data independent of
+    ``chunk``). The progress bar counts env steps for both backends.
     """
     from tqdm import tqdm
 
@@ -403,11 +433,12 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     jobs = [(seed, e, steps, noise, goal_cells) for e in range(episodes)]
     results: list = [None] * episodes
     t0 = time.time()
-    bar = tqdm(total=episodes, disable=not progress, desc=f"antmaze-{maze}", unit="ep")
+    bar = tqdm(total=episodes * steps, disable=not progress, desc=f"antmaze-{maze}",
+               unit="step", unit_scale=True)
     if backend == "mjx":
         from dcsl_jax.envs.antmaze import AntMaze, maze_walls
         env = AntMaze(maze, "mjx", walls=walls, terminate_on_success=False)
-        table = next_cell_table(maze_walls(maze))
+        rollout = mjx_rollout(env, next_cell_table(maze_walls(maze)), noise)
         processes = 0
         batch = max(1, min(int(batch), episodes))
         for lo in range(0, episodes, batch):
@@ -415,20 +446,20 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
                      for e in range(lo, min(lo + batch, episodes))]
             n_real = len(plans)
             plans += plans[-1:] * (batch - n_real)  # pad the last batch: one compile
-            results[lo:lo + n_real] = mjx_episodes(env, table, plans, noise)[:n_real]
-            bar.update(n_real)
+            results[lo:lo + n_real] = mjx_episodes(
+                rollout, plans, chunk, lambda k: bar.update(n_real * k))[:n_real]
     elif processes <= 1:
         _worker_init(maze, walls)
         for job in jobs:
             e, r = _worker_run(job)
             results[e] = r
-            bar.update(1)
+            bar.update(steps)
     else:
         ctx = mp.get_context("spawn")  # fork after jax init is unsafe
         with ctx.Pool(processes, initializer=_worker_init, initargs=(maze, walls)) as pool:
             for e, r in pool.imap_unordered(_worker_run, jobs):
                 results[e] = r
-                bar.update(1)
+                bar.update(steps)
     bar.close()
     seconds = time.time() - t0
     cat = lambda k: np.concatenate([r[k] for r in results])
