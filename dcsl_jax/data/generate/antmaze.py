@@ -381,8 +381,8 @@ def mjx_episodes(rollout, plans: list, chunk: int = 100, on_chunk=None):
     The episodes are scanned ``chunk`` steps per jitted call, the state carried between
     calls, so ``on_chunk(n_steps)`` can report progress while the GPU works. The last chunk
     is padded (zero noise, outputs dropped) rather than shorter: one compile for any episode
-    length. Chunking only splits the scan: 7- and 30-step chunks gave data equal within
-    1e-6 (CPU, 2026-12-14)."""
+    length. Chunking only splits the scan: 7-step (padded) and 30-step chunks gave
+    bit-identical data (CPU, 2026-12-15)."""
     import jax.numpy as jnp
 
     start, advance = rollout
@@ -420,9 +420,9 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     physics design ("quadrant" proxies are exact and equal to "full" in plain MuJoCo).
     ``backend="mujoco"`` (default): plain MuJoCo in worker processes, the reference.
     ``backend="mjx"``: ``batch`` episodes at a time in one vmapped MJX rollout
-    (:func:`mjx_rollout`, :func:`mjx_episodes`; the GPU path): same draws and controller, float32 physics,
-    scanned ``chunk`` steps per jitted call so the progress bar moves (data independent of
-    ``chunk``). The progress bar counts env steps for both backends.
+    (:func:`mjx_rollout`, :func:`mjx_episodes`; the GPU path): same draws and controller,
+    float32 physics, scanned ``chunk`` steps per jitted call so the progress bar moves (data
+    independent of ``chunk``). The progress bar counts env steps for both backends.
     """
     from tqdm import tqdm
 
