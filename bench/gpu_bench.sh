@@ -61,7 +61,7 @@ for s in "${sections[@]}"; do
       pegspeed)    run bench/env_speed.py --tag pegspeed --envs peginsert --batches 4096 --steps 5 --budget-s 600 ;;
       mwbest)      run bench/env_speed.py --tag pegspeed --envs peginsert --batches 4096 --steps 5 --budget-s 600
                    run bench/env_speed.py --tag pickspeed --envs pickplace --batches 4096,1024 --steps 20 \
-                       --budget-s $(( ${BENCH_DEADLINE:-100000} - SECONDS - 150 )) ;;
+                       --budget-s $(( ${BENCH_DEADLINE:-100000} - SECONDS > 151 ? ${BENCH_DEADLINE:-100000} - SECONDS - 150 : 1 )) ;;
       *) echo "unknown section $what" >&2 ;;
     esac
   done
