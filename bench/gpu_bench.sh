@@ -16,8 +16,8 @@
 #   pickspeed  pick-place env speed at 1024/4096 envs + CPU baselines       (~3 min)
 #   pegspeed   peg-insert env speed at 4096 envs, 5-step rollouts (slow step) (~3-5 min)
 #   mwspeed    pickspeed pegspeed (B=50: mwsuccess)
-#   mwbest     peg-insert at 4096, then pick-place at 4096 and (if >= 150 s of BENCH_DEADLINE
-#              are left after 4096) 1024, CPU baselines of both: one call (~6-9 min)
+#   mwbest     pick-place at 4096 (20-step rollouts), then peg-insert at 4096 (3-step
+#              rollouts), CPU baselines of both: the best-batch rows in one short call (~5-7 min)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
@@ -59,9 +59,8 @@ for s in "${sections[@]}"; do
       antmedium)   run bench/env_speed.py --tag antmedium --envs antmaze-medium --batches 1,128,1024,4096 ;;
       pickspeed)   run bench/env_speed.py --tag pickspeed --envs pickplace --batches 1024,4096 --steps 20 ;;
       pegspeed)    run bench/env_speed.py --tag pegspeed --envs peginsert --batches 4096 --steps 5 --budget-s 600 ;;
-      mwbest)      run bench/env_speed.py --tag pegspeed --envs peginsert --batches 4096 --steps 5 --budget-s 600
-                   run bench/env_speed.py --tag pickspeed --envs pickplace --batches 4096,1024 --steps 20 \
-                       --budget-s $(( ${BENCH_DEADLINE:-100000} - SECONDS > 151 ? ${BENCH_DEADLINE:-100000} - SECONDS - 150 : 1 )) ;;
+      mwbest)      run bench/env_speed.py --tag pickbest --envs pickplace --batches 4096 --steps 20
+                   run bench/env_speed.py --tag pegbest --envs peginsert --batches 4096 --steps 3 --budget-s 600 ;;
       *) echo "unknown section $what" >&2 ;;
     esac
   done
