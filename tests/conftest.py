@@ -4,6 +4,10 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
+
+cpu_workaround()  # before jax starts: MJX Meta-World on XLA:CPU (dcsl_jax/xla_flags.py)
+
 import jax
 import numpy as np
 import pytest
