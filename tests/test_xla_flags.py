@@ -26,3 +26,12 @@ def test_opt_out_user_setting_and_unknown_jaxlib_leave_the_env_alone():
 def test_the_suite_runs_with_the_flag():
     # conftest applies it before jax starts; the MJX Meta-World tests rely on its speed
     assert FLAG in os.environ.get("XLA_FLAGS", "") or os.environ.get("DCSL_XLA_CPU_FUSION_EMITTERS") == "1"
+
+
+def test_a_started_backend_is_detected():
+    # the late-call warning depends on reading jax's private backend table correctly
+    import jax.numpy as jnp
+
+    from dcsl_jax.xla_flags import _backend_started
+    (jnp.ones(2) + 1).block_until_ready()
+    assert _backend_started()
