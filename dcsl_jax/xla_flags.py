@@ -1,8 +1,9 @@
 """An XLA:CPU setting applied by the project's entry points before jax starts.
 
 XLA:CPU's fusion emitters (the default code generator for fused ops in jaxlib 0.10.2; not
-checked whether 0.11 keeps them on by default) compile MJX's kinematics of the Sawyer arm (Meta-World: 34 bodies, tree depth 13, ~14k
-scalar ops) into code that runs ~350x slower than the older emitters. Measured on the 2-core
+checked whether 0.11 keeps them on by default) compile MJX's kinematics of the Sawyer arm
+(Meta-World: 34 bodies, tree depth 13, ~14k scalar ops) into code that runs ~350x slower
+than the older emitters. Measured on the 2-core
 dev CPU, jax 0.10.2, 2026-12-15: `jit(mjx.kinematics)` 394 ms -> 1.1 ms per call; one MJX
 pick-place env step 0.110 -> 0.0071 s; `jit(vmap(step))` of 16 pick-place envs 20.3 ->
 0.074 s per batched step; AntMaze is unaffected (0.050 vs 0.048 s for 16 envs). Results agree
