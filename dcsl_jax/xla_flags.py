@@ -3,12 +3,12 @@
 XLA:CPU's fusion emitters (the default code generator for fused ops in jaxlib 0.10.2; not
 checked whether 0.11 keeps them on by default) compile MJX's kinematics of the Sawyer arm
 (Meta-World: 34 bodies, tree depth 13, ~14k scalar ops) into code that runs ~350x slower
-than the older emitters. Measured on the 2-core
-dev CPU, jax 0.10.2, 2026-12-15: `jit(mjx.kinematics)` 394 ms -> 1.1 ms per call; one MJX
-pick-place env step 0.110 -> 0.0071 s; `jit(vmap(step))` of 16 pick-place envs 20.3 ->
-0.074 s per batched step; AntMaze is unaffected (0.050 vs 0.048 s for 16 envs). Results agree
-to float32 rounding (max |obs diff| 1.2e-7 after 6 steps). This is why vmapped MJX Meta-World
-"crawled" on the CPU (docs/envs_metaworld.md).
+than the older emitters. Measured on the 2-core dev CPU, jax 0.10.2, 2026-12-15:
+`jit(mjx.kinematics)` 394 ms -> 1.1 ms per call; one MJX pick-place env step 0.110 -> 0.0071
+s; `jit(vmap(step))` of 16 pick-place envs 20.3 -> 0.074 s per batched step; AntMaze is
+unaffected (0.050 vs 0.048 s for 16 envs). Results agree to float32 rounding (max |obs diff|
+1.2e-7 after 6 steps). This is why vmapped MJX Meta-World "crawled" on the CPU
+(docs/envs_metaworld.md).
 
 XLA reads `XLA_FLAGS` once, when jax's CPU backend starts, so this must run before the first
 jax computation; `python -m dcsl_jax` and the test suite call it first thing. The flag exists
