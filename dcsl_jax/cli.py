@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from dcsl_jax.config import DEFAULT_PRESET, PRESETS, get_config
+from dcsl_jax.tasks import BACKENDS
 
 
 def _override(text: str):
@@ -51,7 +52,7 @@ def _parser() -> argparse.ArgumentParser:
     da.add_argument("--episodes", type=int, help="episodes (default: the generator's)")
     da.add_argument("--seed", type=int, default=0)
     da.add_argument("--data-dir", type=Path)
-    da.add_argument("--backend", choices=("mujoco", "mjx"),
+    da.add_argument("--backend", choices=BACKENDS,
                     help="simulator: plain MuJoCo on the CPU (default) or batched MJX "
                          "(antmaze; the GPU path, cached under its own file name)")
     da.add_argument("--no-progress", action="store_true")
@@ -85,7 +86,7 @@ def _data(args) -> int:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     from dcsl_jax.data.errors import DatasetError
-    from dcsl_jax.extract import RunDirError
+    from dcsl_jax.runner import RunDirError
     try:
         return {"extract": _extract, "data": _data}[args.command](args)
     except (DatasetError, RunDirError, ValueError, FileNotFoundError) as err:

@@ -13,6 +13,8 @@ import dataclasses
 import json
 from dataclasses import dataclass
 
+from dcsl_jax.tasks import BACKENDS, DEFAULT_TASK, TASKS, preset_fields
+
 
 @dataclass(frozen=True)
 class Config:
@@ -101,6 +103,8 @@ class Config:
             problems.append("state_encoder must be 'lstm_cell' or 'mlp'")
         if self.bc_scope not in ("window", "key_states"):
             problems.append("bc_scope must be 'window' or 'key_states'")
+        if self.generator_backend not in (None,) + BACKENDS:
+            problems.append(f"generator_backend must be None or one of {BACKENDS}")
         if any(d < 0 or d >= self.obs_dim for d in self.termination_dims):
             problems.append("termination_dims must index the observation")
         if problems:
@@ -129,38 +133,11 @@ class Config:
         return cls(**kwargs)
 
 
-# Termination dims (appendix C.1). AntMaze: the paper says "14 dimensions" but names x, y,
-# torso z, the quaternion (4) and one hip angle per leg (4) = 11; we follow the named list
-# (D4RL obs: qpos = x y z qw qx qy qz hip1 ankle1 hip2 ankle2 hip3 ankle3 hip4 ankle4).
-# Kitchen: "9 joint positions and velocities (18)", but obs[:30] holds no velocities; we
-# take obs[:18] (robot qpos + the first object qpos), the first 18 dims of the kept state.
-# Pick-place: hand xyz + gripper opening = metaworld obs[0:4].
-_ANT_TERMINATION = (0, 1, 2, 3, 4, 5, 6, 7, 9, 11, 13)
-
-_ANTMAZE = dict(obs_dim=29, action_dim=8, batch_size=256, skill_dim=5,
-                termination_dims=_ANT_TERMINATION, termination_threshold=0.5,
-                minari_obs_keys=("achieved_goal", "observation"))
-_PICKPLACE = dict(obs_dim=18, action_dim=4, obs_slice=18, batch_size=128, skill_dim=2,
-                  termination_dims=(0, 1, 2, 3), termination_threshold=0.02)
-
-PRESETS: dict[str, dict] = {
-    "pointmaze-medium": dict(env="pointmaze-medium", generator="pointmaze-medium", obs_dim=4,
-                             action_dim=2, batch_size=256, skill_dim=5, termination_dims=(0, 1),
-                             termination_threshold=0.1, minari_obs_keys=("observation",)),
-    "pointmaze-large": dict(env="pointmaze-large", generator="pointmaze-large", obs_dim=4,
-                            action_dim=2, batch_size=256, skill_dim=5, termination_dims=(0, 1),
-                            termination_threshold=0.1, minari_obs_keys=("observation",)),
-    "antmaze-medium": dict(env="antmaze-medium", generator="antmaze-medium", **_ANTMAZE),
-    "antmaze-large": dict(env="antmaze-large", generator="antmaze-large", **_ANTMAZE),
-    "kitchen": dict(env="kitchen", generator=None, obs_dim=30, action_dim=9, obs_slice=30,
-                    batch_size=256, skill_dim=5, termination_dims=tuple(range(18)),
-                    termination_threshold=0.1),
-    **{f"pickplace-{q}": dict(env=f"pickplace-{q}", generator=f"pickplace-{q}", **_PICKPLACE)
-       for q in ("me", "mr", "rp")},
-    **{f"peginsert-{q}": dict(env=f"peginsert-{q}", generator=f"peginsert-{q}", **_PICKPLACE)
-       for q in ("me", "mr", "rp")},
-}
-DEFAULT_PRESET = "pointmaze-medium"
+# One row per task in dcsl_jax/tasks.py (env, generator, dims, termination, batch, skill
+# dim); the values of the paper's table that are the same for every task are the defaults
+# of Config above.
+PRESETS: dict[str, dict] = {name: preset_fields(name) for name in TASKS}
+DEFAULT_PRESET = DEFAULT_TASK
 
 
 def get_config(preset: str = DEFAULT_PRESET, **overrides) -> Config:

@@ -1,21 +1,16 @@
 """Skill extraction (Algorithm 1): train state, jitted train step, lax.scan chunks,
-periodic relabel, and the host loop that logs, checkpoints and resumes.
+periodic relabel, and the Stage that the shared runner (dcsl_jax/runner.py) drives.
 
 The device side is pure: `train_step(state, dataset, cfg)` and
 `train_chunk(state, dataset, cfg, num_active)` are jitted once per Config. The host loop
-(`extract`) only moves metrics off the device once per chunk. Relabeling (every
+(the runner) only moves metrics off the device once per chunk. Relabeling (every
 cfg.relabel_every steps, after that step's update, as in Algorithm 1) and checkpoints fall
 on chunk boundaries: cfg.chunk_steps divides both intervals. A final partial chunk runs
 the same compiled scan with the surplus steps masked out (no recompile).
 """
 from __future__ import annotations
 
-import csv
-import dataclasses
 import functools
-import json
-import os
-import time
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -110,71 +105,39 @@ def lengths_summary(lengths, dataset: Dataset) -> dict:
     return length_stats(lengths, valid_starts(dataset, lengths))
 
 
-# ====================================================================== host loop
+# ====================================================================== the stage
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "skill_lengths.png",
              "training_curves.png", "skill_lengths.npy", "summary.txt")
 
 
-class RunDirError(ValueError):
-    """The run directory cannot be used as asked (nothing in it was changed)."""
+def make_stage(cfg: Config, dataset: Dataset) -> "Stage":
+    """Skill extraction as a runner Stage: chunks of cfg.chunk_steps updates, a relabel
+    after every chunk that ends on a multiple of cfg.relabel_every."""
+    from dcsl_jax.runner import Stage
 
+    def advance(state, n):
+        state, metrics = train_chunk(state, dataset, cfg, jnp.int32(n))
+        if cfg.use_relabel and int(state.step) % cfg.relabel_every == 0:
+            state = relabel_state(state, dataset, cfg)
+        row = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        row.update({k: float(v) for k, v in
+                    jax.device_get(lengths_summary(state.lengths, dataset)).items()})
+        return state, row
 
-def _prepare_run_dir(run_dir: Path, cfg: Config, resume: bool) -> None:
-    config_file = run_dir / "config.json"
-    if resume:
-        if not config_file.exists():
-            raise RunDirError(f"{run_dir}: nothing to resume (no config.json)")
-        saved = Config.from_json(config_file.read_text())
-        differs = [f.name for f in dataclasses.fields(Config)
-                   if f.name != "steps" and getattr(saved, f.name) != getattr(cfg, f.name)]
-        if differs:
-            raise RunDirError(f"{run_dir}: saved config differs in {', '.join(differs)}; "
-                              "resume with the same settings (only --steps may change)")
-        return
-    if run_dir.exists() and any((run_dir / name).exists() for name in RUN_FILES):
-        raise RunDirError(f"{run_dir}: already holds a run; pass --resume to continue it "
-                          "or choose another --run directory (nothing was overwritten)")
-    run_dir.mkdir(parents=True, exist_ok=True)
+    def finish(state, rows, run_dir, first_chunk_s):
+        summary = _summarize(cfg, state, dataset, rows, first_chunk_s, run_dir)
+        if run_dir:
+            _write_artifacts(run_dir, cfg, state, dataset, rows, summary)
+        return summary
 
-
-def _write_json(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-class MetricsLog:
-    """metrics.csv: one row per chunk; on resume, rows past the restored step are dropped.
-    With path None the rows are only kept in memory (for the summary)."""
-
-    def __init__(self, path: Optional[Path], keep_until: Optional[int]):
-        self.path = path
-        self.rows: list[dict] = []
-        if path is not None and keep_until is not None and path.exists():
-            with path.open() as f:
-                self.rows = [r for r in csv.DictReader(f) if int(float(r["step"])) <= keep_until]
-
-    def append(self, row: dict) -> None:
-        self.rows.append(row)
-        if self.path is None:
-            return
-        fields = list(dict.fromkeys(k for r in self.rows for k in r))
-        tmp = self.path.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(self.rows)
-        os.replace(tmp, self.path)
-
-
-def _chunk_plan(start: int, total: int, cfg: Config) -> list[int]:
-    """Active step counts of the chunks from `start` to `total`."""
-    plan, s = [], start
-    while s < total:
-        n = min(cfg.chunk_steps, total - s)
-        plan.append(n)
-        s += n
-    return plan
+    return Stage(name=f"extract {cfg.env}", config_json=cfg.to_json(), total=cfg.steps,
+                 chunk=cfg.chunk_steps,
+                 init=lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset),
+                 advance=advance, count=lambda state: int(state.step), finish=finish,
+                 checkpoint_every=cfg.checkpoint_every, keep_checkpoints=cfg.keep_checkpoints,
+                 unit="step", may_change=("steps",), run_files=RUN_FILES,
+                 postfix=lambda row: {"loss": f"{row['loss_total']:.3f}",
+                                      "H": f"{row['H_mean']:.1f}"})
 
 
 def extract(cfg: Config, run_dir=None, *, dataset: Optional[Dataset] = None,
@@ -182,76 +145,20 @@ def extract(cfg: Config, run_dir=None, *, dataset: Optional[Dataset] = None,
             on_chunk: Optional[Callable[[int, TrainState], None]] = None):
     """Run skill extraction for cfg.steps updates; returns (final TrainState, summary dict).
 
-    With `run_dir`, writes config.json, metrics.csv, Orbax checkpoints (async, keep last
-    cfg.keep_checkpoints), skill_lengths.png/.npy, training_curves.png and summary.txt.
-    `resume=True` continues from the latest checkpoint in run_dir and ends bit-identical
-    to an uninterrupted run. `on_chunk(step, state)` is called after every chunk
-    (tests use it to interrupt a run).
+    The host side is the shared runner (dcsl_jax/runner.py). With `run_dir`, writes
+    config.json, metrics.csv, Orbax checkpoints (async, keep last cfg.keep_checkpoints),
+    skill_lengths.png/.npy, training_curves.png, summary.txt/.json. `resume=True`
+    continues from the latest checkpoint in run_dir and ends bit-identical to an
+    uninterrupted run. `on_chunk(step, state)` is called after every chunk (tests use it
+    to interrupt a run).
     """
-    from dcsl_jax import checkpoint as ckpt
     from dcsl_jax.data import load_dataset
+    from dcsl_jax.runner import run
 
     if dataset is None:
         dataset = load_dataset(dataset_path, cfg, data_dir=data_dir, progress=progress)
-    run_dir = Path(run_dir) if run_dir is not None else None
-    if run_dir is not None:
-        _prepare_run_dir(run_dir, cfg, resume)
-        _write_json(run_dir / "config.json", cfg.to_json())
-    init = lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset)
-    mngr = ckpt.manager(run_dir / "checkpoints", cfg.keep_checkpoints) if run_dir else None
-    state, start = None, 0
-    if resume and mngr is not None and mngr.latest_step() is not None:
-        state, _ = ckpt.restore(mngr, jax.eval_shape(init))
-        start = int(state.step)
-    if state is None:
-        state = init()
-    log = MetricsLog(run_dir / "metrics.csv" if run_dir else None, keep_until=start)
-
-    def advance(state, n):
-        state, metrics = train_chunk(state, dataset, cfg, jnp.int32(n))
-        step = int(state.step)
-        if cfg.use_relabel and step % cfg.relabel_every == 0:
-            state = relabel_state(state, dataset, cfg)
-        return state, step, metrics
-
-    from tqdm.auto import tqdm
-    bar = tqdm(total=cfg.steps, initial=start, disable=not progress, unit="step",
-               desc=f"extract {cfg.env}", dynamic_ncols=True)
-    t_start, compile_s, saved_step, step = time.perf_counter(), None, start, start
-    try:
-        for n in _chunk_plan(start, cfg.steps, cfg):
-            t0 = time.perf_counter()
-            state, step, metrics = advance(state, n)
-            row = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            row.update({k: float(v) for k, v in
-                        jax.device_get(lengths_summary(state.lengths, dataset)).items()})
-            dt = time.perf_counter() - t0
-            if compile_s is None:
-                compile_s = dt
-            row = {"step": step, **row, "steps_per_s": n / dt,
-                   "wall_s": time.perf_counter() - t_start}
-            log.append(row)
-            if mngr and (step % cfg.checkpoint_every == 0 or step == cfg.steps):
-                ckpt.save(mngr, step, state, cfg.to_json())
-                saved_step = step
-            bar.update(n)
-            bar.set_postfix(loss=f"{row['loss_total']:.3f}", H=f"{row['H_mean']:.1f}")
-            if on_chunk:
-                on_chunk(step, state)
-    except BaseException:
-        # keep what was done: the last fully advanced state is checkpointed before leaving
-        if mngr and step > saved_step:
-            ckpt.save(mngr, step, state, cfg.to_json())
-        raise
-    finally:
-        bar.close()
-        if mngr:
-            mngr.wait_until_finished()
-            mngr.close()
-    summary = _summarize(cfg, state, dataset, log.rows, compile_s, run_dir)
-    if run_dir:
-        _write_artifacts(run_dir, cfg, state, dataset, log.rows, summary)
-    return state, summary
+    return run(make_stage(cfg, dataset), run_dir, resume=resume, progress=progress,
+               on_chunk=on_chunk)
 
 
 def _summarize(cfg, state, dataset, rows, compile_s, run_dir) -> dict:
@@ -274,9 +181,7 @@ def _write_artifacts(run_dir: Path, cfg, state, dataset, rows, summary) -> None:
     np.save(run_dir / "skill_lengths.npy", lengths)
     plot_skill_lengths(lengths[valid], cfg, run_dir / "skill_lengths.png")
     plot_training_curves(rows, cfg, run_dir / "training_curves.png")
-    text = format_summary(summary)
-    (run_dir / "summary.txt").write_text(text + "\n")
-    _write_json(run_dir / "summary.json", json.dumps(summary, indent=2))
+    (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
 
 
 def format_summary(summary: dict) -> str:

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcsl_jax.extract import (RunDirError, extract, init_train_state, relabel_state,
+from dcsl_jax.runner import RunDirError
+from dcsl_jax.extract import (extract, init_train_state, relabel_state,
                               train_chunk, train_step)
 from dcsl_jax.checkpoint import load_stage
 from tests.conftest import tiny_config

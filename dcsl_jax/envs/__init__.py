@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import importlib
 
+from dcsl_jax.tasks import ENVS as _ENVS
+
 from dcsl_jax.envs.core import (  # noqa: F401  (re-exported API)
     AutoResetWrapper,
     Env,
@@ -23,27 +25,11 @@ from dcsl_jax.envs.core import (  # noqa: F401  (re-exported API)
     wrap_for_training,
 )
 
-# name -> (module, attribute, default kwargs). The attribute is called as
-# ``attr(backend=backend, **{**defaults, **kwargs})``.
-ENVS: dict[str, tuple[str, str, dict]] = {
-    "antmaze-medium": ("dcsl_jax.envs.antmaze", "AntMaze", {"maze": "medium"}),
-    "antmaze-large": ("dcsl_jax.envs.antmaze", "AntMaze", {"maze": "large"}),
-    "pointmaze-medium": ("dcsl_jax.envs.pointmaze", "PointMaze", {"maze": "medium"}),
-    "pointmaze-large": ("dcsl_jax.envs.pointmaze", "PointMaze", {"maze": "large"}),
-    "pickplace": ("dcsl_jax.envs.metaworld", "MetaWorld", {"task": "pick-place-v3"}),
-    "peginsert": ("dcsl_jax.envs.metaworld", "MetaWorld", {"task": "peg-insert-side-v3"}),
-}
-
-# Episode lengths of the data sources (D4RL antmaze medium/large: 1000; D4RL/minari
-# pointmaze: medium 600, large 800; the paper's metaworld data: 200 steps).
-EPISODE_LENGTHS: dict[str, int] = {
-    "antmaze-medium": 1000,
-    "antmaze-large": 1000,
-    "pointmaze-medium": 600,
-    "pointmaze-large": 800,
-    "pickplace": 200,
-    "peginsert": 200,
-}
+# name -> (module, attribute, default kwargs), from the one env table (dcsl_jax/tasks.py).
+# The attribute is called as ``attr(backend=backend, **{**defaults, **kwargs})``.
+ENVS: dict[str, tuple[str, str, dict]] = {n: (e.module, e.attr, e.kwargs) for n, e in _ENVS.items()}
+# Episode lengths of the data sources (tasks.ENVS; each equals its module's constant, tested).
+EPISODE_LENGTHS: dict[str, int] = {n: e.episode_length for n, e in _ENVS.items()}
 
 
 def env_names() -> tuple[str, ...]:

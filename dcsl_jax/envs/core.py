@@ -83,6 +83,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dcsl_jax.tasks import BACKENDS  # one spelling everywhere: ("mujoco", "mjx")
+
 __all__ = [
     "State",
     "MjSnapshot",
@@ -100,8 +102,6 @@ __all__ = [
     "solver_iterations_for",
     "BACKENDS",
 ]
-
-BACKENDS = ("mjx", "mujoco")
 
 
 # --------------------------------------------------------------------------- state

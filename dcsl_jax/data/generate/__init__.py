@@ -22,16 +22,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-GENERATORS: dict[str, tuple[str, str, dict[str, Any]]] = {
-    "pointmaze-medium": ("dcsl_jax.data.generate.pointmaze", "generate", {"maze": "medium"}),
-    "pointmaze-large": ("dcsl_jax.data.generate.pointmaze", "generate", {"maze": "large"}),
-    "antmaze-medium": ("dcsl_jax.data.generate.antmaze", "generate", {"maze": "medium"}),
-    "antmaze-large": ("dcsl_jax.data.generate.antmaze", "generate", {"maze": "large"}),
-    **{f"{short}-{quality}": ("dcsl_jax.data.generate.metaworld", "generate",
-                              {"task": task, "quality": quality})
-       for short, task in (("pickplace", "pick-place-v3"), ("peginsert", "peg-insert-side-v3"))
-       for quality in ("me", "mr", "rp")},
-}
+from dcsl_jax.tasks import BACKENDS, generators
+
+# name -> (module, function, kwargs); one row per task of dcsl_jax/tasks.py with a generator
+GENERATORS: dict[str, tuple[str, str, dict[str, Any]]] = generators()
 
 
 class UnknownGeneratorError(ValueError):
@@ -77,9 +71,6 @@ def generic_metadata(name: str, module, seed: int, episodes: int | None,
         "parameters": {"episodes": episodes, **kwargs},
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-
-
-BACKENDS = ("mujoco", "mjx")
 
 
 def normalize_backend(name: str, backend: str | None) -> str | None:

@@ -1,0 +1,149 @@
+"""The task table: what every preset is, in one place.
+
+`ENVS` says what each simulator env is (module, class, default kwargs, episode length) and
+`TASKS` what each preset is: its env and downstream task, its offline generator, its
+observation layout, the paper's per-environment hyperparameters (appendix C.1/C.2: batch
+size, skill dimension, termination dims and threshold) and the downstream settings
+(target divergence, evaluation episodes). The other registries derive from these two:
+`config.PRESETS`, `data.generate.GENERATORS`, `envs.ENVS` / `envs.EPISODE_LENGTHS`, and
+`config_for_task` / `make_task_env` map a Config to its env. This module imports nothing
+from the package (a leaf), so every layer may read it.
+
+Backends are spelled one way everywhere: :data:`BACKENDS` = ("mujoco", "mjx").
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+BACKENDS = ("mujoco", "mjx")   # plain MuJoCo (C, CPU; the reference) | MuJoCo XLA (batched)
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """A simulator env: ``getattr(import_module(module), attr)(backend=..., **kwargs)``."""
+    module: str
+    attr: str
+    kwargs: dict = field(default_factory=dict)
+    episode_length: int = 1000   # the data source's time limit (module constant; tested)
+
+
+ENVS: dict[str, EnvSpec] = {
+    # D4RL antmaze-*-diverse-v2: max_episode_steps 1000
+    "antmaze-medium": EnvSpec("dcsl_jax.envs.antmaze", "AntMaze", {"maze": "medium"}, 1000),
+    "antmaze-large": EnvSpec("dcsl_jax.envs.antmaze", "AntMaze", {"maze": "large"}, 1000),
+    # gymnasium-robotics PointMaze_{Medium,Large}-v3: 600 / 800
+    "pointmaze-medium": EnvSpec("dcsl_jax.envs.pointmaze", "PointMaze", {"maze": "medium"}, 600),
+    "pointmaze-large": EnvSpec("dcsl_jax.envs.pointmaze", "PointMaze", {"maze": "large"}, 800),
+    # Meta-World v3 (the paper's data: 200-step episodes)
+    "pickplace": EnvSpec("dcsl_jax.envs.metaworld", "MetaWorld", {"task": "pick-place-v3"}, 200),
+    "peginsert": EnvSpec("dcsl_jax.envs.metaworld", "MetaWorld",
+                         {"task": "peg-insert-side-v3"}, 200),
+}
+
+
+@dataclass(frozen=True)
+class Task:
+    """One preset. ``generator`` = (module, function, kwargs) of its offline generator, or
+    None (bring your own file). ``downstream_env_kwargs`` are added to the env's kwargs for
+    downstream RL and evaluation (e.g. PointMaze's fixed start and goal cells)."""
+    env: str
+    obs_dim: int
+    action_dim: int
+    batch_size: int
+    skill_dim: int
+    termination_dims: tuple[int, ...]
+    termination_threshold: float
+    generator: tuple[str, str, dict] | None
+    obs_slice: int | None = None
+    minari_obs_keys: tuple[str, ...] = ("observation",)
+    episode_length: int | None = None       # None: the env's (ENVS)
+    downstream_env_kwargs: dict = field(default_factory=dict)
+    target_kl: float = 1.0                  # SPiRL's target divergence (mazes 1, kitchen 5)
+    eval_episodes: int = 32
+    downstream_reward: str = "sparse: 1 at the goal"   # what the env's reward is (docs)
+
+    @property
+    def max_steps(self) -> int:
+        return self.episode_length or ENVS[self.env].episode_length
+
+
+# Termination dims (appendix C.1). AntMaze: the paper says "14 dimensions" but names x, y,
+# torso z, the quaternion (4) and one hip angle per leg (4) = 11; we follow the named list
+# (D4RL obs: qpos = x y z qw qx qy qz hip1 ankle1 hip2 ankle2 hip3 ankle3 hip4 ankle4).
+# Kitchen: "9 joint positions and velocities (18)", but obs[:30] holds no velocities; we
+# take obs[:18] (robot qpos + the first object qpos), the first 18 dims of the kept state.
+# Pick-place: hand xyz + gripper opening = metaworld obs[0:4].
+_ANT_TERMINATION = (0, 1, 2, 3, 4, 5, 6, 7, 9, 11, 13)
+
+_POINT = dict(obs_dim=4, action_dim=2, batch_size=256, skill_dim=5, termination_dims=(0, 1),
+              termination_threshold=0.1)
+_ANT = dict(obs_dim=29, action_dim=8, batch_size=256, skill_dim=5,
+            termination_dims=_ANT_TERMINATION, termination_threshold=0.5,
+            minari_obs_keys=("achieved_goal", "observation"))
+_META = dict(obs_dim=18, action_dim=4, obs_slice=18, batch_size=128, skill_dim=2,
+             termination_dims=(0, 1, 2, 3), termination_threshold=0.02,
+             downstream_reward="metaworld's v3 reward; success = metaworld's")
+
+
+def _gen(module: str, **kwargs) -> tuple[str, str, dict]:
+    return (f"dcsl_jax.data.generate.{module}", "generate", kwargs)
+
+
+# PointMaze downstream: a fixed start and goal cell (row, col of gymnasium-robotics' map,
+# D4RL maze2d-style fixed evaluation target; our choice) with the env's U(-0.25, 0.25)
+# noise, so a policy that sees no goal can learn it, as in AntMaze's fixed G cell.
+_POINT_GOALS = {"medium": {"start_cell": (1, 1), "goal_cell": (6, 6)},
+                "large": {"start_cell": (1, 1), "goal_cell": (7, 10)}}
+
+TASKS: dict[str, Task] = {
+    **{f"pointmaze-{m}": Task(env=f"pointmaze-{m}", generator=_gen("pointmaze", maze=m),
+                              downstream_env_kwargs=_POINT_GOALS[m], **_POINT)
+       for m in ("medium", "large")},
+    # D4RL's evaluation goal: the G cell + v2 noise, sparse reward, success within 0.5 m
+    **{f"antmaze-{m}": Task(env=f"antmaze-{m}", generator=_gen("antmaze", maze=m), **_ANT)
+       for m in ("medium", "large")},
+    "kitchen": Task(env="kitchen", generator=None, obs_dim=30, action_dim=9, obs_slice=30,
+                    batch_size=256, skill_dim=5, termination_dims=tuple(range(18)),
+                    termination_threshold=0.1, target_kl=5.0, episode_length=280,
+                    downstream_reward="subtasks newly completed"),
+    **{f"{short}-{q}": Task(env=short, generator=_gen("metaworld", task=task, quality=q),
+                            **_META)
+       for short, task in (("pickplace", "pick-place-v3"), ("peginsert", "peg-insert-side-v3"))
+       for q in ("me", "mr", "rp")},
+}
+DEFAULT_TASK = "pointmaze-medium"
+
+# Config fields each task sets (config.PRESETS derives from these).
+PRESET_FIELDS = ("obs_dim", "action_dim", "obs_slice", "batch_size", "skill_dim",
+                 "termination_dims", "termination_threshold", "minari_obs_keys")
+
+
+def get_task(name: str) -> Task:
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; known: {', '.join(sorted(TASKS))}") from None
+
+
+def preset_fields(name: str) -> dict[str, Any]:
+    """The Config fields of task `name` (what `config.get_config(name)` starts from)."""
+    task = get_task(name)
+    fields = {k: getattr(task, k) for k in PRESET_FIELDS}
+    fields["generator"] = name if task.generator is not None else None
+    return {"env": name, **fields}
+
+
+def generators() -> dict[str, tuple[str, str, dict]]:
+    """generator name (= task name) -> (module, function, kwargs)."""
+    return {name: t.generator for name, t in TASKS.items() if t.generator is not None}
+
+
+def check_backend(backend: str) -> str:
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
+    return backend
+
+
+__all__ = ["BACKENDS", "ENVS", "EnvSpec", "TASKS", "Task", "DEFAULT_TASK", "get_task",
+           "preset_fields", "generators", "check_backend", "PRESET_FIELDS"]
