@@ -1,6 +1,9 @@
 # dcsl_jax — every target works on a fresh clone (each depends on setup).
 #   make extract [ENV=pointmaze-medium] [STEPS=..] [RUN=dir] [SEED=0] [DATASET=file] [DATA=dir]
 #                [RELABEL_EVERY=..] [N=generated episodes] [BACKEND=mujoco|mjx] [RESUME=1]
+#   make downstream [ENV=pointmaze-medium] [AGENT=sac] [SEEDS=1] [EPISODES=..] [EXTRACT_RUN=dir]
+#                [EXTRACT_STEPS=..] [RUN=dir] [NUM_ENVS=..] [BACKEND=mjx|mujoco] [RESUME=1]
+#                (runs the extraction first, into RUN/extract, when EXTRACT_RUN is not given)
 #   make data    [ENV=pointmaze-medium] [N=episodes] [DATA=dir] [BACKEND=mujoco|mjx]
 #   (BACKEND=mjx: batched MJX generation, antmaze only -- the GPU path)
 #   make test
@@ -13,7 +16,7 @@ SEED   ?= 0
 
 opt = $(if $(2),$(1) $(2))
 
-.PHONY: setup test extract data bench-cpu clean-runs
+.PHONY: setup test extract downstream data bench-cpu clean-runs
 setup: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -30,6 +33,13 @@ extract: setup
 	  $(if $(RELABEL_EVERY),--set relabel_every=$(RELABEL_EVERY)) $(if $(N),--set generator_episodes=$(N)) \
 	  $(if $(BACKEND),--set generator_backend=$(BACKEND)) \
 	  $(if $(RESUME),--resume)
+
+downstream: setup
+	$(PY) -m dcsl_jax downstream --env $(ENV) --seed $(SEED) $(call opt,--agent,$(AGENT)) \
+	  $(call opt,--seeds,$(SEEDS)) $(call opt,--episodes,$(EPISODES)) $(call opt,--run,$(RUN)) \
+	  $(call opt,--extract-run,$(EXTRACT_RUN)) $(call opt,--extract-steps,$(EXTRACT_STEPS)) \
+	  $(call opt,--num-envs,$(NUM_ENVS)) $(call opt,--backend,$(BACKEND)) \
+	  $(call opt,--dataset,$(DATASET)) $(call opt,--data-dir,$(DATA)) $(if $(RESUME),--resume)
 
 data: setup
 	$(PY) -m dcsl_jax data --env $(ENV) $(call opt,--episodes,$(N)) $(call opt,--data-dir,$(DATA)) \

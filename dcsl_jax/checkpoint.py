@@ -43,3 +43,20 @@ def load_stage(directory, init_fn, step: Optional[int] = None):
         return restore(mngr, jax.eval_shape(init_fn), step)
     finally:
         mngr.close()
+
+
+def load_tree(directory, step: Optional[int] = None) -> dict:
+    """The saved state at `step` (default: latest) as nested dicts of arrays, without a
+    target: what a later stage needs when it only reads parts (e.g. the skills read
+    `params` and never need the dataset-sized `lengths`)."""
+    if not Path(directory).is_dir():
+        raise FileNotFoundError(f"{directory}: no checkpoints folder")
+    mngr = manager(directory, async_save=False)
+    try:
+        step = mngr.latest_step() if step is None else step
+        if step is None:
+            raise FileNotFoundError(f"{mngr.directory}: no checkpoint to restore")
+        out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+        return out.state
+    finally:
+        mngr.close()

@@ -1,4 +1,5 @@
-"""`python -m dcsl_jax {extract,data}`: the command line behind `make extract` / `make data`.
+"""`python -m dcsl_jax {extract,downstream,data}`: the command line behind `make extract`,
+`make downstream` and `make data`.
 
 Errors a user can fix (bad dataset file, occupied run directory, unknown preset) are
 printed as one line `error: ...` with exit code 2; nothing is overwritten.
@@ -47,6 +48,30 @@ def _parser() -> argparse.ArgumentParser:
                     help="override any Config field, e.g. --set eps=5.0 --set use_relabel=False")
     ex.add_argument("--no-progress", action="store_true")
 
+    dn = sub.add_parser("downstream", help="train a skill-level agent (SAC) with the "
+                        "extracted skills; runs the extraction first if none is named")
+    dn.add_argument("--env", default=DEFAULT_PRESET, choices=presets, help="task / preset")
+    dn.add_argument("--agent", default="sac", help="sac")
+    dn.add_argument("--seeds", type=int, default=1, help="seeds in one vmapped program")
+    dn.add_argument("--seed", type=int, default=0, help="first seed (seeds seed..seed+n-1)")
+    dn.add_argument("--episodes", type=int, help="episodes per seed (paper: 4000)")
+    dn.add_argument("--num-envs", type=int, help="episodes rolled out at once (default 16)")
+    dn.add_argument("--backend", choices=BACKENDS, help="env physics (default mjx)")
+    dn.add_argument("--run", type=Path, help="run directory (default runs/<env>-<agent>)")
+    dn.add_argument("--extract-run", type=Path,
+                    help="extraction run whose skills to use (default: run the extraction "
+                         "first, into <run>/extract)")
+    dn.add_argument("--extract-steps", type=int, help="steps of that extraction (preset: 100000)")
+    dn.add_argument("--dataset", type=Path, help="dataset of that extraction")
+    dn.add_argument("--data-dir", type=Path, help="cache for generated datasets")
+    dn.add_argument("--resume", action="store_true")
+    dn.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE",
+                    help="override a downstream setting, e.g. --set updates_per_episode=4 "
+                         "--set sac.target_kl=2.0")
+    dn.add_argument("--extract-set", type=_override, action="append", default=[],
+                    metavar="KEY=VALUE", help="override an extraction Config field")
+    dn.add_argument("--no-progress", action="store_true")
+
     da = sub.add_parser("data", help="generate (or find cached) the preset's offline dataset")
     da.add_argument("--env", default=DEFAULT_PRESET, choices=presets)
     da.add_argument("--episodes", type=int, help="episodes (default: the generator's)")
@@ -72,6 +97,47 @@ def _extract(args) -> int:
     return 0
 
 
+def downstream_config(task: str, overrides: dict):
+    """DownstreamConfig for `task` with `overrides` (`sac.<field>` for the SAC settings)."""
+    import dataclasses
+
+    from dcsl_jax.agents.downstream import DownstreamConfig
+    from dcsl_jax.agents.sac import SACConfig
+    top = {f.name for f in dataclasses.fields(DownstreamConfig)} - {"sac"}
+    sac_fields = {f.name for f in dataclasses.fields(SACConfig)}
+    flat, sac = {}, {}
+    for key, value in overrides.items():
+        if key.startswith("sac.") and key[4:] in sac_fields:
+            sac[key[4:]] = value
+        elif key in top:
+            flat[key] = value
+        else:
+            raise ValueError(f"unknown downstream setting {key!r}")
+    return DownstreamConfig(task=task, sac=SACConfig(**sac), **flat)
+
+
+def _downstream(args) -> int:
+    from dcsl_jax.agents.stage import downstream, format_summary
+    overrides = dict(args.set)
+    for key, value in (("seeds", args.seeds), ("seed", args.seed), ("agent", args.agent),
+                       ("episodes", args.episodes), ("num_envs", args.num_envs),
+                       ("backend", args.backend)):
+        if value is not None:
+            overrides.setdefault(key, value)
+    dcfg = downstream_config(args.env, overrides)
+    extract_overrides = dict(args.extract_set)
+    if args.extract_steps is not None:
+        extract_overrides["steps"] = args.extract_steps
+    extract_cfg = get_config(args.env, seed=args.seed, **extract_overrides)
+    run_dir = args.run or Path("runs") / f"{args.env}-{dcfg.agent}"
+    _, summary = downstream(dcfg, run_dir, extract_run=args.extract_run,
+                            extract_cfg=extract_cfg, dataset_path=args.dataset,
+                            data_dir=args.data_dir, resume=args.resume,
+                            progress=not args.no_progress)
+    print(format_summary(summary))
+    return 0
+
+
 def _data(args) -> int:
     from dcsl_jax.data.generate import ensure_dataset
     cfg = get_config(args.env)
@@ -88,7 +154,8 @@ def main(argv=None) -> int:
     from dcsl_jax.data.errors import DatasetError
     from dcsl_jax.runner import RunDirError
     try:
-        return {"extract": _extract, "data": _data}[args.command](args)
+        return {"extract": _extract, "data": _data,
+                "downstream": _downstream}[args.command](args)
     except (DatasetError, RunDirError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

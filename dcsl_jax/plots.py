@@ -52,3 +52,27 @@ def plot_training_curves(rows: list[dict], cfg, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_learning_curves(rows: list[dict], refs: dict, dcfg, path: Path) -> None:
+    """Evaluation success / timesteps / return against episodes: mean ± std over seeds,
+    with the prior-drawn and random-skill references on the same evaluation episodes."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), dpi=110)
+    x = np.array([float(r["episode"]) for r in rows]) if rows else np.zeros(0)
+    for ax, key in zip(axes, ("success", "timesteps", "return")):
+        mean = np.array([float(r[f"eval_{key}"]) for r in rows]) if rows else np.zeros(0)
+        std = np.array([float(r.get(f"eval_{key}_std", 0.0)) for r in rows]) if rows else mean
+        ax.plot(x, mean, marker="." if len(x) < 30 else None, label=f"{dcfg.agent} (mean)")
+        ax.fill_between(x, mean - std, mean + std, alpha=0.25)
+        for (name, ref), color in zip(refs.items(), ("tab:green", "tab:gray")):
+            ax.axhline(ref[key], color=color, ls="--", lw=1, label=f"{name} skills")
+        ax.set_xlabel("episodes", fontsize=8)
+        ax.set_title(f"eval {key}", fontsize=9)
+        ax.tick_params(labelsize=7)
+    axes[0].legend(fontsize=7, loc="best")
+    fig.suptitle(f"{dcfg.task}: {dcfg.agent} in skill space, {dcfg.seeds} seed(s), "
+                 f"{dcfg.num_eval} fixed eval episodes", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -94,6 +94,9 @@ __all__ = [
     "MjxBackend",
     "MujocoBackend",
     "VmapWrapper",
+    "LoopWrapper",
+    "batched",
+    "SuccessTermination",
     "EpisodeWrapper",
     "AutoResetWrapper",
     "GymnasiumEnv",
@@ -461,6 +464,50 @@ class VmapWrapper(Wrapper):
 
     def step(self, state, action):
         return jax.vmap(self.env.step)(state, action)
+
+
+class LoopWrapper(Wrapper):
+    """Batched plain-MuJoCo env for tests and references: ``reset`` takes ``[B]`` keys and
+    ``step`` a batch of states, run one after another on this one env object (its
+    snapshots make that exact). ``obs``, ``reward``, ``done`` and ``info`` are stacked
+    into numpy leaves ``[B, ...]``; ``data`` stays a tuple of the B snapshots (their
+    ``ncon`` differ). The fast batched path is MJX + :class:`VmapWrapper`; this one exists
+    so MJX can be checked against C on batches."""
+
+    def reset(self, rng):
+        return _stack([self.env.reset(k) for k in rng])
+
+    def step(self, state, action):
+        return _stack([self.env.step(_index(state, i), np.asarray(action[i]))
+                       for i in range(len(state.data))])
+
+
+def _index(state, i):
+    rest = jax.tree_util.tree_map(lambda x: x[i], state.replace(data=None))
+    return rest.replace(data=state.data[i])
+
+
+def _stack(states):
+    rest = [s.replace(data=None) for s in states]
+    stacked = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *rest)
+    return stacked.replace(data=tuple(s.data for s in states))
+
+
+def batched(env: Env) -> Env:
+    """The batched form of an unbatched env: vmap for MJX, a loop for plain MuJoCo."""
+    return VmapWrapper(env) if env.backend == "mjx" else LoopWrapper(env)
+
+
+class SuccessTermination(Wrapper):
+    """Ends the episode at the first success (``done`` = 1 there), as D4RL's AntMaze eval
+    envs do; for tasks whose env keeps going after success (PointMaze's continuing task,
+    Meta-World), so that "timesteps to complete" is where the episode stopped."""
+
+    def step(self, state, action):
+        nxt = self.env.step(state, action)
+        xp = self.env.xp
+        done = xp.maximum(nxt.done, nxt.info["success"]).astype(xp.float32)
+        return nxt.replace(done=done)
 
 
 class EpisodeWrapper(Wrapper):

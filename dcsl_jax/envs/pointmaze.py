@@ -94,7 +94,9 @@ def maze_xml(maze: str) -> tuple[str, np.ndarray, list]:
 class PointMaze(MjEnv):
     """Functional PointMaze (see module docstring). ``info``: ``success``, ``goal`` [2]."""
 
-    def __init__(self, maze: str = "medium", backend: str = "mjx"):
+    def __init__(self, maze: str = "medium", backend: str = "mjx", *,
+                 start_cell: tuple[int, int] | None = None,
+                 goal_cell: tuple[int, int] | None = None):
         xml, cells, maze_map = maze_xml(maze)
         if backend == "mjx":  # MJX-only settings, exact on this model (module docstring)
             xml = with_mjx_numerics(xml, max_geom_pairs=MJX_MAX_GEOM_PAIRS)
@@ -107,6 +109,18 @@ class PointMaze(MjEnv):
         self.maze_map = maze_map
         self.cells = cells
         self.episode_length = EPISODE_LENGTHS[maze]
+        self.start_cell, self.goal_cell = start_cell, goal_cell
+        self._fixed = {k: self.cell_xy(c) for k, c in (("start", start_cell), ("goal", goal_cell))
+                       if c is not None}
+
+    def cell_xy(self, rowcol) -> np.ndarray:
+        """Centre of map cell (row, col), as gymnasium-robotics' ``cell_rowcol_to_xy``;
+        a wall cell is refused."""
+        r, c = (int(v) for v in rowcol)
+        rows, cols = len(self.maze_map), len(self.maze_map[0])
+        if not (0 <= r < rows and 0 <= c < cols) or self.maze_map[r][c] == 1:
+            raise ValueError(f"cell {(r, c)} is not a free cell of the {self.maze} maze")
+        return np.array([(c + 0.5) - cols / 2, rows / 2 - (r + 0.5)], np.float64)
 
     @property
     def observation_size(self) -> int:
@@ -117,17 +131,25 @@ class PointMaze(MjEnv):
         return 2
 
     def sample_goal_and_start(self, rng):
-        """(goal xy, start xy) with gymnasium-robotics' reset distribution (pure jnp)."""
+        """(goal xy, start xy) with gymnasium-robotics' reset distribution (pure jnp).
+
+        A fixed ``goal_cell`` / ``start_cell`` (downstream tasks) replaces the uniform cell
+        draw; the U(-0.25, 0.25) noise per axis is kept."""
         cells = jnp.asarray(self.cells)
         k_goal, k_gnoise, k_start, k_snoise = jax.random.split(rng, 4)
-        goal = cells[jax.random.randint(k_goal, (), 0, cells.shape[0])]
-        goal = goal + jax.random.uniform(k_gnoise, (2,), minval=-POSITION_NOISE,
-                                         maxval=POSITION_NOISE)
-        ok = jnp.linalg.norm(cells - goal, axis=-1) > 0.5
-        start = cells[jax.random.choice(k_start, cells.shape[0], p=ok / ok.sum())]
-        start = start + jax.random.uniform(k_snoise, (2,), minval=-POSITION_NOISE,
-                                           maxval=POSITION_NOISE)
-        return goal, start
+        noise = lambda k: jax.random.uniform(k, (2,), minval=-POSITION_NOISE,
+                                             maxval=POSITION_NOISE)
+        if "goal" in self._fixed:
+            goal = jnp.asarray(self._fixed["goal"], jnp.float32)
+        else:
+            goal = cells[jax.random.randint(k_goal, (), 0, cells.shape[0])]
+        goal = goal + noise(k_gnoise)
+        if "start" in self._fixed:
+            start = jnp.asarray(self._fixed["start"], jnp.float32)
+        else:
+            ok = jnp.linalg.norm(cells - goal, axis=-1) > 0.5
+            start = cells[jax.random.choice(k_start, cells.shape[0], p=ok / ok.sum())]
+        return goal, start + noise(k_snoise)
 
     def reset(self, rng) -> State:
         goal, start = self.sample_goal_and_start(rng)

@@ -1,0 +1,234 @@
+"""Downstream RL with the extracted skills: one pure `make_train` for every skill-level
+agent, evaluation on fixed seeded episodes, the prior-drawn and random-skill references,
+and the runner Stage (seed sweeps are `jit(vmap(...))` of the same functions).
+
+Budget (paper, table C.2: "Max Global Step (Downstream learning) 4,000"; figure caption:
+"A single training step was conducted after rolling out one episode"). Decision: one
+global step = one episode, so the budget is `episodes` = 4000 episodes per seed, and
+`updates_per_episode` gradient updates follow each episode (default 1, the caption read
+literally; SPiRL's one update per skill step is `updates_per_episode` ~ episode length /
+mean skill length). With E batched envs an iteration rolls out E episodes at once and
+then runs E * updates_per_episode updates, so the update-to-data ratio does not depend
+on E. Updates start once the buffer holds a batch.
+
+Evaluation: every `eval_every` episodes (a runner chunk), the greedy policy runs
+`eval_episodes` episodes whose resets come from a FIXED key (`eval_seed`), the same for
+every seed, every evaluation and the references; reported: success rate, timesteps to
+complete (failures count the episode cap, as the paper's tables), return. References on
+those same episodes: skills drawn from the learned prior p(z|s), and uniform random
+skills z ~ U(-1, 1)^Z.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dcsl_jax.agents import replay, skill_env
+from dcsl_jax.agents.sac import SACConfig
+from dcsl_jax.skills import SkillSet
+from dcsl_jax.tasks import get_task
+
+
+@dataclass(frozen=True)
+class DownstreamConfig:
+    task: str = "pointmaze-medium"
+    agent: str = "sac"                    # "sac" (SPiRL-style skill-prior SAC)
+    episodes: int = 4000                  # the paper's 4,000 global steps (module docstring)
+    num_envs: int = 16                    # episodes rolled out at once
+    updates_per_episode: int = 1          # gradient updates per collected episode
+    eval_every: int = 400                 # episodes between evaluations (a runner chunk)
+    eval_episodes: Optional[int] = None   # None: the task's
+    eval_seed: int = 2025                 # fixes the evaluation episodes (all seeds/refs)
+    max_skill_steps: Optional[int] = None  # None: delta_max of the extraction (30)
+    episode_length: Optional[int] = None  # None: the task's time limit
+    buffer_capacity: int = 1_000_000      # skill transitions
+    backend: str = "mjx"
+    seed: int = 0
+    seeds: int = 1                        # > 1: a vmapped sweep of seeds seed..seed+n-1
+    checkpoint_every: Optional[int] = None  # episodes; None: every evaluation
+    sac: SACConfig = field(default_factory=SACConfig)
+
+    def __post_init__(self):
+        problems = []
+        if self.agent not in AGENTS:
+            problems.append(f"agent must be one of {tuple(AGENTS)}")
+        get_task(self.task)
+        for name in ("episodes", "num_envs", "eval_every", "buffer_capacity", "seeds"):
+            if getattr(self, name) <= 0:
+                problems.append(f"{name} must be > 0")
+        if self.updates_per_episode < 0:
+            problems.append("updates_per_episode must be >= 0")
+        if self.eval_every % self.num_envs:
+            problems.append("eval_every must be a multiple of num_envs")
+        if (self.checkpoint_every or self.eval_every) % self.eval_every:
+            problems.append("checkpoint_every must be a multiple of eval_every")
+        if problems:
+            raise ValueError("invalid DownstreamConfig: " + "; ".join(problems))
+
+    @property
+    def num_eval(self) -> int:
+        return self.eval_episodes or get_task(self.task).eval_episodes
+
+    @property
+    def steps_per_episode(self) -> int:
+        return self.episode_length or get_task(self.task).max_steps
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "DownstreamConfig":
+        raw = json.loads(text)
+        raw["sac"] = SACConfig(**{k: v for k, v in raw.get("sac", {}).items()
+                                  if k in {f.name for f in dataclasses.fields(SACConfig)}})
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in raw.items() if k in known})
+
+
+class Agent(NamedTuple):
+    """A skill-level agent in the house pattern: pure functions of pytrees."""
+    init: Callable[[jax.Array], Any]                          # rng -> agent state
+    explore: Callable[[Any, jax.Array, jax.Array], jax.Array]  # (state, obs [E,D], rng) -> z
+    greedy: Callable[[Any, jax.Array, jax.Array], jax.Array]   # evaluation policy
+    update: Callable[[Any, replay.SkillTransition, jax.Array], tuple]  # (state, batch, rng)
+
+
+def make_sac_agent(dcfg: DownstreamConfig, skills: SkillSet) -> Agent:
+    from dcsl_jax.agents import sac
+    scfg = dcfg.sac
+    prior_fn = lambda obs: jax.lax.stop_gradient(skills.prior(obs))
+    prior_head = skills.params["params"]["skill_prior_head"]
+    return Agent(
+        init=lambda rng: sac.init_sac(rng, scfg, prior_head, skills.obs_dim, skills.skill_dim),
+        explore=lambda st, obs, rng: sac.sample_skill(scfg, st.policy_params, obs, rng),
+        greedy=lambda st, obs, rng: sac.deterministic_skill(scfg, st.policy_params, obs),
+        update=lambda st, batch, rng: sac.update(scfg, st, batch, prior_fn, rng))
+
+
+AGENTS: dict[str, Callable[[DownstreamConfig, SkillSet], Agent]] = {"sac": make_sac_agent}
+
+
+class TrainState(struct.PyTreeNode):
+    """One seed's downstream state: what Orbax saves."""
+    agent: Any
+    buffer: replay.ReplayBuffer
+    rng: jax.Array
+    episodes: jax.Array      # i32 episodes rolled out
+    updates: jax.Array       # i32 gradient updates done
+
+
+def prior_policy(skills: SkillSet):
+    """Reference: z ~ p(z | s), the learned skill prior."""
+    def policy(obs, rng):
+        mean, log_std = skills.prior(obs)
+        return jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape))
+    return policy
+
+
+def random_policy(skills: SkillSet):
+    """Reference: z ~ U(-1, 1)^Z, uniform random skills."""
+    return lambda obs, rng: jax.random.uniform(rng, (obs.shape[0], skills.skill_dim),
+                                               minval=-1.0, maxval=1.0)
+
+
+def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, env=None):
+    """evaluate(policy) -> {success, timesteps, return, skills} means over the fixed
+    evaluation episodes (resets and the policy's sampling keys from dcfg.eval_seed)."""
+    env = env or skill_env.make_task_env(dcfg.task, dcfg.backend)
+    max_skill = dcfg.max_skill_steps or skills.max_skill_steps
+    keys_reset, key_run = jax.random.split(jax.random.PRNGKey(dcfg.eval_seed))
+    keys = jax.random.split(keys_reset, dcfg.num_eval)
+
+    def evaluate(policy):
+        carry, _ = skill_env.rollout(env, skills, policy, keys, key_run,
+                                     dcfg.steps_per_episode, max_skill)
+        return {k: jnp.mean(v) for k, v in
+                skill_env.episode_stats(carry, dcfg.steps_per_episode).items()}
+    return evaluate
+
+
+def make_train(dcfg: DownstreamConfig, skills: SkillSet, env=None):
+    """(init(rng) -> TrainState, chunk(state, n_active) -> (state, metrics),
+    train(rng) -> (state, metrics [chunks])), all pure and jittable; `train` is what a
+    seed sweep vmaps: `jax.jit(jax.vmap(train))(keys)`.
+
+    A chunk = dcfg.eval_every episodes (eval_every / num_envs iterations of: roll out
+    num_envs episodes, add their skill transitions, num_envs * updates_per_episode
+    updates), then one evaluation of the greedy policy. Iterations past `n_active`
+    episodes are masked out (a last partial chunk compiles nothing new).
+    """
+    env = env or skill_env.make_task_env(dcfg.task, dcfg.backend)
+    agent = AGENTS[dcfg.agent](dcfg, skills)
+    evaluate = make_evaluate(dcfg, skills, env)
+    max_skill = dcfg.max_skill_steps or skills.max_skill_steps
+    steps = dcfg.steps_per_episode
+    iters = dcfg.eval_every // dcfg.num_envs
+    num_updates = dcfg.num_envs * dcfg.updates_per_episode
+    batch_size = dcfg.sac.batch_size
+
+    def init(rng):
+        rng_agent, rng = jax.random.split(rng)
+        return TrainState(agent=agent.init(rng_agent),
+                          buffer=replay.init_buffer(dcfg.buffer_capacity, skills.obs_dim,
+                                                    skills.skill_dim),
+                          rng=rng, episodes=jnp.zeros((), jnp.int32),
+                          updates=jnp.zeros((), jnp.int32))
+
+    def iteration(state: TrainState):
+        rng, rng_reset, rng_roll, rng_upd = jax.random.split(state.rng, 4)
+        keys = jax.random.split(rng_reset, dcfg.num_envs)
+        policy = lambda obs, k: agent.explore(state.agent, obs, k)
+        carry, out = skill_env.rollout(env, skills, policy, keys, rng_roll, steps, max_skill)
+        rows, valid = skill_env.flatten(out)
+        buffer = replay.add(state.buffer, rows, valid)
+        ready = buffer.size >= batch_size
+
+        def one_update(agent_state, k):
+            k_batch, k_upd = jax.random.split(k)
+            batch = replay.sample(buffer, k_batch, batch_size)
+            new, metrics = agent.update(agent_state, batch, k_upd)
+            keep = jax.tree_util.tree_map(lambda a, b: jnp.where(ready, a, b), new, agent_state)
+            return keep, metrics
+        agent_state, metrics = jax.lax.scan(one_update, state.agent,
+                                            jax.random.split(rng_upd, num_updates))
+        stats = skill_env.episode_stats(carry, steps)
+        new = TrainState(agent=agent_state, buffer=buffer, rng=rng,
+                         episodes=state.episodes + dcfg.num_envs,
+                         updates=state.updates + jnp.where(ready, num_updates, 0))
+        info = {f"train_{k}": jnp.mean(v) for k, v in stats.items()}
+        info.update({k: jnp.mean(v) for k, v in metrics.items()})
+        info["skill_transitions"] = jnp.sum(valid).astype(jnp.float32)
+        return new, info
+
+    def chunk(state: TrainState, n_active):
+        active = jnp.arange(iters) * dcfg.num_envs < n_active
+
+        def body(s, a):   # a masked iteration leaves the state as it was (rng included)
+            new, info = iteration(s)
+            return jax.tree_util.tree_map(lambda x, y: jnp.where(a, x, y), new, s), info
+        state, infos = jax.lax.scan(body, state, active)
+        w = active.astype(jnp.float32)
+        metrics = {k: jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0) for k, v in infos.items()}
+        greedy = lambda obs, k: agent.greedy(state.agent, obs, k)
+        metrics.update({f"eval_{k}": v for k, v in evaluate(greedy).items()})
+        return state, metrics
+
+    num_chunks = -(-dcfg.episodes // dcfg.eval_every)
+
+    def train(rng):
+        state = init(rng)
+        ends = jnp.minimum((jnp.arange(num_chunks) + 1) * dcfg.eval_every, dcfg.episodes)
+        n_active = ends - jnp.concatenate([jnp.zeros(1, ends.dtype), ends[:-1]])
+        return jax.lax.scan(chunk, state, n_active)
+
+    return init, chunk, train
+
+
+__all__ = ["DownstreamConfig", "Agent", "AGENTS", "TrainState", "make_sac_agent",
+           "make_train", "make_evaluate", "prior_policy", "random_policy"]

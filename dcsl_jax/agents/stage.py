@@ -1,0 +1,155 @@
+"""Downstream RL under the shared runner: a seed sweep as one vmapped program, per-seed
+metrics, references, the learning-curve plot and the summary.
+
+`downstream(dcfg, run_dir, ...)` is what `python -m dcsl_jax downstream` runs: it takes the
+skills of an extraction run (or runs the extraction first, into `<run_dir>/extract`),
+then trains dcfg.seeds seeds of the agent in one `jit(vmap(chunk))` program. Seed k of a
+sweep uses `PRNGKey(dcfg.seed + k)`, so it equals the single-seed run with
+`seed = dcfg.seed + k` (tested).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dcsl_jax.agents.downstream import (DownstreamConfig, make_evaluate, make_train,
+                                        prior_policy, random_policy)
+from dcsl_jax.skills import SkillSet
+
+RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.json", "learning_curves.png")
+CURVE_KEYS = ("success", "timesteps", "return")
+
+
+def seed_keys(dcfg: DownstreamConfig) -> jax.Array:
+    return jnp.stack([jax.random.PRNGKey(dcfg.seed + k) for k in range(dcfg.seeds)])
+
+
+def references(dcfg: DownstreamConfig, skills: SkillSet, env=None) -> dict:
+    """Prior-drawn and random-skill results on the evaluation episodes (host floats)."""
+    evaluate = make_evaluate(dcfg, skills, env)
+    out = {}
+    for name, policy in (("prior", prior_policy(skills)), ("random", random_policy(skills))):
+        stats = jax.jit(lambda: evaluate(policy))()
+        out[name] = {k: float(v) for k, v in jax.device_get(stats).items()}
+    return out
+
+
+def _row(metrics: dict) -> dict:
+    """Per-seed columns `<key>/s<k>` and their mean / std over seeds."""
+    row = {}
+    for key, values in jax.device_get(metrics).items():
+        values = np.atleast_1d(np.asarray(values, np.float64))
+        row[key] = float(values.mean())
+        if values.size > 1:
+            row[f"{key}_std"] = float(values.std())
+            row.update({f"{key}/s{k}": float(v) for k, v in enumerate(values)})
+    return row
+
+
+def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None):
+    from dcsl_jax.runner import Stage
+    init, chunk, _ = make_train(dcfg, skills, env)
+    init_all = jax.jit(jax.vmap(init))
+    chunk_all = jax.jit(jax.vmap(chunk, in_axes=(0, None)))
+    keys = seed_keys(dcfg)
+
+    def advance(state, n):
+        state, metrics = chunk_all(state, jnp.int32(n))
+        return state, _row(metrics)
+
+    def finish(state, rows, run_dir, first_chunk_s):
+        refs = references(dcfg, skills, env)
+        summary = summarize(dcfg, rows, refs, first_chunk_s, run_dir)
+        if run_dir:
+            from dcsl_jax.plots import plot_learning_curves
+            plot_learning_curves(rows, refs, dcfg, run_dir / "learning_curves.png")
+        return summary
+
+    checkpoint_every = dcfg.checkpoint_every or dcfg.eval_every
+    return Stage(name=f"{dcfg.agent} {dcfg.task}", config_json=dcfg.to_json(),
+                 total=dcfg.episodes, chunk=dcfg.eval_every, init=lambda: init_all(keys),
+                 advance=advance, count=lambda s: int(np.asarray(s.episodes).reshape(-1)[0]),
+                 finish=finish, checkpoint_every=checkpoint_every, unit="episode",
+                 may_change=("episodes",), run_files=RUN_FILES,
+                 postfix=lambda row: {"eval_success": f"{row['eval_success']:.2f}"})
+
+
+def summarize(dcfg: DownstreamConfig, rows: list, refs: dict, first_chunk_s, run_dir) -> dict:
+    last = rows[-1] if rows else {}
+    per_seed = lambda key: ([float(last[f"{key}/s{k}"]) for k in range(dcfg.seeds)]
+                            if dcfg.seeds > 1 else [float(last.get(key, np.nan))])
+    final = {}
+    for key in CURVE_KEYS:
+        values = per_seed(f"eval_{key}")
+        final[key] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
+                      "per_seed": values}
+    return {"task": dcfg.task, "agent": dcfg.agent, "seeds": dcfg.seeds,
+            "episodes": int(float(last.get("episode", 0))), "eval_episodes": dcfg.num_eval,
+            "final": final, "references": refs,
+            "beats_references": bool(final["success"]["mean"] > max(
+                refs["prior"]["success"], refs["random"]["success"])),
+            "first_chunk_s": first_chunk_s, "device": str(jax.devices()[0]),
+            "run_dir": str(run_dir) if run_dir else None}
+
+
+def format_summary(summary: dict) -> str:
+    f, r = summary["final"], summary["references"]
+    pm = lambda d: f"{d['mean']:.3f} ± {d['std']:.3f}"
+    lines = [f"DCSL downstream — {summary['agent']} on {summary['task']} "
+             f"({summary['seeds']} seed(s), {summary['episodes']} episodes, {summary['device']})",
+             f"  eval ({summary['eval_episodes']} fixed episodes): success {pm(f['success'])}, "
+             f"timesteps {pm(f['timesteps'])}, return {pm(f['return'])}",
+             *(f"  reference {name:6s}: success {v['success']:.3f}, timesteps "
+               f"{v['timesteps']:.1f}, return {v['return']:.3f}" for name, v in r.items()),
+             f"  beats both references: {summary['beats_references']}"]
+    if summary.get("run_dir"):
+        lines.append(f"  run directory: {summary['run_dir']} (config.json, metrics.csv, "
+                     "checkpoints/, learning_curves.png, summary.json)")
+    return "\n".join(lines)
+
+
+def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills: Optional[SkillSet] = None,
+               extract_run=None, extract_cfg=None, dataset_path=None, data_dir=None,
+               resume: bool = False, progress: bool = True, on_chunk=None, env=None):
+    """Train dcfg.seeds seeds of the downstream agent; returns (state, summary).
+
+    Skills come from `skills`, else the extraction run `extract_run`, else an extraction
+    with `extract_cfg` (default: the task's preset) run first into `<run_dir>/extract`
+    (resumed if it is there and unfinished) on `dataset_path` (default: the preset's
+    generated dataset, cached in `data_dir`)."""
+    from dcsl_jax.runner import RunDirError, run
+    run_dir = Path(run_dir) if run_dir is not None else None
+    if run_dir is not None and not resume and any((run_dir / f).exists() for f in RUN_FILES):
+        raise RunDirError(f"{run_dir}: already holds a run; pass --resume to continue it "
+                          "or choose another --run directory (nothing was overwritten)")
+    if skills is None:
+        skills = _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress,
+                         dict(dataset_path=dataset_path, data_dir=data_dir))
+    state, summary = run(make_stage(dcfg, skills, env), run_dir, resume=resume,
+                         progress=progress, on_chunk=on_chunk)
+    if run_dir:
+        (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
+    return state, summary
+
+
+def _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress, data) -> SkillSet:
+    if extract_run is not None:
+        return SkillSet.load(extract_run)
+    from dcsl_jax.config import get_config
+    from dcsl_jax.extract import extract
+    cfg = extract_cfg or get_config(dcfg.task)
+    target = run_dir / "extract" if run_dir is not None else None
+    done = target is not None and (target / "summary.json").exists()
+    if done:
+        return SkillSet.load(target)
+    again = resume and target is not None and (target / "config.json").exists()
+    state, _ = extract(cfg, target, resume=again, progress=progress, **data)
+    return SkillSet.from_state(cfg, state)
+
+
+__all__ = ["make_stage", "downstream", "references", "summarize", "format_summary",
+           "seed_keys"]

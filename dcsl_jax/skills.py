@@ -1,0 +1,135 @@
+"""The frozen skills of a finished extraction, as one pytree the downstream agents use.
+
+`SkillSet` holds the extraction's parameters and answers what skill execution needs
+(paper section 4.3, appendix B.2):
+
+  prior(s)        p(z | s): the learned skill prior, pre-tanh (mean, log_std)
+  act(s, z)       pi(a | s, z): the closed-loop skill decoder's action
+  target(s0, z)   s_hat = O(T(E(s0), z)): the state where the skill is predicted to end
+  reached(s_hat, s)  ||s_hat[dims] - s[dims]||_2 < threshold on the preset's termination
+                  dims (appendix C.1: antmaze 11 named dims / 0.5, kitchen obs[:18] / 0.1,
+                  pick-place hand xyz + gripper / 0.02)
+
+Decisions the paper leaves open:
+  * The decoder acts with its MEAN action (deterministic closed-loop execution, as SPiRL's
+    and SkiMo's executed skills); `decoder="sample"` draws from the Gaussian instead.
+    Actions are clipped to the env's [-1, 1] box.
+  * The skills see `observe(env_obs)` = env_obs[:obs_dim] (the preset's obs_slice: pick-place
+    keeps 18 of metaworld's 39 dims, kitchen 30), the layout they were trained on.
+  * Observation normalisation: `obs_shift` / `obs_scale` (None = identity) map raw states
+    to the model's inputs, and `target` maps O's output back to raw units, so the
+    termination threshold stays in the units the paper states.
+
+Built from an extraction run directory (`SkillSet.load(run_dir)`, Orbax, no dataset
+needed) or from a TrainState in memory (`SkillSet.from_state(cfg, state)`).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dcsl_jax.config import Config
+from dcsl_jax.model import apply
+
+
+class SkillSet(struct.PyTreeNode):
+    params: dict
+    obs_shift: Optional[jax.Array] = None
+    obs_scale: Optional[jax.Array] = None
+    cfg: Config = struct.field(pytree_node=False, default=None)
+    decoder: str = struct.field(pytree_node=False, default="mean")
+
+    # ---- construction
+    @classmethod
+    def from_state(cls, cfg: Config, state, decoder: str = "mean") -> "SkillSet":
+        """From an extraction TrainState (or anything with `.params`)."""
+        norm = getattr(state, "obs_norm", None)
+        shift, scale = (None, None) if norm is None else (norm.mean, norm.std)
+        return cls(params=state.params, obs_shift=shift, obs_scale=scale, cfg=cfg,
+                   decoder=_check_decoder(decoder))
+
+    @classmethod
+    def load(cls, run_dir, step: Optional[int] = None, decoder: str = "mean") -> "SkillSet":
+        """From an extraction run directory (its config.json and latest checkpoint)."""
+        from dcsl_jax import checkpoint as ckpt
+        run_dir = Path(run_dir)
+        config_file = run_dir / "config.json"
+        if not config_file.exists():
+            raise FileNotFoundError(f"{run_dir}: not an extraction run (no config.json)")
+        cfg = Config.from_json(config_file.read_text())
+        saved = ckpt.load_tree(run_dir / "checkpoints", step)
+        params = jax.tree_util.tree_map(jnp.asarray, saved["params"])
+        norm = saved.get("obs_norm")
+        shift, scale = (None, None) if not norm else (jnp.asarray(norm["mean"]),
+                                                      jnp.asarray(norm["std"]))
+        return cls(params=params, obs_shift=shift, obs_scale=scale, cfg=cfg,
+                   decoder=_check_decoder(decoder))
+
+    # ---- sizes
+    @property
+    def obs_dim(self) -> int:
+        return self.cfg.obs_dim
+
+    @property
+    def skill_dim(self) -> int:
+        return self.cfg.skill_dim
+
+    @property
+    def max_skill_steps(self) -> int:
+        """Default cap on a skill's low-level steps: delta_max (the paper: "a certain
+        number of timesteps")."""
+        return self.cfg.delta_max
+
+    # ---- observation layout
+    def observe(self, env_obs: jax.Array) -> jax.Array:
+        """The skills' view of an env observation: its first obs_dim dims."""
+        return env_obs[..., : self.cfg.obs_dim]
+
+    def _in(self, obs):
+        if self.obs_shift is None:
+            return obs
+        return (obs - self.obs_shift) / self.obs_scale
+
+    def _out(self, model_obs):
+        if self.obs_shift is None:
+            return model_obs
+        return model_obs * self.obs_scale + self.obs_shift
+
+    # ---- the frozen networks (all broadcast over leading axes)
+    def prior(self, obs):
+        """p(z | s): pre-tanh (mean, log_std)."""
+        return apply(self.cfg, self.params, "skill_prior", self._in(obs))
+
+    def act(self, obs, z, rng: Optional[jax.Array] = None):
+        mean, log_std = apply(self.cfg, self.params, "skill_decoder",
+                              self._in(obs), z)
+        if self.decoder == "sample":
+            mean = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
+        return jnp.clip(mean, -1.0, 1.0)
+
+    def target(self, obs, z):
+        """s_hat = O(T(E(s0), z)) in raw observation units."""
+        h = apply(self.cfg, self.params, "state_encoder", self._in(obs))
+        h_next = apply(self.cfg, self.params, "target_predictor", h, z)
+        return self._out(apply(self.cfg, self.params, "obs_decoder", h_next))
+
+    def distance(self, s_hat, obs):
+        dims = jnp.asarray(self.cfg.termination_dims)
+        return jnp.linalg.norm(s_hat[..., dims] - obs[..., dims], axis=-1)
+
+    def reached(self, s_hat, obs):
+        """Whether the skill's predicted target state is reached (appendix C.1)."""
+        return self.distance(s_hat, obs) < self.cfg.termination_threshold
+
+
+def _check_decoder(decoder: str) -> str:
+    if decoder not in ("mean", "sample"):
+        raise ValueError(f"decoder must be 'mean' or 'sample', got {decoder!r}")
+    return decoder
+
+
+__all__ = ["SkillSet"]

@@ -1,0 +1,167 @@
+"""Variable-length skill execution: where skills end, what a skill transition holds, and
+MJX against plain MuJoCo (agents/skill_env.py)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcsl_jax.agents import skill_env as se
+from dcsl_jax.envs.core import EpisodeWrapper
+from dcsl_jax.envs.pointmaze import PointMaze
+from dcsl_jax.model import init_params
+from dcsl_jax.skills import SkillSet
+from tests.conftest import tiny_config
+
+
+class HandSkills:
+    """The SkillSet interface with hand-set pieces: the action is z itself, the target
+    is s0 + offset, reached on `dims` within `threshold`."""
+    obs_dim, skill_dim, max_skill_steps = 4, 2, 30
+
+    def __init__(self, offset, dims=(0,), threshold=0.05):
+        self.offset, self.dims, self.threshold = np.asarray(offset, np.float32), dims, threshold
+
+    def observe(self, obs):
+        return obs
+
+    def target(self, obs, z):
+        return obs + self.offset
+
+    def act(self, obs, z, rng=None):
+        return z
+
+    def reached(self, s_hat, obs):
+        d = jnp.asarray(self.dims)
+        return jnp.linalg.norm(s_hat[..., d] - obs[..., d], axis=-1) < self.threshold
+
+
+PUSH_X = lambda obs, rng: jnp.tile(jnp.array([[0.6, 0.0]]), (obs.shape[0], 1))
+
+
+def _env(episode_length, backend="mujoco", terminate=True, goal_cell=(6, 6)):
+    maze = PointMaze("medium", backend=backend, start_cell=(1, 1), goal_cell=goal_cell)
+    if terminate:
+        from dcsl_jax.envs.core import SuccessTermination
+        maze = SuccessTermination(maze)
+    return EpisodeWrapper(maze, episode_length)
+
+
+def _reference_durations(env, key, skills, steps, cap):
+    """The rule written out for one env in a plain loop: (durations, summed rewards,
+    per-step rewards)."""
+    state = env.reset(key)
+    durations, sums, rewards = [], [], []
+    s0, n, total = np.asarray(state.obs), 0, 0.0
+    for _ in range(steps):
+        state = env.step(state, np.array([0.6, 0.0]))
+        n, total = n + 1, total + float(state.reward)
+        rewards.append(float(state.reward))
+        obs = np.asarray(state.obs)
+        hit = np.linalg.norm((s0 + skills.offset)[list(skills.dims)] - obs[list(skills.dims)])
+        if hit < skills.threshold or n >= cap or float(state.done) > 0:
+            durations.append(n)
+            sums.append(total)
+            s0, n, total = obs, 0, 0.0
+            if float(state.done) > 0:
+                break
+    return durations, sums, rewards
+
+
+def _valid_rows(out, env_index):
+    valid = np.asarray(out.valid[:, env_index])
+    pick = lambda x: np.asarray(x[:, env_index])[valid]
+    return {k: pick(getattr(out.transition, k)) for k in
+            ("duration", "reward", "terminal", "obs", "next_obs")}
+
+
+def test_skill_ends_when_the_target_threshold_is_crossed():
+    skills = HandSkills(offset=[0.15, 0, 0, 0], threshold=0.05)
+    env = _env(60)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    _, out = se.rollout(env, skills, PUSH_X, keys, jax.random.PRNGKey(0), 60, 30)
+    for i in range(2):
+        rows = _valid_rows(out, i)
+        want, _, _ = _reference_durations(env, keys[i], skills, 60, 30)
+        assert list(rows["duration"].astype(int)) == want
+        assert min(want) < 30            # some skill ended on the threshold, not the cap
+        # every skill but the last (cut by the time limit) ended within the threshold
+        hit = np.abs(rows["next_obs"][:, 0] - (rows["obs"][:, 0] + 0.15)) < 0.05
+        assert hit[:-1].all() and sum(want) == 60
+
+
+def test_skill_ends_at_the_step_cap_and_at_the_episode_end():
+    skills = HandSkills(offset=[100.0, 0, 0, 0])   # never reached
+    env = _env(50, terminate=False)
+    keys = jax.random.split(jax.random.PRNGKey(4), 3)
+    carry, out = se.rollout(env, skills, PUSH_X, keys, jax.random.PRNGKey(0), 50, 12)
+    for i in range(3):
+        rows = _valid_rows(out, i)
+        np.testing.assert_array_equal(rows["duration"], [12, 12, 12, 12, 2])
+        np.testing.assert_array_equal(rows["terminal"], 0.0)   # time limit: bootstrap
+    np.testing.assert_array_equal(se.episode_stats(carry, 50)["skills"], 5.0)
+    assert not np.asarray(carry.alive).any()
+
+
+def test_termination_at_success_is_terminal_and_stops_the_env():
+    # the goal is the cell right of the start: pushing +x reaches it
+    skills = HandSkills(offset=[100.0, 0, 0, 0])
+    env = _env(200, goal_cell=(1, 2))
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    carry, out = se.rollout(env, skills, PUSH_X, keys, jax.random.PRNGKey(0), 200, 30)
+    stats = se.episode_stats(carry, 200)
+    for i in range(2):
+        rows = _valid_rows(out, i)
+        want, sums, _ = _reference_durations(env, keys[i], skills, 200, 30)
+        assert list(rows["duration"].astype(int)) == want
+        assert rows["terminal"][-1] == 1.0 and (rows["terminal"][:-1] == 0).all()
+        assert rows["reward"][-1] == 1.0
+        assert stats["timesteps"][i] == sum(want) < 200
+        assert int(np.asarray(out.valid[:, i]).sum()) == len(want)   # nothing after the end
+    np.testing.assert_array_equal(stats["success"], 1.0)
+
+
+def test_summed_reward_equals_the_low_level_rewards():
+    # continuing task (no termination): the ball passes through the goal region, where
+    # the sparse reward is 1 on several consecutive steps
+    skills = HandSkills(offset=[0.3, 0, 0, 0], threshold=0.05)
+    env = _env(120, terminate=False, goal_cell=(1, 2))
+    keys = jax.random.split(jax.random.PRNGKey(6), 2)
+    carry, out = se.rollout(env, skills, PUSH_X, keys, jax.random.PRNGKey(0), 120, 30)
+    for i in range(2):
+        rows = _valid_rows(out, i)
+        _, sums, rewards = _reference_durations(env, keys[i], skills, 120, 30)
+        np.testing.assert_allclose(rows["reward"], sums)
+        assert sum(rewards) >= 2 and rows["reward"].max() >= 2   # a multi-step sum was tested
+        np.testing.assert_allclose(float(carry.episode_return[i]), sum(rewards))
+
+
+def test_mjx_and_plain_mujoco_give_the_same_skill_transitions():
+    cfg = tiny_config(delta_max=12)
+    skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
+    policy = lambda obs, rng: jax.random.uniform(rng, (obs.shape[0], cfg.skill_dim),
+                                                 minval=-1, maxval=1)
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    outs = {}
+    for backend in ("mjx", "mujoco"):
+        env = se.make_task_env("pointmaze-medium", backend)
+        run = lambda k, r: se.rollout(env, skills, policy, k, r, 40, cfg.delta_max)
+        outs[backend] = (jax.jit(run) if backend == "mjx" else run)(keys, jax.random.PRNGKey(2))
+    (_, mjx_out), (_, c_out) = outs["mjx"], outs["mujoco"]
+    np.testing.assert_array_equal(np.asarray(mjx_out.valid), np.asarray(c_out.valid))
+    for name in ("duration", "reward", "terminal"):
+        np.testing.assert_array_equal(np.asarray(getattr(mjx_out.transition, name)),
+                                      np.asarray(getattr(c_out.transition, name)))
+    for name in ("obs", "next_obs", "z"):
+        np.testing.assert_allclose(np.asarray(getattr(mjx_out.transition, name)),
+                                   np.asarray(getattr(c_out.transition, name)), atol=1e-4)
+
+
+def test_skillset_reached_uses_the_preset_dims_and_threshold():
+    cfg = tiny_config()   # pointmaze: dims (0, 1), threshold 0.1
+    skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
+    s_hat = jnp.array([[1.0, 1.0, 0.0, 0.0]] * 3)
+    obs = jnp.array([[1.06, 1.06, 9.0, 9.0],      # 0.085 on x, y; velocity dims ignored
+                     [1.08, 1.08, 0.0, 0.0],      # 0.113
+                     [1.0, 1.0, -5.0, 5.0]])
+    np.testing.assert_array_equal(np.asarray(skills.reached(s_hat, obs)), [True, False, True])
+    assert skills.observe(jnp.zeros((2, 39))).shape == (2, 4)
