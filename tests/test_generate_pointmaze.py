@@ -44,6 +44,15 @@ def test_registry_names_and_unknown_name():
         gen.ensure_dataset("pointmaze-huge")
 
 
+def test_every_generator_module_exposes_the_version_the_registry_records():
+    # generic_metadata reads module.VERSION; antmaze once named it GENERATOR_VERSION -> None
+    for name in gen.GENERATORS:
+        function, kwargs, module = gen.load_generator(name)  # imports, runs nothing
+        assert isinstance(getattr(module, "VERSION", None), int), module.__name__
+        meta = gen.generic_metadata(name, module, seed=0, episodes=1, kwargs=kwargs)
+        assert meta["generator_version"] == module.VERSION
+
+
 def test_default_data_dir_and_filename(monkeypatch, tmp_path):
     monkeypatch.setenv("DCSL_DATA", str(tmp_path))
     assert gen.default_data_dir() == tmp_path

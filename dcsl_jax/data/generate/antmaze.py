@@ -48,7 +48,7 @@ from collections import deque
 
 import numpy as np
 
-GENERATOR_VERSION = "2"
+VERSION = 2  # recorded as generator_version by the registry (data/generate/__init__.py)
 ACTION_NOISE = 0.2
 EPISODE_STEPS = 1000
 
@@ -474,7 +474,7 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     reached = np.array([r["success"] for r in results])
     first = np.array([r["first_success"] for r in results])
     metadata = {
-        "env": f"antmaze-{maze}", "generator_version": GENERATOR_VERSION,
+        "env": f"antmaze-{maze}",
         "episodes": episodes, "steps_per_episode": steps, "action_noise": noise,
         "goal_cells": goal_cells, "walls": walls, "processes": processes, "backend": backend,
         "goal_reaching_rate": float(reached.mean()) if episodes else 0.0,
