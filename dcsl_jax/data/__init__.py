@@ -24,9 +24,20 @@ def resolve_dataset_path(path, cfg, data_dir=None, progress: bool = True) -> Pat
 
 
 def load_dataset(path=None, cfg=None, data_dir=None, progress: bool = True) -> Dataset:
-    """Read, validate and put a dataset on device for preset `cfg` (default preset if None)."""
-    from dcsl_jax.config import get_config
+    """Read, validate and put a dataset on device.
+
+    With a preset ``cfg`` the data must fit it: observation/action dims (after
+    ``cfg.obs_slice``), its Minari observation keys, episodes of at least δmin+1 steps.
+    Without one (``cfg=None``) a named file is read as it is: dims are inferred from the
+    file (no dim check, no obs_slice, Minari's default observation keys, episodes shorter
+    than 5 steps dropped, i.e. the default δmin=4); pass the preset you will train with to
+    have the file checked against it. ``path=None`` and ``cfg=None``: the default preset's
+    generated dataset.
+    """
     from dcsl_jax.data.loader import load_arrays
+    if cfg is None and path is not None:
+        return from_arrays(load_arrays(Path(path)))
+    from dcsl_jax.config import get_config
     cfg = cfg or get_config()
     file = resolve_dataset_path(path, cfg, data_dir, progress)
     arrays = load_arrays(file, obs_dim=cfg.obs_dim, action_dim=cfg.action_dim,
