@@ -55,7 +55,8 @@ def make_env(name: str, backend: str = "mjx", **kwargs) -> Env:
     """Build the unbatched env ``name`` on ``backend`` ("mjx" or "mujoco").
 
     Keyword arguments override the registry's defaults and are passed to the env class
-    (e.g. ``make_env("antmaze-large", walls="proxy")``). Wrap the result with
+    (e.g. ``make_env("antmaze-large", walls="full")``; antmaze's modes are
+    :data:`dcsl_jax.envs.antmaze.WALL_MODES`). Wrap the result with
     :func:`dcsl_jax.envs.core.wrap_for_training` for time limit, auto-reset and vmap.
     """
     if name not in ENVS:

@@ -1,7 +1,7 @@
 """Functional environment core: ``State``, pure ``reset``/``step``, wrappers, two backends.
 
-Contract (docs/CONTRACTS_FOR_HELPERS.md, shared/DESIGN.md "envs")
------------------------------------------------------------------
+Contract (docs/ARCHITECTURE.md's file map; tested in tests/test_envs_core.py)
+----------------------------------------------------------------------------
 An environment is an object with two *pure, unbatched* functions::
 
     state = env.reset(rng)            # rng: a jax PRNG key

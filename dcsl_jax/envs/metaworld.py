@@ -98,7 +98,7 @@ import numpy as np
 from dcsl_jax.envs.core import MjEnv, MjxBackend, MujocoBackend, State, solver_iterations_for
 from dcsl_jax.envs.mjx_box_box import box_box_collider, c_box_box_installed, install_c_box_box
 
-__all__ = ["MetaWorld", "make", "scripted_policy", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH",
+__all__ = ["MetaWorld", "scripted_policy", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH",
            "MJX_SOLVER",
            "OBS_SIZE", "contact_census", "install_c_box_box", "box_box_collider"]
 
@@ -626,12 +626,6 @@ def scripted_policy(task: str, xp=jnp):
         return xp.concatenate([25.0 * (desired - hand), xp.reshape(grab, (1,))])
 
     return {"pick-place-v3": pick_place, "peg-insert-side-v3": peg_insert}[task]
-
-
-def make(name: str = "pick-place-v3", backend: str = "mjx", **kwargs) -> MetaWorld:
-    """Build the env; ``name`` is a metaworld task name or the registry's short name."""
-    alias = {"pickplace": "pick-place-v3", "peginsert": "peg-insert-side-v3"}
-    return MetaWorld(task=alias.get(name, name), backend=backend, **kwargs)
 
 
 def contact_census(task: str, policy=None, n_tasks: int = 10, steps: int = EPISODE_LENGTH,

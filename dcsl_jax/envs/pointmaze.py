@@ -50,7 +50,7 @@ import numpy as np
 
 from dcsl_jax.envs.core import MjEnv, State, solver_iterations_for, with_mjx_numerics
 
-__all__ = ["PointMaze", "make", "maze_xml", "SUCCESS_DISTANCE", "EPISODE_LENGTHS"]
+__all__ = ["PointMaze", "maze_xml", "SUCCESS_DISTANCE", "EPISODE_LENGTHS"]
 
 SUCCESS_DISTANCE = 0.45
 POSITION_NOISE = 0.25
@@ -163,8 +163,3 @@ class PointMaze(MjEnv):
     def _success(self, obs, goal):
         xp = self.xp
         return (xp.linalg.norm(obs[:2] - goal) <= SUCCESS_DISTANCE).astype(xp.float32)
-
-
-def make(name: str = "medium", backend: str = "mjx", **kwargs) -> PointMaze:
-    """``make("pointmaze-large")`` or ``make("large")``."""
-    return PointMaze(maze=name.removeprefix("pointmaze-"), backend=backend, **kwargs)
