@@ -80,7 +80,8 @@ def cpu_backend_runs(environ: Mapping[str, str], accelerator: bool | None = None
     """Whether jax will run on its CPU backend: ``JAX_PLATFORMS`` lists only ``cpu``, or it is
     unset/empty and no accelerator is installed (``accelerator``, default
     ``accelerator_installed()``)."""
-    platforms = [p.strip().lower() for p in environ.get("JAX_PLATFORMS", "").split(",") if p.strip()]
+    named = environ.get("JAX_PLATFORMS", "").split(",")
+    platforms = [p.strip().lower() for p in named if p.strip()]
     if platforms:
         return all(p == "cpu" for p in platforms)
     return not (accelerator_installed() if accelerator is None else accelerator)
