@@ -1,4 +1,5 @@
 """The command line: a tiny end-to-end extract on a real HDF5 file, and clear errors."""
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -48,6 +49,15 @@ def test_extract_cli_bad_dataset_is_one_clear_error(tmp_path):
     assert out.stderr.startswith("error: ") and str(bad) in out.stderr
     assert "Traceback" not in out.stderr
     assert bad.read_bytes() == b"not an hdf5 file" and not (tmp_path / "r" / "metrics.csv").exists()
+
+
+def test_extract_cli_truncated_dataset_is_one_clear_error(tmp_path):
+    data = write_d4rl(tmp_path / "cut.hdf5", random_arrays(0, n=300), {})
+    os.truncate(data, os.path.getsize(data) // 2)  # e.g. an interrupted copy
+    out = _cli("extract", "--dataset", str(data), "--run", str(tmp_path / "r"), "--no-progress")
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.startswith(f"error: {data}: unreadable HDF5 file")
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
 
 
 def test_wrong_dims_for_preset_is_rejected(tmp_path):

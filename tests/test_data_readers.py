@@ -305,3 +305,23 @@ def test_load_dataset_without_a_preset_takes_the_file_as_it_is(tmp_path):
     assert dataset.observations.shape == (20, 7) and dataset.actions.shape == (20, 3)
     with pytest.raises(DatasetError, match="observations are 7-dim, the preset expects 4"):
         load_dataset(path, get_config("pointmaze-medium"))  # a preset checks the file
+
+
+def cut_in_half(path):
+    os.truncate(path, os.path.getsize(path) // 2)
+    return path
+
+
+def test_truncated_files_are_one_dataset_error(tmp_path):
+    # a real file cut in half: h5py's OSError at open becomes "<path>: <problem>"
+    d4rl = cut_in_half(write_d4rl(tmp_path / "d.hdf5", d4rl_arrays((10, 10)), {}))
+    minari = write_minari(tmp_path / "minari", [5, 7])
+    main = cut_in_half(minari / "data" / "main_data.hdf5")
+    for path, where in ((d4rl, d4rl), (minari, main), (main, main)):
+        with pytest.raises(DatasetError, match="unreadable HDF5 file .*truncated") as err:
+            load_arrays(path)
+        assert err.value.path == str(where) and "\n" not in str(err.value)
+    with pytest.raises(DatasetError, match="unreadable HDF5 file"):
+        read_d4rl(d4rl)
+    with pytest.raises(DatasetError, match="unreadable HDF5 file"):
+        read_minari(minari)

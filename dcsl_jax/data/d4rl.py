@@ -12,10 +12,11 @@ write this same layout (`write_d4rl`), so one reader serves D4RL files and ours.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import h5py
 import numpy as np
@@ -43,6 +44,22 @@ def check_hdf5_file(path: str | os.PathLike) -> Path:
         raise DatasetError(path, "not an HDF5 file (expected a D4RL-layout .hdf5 or a "
                                  "Minari data/main_data.hdf5)")
     return path
+
+
+@contextlib.contextmanager
+def open_hdf5(path: Path) -> Iterator[h5py.File]:
+    """``h5py.File(path, "r")``, with the read failures of a damaged file turned into one
+    DatasetError: h5py raises OSError (a truncated file fails at open: "truncated file:
+    eof = ..., stored_eof = ...") or RuntimeError for what HDF5 cannot read, whether at
+    open or while reading inside the ``with`` block. Every reader opens files through this.
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            yield f
+    except (OSError, RuntimeError) as err:
+        detail = " ".join(str(err).split())
+        raise DatasetError(path, "unreadable HDF5 file (truncated or corrupt?): "
+                                 f"{detail}") from err
 
 
 def read_numeric(path: Path, node: Any, name: str, dtype,
@@ -84,7 +101,7 @@ def read_d4rl(path: str | os.PathLike) -> dict[str, np.ndarray]:
     (we never split on `terminals`), so it is reported as a missing key.
     """
     path = check_hdf5_file(path)
-    with h5py.File(path, "r") as f:
+    with open_hdf5(path) as f:
         missing = [k for k in REQUIRED_KEYS if k not in f]
         if missing:
             if any(k.startswith("episode_") for k in f.keys()):

@@ -17,7 +17,7 @@ from typing import Sequence
 import h5py
 import numpy as np
 
-from dcsl_jax.data.d4rl import check_hdf5_file, force_last_timeout, read_d4rl
+from dcsl_jax.data.d4rl import check_hdf5_file, force_last_timeout, open_hdf5, read_d4rl
 from dcsl_jax.data.errors import DatasetError
 from dcsl_jax.data.minari import DEFAULT_OBS_KEYS, EPISODE_RE, read_minari
 
@@ -35,7 +35,7 @@ def detect_format(path: str | os.PathLike) -> str:
     if path.is_dir():
         return "minari"
     check_hdf5_file(path)
-    with h5py.File(path, "r") as f:
+    with open_hdf5(path) as f:
         keys = list(f.keys())
     if "observations" not in keys and any(EPISODE_RE.match(k) for k in keys):
         return "minari"

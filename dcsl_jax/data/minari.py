@@ -22,7 +22,7 @@ from typing import Sequence
 import h5py
 import numpy as np
 
-from dcsl_jax.data.d4rl import check_hdf5_file, read_numeric
+from dcsl_jax.data.d4rl import check_hdf5_file, open_hdf5, read_numeric
 from dcsl_jax.data.errors import DatasetError
 
 MAIN_DATA = Path("data") / "main_data.hdf5"
@@ -131,7 +131,7 @@ def read_minari(path: str | os.PathLike,
     docstring for the n+1-observation alignment and the timeout convention.
     """
     main = minari_main_file(path)
-    with h5py.File(main, "r") as f:
+    with open_hdf5(main) as f:
         episodes = [read_episode(main, f[name], name, tuple(obs_keys))
                     for name in episode_names(main, f)]
     return concat_episodes(main, episodes)
