@@ -113,7 +113,7 @@ def downstream_config(task: str, overrides: dict):
             flat[key] = value
         else:
             raise ValueError(f"unknown downstream setting {key!r}")
-    return DownstreamConfig(task=task, sac=SACConfig(**sac), **flat)
+    return DownstreamConfig.for_task(task, sac=sac, **flat)
 
 
 def _downstream(args) -> int:

@@ -71,6 +71,15 @@ class DownstreamConfig:
         if problems:
             raise ValueError("invalid DownstreamConfig: " + "; ".join(problems))
 
+    @classmethod
+    def for_task(cls, task: str, sac: Optional[dict] = None, **overrides) -> "DownstreamConfig":
+        """The task's downstream settings: SAC batch = the preset's downstream batch
+        (table C.2: 256 AntMaze/Kitchen, 128 pick-place), target divergence from the task
+        table (SPiRL: 1 mazes, 5 kitchen); `sac` / `overrides` win."""
+        t = get_task(task)
+        sac_fields = {"batch_size": t.batch_size, "target_kl": t.target_kl, **(sac or {})}
+        return cls(task=task, sac=SACConfig(**sac_fields), **overrides)
+
     @property
     def num_eval(self) -> int:
         return self.eval_episodes or get_task(self.task).eval_episodes
@@ -100,8 +109,11 @@ class Agent(NamedTuple):
 
 
 def make_sac_agent(dcfg: DownstreamConfig, skills: SkillSet) -> Agent:
+    """SPiRL's skill-prior SAC (agents/sac.py); pi gets the prior head's architecture."""
     from dcsl_jax.agents import sac
-    scfg = dcfg.sac
+    c = skills.cfg
+    scfg = dataclasses.replace(dcfg.sac, policy_hidden=c.hidden, policy_layers=c.mlp_layers,
+                               log_std_min=c.log_std_min, log_std_max=c.log_std_max)
     prior_fn = lambda obs: jax.lax.stop_gradient(skills.prior(obs))
     prior_head = skills.params["params"]["skill_prior_head"]
     return Agent(
