@@ -1,0 +1,281 @@
+"""SPiRL's skill-prior SAC over DCSL skills (paper sec. 4.3 and appendix "Downstream RL").
+
+The high-level policy pi(z|s) is a tanh-Gaussian over skills, regularised toward the frozen
+skill prior p(z|s) of the extraction model instead of toward maximum entropy:
+
+    y      = r + g * (1 - terminal) * (min_i Q'_i(s', z') - alpha * KL(pi(.|s') || p(.|s'))),
+             z' ~ pi(.|s'),  g = gamma ("per_skill", the paper's equation) or gamma**duration
+    L_Q    = sum_i 0.5 * mean((Q_i(s, z) - y)^2)
+    L_pi   = mean(alpha * KL(pi(.|s) || p(.|s)) - min_i Q_i(s, z~pi))   (z reparameterised)
+    L_alpha = alpha * (target_kl - sg(KL))   (SPiRL's form; "log_alpha": log_alpha * (...))
+
+Decisions, each taken from clvrai/spirl where the DCSL paper is silent (files named below are
+that repository's; the values are read there, no code is copied):
+  * pi is initialised as a copy of the prior head (SPiRL's "PI" = prior-initialised policies,
+    spirl/rl/policies/prior_policies.py PriorInitializedPolicy, used by the HL agent in
+    spirl/configs/hrl/{maze,kitchen}/spirl*/conf.py). So it has the prior's architecture.
+  * KL is analytic (prior_policies.py `analytic_KL: True`). The KL of two tanh-Gaussians is
+    the KL of the pre-tanh Gaussians (tanh is a bijection), nets.kl_tanh_gaussians.
+  * KL is AVERAGED over the skill dimensions (prior_policies.py `_analytic_divergence`:
+    per-dimension KL `.mean(dim=-1)`), and SPiRL's target divergences (1 maze, 5 kitchen)
+    refer to that per-dimension mean; `kl_reduction="sum"` gives the full KL instead.
+    It is clamped at `max_divergence_range` = 100 (prior_policies.py PriorAugmentedPolicy).
+  * Twin critics, min over both in the target AND in the actor loss
+    (spirl/rl/agents/prior_sac_agent.py `_compute_policy_loss`, `_compute_next_value`).
+  * Order inside one update (spirl/rl/agents/ac_agent.py SACAgent.update): alpha is stepped
+    first, from the KL of the current policy on the batch; the NEW alpha then enters both
+    the actor loss and the critic target; actor and critics are stepped from the same
+    (pre-update) parameters; then the targets move by Polyak averaging.
+  * Critic loss 0.5 * MSE per critic (ac_agent.py); the twins share one optax state here,
+    which equals two separate Adams because Adam is elementwise.
+  * Critic: MLP on concat(s, z), hidden 256, LeakyReLU(0.2), Xavier-normal weights, zero
+    biases, no normalisation (spirl/rl/components/critic.py MLPCritic -> Predictor ->
+    spirl/modules/layers.py BaseProcessingNet/Block). SPiRL's `n_layers` counts the middle
+    layers only (input + n_layers + head Linear layers); here `critic_layers` counts all
+    Dense layers like nets.MLP: maze n_layers=2 -> 4 (the default), kitchen n_layers=5 -> 7.
+  * No gradient clipping (agent.py `gradient_clip: None`), Adam betas (0.9, 0.999)
+    (agent.py `adam_beta`), no Q-target clipping (`clip_q_target=False` in the configs),
+    reward scale 1 (ac_agent.py), no alpha floor (prior_sac_agent.py `alpha_min: None`).
+  * SPiRL's policy outputs 2 * tanh(.) (`max_action_range=2.`); DCSL's skills are tanh(.)
+    in (-1, 1) (losses.py), so z = tanh(u) here. The KL does not depend on that scale.
+
+Nothing here is jitted: call `update` inside your own jit / lax.scan with `scfg` and
+`prior_fn` as Python-level constants. Everything is pure (keys passed explicitly, no host
+callbacks), so it vmaps over a leading seed axis of (state, rng) and of the batch.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from dcsl_jax.agents.replay import SkillTransition
+from dcsl_jax.nets import GaussianHead, kl_tanh_gaussians
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    batch_size: int = 256          # spirl/configs/hrl/{maze,kitchen}/base_conf.py base_agent_params
+    lr: float = 3e-4               # actor and critics: ac_agent.py policy_lr / critic_lr
+    tau: float = 5e-3              # agent.py target_network_update_factor
+    gamma: float = 0.99            # agent.py discount_factor
+    discount: str = "per_skill"    # "per_skill": gamma once per skill | "duration": gamma**duration
+    target_kl: float = 1.0         # hrl/maze/spirl_cl/conf.py td p=1; hrl/kitchen/spirl/conf.py p=5
+    init_alpha: float = 1.0        # ac_agent.py: log_alpha initialised to 0
+    alpha_lr: float = 3e-4         # ac_agent.py: the alpha optimiser uses policy_lr
+    alpha_loss: str = "spirl"      # "spirl": alpha*(target-KL) (prior_sac_agent.py) | "log_alpha"
+    alpha_min: float | None = None     # prior_sac_agent.py alpha_min (None = no floor)
+    kl_reduction: str = "mean"     # "mean" over skill dims (prior_policies.py) | "sum"
+    max_divergence: float = 100.0  # prior_policies.py max_divergence_range
+    critic_hidden: int = 256       # hrl/{maze,kitchen} hl_critic_params nz_mid
+    critic_layers: int = 4         # Dense layers; maze n_layers=2 -> 4, kitchen n_layers=5 -> 7
+    critic_activation: str = "leaky_relu"   # spirl/modules/layers.py Block: LeakyReLU(0.2)
+    policy_hidden: int = 256       # must equal the prior head's architecture (Config.hidden,
+    policy_layers: int = 4         #   Config.mlp_layers, Config.log_std_min/max)
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+    adam_b1: float = 0.9           # agent.py adam_beta, betas=(adam_beta, 0.999)
+    adam_b2: float = 0.999
+    grad_clip: float | None = None     # agent.py gradient_clip (None = off)
+    reward_scale: float = 1.0      # ac_agent.py reward_scale
+    clip_q_target: bool = False    # base_conf.py clip_q_target; True clips y to +-1/(1-gamma)
+
+    def __post_init__(self):
+        if self.discount not in ("per_skill", "duration"):
+            raise ValueError("discount must be 'per_skill' or 'duration'")
+        if self.alpha_loss not in ("spirl", "log_alpha"):
+            raise ValueError("alpha_loss must be 'spirl' or 'log_alpha'")
+        if self.kl_reduction not in ("mean", "sum"):
+            raise ValueError("kl_reduction must be 'mean' or 'sum'")
+
+
+class QNetwork(nn.Module):
+    """Q(s, z): SPiRL's MLPCritic (see the module docstring)."""
+    hidden: int
+    layers: int
+    activation: str = "leaky_relu"
+
+    @nn.compact
+    def __call__(self, obs, z):
+        act = {"leaky_relu": lambda x: nn.leaky_relu(x, 0.2), "relu": nn.relu,
+               "elu": nn.elu}[self.activation]
+        x = jnp.concatenate([obs, z], axis=-1)
+        dense = lambda n, name: nn.Dense(n, kernel_init=nn.initializers.xavier_normal(),
+                                         name=name)
+        for i in range(self.layers - 1):
+            x = act(dense(self.hidden, f"dense_{i}")(x))
+        return dense(1, f"dense_{self.layers - 1}")(x)[..., 0]
+
+
+class SACState(flax.struct.PyTreeNode):
+    policy_params: dict        # GaussianHead params (same tree as the prior head's)
+    q_params: dict             # twin critics: every leaf has a leading axis of 2
+    target_q_params: dict
+    log_alpha: jax.Array       # f32 scalar
+    policy_opt: optax.OptState
+    q_opt: optax.OptState
+    alpha_opt: optax.OptState
+    step: jax.Array            # i32 number of updates done
+
+
+def _policy_net(scfg: SACConfig, skill_dim: int) -> GaussianHead:
+    return GaussianHead(scfg.policy_hidden, scfg.policy_layers, skill_dim,
+                        scfg.log_std_min, scfg.log_std_max)
+
+
+def _q_net(scfg: SACConfig) -> QNetwork:
+    return QNetwork(scfg.critic_hidden, scfg.critic_layers, scfg.critic_activation)
+
+
+def _adam(scfg: SACConfig, lr: float) -> optax.GradientTransformation:
+    adam = optax.adam(lr, b1=scfg.adam_b1, b2=scfg.adam_b2)
+    return adam if scfg.grad_clip is None else optax.chain(
+        optax.clip_by_global_norm(scfg.grad_clip), adam)
+
+
+def _skill_dim(scfg: SACConfig, policy_params) -> int:
+    return policy_params["mlp"][f"dense_{scfg.policy_layers - 1}"]["bias"].shape[-1] // 2
+
+
+def init_sac(rng, scfg: SACConfig, prior_head_params, obs_dim: int, skill_dim: int) -> SACState:
+    """pi = a copy of the prior head's params (so pi == p at init); twin critics; targets = critics.
+
+    `prior_head_params` is `extraction_params["params"]["skill_prior_head"]`."""
+    k_pi, k_q = jax.random.split(rng)
+    obs, z = jnp.zeros((1, obs_dim)), jnp.zeros((1, skill_dim))
+    expected = jax.eval_shape(_policy_net(scfg, skill_dim).init, k_pi, obs)["params"]
+    same = jax.tree.structure(expected) == jax.tree.structure(prior_head_params) and all(
+        a.shape == b.shape for a, b in zip(jax.tree.leaves(expected),
+                                           jax.tree.leaves(prior_head_params)))
+    if not same:
+        raise ValueError("prior_head_params do not match SACConfig's policy architecture "
+                         "(policy_hidden / policy_layers / skill_dim)")
+    policy_params = jax.tree.map(lambda x: jnp.array(x, jnp.float32), prior_head_params)
+    q_params = jax.vmap(lambda k: _q_net(scfg).init(k, obs, z)["params"])(
+        jax.random.split(k_q, 2))
+    log_alpha = jnp.log(jnp.asarray(scfg.init_alpha, jnp.float32))
+    return SACState(
+        policy_params=policy_params, q_params=q_params,
+        target_q_params=jax.tree.map(jnp.copy, q_params), log_alpha=log_alpha,
+        policy_opt=_adam(scfg, scfg.lr).init(policy_params),
+        q_opt=_adam(scfg, scfg.lr).init(q_params),
+        alpha_opt=_adam(scfg, scfg.alpha_lr).init(log_alpha),
+        step=jnp.zeros((), jnp.int32))
+
+
+def make_prior_fn(scfg: SACConfig, prior_head_params):
+    """prior_fn(obs) -> (mean, log_std) of the frozen skill prior (gradient stopped)."""
+    frozen = jax.lax.stop_gradient(prior_head_params)
+    net = _policy_net(scfg, _skill_dim(scfg, prior_head_params))
+    return lambda obs: net.apply({"params": frozen}, obs)
+
+
+def policy_dist(scfg: SACConfig, policy_params, obs):
+    """Pre-tanh (mean, log_std) of pi(z|s)."""
+    return _policy_net(scfg, _skill_dim(scfg, policy_params)).apply(
+        {"params": policy_params}, obs)
+
+
+def _sample(mean, log_std, rng):
+    return jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape, mean.dtype))
+
+
+def sample_skill(scfg: SACConfig, policy_params, obs, rng):
+    return _sample(*policy_dist(scfg, policy_params, obs), rng)
+
+
+def deterministic_skill(scfg: SACConfig, policy_params, obs):
+    return jnp.tanh(policy_dist(scfg, policy_params, obs)[0])
+
+
+def prior_divergence(scfg: SACConfig, mean, log_std, p_mean, p_log_std):
+    """KL(pi || p) per row as SPiRL measures it: analytic, reduced over z, clamped."""
+    kl = kl_tanh_gaussians(mean, log_std, p_mean, p_log_std)        # summed over z
+    if scfg.kl_reduction == "mean":
+        kl = kl / mean.shape[-1]
+    return jnp.minimum(kl, scfg.max_divergence)
+
+
+def alpha_value(scfg: SACConfig, log_alpha):
+    alpha = jnp.exp(log_alpha)
+    return alpha if scfg.alpha_min is None else jnp.maximum(alpha, scfg.alpha_min)
+
+
+def q_values(scfg: SACConfig, q_params, obs, z):
+    """[2, B]: both critics."""
+    return jax.vmap(lambda p: _q_net(scfg).apply({"params": p}, obs, z))(q_params)
+
+
+def _prior(prior_fn, obs):
+    return jax.tree.map(jax.lax.stop_gradient, prior_fn(obs))
+
+
+def critic_target(scfg: SACConfig, state: SACState, batch: SkillTransition, prior_fn, rng):
+    """y [B] of the module docstring, with the state's alpha; no gradient flows through it."""
+    mean, log_std = policy_dist(scfg, state.policy_params, batch.next_obs)
+    z_next = _sample(mean, log_std, rng)
+    kl_next = prior_divergence(scfg, mean, log_std, *_prior(prior_fn, batch.next_obs))
+    q_next = jnp.min(q_values(scfg, state.target_q_params, batch.next_obs, z_next), axis=0)
+    value_next = q_next - alpha_value(scfg, state.log_alpha) * kl_next
+    g = (jnp.full_like(batch.duration, scfg.gamma) if scfg.discount == "per_skill"
+         else scfg.gamma ** batch.duration)
+    y = scfg.reward_scale * batch.reward + g * (1.0 - batch.terminal) * value_next
+    if scfg.clip_q_target:
+        y = jnp.clip(y, -1.0 / (1.0 - scfg.gamma), 1.0 / (1.0 - scfg.gamma))
+    return jax.lax.stop_gradient(y)
+
+
+def update(scfg: SACConfig, state: SACState, batch: SkillTransition, prior_fn, rng):
+    """One SPiRL update (order in the module docstring) -> (new state, scalar metrics)."""
+    k_pi, k_next = jax.random.split(rng)
+    p_mean, p_log_std = _prior(prior_fn, batch.obs)
+
+    # --- alpha, from the current policy's KL on the batch ----------------------------
+    kl_now = jax.lax.stop_gradient(prior_divergence(
+        scfg, *policy_dist(scfg, state.policy_params, batch.obs), p_mean, p_log_std))
+    gap = scfg.target_kl - jnp.mean(kl_now)
+
+    def alpha_loss_fn(log_alpha):
+        scale = alpha_value(scfg, log_alpha) if scfg.alpha_loss == "spirl" else log_alpha
+        return scale * gap
+
+    alpha_loss, alpha_grad = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
+    alpha_step, alpha_opt = _adam(scfg, scfg.alpha_lr).update(alpha_grad, state.alpha_opt)
+    state = state.replace(log_alpha=optax.apply_updates(state.log_alpha, alpha_step),
+                          alpha_opt=alpha_opt)
+    alpha = alpha_value(scfg, state.log_alpha)
+
+    # --- critics and actor, both from the pre-update parameters ----------------------
+    y = critic_target(scfg, state, batch, prior_fn, k_next)
+
+    def q_loss_fn(q_params):
+        q = q_values(scfg, q_params, batch.obs, batch.z)
+        return jnp.sum(0.5 * jnp.mean((q - y) ** 2, axis=-1)), q
+
+    def policy_loss_fn(policy_params):
+        mean, log_std = policy_dist(scfg, policy_params, batch.obs)
+        kl = prior_divergence(scfg, mean, log_std, p_mean, p_log_std)
+        q = jnp.min(q_values(scfg, state.q_params, batch.obs, _sample(mean, log_std, k_pi)),
+                    axis=0)
+        return jnp.mean(alpha * kl - q), (kl, log_std)
+
+    (q_loss, q), q_grad = jax.value_and_grad(q_loss_fn, has_aux=True)(state.q_params)
+    (pi_loss, (kl, log_std)), pi_grad = jax.value_and_grad(
+        policy_loss_fn, has_aux=True)(state.policy_params)
+    q_step, q_opt = _adam(scfg, scfg.lr).update(q_grad, state.q_opt)
+    pi_step, policy_opt = _adam(scfg, scfg.lr).update(pi_grad, state.policy_opt)
+    q_params = optax.apply_updates(state.q_params, q_step)
+    target_q_params = jax.tree.map(lambda q_, t: scfg.tau * q_ + (1.0 - scfg.tau) * t,
+                                   q_params, state.target_q_params)
+    new_state = state.replace(
+        policy_params=optax.apply_updates(state.policy_params, pi_step),
+        q_params=q_params, target_q_params=target_q_params,
+        policy_opt=policy_opt, q_opt=q_opt, step=state.step + 1)
+    metrics = {"critic_loss": q_loss, "policy_loss": pi_loss, "alpha_loss": alpha_loss,
+               "alpha": alpha, "prior_divergence": jnp.mean(kl), "q": jnp.mean(q),
+               "q_target": jnp.mean(y), "policy_log_std": jnp.mean(log_std)}
+    return new_state, metrics
