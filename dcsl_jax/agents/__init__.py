@@ -1,0 +1,1 @@
+"""Downstream agents on top of the extracted skills."""
