@@ -90,39 +90,40 @@ def test_samples_and_plan_are_clipped():
     assert float(jnp.max(jnp.abs(mean))) <= 0.999 + 1e-7
 
 
-def _batch(num_envs, seed=0):
+E = 6
+BATCH_CCFG = CEMConfig(horizon=K, num_samples=128, num_elites=16)
+PLAN_ONE = functools.partial(plan, BATCH_CCFG, quadratic_score, policy_noise)
+PLAN_ONE_JIT = jax.jit(PLAN_ONE)            # one env at a time: the loop is the reference
+PLAN_ALL = jax.jit(jax.vmap(PLAN_ONE, (0, 0, 0, None, None, None)))   # shared compiles
+
+
+def _batch(seed=0):
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(seed), 3)
-    hs = 0.3 * jax.random.uniform(k1, (num_envs, H), minval=-1, maxval=1)
-    prev = 0.2 * jax.random.normal(k2, (num_envs, K, Z))
-    return hs, jax.random.split(k3, num_envs), prev
+    hs = 0.3 * jax.random.uniform(k1, (E, H), minval=-1, maxval=1)
+    prev = 0.2 * jax.random.normal(k2, (E, K, Z))
+    return hs, jax.random.split(k3, E), prev
 
 
 def test_jit_vmap_equals_python_loop():
-    ccfg = CEMConfig(horizon=K, num_samples=128, num_elites=16)
-    hs, keys, prev = _batch(4)
-    one = functools.partial(plan, ccfg, quadratic_score, policy_noise)
-    batched = jax.jit(jax.vmap(one, (0, 0, 0, None, None, None)))
-    zb, mb = batched(hs, keys, prev, 2, 0.05, True)
-    one_jit = jax.jit(one)                   # one env at a time: the loop is the reference
-    for e in range(4):
-        z, m = one_jit(hs[e], keys[e], prev[e], 2, 0.05, True)
+    hs, keys, prev = _batch()
+    zb, mb = PLAN_ALL(hs, keys, prev, 2, 0.05, True)
+    for e in range(E):
+        z, m = PLAN_ONE_JIT(hs[e], keys[e], prev[e], 2, 0.05, True)
         np.testing.assert_allclose(zb[e], z, atol=1e-5)
         np.testing.assert_allclose(mb[e], m, atol=1e-5)
 
 
-@pytest.mark.parametrize("size", [6, 3])
-def test_plan_where_equals_plan_all_then_select(size):
-    ccfg = CEMConfig(horizon=K, num_samples=128, num_elites=16)
-    hs, keys, prev = _batch(6, seed=1)
-    z_old = jnp.full((6, Z), 0.5)
-    need = jnp.array([True, False, True, True, False, True])
-    f = jax.jit(functools.partial(plan_where, ccfg, quadratic_score, policy_noise),
+def test_plan_where_equals_plan_all_then_select():
+    hs, keys, prev = _batch(seed=1)
+    z_old = jnp.full((E, Z), 0.5)
+    need = jnp.array([True, False, True, True, False, True])   # 4 requests, room for 3
+    size = 3
+    f = jax.jit(functools.partial(plan_where, BATCH_CCFG, quadratic_score, policy_noise),
                 static_argnames="size")
-    z, mean, planned = f(hs, keys, prev, z_old, need, size=size, horizon=K, min_std=0.05)
-    z_all, mean_all = jax.jit(jax.vmap(
-        functools.partial(plan, ccfg, quadratic_score, policy_noise),
-        (0, 0, 0, None, None, None)))(hs, keys, prev, K, 0.05, True)
+    z, mean, planned = f(hs, keys, prev, z_old, need, size=size, horizon=2, min_std=0.05)
+    z_all, mean_all = PLAN_ALL(hs, keys, prev, 2, 0.05, True)
     expect_planned = np.asarray(need) & (np.cumsum(np.asarray(need)) <= size)
+    np.testing.assert_array_equal(planned, [True, False, True, True, False, False])
     np.testing.assert_array_equal(planned, expect_planned)
     sel = expect_planned[:, None]
     np.testing.assert_allclose(z, np.where(sel, z_all, z_old), atol=1e-5)

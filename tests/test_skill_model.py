@@ -1,0 +1,157 @@
+"""Skill model learning: the loss at hand-set constants, EMA, jit/vmap over seeds, learning."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcsl_jax.agents import cem
+from dcsl_jax.agents.skill_model import (SkillModelConfig, ema_update,
+                                         init_skill_model, model_loss, planning_fns, update)
+from dcsl_jax.config import Config
+from dcsl_jax.model import apply, init_params
+
+ECFG = Config(obs_dim=4, action_dim=2, skill_dim=2, hidden=16, mlp_layers=3, state_latent=8,
+              rep_hidden=8, state_encoder="mlp", skill_encoder="mlp")
+B, K, D, Z = 8, 3, 4, 2
+MCFG = SkillModelConfig(horizon=K, heads_hidden=16, heads_layers=3, distill_steps=50)
+EXT = init_params(jax.random.PRNGKey(42), ECFG)
+PRIOR_FN = lambda obs: apply(ECFG, EXT, "skill_prior", obs)    # noqa: E731
+
+
+def _init(key):
+    return init_skill_model(key, MCFG, ECFG, EXT, D, Z)
+
+
+def _update(state, batch, key):
+    return update(MCFG, state, batch, PRIOR_FN, key)
+
+
+STEP = jax.jit(_update)      # one compile shared by the tests below (CPU time is scarce)
+
+
+def _batch(seed=0):
+    k = jax.random.split(jax.random.PRNGKey(seed), 4)
+    return {"obs": jax.random.normal(k[0], (B, K + 1, D)),
+            "z": 0.9 * jax.random.uniform(k[1], (B, K, Z), minval=-1, maxval=1),
+            "reward": jax.random.uniform(k[2], (B, K)),
+            "terminal": jnp.zeros((B, K)).at[1, 2].set(1.0).at[4, 0].set(1.0),
+            "duration": jax.random.randint(k[3], (B, K), 4, 13).astype(jnp.float32),
+            "mask": jnp.ones((B, K)).at[4, 1:].set(0.0)}
+
+
+def _set_const(params, path, bias):
+    """Zero the kernel of the Dense at `path` and set its bias: the net outputs `bias`."""
+    def go(tree, keys):
+        if not keys:
+            return {"kernel": jnp.zeros_like(tree["kernel"]),
+                    "bias": jnp.broadcast_to(jnp.asarray(bias, jnp.float32), tree["bias"].shape)}
+        return {**tree, keys[0]: go(tree[keys[0]], keys[1:])}
+    return go(params, path)
+
+
+def _constant_model(model, e, t, r0, q):
+    last = f"dense_{ECFG.mlp_layers - 1}"
+    model = _set_const(model, ("latent", "params", "state_encoder_mlp", last), e)
+    model = _set_const(model, ("latent", "params", "target_predictor_mlp", last), t)
+    model = _set_const(model, ("reward", "params", "head_0", "out"), r0)
+    for i, qi in enumerate(q):
+        model = _set_const(model, ("critic", "params", f"head_{i}", "out"), qi)
+    return model
+
+
+@pytest.mark.parametrize("discount", ["skill", "duration"])
+def test_model_loss_at_hand_set_constants(discount):
+    mcfg = SkillModelConfig(**{**MCFG.__dict__, "discount": discount})
+    state = init_skill_model(jax.random.PRNGKey(0), mcfg, ECFG, EXT, D, Z)
+    e, t, ebar = (np.linspace(-1, 1, 8), np.linspace(0.5, -0.3, 8), np.linspace(0.2, 0.9, 8))
+    r0, q, qbar = 0.3, (1.5, 2.0), (0.7, 0.4)
+    model = _constant_model(state.model, e, t, r0, q)
+    target = _constant_model(state.target, ebar, 0.0, 0.0, qbar)
+    batch = _batch()
+    loss, info = jax.jit(lambda *a: model_loss(mcfg, ECFG, *a))(
+        model, target, state.actor, batch, jax.random.PRNGKey(1))
+
+    r, term = np.asarray(batch["reward"], np.float64), np.asarray(batch["terminal"])
+    m, dur = np.asarray(batch["mask"]), np.asarray(batch["duration"])
+    disc = 0.99 if discount == "skill" else 0.99 ** dur
+    y = r + (1 - term) * disc * min(qbar)
+    rho = 0.5 ** np.arange(K)
+    cons = np.mean((t - ebar) ** 2)
+    rows = (2.0 * np.sum(m * rho * cons, 1)
+            + 0.5 * 0.5 * np.sum(m * (rho + 1) * (r0 - r) ** 2, 1)
+            + 0.1 * np.sum(m * (rho + 1) * ((q[0] - y) ** 2 + (q[1] - y) ** 2), 1))
+    np.testing.assert_allclose(loss, rows.mean() / K, rtol=1e-5)
+    np.testing.assert_allclose(info["consistency_loss"], np.mean(np.sum(m * rho * cons, 1)),
+                               rtol=1e-5)
+
+
+def test_ema_moves_by_exactly_one_minus_tau():
+    a = {"w": jnp.array([0.0, 1.0, -2.0])}
+    b = {"w": jnp.array([1.0, 1.0, 2.0])}
+    np.testing.assert_allclose(ema_update(a, b, 0.99)["w"], [0.01, 1.0, -1.96], rtol=1e-6)
+    # inside update: untouched after the 1st update, blended after the 2nd (every 2)
+    state = _init(jax.random.PRNGKey(0))
+    s1, _ = STEP(state, _batch(), jax.random.PRNGKey(1))
+    jax.tree.map(np.testing.assert_array_equal, s1.target, state.target)
+    s2, _ = STEP(s1, _batch(), jax.random.PRNGKey(2))
+    expect = jax.tree.map(lambda t, o: 0.99 * t + 0.01 * o, s1.target, s2.model)
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7),
+                 s2.target, expect)
+    assert not np.allclose(s2.target["critic"]["params"]["head_0"]["out"]["kernel"],
+                           s1.target["critic"]["params"]["head_0"]["out"]["kernel"])
+
+
+def test_update_jit_vmap_over_seeds_equals_single_runs():
+    batch = _batch()
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    # start two updates before the distillation ends: both actor branches run
+    start = lambda k: _init(k).replace(step=jnp.asarray(MCFG.distill_steps - 2, jnp.int32))
+    states = jax.vmap(start)(keys)
+    vstep = jax.jit(jax.vmap(_update, (0, None, 0)))
+    singles = [start(k) for k in keys]
+    for t in range(4):
+        step_keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(keys)
+        states, vinfo = vstep(states, batch, step_keys)
+        for i in range(3):
+            singles[i], info = STEP(singles[i], batch, step_keys[i])
+            np.testing.assert_allclose(vinfo["model_loss"][i], info["model_loss"], rtol=1e-5)
+    for i in range(3):
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5),
+                     jax.tree.map(lambda x: x[i], (states.actor, states.model, states.log_alpha)),
+                     (singles[i].actor, singles[i].model, singles[i].log_alpha))
+    assert not np.allclose(vinfo["model_loss"][0], vinfo["model_loss"][1])   # seeds differ
+    assert float(states.log_alpha[0]) != 0.0      # log(alpha_init = 1) moved after distillation
+
+
+def test_loss_decreases_on_a_fixed_batch():
+    batch, state = _batch(3), _init(jax.random.PRNGKey(0))
+    losses = []
+    for t in range(100):
+        state, info = STEP(state, batch, jax.random.PRNGKey(t))
+        losses.append(float(info["model_loss"]))
+    losses = np.asarray(losses)
+    assert np.all(np.isfinite(losses))
+    assert losses[-10:].mean() < 0.5 * losses[:5].mean(), (losses[:5], losses[-10:])
+
+
+def test_distill_phase_pulls_pi_to_the_prior_and_freezes_alpha():
+    batch, state0 = _batch(5), _init(jax.random.PRNGKey(0))
+    state, kls = state0, []
+    for t in range(40):                       # all inside the distillation phase
+        state, info = STEP(state, batch, jax.random.PRNGKey(t))
+        kls.append(float(info["distill_loss"]))   # closed form: no sampling noise
+    assert kls[-1] < 0.5 * kls[0], kls
+    np.testing.assert_array_equal(state.log_alpha, state0.log_alpha)
+
+
+def test_planning_fns_plug_into_cem():
+    state = _init(jax.random.PRNGKey(0))
+    enc, score_fn, policy_fn = planning_fns(MCFG, state, K)
+    ccfg = cem.CEMConfig(horizon=K, num_samples=64, num_policy=5, num_elites=8)
+    h = enc(jnp.ones((2, D)))
+    z, mean, planned = jax.jit(lambda h: cem.plan_where(
+        ccfg, score_fn, policy_fn, h, jax.random.split(jax.random.PRNGKey(0), 2),
+        jnp.zeros((2, K, Z)), jnp.zeros((2, Z)), jnp.array([True, False]), 2, 2, 0.05))(h)
+    assert z.shape == (2, Z) and mean.shape == (2, K, Z)
+    assert bool(planned[0]) and not bool(planned[1])
+    assert float(jnp.abs(z[0]).max()) > 0 and float(jnp.abs(z[1]).max()) == 0
