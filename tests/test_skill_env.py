@@ -35,7 +35,7 @@ class HandSkills:
         return jnp.linalg.norm(s_hat[..., d] - obs[..., d], axis=-1) < self.threshold
 
 
-PUSH_X = lambda obs, rng: jnp.tile(jnp.array([[0.6, 0.0]]), (obs.shape[0], 1))
+PUSH_X = se.stateless(lambda obs, rng: jnp.tile(jnp.array([[0.6, 0.0]]), (obs.shape[0], 1)))
 
 
 def _env(episode_length, backend="mujoco", terminate=True, goal_cell=(6, 6)):
@@ -138,8 +138,8 @@ def test_summed_reward_equals_the_low_level_rewards():
 def test_mjx_and_plain_mujoco_give_the_same_skill_transitions():
     cfg = tiny_config(delta_max=12)
     skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
-    policy = lambda obs, rng: jax.random.uniform(rng, (obs.shape[0], cfg.skill_dim),
-                                                 minval=-1, maxval=1)
+    policy = se.stateless(lambda obs, rng: jax.random.uniform(
+        rng, (obs.shape[0], cfg.skill_dim), minval=-1, maxval=1))
     keys = jax.random.split(jax.random.PRNGKey(1), 3)
     outs = {}
     for backend in ("mjx", "mujoco"):

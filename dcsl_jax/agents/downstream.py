@@ -101,11 +101,29 @@ class DownstreamConfig:
 
 
 class Agent(NamedTuple):
-    """A skill-level agent in the house pattern: pure functions of pytrees."""
-    init: Callable[[jax.Array], Any]                          # rng -> agent state
-    explore: Callable[[Any, jax.Array, jax.Array], jax.Array]  # (state, obs [E,D], rng) -> z
-    greedy: Callable[[Any, jax.Array, jax.Array], jax.Array]   # evaluation policy
-    update: Callable[[Any, replay.SkillTransition, jax.Array], tuple]  # (state, batch, rng)
+    """A skill-level agent in the house pattern: pure functions of pytrees.
+
+    policy(state, explore) is a skill_env Policy (obs, need, rng, policy_state) ->
+    (z, policy_state); `explore` False is the greedy evaluation policy. An agent keeps its
+    own kind of replay (`init_buffer`, `remember` of a rollout's [T, E] StepOut, `ready`)
+    and `update(state, buffer, rng) -> (state, metrics)` samples from it: SAC a flat
+    buffer of skill transitions, a model-based agent sequences of consecutive skills."""
+    init: Callable[[jax.Array], Any]
+    policy: Callable[[Any, bool], skill_env.Policy]
+    policy_state: Callable[[int], Any]          # num_envs -> initial per-env acting state
+    init_buffer: Callable[[], Any]
+    remember: Callable[[Any, skill_env.StepOut], Any]
+    ready: Callable[[Any], jax.Array]            # bool: enough data for an update
+    update: Callable[[Any, Any, jax.Array], tuple]
+
+
+def flat_replay(dcfg: DownstreamConfig, skills: SkillSet, batch_size: int) -> dict:
+    """The Agent fields of a flat replay buffer of skill transitions (replay.py)."""
+    return dict(
+        init_buffer=lambda: replay.init_buffer(dcfg.buffer_capacity, skills.obs_dim,
+                                               skills.skill_dim),
+        remember=lambda buffer, out: replay.add(buffer, *skill_env.flatten(out)),
+        ready=lambda buffer: buffer.size >= batch_size)
 
 
 def make_sac_agent(dcfg: DownstreamConfig, skills: SkillSet) -> Agent:
@@ -116,11 +134,23 @@ def make_sac_agent(dcfg: DownstreamConfig, skills: SkillSet) -> Agent:
                                log_std_min=c.log_std_min, log_std_max=c.log_std_max)
     prior_fn = lambda obs: jax.lax.stop_gradient(skills.prior(obs))
     prior_head = skills.params["params"]["skill_prior_head"]
+
+    def policy(state, explore):
+        if explore:
+            return skill_env.stateless(
+                lambda obs, rng: sac.sample_skill(scfg, state.policy_params, obs, rng))
+        return skill_env.stateless(
+            lambda obs, rng: sac.deterministic_skill(scfg, state.policy_params, obs))
+
+    def update(state, buffer, rng):
+        k_batch, k_update = jax.random.split(rng)
+        return sac.update(scfg, state, replay.sample(buffer, k_batch, scfg.batch_size),
+                          prior_fn, k_update)
+
     return Agent(
         init=lambda rng: sac.init_sac(rng, scfg, prior_head, skills.obs_dim, skills.skill_dim),
-        explore=lambda st, obs, rng: sac.sample_skill(scfg, st.policy_params, obs, rng),
-        greedy=lambda st, obs, rng: sac.deterministic_skill(scfg, st.policy_params, obs),
-        update=lambda st, batch, rng: sac.update(scfg, st, batch, prior_fn, rng))
+        policy=policy, policy_state=lambda num_envs: (), update=update,
+        **flat_replay(dcfg, skills, scfg.batch_size))
 
 
 AGENTS: dict[str, Callable[[DownstreamConfig, SkillSet], Agent]] = {"sac": make_sac_agent}
@@ -129,24 +159,24 @@ AGENTS: dict[str, Callable[[DownstreamConfig, SkillSet], Agent]] = {"sac": make_
 class TrainState(struct.PyTreeNode):
     """One seed's downstream state: what Orbax saves."""
     agent: Any
-    buffer: replay.ReplayBuffer
+    buffer: Any
     rng: jax.Array
     episodes: jax.Array      # i32 episodes rolled out
     updates: jax.Array       # i32 gradient updates done
 
 
-def prior_policy(skills: SkillSet):
+def prior_policy(skills: SkillSet) -> skill_env.Policy:
     """Reference: z ~ p(z | s), the learned skill prior."""
     def policy(obs, rng):
         mean, log_std = skills.prior(obs)
         return jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape))
-    return policy
+    return skill_env.stateless(policy)
 
 
-def random_policy(skills: SkillSet):
+def random_policy(skills: SkillSet) -> skill_env.Policy:
     """Reference: z ~ U(-1, 1)^Z, uniform random skills."""
-    return lambda obs, rng: jax.random.uniform(rng, (obs.shape[0], skills.skill_dim),
-                                               minval=-1.0, maxval=1.0)
+    return skill_env.stateless(lambda obs, rng: jax.random.uniform(
+        rng, (obs.shape[0], skills.skill_dim), minval=-1.0, maxval=1.0))
 
 
 def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, env=None):
@@ -157,9 +187,9 @@ def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     keys_reset, key_run = jax.random.split(jax.random.PRNGKey(dcfg.eval_seed))
     keys = jax.random.split(keys_reset, dcfg.num_eval)
 
-    def evaluate(policy):
+    def evaluate(policy, policy_state=()):
         carry, _ = skill_env.rollout(env, skills, policy, keys, key_run,
-                                     dcfg.steps_per_episode, max_skill)
+                                     dcfg.steps_per_episode, max_skill, policy_state)
         return {k: jnp.mean(v) for k, v in
                 skill_env.episode_stats(carry, dcfg.steps_per_episode).items()}
     return evaluate
@@ -182,40 +212,34 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     steps = dcfg.steps_per_episode
     iters = dcfg.eval_every // dcfg.num_envs
     num_updates = dcfg.num_envs * dcfg.updates_per_episode
-    batch_size = dcfg.sac.batch_size
 
     def init(rng):
         rng_agent, rng = jax.random.split(rng)
-        return TrainState(agent=agent.init(rng_agent),
-                          buffer=replay.init_buffer(dcfg.buffer_capacity, skills.obs_dim,
-                                                    skills.skill_dim),
-                          rng=rng, episodes=jnp.zeros((), jnp.int32),
-                          updates=jnp.zeros((), jnp.int32))
+        return TrainState(agent=agent.init(rng_agent), buffer=agent.init_buffer(), rng=rng,
+                          episodes=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32))
 
     def iteration(state: TrainState):
         rng, rng_reset, rng_roll, rng_upd = jax.random.split(state.rng, 4)
         keys = jax.random.split(rng_reset, dcfg.num_envs)
-        policy = lambda obs, k: agent.explore(state.agent, obs, k)
-        carry, out = skill_env.rollout(env, skills, policy, keys, rng_roll, steps, max_skill)
-        rows, valid = skill_env.flatten(out)
-        buffer = replay.add(state.buffer, rows, valid)
-        ready = buffer.size >= batch_size
+        carry, out = skill_env.rollout(env, skills, agent.policy(state.agent, True), keys,
+                                       rng_roll, steps, max_skill,
+                                       agent.policy_state(dcfg.num_envs))
+        buffer = agent.remember(state.buffer, out)
+        ready = agent.ready(buffer)
 
         def one_update(agent_state, k):
-            k_batch, k_upd = jax.random.split(k)
-            batch = replay.sample(buffer, k_batch, batch_size)
-            new, metrics = agent.update(agent_state, batch, k_upd)
+            new, metrics = agent.update(agent_state, buffer, k)
             keep = jax.tree_util.tree_map(lambda a, b: jnp.where(ready, a, b), new, agent_state)
             return keep, metrics
         agent_state, metrics = jax.lax.scan(one_update, state.agent,
                                             jax.random.split(rng_upd, num_updates))
-        stats = skill_env.episode_stats(carry, steps)
         new = TrainState(agent=agent_state, buffer=buffer, rng=rng,
                          episodes=state.episodes + dcfg.num_envs,
                          updates=state.updates + jnp.where(ready, num_updates, 0))
-        info = {f"train_{k}": jnp.mean(v) for k, v in stats.items()}
+        info = {f"train_{k}": jnp.mean(v) for k, v in
+                skill_env.episode_stats(carry, steps).items()}
         info.update({k: jnp.mean(v) for k, v in metrics.items()})
-        info["skill_transitions"] = jnp.sum(valid).astype(jnp.float32)
+        info["skill_transitions"] = jnp.sum(out.valid).astype(jnp.float32)
         return new, info
 
     def chunk(state: TrainState, n_active):
@@ -227,8 +251,8 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, env=None):
         state, infos = jax.lax.scan(body, state, active)
         w = active.astype(jnp.float32)
         metrics = {k: jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0) for k, v in infos.items()}
-        greedy = lambda obs, k: agent.greedy(state.agent, obs, k)
-        metrics.update({f"eval_{k}": v for k, v in evaluate(greedy).items()})
+        stats = evaluate(agent.policy(state.agent, False), agent.policy_state(dcfg.num_eval))
+        metrics.update({f"eval_{k}": v for k, v in stats.items()})
         return state, metrics
 
     num_chunks = -(-dcfg.episodes // dcfg.eval_every)

@@ -24,7 +24,7 @@ env (what the evaluation needs anyway), and no per-step reset runs under vmap.
 """
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +36,15 @@ from dcsl_jax.envs.core import Env, EpisodeWrapper, SuccessTermination, batched
 from dcsl_jax.skills import SkillSet
 from dcsl_jax.tasks import get_task
 
-Policy = Callable[[jax.Array, jax.Array], jax.Array]   # (obs [E, D], rng) -> z [E, Z]
+# policy(obs [E, D], need [E] bool, rng, policy_state) -> (z [E, Z], policy_state):
+# `need` marks the envs whose skill ended (a planner plans only for those); the
+# policy_state is the agent's per-env acting state (CEM's warm-start means; () for SAC).
+Policy = Callable[[jax.Array, jax.Array, jax.Array, Any], tuple[jax.Array, Any]]
+
+
+def stateless(fn: Callable[[jax.Array, jax.Array], jax.Array]) -> Policy:
+    """A Policy from `fn(obs, rng) -> z` (SAC, the references)."""
+    return lambda obs, need, rng, pstate: (fn(obs, rng), pstate)
 
 
 def make_task_env(task_name: str, backend: str = "mjx", **env_kwargs) -> Env:
@@ -63,6 +71,7 @@ class SkillCarry(struct.PyTreeNode):
     success_step: jax.Array     # [E] i32 first low-level step with success (-1: none yet)
     num_skills: jax.Array       # [E] i32 skills started this episode
     t: jax.Array                # [] i32 low-level step of the episode
+    policy_state: Any = ()      # the policy's per-env acting state
 
 
 class StepOut(NamedTuple):
@@ -70,7 +79,7 @@ class StepOut(NamedTuple):
     valid: jax.Array              # [E] bool
 
 
-def start(env: Env, skills: SkillSet, keys) -> SkillCarry:
+def start(env: Env, skills: SkillSet, keys, policy_state=()) -> SkillCarry:
     """Reset E envs (one key each); every env takes a new skill at its first step."""
     state = batched(env).reset(keys)
     e = state.obs.shape[0]
@@ -79,7 +88,8 @@ def start(env: Env, skills: SkillSet, keys) -> SkillCarry:
                       target=zeros(skills.obs_dim), steps=jnp.zeros(e, jnp.int32),
                       ret=zeros(), need=jnp.ones(e, bool), alive=jnp.ones(e, bool),
                       episode_return=zeros(), success_step=jnp.full(e, -1, jnp.int32),
-                      num_skills=jnp.zeros(e, jnp.int32), t=jnp.zeros((), jnp.int32))
+                      num_skills=jnp.zeros(e, jnp.int32), t=jnp.zeros((), jnp.int32),
+                      policy_state=policy_state)
 
 
 def step(env: Env, skills: SkillSet, policy: Policy, carry: SkillCarry, rng,
@@ -88,7 +98,7 @@ def step(env: Env, skills: SkillSet, policy: Policy, carry: SkillCarry, rng,
     rng_policy, rng_act = jax.random.split(rng)
     obs = skills.observe(jnp.asarray(carry.env_state.obs))
     need = carry.need
-    fresh = policy(obs, rng_policy)
+    fresh, policy_state = policy(obs, need & carry.alive, rng_policy, carry.policy_state)
     pick = lambda new, old: jnp.where(need[:, None], new, old)
     z = pick(fresh, carry.z)
     s0 = pick(obs, carry.s0)
@@ -117,7 +127,7 @@ def step(env: Env, skills: SkillSet, policy: Policy, carry: SkillCarry, rng,
                        episode_return=carry.episode_return + jnp.where(carry.alive, reward, 0.0),
                        success_step=jnp.where(first, carry.t + 1, carry.success_step),
                        num_skills=carry.num_skills + (need & carry.alive),
-                       t=carry.t + 1)
+                       t=carry.t + 1, policy_state=policy_state)
     return carry, StepOut(transition, valid)
 
 
@@ -126,14 +136,14 @@ def _host_if_needed(env: Env, action):
 
 
 def rollout(env: Env, skills: SkillSet, policy: Policy, keys, rng, num_steps: int,
-            max_skill_steps: int) -> tuple[SkillCarry, StepOut]:
+            max_skill_steps: int, policy_state=()) -> tuple[SkillCarry, StepOut]:
     """One synchronous episode of E = len(keys) envs, `num_steps` low-level steps.
 
     Returns the final carry (episode statistics) and the per-step outputs stacked
     [num_steps, E]. MJX: one lax.scan (jit it from outside). Plain MuJoCo: a Python loop
     over the same step function.
     """
-    carry = start(env, skills, keys)
+    carry = start(env, skills, keys, policy_state)
     step_keys = jax.random.split(rng, num_steps)
     body = lambda c, k: step(env, skills, policy, c, k, max_skill_steps)
     if env.backend == "mjx":
@@ -161,5 +171,5 @@ def flatten(out: StepOut) -> tuple[SkillTransition, jax.Array]:
     return jax.tree_util.tree_map(flat, out.transition), flat(out.valid)
 
 
-__all__ = ["SkillCarry", "StepOut", "make_task_env", "start", "step", "rollout",
+__all__ = ["Policy", "stateless", "SkillCarry", "StepOut", "make_task_env", "start", "step", "rollout",
            "episode_stats", "flatten"]
