@@ -12,6 +12,14 @@ import jax
 import numpy as np
 import pytest
 
+# One persistent XLA cache for the session: the downstream tests build several identical
+# programs from fresh closures (each run, its resume, its references); the cache turns the
+# repeats into loads. A fresh folder per session, so no test depends on an earlier run.
+import tempfile  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="dcsl_xla_cache_"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
 from dcsl_jax.config import get_config
 from dcsl_jax.data.dataset import from_arrays
 

@@ -179,10 +179,15 @@ def random_policy(skills: SkillSet) -> skill_env.Policy:
         rng, (obs.shape[0], skills.skill_dim), minval=-1.0, maxval=1.0))
 
 
+def task_env(dcfg: DownstreamConfig):
+    """The task's env at dcfg's backend and episode length."""
+    return skill_env.make_task_env(dcfg.task, dcfg.backend, dcfg.steps_per_episode)
+
+
 def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     """evaluate(policy) -> {success, timesteps, return, skills} means over the fixed
     evaluation episodes (resets and the policy's sampling keys from dcfg.eval_seed)."""
-    env = env or skill_env.make_task_env(dcfg.task, dcfg.backend)
+    env = env or task_env(dcfg)
     max_skill = dcfg.max_skill_steps or skills.max_skill_steps
     keys_reset, key_run = jax.random.split(jax.random.PRNGKey(dcfg.eval_seed))
     keys = jax.random.split(keys_reset, dcfg.num_eval)
@@ -205,7 +210,7 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     updates), then one evaluation of the greedy policy. Iterations past `n_active`
     episodes are masked out (a last partial chunk compiles nothing new).
     """
-    env = env or skill_env.make_task_env(dcfg.task, dcfg.backend)
+    env = env or task_env(dcfg)
     agent = AGENTS[dcfg.agent](dcfg, skills)
     evaluate = make_evaluate(dcfg, skills, env)
     max_skill = dcfg.max_skill_steps or skills.max_skill_steps

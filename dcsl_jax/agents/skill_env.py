@@ -47,14 +47,15 @@ def stateless(fn: Callable[[jax.Array, jax.Array], jax.Array]) -> Policy:
     return lambda obs, need, rng, pstate: (fn(obs, rng), pstate)
 
 
-def make_task_env(task_name: str, backend: str = "mjx", **env_kwargs) -> Env:
+def make_task_env(task_name: str, backend: str = "mjx", episode_length: int | None = None,
+                  **env_kwargs) -> Env:
     """The task's env for downstream RL and evaluation (unbatched): the task's
-    downstream kwargs (e.g. PointMaze's fixed cells), success ends the episode, and the
-    task's time limit."""
+    downstream kwargs (e.g. PointMaze's fixed cells; `env_kwargs` override them), success
+    ends the episode, and the time limit (`episode_length`, default the task's)."""
     from dcsl_jax.envs import make_env
     task = get_task(task_name)
     env = make_env(task.env, backend=backend, **{**task.downstream_env_kwargs, **env_kwargs})
-    return EpisodeWrapper(SuccessTermination(env), task.max_steps)
+    return EpisodeWrapper(SuccessTermination(env), episode_length or task.max_steps)
 
 
 class SkillCarry(struct.PyTreeNode):

@@ -1,0 +1,167 @@
+"""Downstream RL: skill-prior SAC learns on an easy PointMaze goal and beats the prior-drawn
+and random-skill references; seeds, resume, evaluation episodes, CLI (agents/)."""
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcsl_jax.agents import downstream as ds
+from dcsl_jax.agents.skill_env import make_task_env
+from dcsl_jax.agents.stage import downstream, references
+from dcsl_jax.config import get_config
+from dcsl_jax.extract import extract
+from dcsl_jax.model import init_params
+from dcsl_jax.runner import RunDirError
+from dcsl_jax.skills import SkillSet
+from tests.conftest import tiny_config
+from tests.test_cli import _cli, _tiny_sets
+
+
+def _leaves_close(a, b, **tol):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), **tol)
+
+
+# ------------------------------------------------------------------ mechanics, tiny
+TINY_DS = dict(episodes=8, num_envs=4, eval_every=4, eval_episodes=4, episode_length=30,
+               updates_per_episode=2, buffer_capacity=512, sac=dict(batch_size=8,
+                                                                  critic_hidden=16))
+
+
+def _tiny(**overrides):
+    kw = {**TINY_DS, **overrides}
+    return ds.DownstreamConfig.for_task("pointmaze-medium", **kw)
+
+
+@pytest.fixture(scope="module")
+def random_skills():
+    cfg = tiny_config(delta_max=12)
+    return SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
+
+
+def test_config_defaults_follow_the_task_table():
+    pick = ds.DownstreamConfig.for_task("pickplace-rp")
+    kitchen = ds.DownstreamConfig.for_task("kitchen")
+    assert pick.sac.batch_size == 128 and kitchen.sac.batch_size == 256   # table C.2
+    assert kitchen.sac.target_kl == 5.0 and pick.sac.target_kl == 1.0      # SPiRL
+    assert pick.episodes == 4000                                           # paper's budget
+    again = ds.DownstreamConfig.from_json(pick.to_json())
+    assert again == pick and hash(again) == hash(pick)
+    with pytest.raises(ValueError, match="multiple of num_envs"):
+        ds.DownstreamConfig(eval_every=10, num_envs=4)
+
+
+def test_seed_k_of_a_vmapped_sweep_equals_the_single_seed_run(random_skills):
+    dcfg = _tiny()
+    _, _, train = ds.make_train(dcfg, random_skills)
+    keys = jnp.stack([jax.random.PRNGKey(k) for k in (3, 4)])
+    swept, swept_metrics = jax.jit(jax.vmap(train))(keys)
+    single, single_metrics = jax.jit(train)(jax.random.PRNGKey(4))
+    assert int(single.updates) > 0 and int(single.episodes) == dcfg.episodes
+    _leaves_close(jax.tree_util.tree_map(lambda x: x[1], swept.agent), single.agent,
+                  rtol=2e-5, atol=2e-6)
+    for key in ("eval_success", "train_return", "critic_loss"):
+        np.testing.assert_allclose(swept_metrics[key][1], single_metrics[key], rtol=1e-4,
+                                   atol=1e-6)
+    # the two seeds really differ
+    leaf = np.asarray(jax.tree_util.tree_leaves(swept.agent.q_params)[0])
+    assert not np.allclose(leaf[0], leaf[1])
+
+
+def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_skills):
+    dcfg = _tiny(episodes=12, seeds=2)
+    full, full_summary = downstream(dcfg, tmp_path / "full", skills=random_skills,
+                                    progress=False)
+
+    def kill(count, state):
+        if count == 4:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        downstream(dcfg, tmp_path / "cut", skills=random_skills, progress=False, on_chunk=kill)
+    with pytest.raises(RunDirError, match="already holds a run"):
+        downstream(dcfg, tmp_path / "cut", skills=random_skills, progress=False)
+    resumed, resumed_summary = downstream(dcfg, tmp_path / "cut", skills=random_skills,
+                                          progress=False, resume=True)
+    _leaves_close(full, resumed, rtol=0, atol=0)
+    assert full_summary["final"] == resumed_summary["final"]
+    rows = (tmp_path / "cut" / "metrics.csv").read_text().splitlines()
+    assert [int(float(r.split(",")[0])) for r in rows[1:]] == [4, 8, 12]
+    assert "eval_success/s1" in rows[0]
+    for name in ("learning_curves.png", "summary.json", "summary.txt", "config.json"):
+        assert (tmp_path / "cut" / name).exists(), name
+
+
+def test_evaluation_episodes_are_fixed_and_shared_by_the_references(random_skills):
+    dcfg = _tiny()
+    env = make_task_env("pointmaze-medium", "mjx", dcfg.steps_per_episode)
+    a = references(dcfg, random_skills, env)
+    b = references(dataclasses.replace(dcfg, seed=7, seeds=2), random_skills, env)
+    assert a == b                     # neither the training seed nor the sweep changes them
+    assert set(a) == {"prior", "random"} and set(a["prior"]) >= {"success", "timesteps", "return"}
+
+
+# ------------------------------------------------------------------ learning (CPU, ~2 min)
+@pytest.fixture(scope="module")
+def pointmaze_skills(tmp_path_factory):
+    """Skills from a short extraction on the generated pointmaze-medium data."""
+    cfg = get_config("pointmaze-medium", steps=2000, hidden=64, rep_hidden=32,
+                     state_latent=32, batch_size=128, scan_steps=250, checkpoint_every=2000)
+    run = tmp_path_factory.mktemp("extract")
+    state, _ = extract(cfg, run, progress=False)
+    return cfg, state, run
+
+
+def test_skillset_loads_from_an_extraction_run(pointmaze_skills):
+    cfg, state, run = pointmaze_skills
+    loaded = SkillSet.load(run)
+    assert loaded.cfg == cfg
+    _leaves_close(loaded.params, state.params, rtol=0, atol=0)
+    obs = jnp.ones((3, 4))
+    z = jnp.zeros((3, cfg.skill_dim))
+    np.testing.assert_array_equal(loaded.target(obs, z), SkillSet.from_state(cfg, state).target(obs, z))
+    with pytest.raises(FileNotFoundError, match="not an extraction run"):
+        SkillSet.load(run / "nowhere")
+
+
+@pytest.mark.slow
+def test_sac_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_path):
+    """Easy goal (the cell right of the fixed start), 100-step episodes, 256 episodes.
+    Measured 2026-12-15 on the 2-core CPU: SAC 0.69 vs prior 0.06 / random 0.44."""
+    cfg, state, _ = pointmaze_skills
+    skills = SkillSet.from_state(cfg, state)
+    dcfg = ds.DownstreamConfig.for_task("pointmaze-medium", episodes=256, num_envs=16,
+                                        eval_every=64, updates_per_episode=4,
+                                        episode_length=100)
+    env = make_task_env("pointmaze-medium", "mjx", 100, goal_cell=(1, 2))
+    _, summary = downstream(dcfg, tmp_path / "sac", skills=skills, env=env, progress=False)
+    learned = summary["final"]["success"]["mean"]
+    refs = summary["references"]
+    assert learned >= max(refs["prior"]["success"], refs["random"]["success"]) + 0.15, summary
+    assert summary["beats_references"]
+    rows = (tmp_path / "sac" / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + 256 // 64
+
+
+def test_downstream_cli_end_to_end(tmp_path):
+    """`downstream` on a fresh run directory runs the extraction first, then SAC."""
+    run = tmp_path / "run"
+    args = ["downstream", "--env", "pointmaze-medium", "--run", str(run), "--episodes", "4",
+            "--num-envs", "2", "--extract-steps", "10", "--data-dir", str(tmp_path / "data"),
+            "--no-progress", "--set", "eval_every=2", "--set", "episode_length=20",
+            "--set", "eval_episodes=2", "--set", "sac.batch_size=4",
+            "--set", "buffer_capacity=256",
+            "--extract-set", "generator_episodes=6",
+            *[a.replace("--set", "--extract-set") for a in _tiny_sets(steps=10)]]
+    out = _cli(*args, "--set", "seeds=2")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "beats both references" in out.stdout
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["seeds"] == 2 and len(summary["final"]["success"]["per_seed"]) == 2
+    assert (run / "extract" / "summary.json").exists() and (run / "learning_curves.png").exists()
+    again = _cli(*args, "--set", "seeds=2")
+    assert again.returncode == 2 and "already holds a run" in again.stderr
+    bad = _cli("downstream", "--run", str(tmp_path / "r2"), "--set", "nonsense=1")
+    assert bad.returncode == 2 and "unknown downstream setting" in bad.stderr
