@@ -32,10 +32,12 @@ ENVS: dict[str, tuple[str, str, dict]] = {
     "pointmaze-large": ("dcsl_jax.envs.pointmaze", "PointMaze", {"maze": "large"}),
     "pickplace": ("dcsl_jax.envs.metaworld", "MetaWorld", {"task": "pick-place-v3"}),
     "peginsert": ("dcsl_jax.envs.metaworld", "MetaWorld", {"task": "peg-insert-side-v3"}),
+    "kitchen": ("dcsl_jax.envs.kitchen", "Kitchen", {}),
 }
 
 # Episode lengths of the data sources (D4RL antmaze medium/large: 1000; D4RL/minari
-# pointmaze: medium 600, large 800; the paper's metaworld data: 200 steps).
+# pointmaze: medium 600, large 800; the paper's metaworld data: 200 steps;
+# kitchen: 280, SPiRL / SkiMo and gymnasium-robotics' max_episode_steps).
 EPISODE_LENGTHS: dict[str, int] = {
     "antmaze-medium": 1000,
     "antmaze-large": 1000,
@@ -43,6 +45,7 @@ EPISODE_LENGTHS: dict[str, int] = {
     "pointmaze-large": 800,
     "pickplace": 200,
     "peginsert": 200,
+    "kitchen": 280,
 }
 
 

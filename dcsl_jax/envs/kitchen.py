@@ -1,0 +1,227 @@
+"""Franka Kitchen (gymnasium-robotics 1.4.2 ``FrankaKitchen-v1``) as a functional env.
+
+Plain MuJoCo only (``backend="mujoco"``). ``backend="mjx"`` raises ValueError: MJX 3.3.0
+cannot load the kitchen model -- ``mjx.put_model`` fails with ``NotImplementedError:
+(mjGEOM_CYLINDER, mjGEOM_MESH) collisions not implemented`` (checked on this model with
+mujoco-mjx 3.3.0: the knobs/kettle spout are cylinders, the kettle and microwave meshes).
+
+Model and dynamics (reproducing ``gymnasium_robotics/envs/franka_kitchen/franka_env.py``
+and ``kitchen_env.py`` of 1.4.2, with its observation noise off)
+----------------------------------------------------------------------------------
+* The MJCF is gymnasium-robotics' ``assets/kitchen_franka/kitchen_assets/
+  kitchen_env_model.xml``, unchanged: nq 30, nv 29, 9 position actuators (kp 870 / 120 /
+  500), timestep 0.002, frame_skip 40 (``FrankaRobot.__init__``), so one env step is
+  0.08 s (gymnasium's ``render_fps`` 12 asserts the same ``dt``).
+* Reset: ``KitchenEnv.__init__``'s ``init_qpos`` (30 values, copied in :data:`INIT_QPOS`),
+  qvel 0, ctrl 0. Deterministic (the env has no reset noise; ``rng`` is unused).
+* Action: 9 joint velocities in [-1, 1] (7 arm joints, 2 finger slides).
+  ``FrankaRobot.step``: ``a`` clipped to [-1, 1], scaled by ``act_rng`` = 2, clipped to
+  the config's ``vel_bound``; the position target ``ctrl = qpos_robot + v * dt`` is
+  clipped to the config's ``pos_bound`` (``franka_config.xml``, read at construction).
+  Decision: gymnasium adds uniform observation noise (``robot_noise_ratio`` 0.01,
+  ``object_noise_ratio`` 0.0005) and uses the *noisy* last robot qpos in that target; we
+  use the true qpos (noise off), so ``step`` is a pure function of the State -- identical
+  to ``gym.make("FrankaKitchen-v1", robot_noise_ratio=0, object_noise_ratio=0)`` (tested).
+
+Observation (59, float32): D4RL's kitchen layout first
+-----------------------------------------------------
+D4RL's ``KitchenV0._get_obs`` (``d4rl/kitchen/adept_envs/franka/kitchen_multitask_v0.py``)
+returns 60 dims ``[qp (9 robot joint positions), obj_qp (21 object qpos), goal (30)]``;
+the preset keeps obs[:30]. gymnasium-robotics' 59-dim ``observation`` is ordered
+``[robot qpos 9 | robot qvel 9 | object qpos 21 | object qvel 20]``. Ours re-orders it so
+obs[:30] is D4RL's first 30 dims::
+
+    ours[0:9]   = robot qpos  (robot:panda0_joint1..7, robot:panda0_finger_joint1..2) = gym[0:9]
+    ours[9:30]  = object qpos (knob_Joint_1 .. microwave, kettle free joint xyz+quat)  = gym[18:39]
+    ours[30:39] = robot qvel                                                            = gym[9:18]
+    ours[39:59] = object qvel                                                           = gym[39:59]
+
+The addresses are looked up by joint name (:data:`ROBOT_JOINTS`, :data:`OBJECT_JOINTS`),
+not assumed; the test checks them on the model. D4RL's 30-dim ``goal`` (a constant per
+task) is not part of ours. :data:`GYM_TO_OURS` is the column permutation (Minari files:
+``MINARI_OBS_KEYS``).
+
+Task: kitchen-mixed's four subtasks
+-----------------------------------
+:data:`SUBTASKS` = microwave, kettle, bottom burner, light switch (D4RL ``KitchenMicrowave
+KettleBottomBurnerLightV0``, the kitchen-mixed evaluation task). A subtask is complete
+when ``|qpos[OBS_ELEMENT_INDICES[t]] - OBS_ELEMENT_GOALS[t]| < BONUS_THRESH`` (0.3),
+constants imported from gymnasium-robotics' ``kitchen_env.py``; once complete it stays
+complete (``remove_task_when_completed=True``). ``reward`` = number of subtasks newly
+completed by this step (gymnasium's ``compute_reward`` over the remaining tasks).
+``info``: ``success`` (1.0 when all four are done), ``completed`` (count, float32) and one
+flag per subtask (:data:`INFO_KEYS`, e.g. ``"task_bottom_burner"``), all created at reset.
+``done`` = all four done (``terminate_on_tasks_completed``; ``terminate_on_success=False``
+keeps it 0). Episodes: :data:`EPISODE_LENGTH` = 280 steps (SPiRL / SkiMo; also
+gymnasium's ``max_episode_steps``) through ``EpisodeWrapper``.
+"""
+
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+
+import mujoco
+import numpy as np
+
+from dcsl_jax.envs.core import MjEnv, State
+
+__all__ = ["Kitchen", "EPISODE_LENGTH", "SUBTASKS", "INFO_KEYS", "ROBOT_JOINTS",
+           "OBJECT_JOINTS", "INIT_QPOS", "OBS_SIZE", "GYM_TO_OURS", "MINARI_OBS_KEYS",
+           "model_path", "subtask_spec", "MJX_UNSUPPORTED"]
+
+EPISODE_LENGTH = 280
+FRAME_SKIP = 40          # franka_env.py FrankaRobot.__init__(frame_skip=40)
+ACT_RNG = 2.0            # franka_env.py: act_mid 0, act_rng 2 (action -> rad/s or m/s)
+OBS_SIZE = 59
+SUBTASKS = ("microwave", "kettle", "bottom burner", "light switch")
+INFO_KEYS = tuple("task_" + t.replace(" ", "_") for t in SUBTASKS)
+ROBOT_JOINTS = tuple(f"robot:panda0_joint{i}" for i in range(1, 8)) + (
+    "robot:panda0_finger_joint1", "robot:panda0_finger_joint2")
+OBJECT_JOINTS = ("knob_Joint_1", "bottom_right_burner", "knob_Joint_2", "bottom_left_burner",
+                 "knob_Joint_3", "top_right_burner", "knob_Joint_4", "top_left_burner",
+                 "light_switch", "light_joint", "slide_cabinet", "left_hinge_cabinet",
+                 "right_hinge_cabinet", "microwave", "kettle")
+# kitchen_env.py KitchenEnv.__init__: robot_env.init_qpos (gymnasium-robotics 1.4.2)
+INIT_QPOS = np.array([
+    1.48388023e-01, -1.76848573e00, 1.84390296e00, -2.47685760e00, 2.60252026e-01,
+    7.12533105e-01, 1.59515394e00, 4.79267505e-02, 3.71350919e-02, -2.66279850e-04,
+    -5.18043486e-05, 3.12877220e-05, -4.51199853e-05, -3.90842156e-06, -4.22629655e-05,
+    6.28065475e-05, 4.04984708e-05, 4.62730939e-04, -2.26906415e-04, -4.65501369e-04,
+    -6.44129196e-03, -1.77048263e-03, 1.08009684e-03, -2.69397440e-01, 3.50383255e-01,
+    1.61944683e00, 1.00618764e00, 4.06395120e-03, -6.62095997e-03, -2.68278933e-04])
+# gym 59-dim observation column for each of our 59 columns (module docstring)
+GYM_TO_OURS = np.concatenate([np.arange(0, 9), np.arange(18, 39), np.arange(9, 18),
+                              np.arange(39, 59)])
+# Minari kitchen datasets: observations/observation is gym's 59 dims; these keys (with
+# column slices, see data/minari.py) give our layout, so obs_slice=30 keeps D4RL's 30.
+MINARI_OBS_KEYS = ("observation[0:9]", "observation[18:39]", "observation[9:18]",
+                   "observation[39:59]")
+MJX_UNSUPPORTED = ("kitchen: backend='mjx' is not supported: mujoco-mjx 3.3.0 cannot load "
+                   "the Franka kitchen model (mjx.put_model raises NotImplementedError: "
+                   "cylinder-mesh collisions not implemented); use backend='mujoco'")
+
+
+def _assets_dir() -> str:
+    import gymnasium_robotics
+
+    return os.path.join(os.path.dirname(gymnasium_robotics.__file__), "envs", "assets",
+                        "kitchen_franka")
+
+
+def model_path() -> str:
+    """gymnasium-robotics' kitchen MJCF (the file ``FrankaKitchen-v1`` loads)."""
+    return os.path.join(_assets_dir(), "kitchen_assets", "kitchen_env_model.xml")
+
+
+def franka_bounds(nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """(pos_bound [9, 2], vel_bound [9, 2]) of the robot dofs from ``franka_config.xml``
+    (``FrankaRobot._read_specs_from_config``: entry ``qpos<i>`` for dof i)."""
+    root = ET.parse(os.path.join(_assets_dir(), "franka_assets", "franka_config.xml")).getroot()
+    pos = np.array([[float(v) for v in root.find(f"qpos{i}").get("pos_bound").split()]
+                    for i in range(9)])
+    vel = np.array([[float(v) for v in root.find(f"qpos{i}").get("vel_bound").split()]
+                    for i in range(9)])
+    return pos, vel
+
+
+def subtask_spec() -> tuple[dict, dict, float]:
+    """(qpos indices, goals, threshold) of the four subtasks, from gymnasium-robotics'
+    ``kitchen_env.py`` (``OBS_ELEMENT_INDICES``, ``OBS_ELEMENT_GOALS``, ``BONUS_THRESH``)."""
+    from gymnasium_robotics.envs.franka_kitchen import kitchen_env as k
+
+    return ({t: np.asarray(k.OBS_ELEMENT_INDICES[t]) for t in SUBTASKS},
+            {t: np.asarray(k.OBS_ELEMENT_GOALS[t], np.float64) for t in SUBTASKS},
+            float(k.BONUS_THRESH))
+
+
+def joint_addresses(m: mujoco.MjModel, names) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos addresses, dof addresses) of the joints ``names``, in that order."""
+    qpos, dofs = [], []
+    for name in names:
+        j = m.joint(name).id
+        nq = {0: 7, 1: 4, 2: 1, 3: 1}[int(m.jnt_type[j])]
+        nd = {0: 6, 1: 3, 2: 1, 3: 1}[int(m.jnt_type[j])]
+        qpos += range(m.jnt_qposadr[j], m.jnt_qposadr[j] + nq)
+        dofs += range(m.jnt_dofadr[j], m.jnt_dofadr[j] + nd)
+    return np.array(qpos), np.array(dofs)
+
+
+class Kitchen(MjEnv):
+    """Functional FrankaKitchen-v1 with kitchen-mixed's four subtasks (module docstring)."""
+
+    def __init__(self, backend: str = "mujoco", terminate_on_success: bool = True):
+        if backend == "mjx":
+            raise ValueError(MJX_UNSUPPORTED)
+        model = mujoco.MjModel.from_xml_path(model_path())
+        super().__init__(model, backend=backend, frame_skip=FRAME_SKIP)
+        self.terminate_on_success = bool(terminate_on_success)
+        self.robot_qpos, self.robot_dofs = joint_addresses(model, ROBOT_JOINTS)
+        self.object_qpos, self.object_dofs = joint_addresses(model, OBJECT_JOINTS)
+        pos, vel = franka_bounds(model.nv)
+        self.pos_lo, self.pos_hi = pos[:, 0], pos[:, 1]
+        self.vel_lo, self.vel_hi = vel[:, 0], vel[:, 1]
+        idx, goals, self.threshold = subtask_spec()
+        self.task_indices = [idx[t] for t in SUBTASKS]
+        self.task_goals = [goals[t] for t in SUBTASKS]
+        self.episode_length = EPISODE_LENGTH
+
+    @property
+    def observation_size(self) -> int:
+        return OBS_SIZE
+
+    @property
+    def action_size(self) -> int:
+        return 9
+
+    # ------------------------------------------------------------------ task
+    def subtask_status(self, qpos) -> np.ndarray:
+        """[4] bool: is each subtask's element within the threshold of its goal now."""
+        qpos = np.asarray(qpos)
+        return np.array([np.linalg.norm(qpos[i] - g) < self.threshold
+                         for i, g in zip(self.task_indices, self.task_goals)])
+
+    def _info(self, flags: np.ndarray) -> dict:
+        info = {k: np.float32(f) for k, f in zip(INFO_KEYS, flags)}
+        info["completed"] = np.float32(flags.sum())
+        info["success"] = np.float32(flags.all())
+        return info
+
+    def _obs(self, data) -> np.ndarray:
+        return np.concatenate([data.qpos[self.robot_qpos], data.qpos[self.object_qpos],
+                               data.qvel[self.robot_dofs], data.qvel[self.object_dofs]]
+                              ).astype(np.float32)
+
+    # ------------------------------------------------------------------ API
+    def reset(self, rng=None) -> State:
+        return self.reset_to(INIT_QPOS)
+
+    def reset_to(self, qpos, qvel=None) -> State:
+        """Start from ``qpos`` (30) / ``qvel`` (29, default 0); subtasks already at their
+        goal count as completed at reset (no reward for them)."""
+        qvel = np.zeros(self.mj_model.nv) if qvel is None else np.asarray(qvel)
+        data = self.pipeline_init(np.asarray(qpos, np.float64), qvel)
+        flags = self.subtask_status(data.qpos)
+        return State(data=data, obs=self._obs(data), reward=np.float32(0),
+                     done=np.float32(0), info=self._info(flags))
+
+    def control(self, qpos, action) -> np.ndarray:
+        """FrankaRobot.step's position target for joint-velocity ``action`` at ``qpos``."""
+        a = np.clip(np.asarray(action, np.float64), -1.0, 1.0) * ACT_RNG
+        v = np.clip(a, self.vel_lo, self.vel_hi)
+        target = np.asarray(qpos)[self.robot_qpos] + v * self.dt
+        return np.clip(target, self.pos_lo, self.pos_hi)
+
+    def step(self, state: State, action) -> State:
+        data = self.pipeline_step(state.data, self.control(state.data.qpos, action))
+        before = np.array([state.info[k] > 0 for k in INFO_KEYS])
+        flags = before | self.subtask_status(data.qpos)
+        info = dict(state.info, **self._info(flags))
+        reward = np.float32((flags & ~before).sum())
+        done = np.float32(flags.all() and self.terminate_on_success)
+        return state.replace(data=data, obs=self._obs(data), reward=reward, done=done,
+                             info=info)
+
+
+def make(name: str = "kitchen", backend: str = "mujoco", **kwargs) -> Kitchen:
+    return Kitchen(backend=backend, **kwargs)
