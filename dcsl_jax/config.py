@@ -152,7 +152,7 @@ PRESETS: dict[str, dict] = {
                             termination_threshold=0.1, minari_obs_keys=("observation",)),
     "antmaze-medium": dict(env="antmaze-medium", generator="antmaze-medium", **_ANTMAZE),
     "antmaze-large": dict(env="antmaze-large", generator="antmaze-large", **_ANTMAZE),
-    "kitchen": dict(env="kitchen", generator=None, obs_dim=30, action_dim=9, obs_slice=30,
+    "kitchen": dict(env="kitchen", generator="kitchen", obs_dim=30, action_dim=9, obs_slice=30,
                     batch_size=256, skill_dim=5, termination_dims=tuple(range(18)),
                     termination_threshold=0.1),
     **{f"pickplace-{q}": dict(env=f"pickplace-{q}", generator=f"pickplace-{q}", **_PICKPLACE)

@@ -216,7 +216,7 @@ def _mismatch_file(p):
 
 def _missing_file(p):
     a = d4rl_arrays((10,))
-    del a["timeouts"]
+    del a["timeouts"], a["terminals"]   # with terminals, those end episodes (kitchen)
     return write_h5(p, a)
 
 
@@ -280,13 +280,14 @@ def test_short_episodes_dropped_with_one_counted_warning(tmp_path):
     np.testing.assert_array_equal(out["observations"], arrays["observations"][keep])
 
 
-def test_timeouts_without_episode_ends_warn(tmp_path):
+def test_timeouts_without_episode_ends_split_on_terminals(tmp_path):
+    # decision (issue #13, D4RL kitchen): timeouts never set -> terminals end episodes
     arrays = d4rl_arrays((20,))
     arrays["timeouts"][:] = False
     path = write_h5(tmp_path / "d.hdf5", arrays)
-    with pytest.warns(UserWarning, match="read as one episode"):
-        out = load_arrays(path)
-    assert list(episode_lengths(out["timeouts"])) == [20]
+    out = load_arrays(path, min_episode_length=1)
+    np.testing.assert_array_equal(np.flatnonzero(out["timeouts"][:-1]),
+                                  np.flatnonzero(arrays["terminals"][:-1]))
 
 
 def test_dataset_error_forms():

@@ -5,9 +5,13 @@ Layout (flat datasets at the root, one row per transition, episodes contiguous):
     observations [N, D]   actions [N, A]   rewards [N]   terminals [N]   timeouts [N]
     infos/goal [N, G]     infos/qpos [N, Q]   infos/qvel [N, V]   (optional group)
 
-Episodes are split on `timeouts` only. `terminals` marks "the task was solved / the MDP
-ended here" in D4RL (AntMaze sets it whenever the ant is at the goal, mid-episode), so
-splitting on it would cut real trajectories apart; it is kept as data. Our generators
+Episodes are split on `timeouts` when the file marks at least one: `terminals` marks
+"the task was solved / the MDP ended here" in D4RL (AntMaze sets it whenever the ant is at
+the goal, mid-episode, and its `timeouts` are set), so splitting on it there would cut real
+trajectories apart; it is kept as data. Exception (decision): when `timeouts` is absent or
+never True, episodes end at `terminals` -- D4RL's kitchen files
+(generate_kitchen_datasets.py) mark each demo's end only in `terminals`, and SPiRL /
+SkiMo split kitchen there. The returned `timeouts` are then the file's terminals. Our generators
 write this same layout (`write_d4rl`), so one reader serves D4RL files and ours.
 """
 from __future__ import annotations
@@ -22,7 +26,7 @@ import numpy as np
 
 from dcsl_jax.data.errors import DatasetError
 
-REQUIRED_KEYS = ("observations", "actions", "timeouts")
+REQUIRED_KEYS = ("observations", "actions", "timeouts")  # timeouts: or terminals (above)
 # reader output key -> (HDF5 path, dtype, per-step scalar); read only when present.
 OPTIONAL_KEYS = {
     "rewards": ("rewards", np.float32, True),
@@ -80,12 +84,13 @@ def read_d4rl(path: str | os.PathLike) -> dict[str, np.ndarray]:
     terminals, goals when present). Read-only; lengths/values are validated by
     `dcsl_jax.data.loader.load_arrays`, not here.
 
-    `timeouts` is required: a file without it has no episode boundaries we may use
-    (we never split on `terminals`), so it is reported as a missing key.
+    Episode ends: `timeouts`; if it is absent or never True, `terminals` (module
+    docstring). A file with neither is reported as missing `timeouts`.
     """
     path = check_hdf5_file(path)
     with h5py.File(path, "r") as f:
-        missing = [k for k in REQUIRED_KEYS if k not in f]
+        missing = [k for k in REQUIRED_KEYS if k not in f
+                   and not (k == "timeouts" and "terminals" in f)]
         if missing:
             if any(k.startswith("episode_") for k in f.keys()):
                 raise DatasetError(path, "looks like a Minari main_data.hdf5 (episode_<i> "
@@ -95,11 +100,14 @@ def read_d4rl(path: str | os.PathLike) -> dict[str, np.ndarray]:
         out = {
             "observations": read_numeric(path, f["observations"], "observations", np.float32),
             "actions": read_numeric(path, f["actions"], "actions", np.float32),
-            "timeouts": read_numeric(path, f["timeouts"], "timeouts", np.bool_, True),
         }
+        if "timeouts" in f:
+            out["timeouts"] = read_numeric(path, f["timeouts"], "timeouts", np.bool_, True)
         for key, (h5key, dtype, scalar) in OPTIONAL_KEYS.items():
             if h5key in f:
                 out[key] = read_numeric(path, f[h5key], h5key, dtype, scalar)
+    if "terminals" in out and ("timeouts" not in out or not out["timeouts"].any()):
+        out["timeouts"] = out["terminals"].copy()  # D4RL kitchen: demo ends in terminals
     out["timeouts"] = force_last_timeout(out["timeouts"])
     return out
 

@@ -132,9 +132,9 @@ def drop_short_episodes(path: Path, arrays: dict[str, np.ndarray],
 def warn_if_unsplit(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Warn when timeouts mark no episode end but terminals mark several.
 
-    We never split on terminals (they mean "goal reached" in AntMaze, mid-episode), so
-    such a file is read as ONE episode; a skill window may then span what the file's
-    author meant as separate trajectories. Say so instead of guessing.
+    The D4RL reader already splits on terminals when timeouts are absent or never set
+    (D4RL kitchen); this warning is for other readers' output that still has no timeout
+    but several terminals (read as ONE episode). Say so instead of guessing.
     """
     n_timeouts = int(np.asarray(arrays["timeouts"][:-1]).sum())
     n_terminals = int(np.asarray(arrays.get("terminals", np.zeros(0, bool))).sum())

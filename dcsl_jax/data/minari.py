@@ -27,6 +27,7 @@ from dcsl_jax.data.errors import DatasetError
 
 MAIN_DATA = Path("data") / "main_data.hdf5"
 EPISODE_RE = re.compile(r"^episode_(\d+)$")
+KEY_SLICE_RE = re.compile(r"^(.+)\[(\d*):(\d*)\]$")
 DEFAULT_OBS_KEYS = ("achieved_goal", "observation")
 
 
@@ -55,31 +56,54 @@ def flat_columns(x: np.ndarray) -> np.ndarray:
     return x.reshape(x.shape[0], -1)
 
 
+def split_key(key: str) -> tuple[str, slice]:
+    """``"observation[18:39]"`` -> ("observation", slice(18, 39)); a plain key -> all
+    columns. Lets a dict observation be re-ordered by column ranges (kitchen: gym's 59-dim
+    ``observation`` -> D4RL's qpos-first layout, ``envs.kitchen.MINARI_OBS_KEYS``)."""
+    m = KEY_SLICE_RE.match(key)
+    if not m:
+        return key, slice(None)
+    lo, hi = m.group(2), m.group(3)
+    return m.group(1), slice(int(lo) if lo else None, int(hi) if hi else None)
+
+
+def goal_columns(path: Path, node, name: str) -> np.ndarray:
+    """``desired_goal`` as [n+1, G]: an array, or a group of per-task arrays (kitchen)
+    concatenated in sorted key order."""
+    if isinstance(node, h5py.Dataset):
+        return flat_columns(read_numeric(path, node, name, np.float32))
+    return np.concatenate([goal_columns(path, node[k], f"{name}/{k}") for k in sorted(node)],
+                          axis=1)
+
+
 def episode_observations(path: Path, ep: h5py.Group, name: str,
                          obs_keys: Sequence[str]) -> tuple[np.ndarray, np.ndarray | None]:
     """(observations [n+1, D], desired goals [n+1, G] or None) of one episode group.
 
     A dict observation is the concatenation of `obs_keys` in that order (AntMaze:
-    achieved_goal(2) + observation(27) = the 29-dim D4RL state); `desired_goal`, when
+    achieved_goal(2) + observation(27) = the 29-dim D4RL state); a key may name a column
+    range, ``"observation[18:39]"`` (:func:`split_key`); `desired_goal`, when
     present, becomes `goals`. A plain array observation ignores `obs_keys`.
     """
     node = ep["observations"]
     if isinstance(node, h5py.Dataset):
         return flat_columns(read_numeric(path, node, f"{name}/observations", np.float32)), None
-    missing = [k for k in obs_keys if k not in node]
+    missing = [k for k in obs_keys if split_key(k)[0] not in node]
     if missing:
         raise DatasetError(path, f"{name}/observations is a dict without keys {missing} "
                                  f"(has {sorted(node.keys())}); set obs_keys to the ones to "
                                  "concatenate")
-    parts = [flat_columns(read_numeric(path, node[k], f"{name}/observations/{k}", np.float32))
-             for k in obs_keys]
+    parts = []
+    for k in obs_keys:
+        key, cols = split_key(k)
+        parts.append(flat_columns(read_numeric(path, node[key], f"{name}/observations/{key}",
+                                               np.float32))[:, cols])
     if len({p.shape[0] for p in parts}) != 1:
         raise DatasetError(path, f"{name}/observations: keys {list(obs_keys)} have different "
                                  f"lengths {[p.shape[0] for p in parts]}")
     goals = None
     if "desired_goal" in node:
-        goals = flat_columns(read_numeric(path, node["desired_goal"],
-                                          f"{name}/observations/desired_goal", np.float32))
+        goals = goal_columns(path, node["desired_goal"], f"{name}/observations/desired_goal")
     return np.concatenate(parts, axis=1), goals
 
 

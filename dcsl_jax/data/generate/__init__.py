@@ -27,6 +27,7 @@ GENERATORS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "pointmaze-large": ("dcsl_jax.data.generate.pointmaze", "generate", {"maze": "large"}),
     "antmaze-medium": ("dcsl_jax.data.generate.antmaze", "generate", {"maze": "medium"}),
     "antmaze-large": ("dcsl_jax.data.generate.antmaze", "generate", {"maze": "large"}),
+    "kitchen": ("dcsl_jax.data.generate.kitchen", "generate", {}),
     **{f"{short}-{quality}": ("dcsl_jax.data.generate.metaworld", "generate",
                               {"task": task, "quality": quality})
        for short, task in (("pickplace", "pick-place-v3"), ("peginsert", "peg-insert-side-v3"))
