@@ -27,7 +27,7 @@ diversity.
 
 "Mixed" data (D4RL's kitchen-mixed idea)
 ----------------------------------------
-Episode e does a random ordering of a random subset of the four subtasks (2-4 of them,
+Episode e does a random ordering of a random subset of the four subtasks (2-3 of them,
 :func:`episode_plan`). The evaluation task's full ordering (microwave, kettle, bottom
 burner, light switch, :data:`HELD_OUT`) is never drawn (rejected), so it never appears as
 a whole in the data; every pair/triple of it may. After its plan the arm stays at home.
@@ -184,7 +184,6 @@ class ScriptedKitchen:
             h = site("kettle_site")
             from dcsl_jax.envs.kitchen import subtask_spec
             goal = subtask_spec()[1]["kettle"]
-            init = self.env.mj_model.body("kettle")  # noqa: F841
             kettle_pos = d.xpos[m.body("kettle").id].copy()
             offset = np.array([goal[0], goal[1], goal[2]]) - kettle_pos
             above = h + np.array([0.0, 0.0, 0.12]) + self._jit()
