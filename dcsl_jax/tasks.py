@@ -39,6 +39,8 @@ ENVS: dict[str, EnvSpec] = {
     "pickplace": EnvSpec("dcsl_jax.envs.metaworld", "MetaWorld", {"task": "pick-place-v3"}, 200),
     "peginsert": EnvSpec("dcsl_jax.envs.metaworld", "MetaWorld",
                          {"task": "peg-insert-side-v3"}, 200),
+    # gymnasium-robotics FrankaKitchen-v1 (plain MuJoCo only); SPiRL / SkiMo: 280 steps
+    "kitchen": EnvSpec("dcsl_jax.envs.kitchen", "Kitchen", {}, 280),
 }
 
 
@@ -86,6 +88,10 @@ _META = dict(obs_dim=18, action_dim=4, obs_slice=18, batch_size=128, skill_dim=2
              downstream_reward="metaworld's v3 reward; success = metaworld's")
 
 
+_KITCHEN_MINARI_KEYS = ("observation[0:9]", "observation[18:39]", "observation[9:18]",
+                        "observation[39:59]")
+
+
 def _gen(module: str, **kwargs) -> tuple[str, str, dict]:
     return (f"dcsl_jax.data.generate.{module}", "generate", kwargs)
 
@@ -103,9 +109,12 @@ TASKS: dict[str, Task] = {
     # D4RL's evaluation goal: the G cell + v2 noise, sparse reward, success within 0.5 m
     **{f"antmaze-{m}": Task(env=f"antmaze-{m}", generator=_gen("antmaze", maze=m), **_ANT)
        for m in ("medium", "large")},
-    "kitchen": Task(env="kitchen", generator=None, obs_dim=30, action_dim=9, obs_slice=30,
-                    batch_size=256, skill_dim=5, termination_dims=tuple(range(18)),
-                    termination_threshold=0.1, target_kl=5.0, episode_length=280,
+    # Minari kitchen: dict observations mapped to D4RL's layout (= envs.kitchen.MINARI_OBS_KEYS,
+    # tested equal there; written out here so this table imports no simulator)
+    "kitchen": Task(env="kitchen", generator=_gen("kitchen"), obs_dim=30, action_dim=9,
+                    obs_slice=30, batch_size=256, skill_dim=5,
+                    termination_dims=tuple(range(18)), termination_threshold=0.1,
+                    target_kl=5.0, minari_obs_keys=_KITCHEN_MINARI_KEYS,
                     downstream_reward="subtasks newly completed"),
     **{f"{short}-{q}": Task(env=short, generator=_gen("metaworld", task=task, quality=q),
                             **_META)
