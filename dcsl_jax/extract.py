@@ -105,6 +105,33 @@ def lengths_summary(lengths, dataset: Dataset) -> dict:
     return length_stats(lengths, valid_starts(dataset, lengths))
 
 
+def make_extract(cfg: Config, dataset: Dataset):
+    """The whole extraction as one pure function: `train(rng) -> (TrainState, metrics
+    per chunk)`, cfg.steps updates in lax.scan chunks with the relabels of Algorithm 1.
+
+    A seed sweep is `jax.jit(jax.vmap(train))(keys)`: one program, one dataset on the
+    device, each seed its own params, optimizer state, lengths and PRNG stream. Relabels
+    fall on the same chunks for every seed, so the relabel branch is chosen by the
+    (unbatched) chunk schedule, not by the (batched) step counter: under vmap it stays a
+    real branch. Equal to `extract(cfg, dataset=dataset)` with `cfg.seed` = the key's seed
+    (tested)."""
+    from dcsl_jax.runner import chunk_plan
+    plan = np.array(chunk_plan(0, cfg.steps, cfg.chunk_steps, cfg.checkpoint_every), np.int32)
+    relabel_after = cfg.use_relabel & (np.cumsum(plan) % cfg.relabel_every == 0)
+
+    def train(rng):
+        state = init_train_state(rng, cfg, dataset)
+
+        def body(state, xs):
+            n, again = xs
+            state, metrics = _train_chunk(state, dataset, cfg, n)
+            state = jax.lax.cond(again, lambda s: s.replace(
+                lengths=relabel(s.params, dataset, s.lengths, cfg)), lambda s: s, state)
+            return state, metrics
+        return jax.lax.scan(body, state, (jnp.asarray(plan), jnp.asarray(relabel_after)))
+    return train
+
+
 # ====================================================================== the stage
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "skill_lengths.png",
              "training_curves.png", "skill_lengths.npy", "summary.txt")

@@ -138,3 +138,21 @@ def test_only_the_last_k_checkpoints_are_kept(tmp_path, dataset):
     cfg = tiny_config(**{**RUN_CFG, "steps": 30, "keep_checkpoints": 2})
     extract(cfg, tmp_path / "run", dataset=dataset, progress=False)
     assert sorted(int(s) for s in os.listdir(tmp_path / "run" / "checkpoints")) == [20, 30]
+
+
+def test_make_extract_is_the_run_as_one_pure_function_and_vmaps_over_seeds(dataset):
+    from dcsl_jax.extract import make_extract
+    cfg = tiny_config(**{**RUN_CFG, "steps": 20})   # relabels at 10 and 20
+    train = make_extract(cfg, dataset)
+    single, metrics = jax.jit(train)(jax.random.PRNGKey(cfg.seed))
+    looped, _ = extract(cfg, None, dataset=dataset, progress=False)
+    for a, b in zip(jax.tree_util.tree_leaves(single), jax.tree_util.tree_leaves(looped)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert metrics["loss_total"].shape == (20 // cfg.chunk_steps,)
+    start = init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset)
+    assert not np.array_equal(np.asarray(single.lengths), np.asarray(start.lengths))  # relabeled
+    swept, _ = jax.jit(jax.vmap(train))(jnp.stack([jax.random.PRNGKey(k) for k in (5, cfg.seed)]))
+    for a, b in zip(jax.tree_util.tree_leaves(swept), jax.tree_util.tree_leaves(single)):
+        np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b), rtol=1e-5, atol=1e-6)
+    leaf = np.asarray(jax.tree_util.tree_leaves(swept.params)[0])
+    assert not np.allclose(leaf[0], leaf[1])                  # the seeds differ
