@@ -38,16 +38,17 @@ def raw_env_rate(task: str, num_envs: int, steps: int) -> tuple[float, float]:
 
 
 def loop_rate(task: str, num_envs: int, seeds: int, updates_per_episode: int,
-              episode_length: int | None) -> dict:
+              episode_length: int | None, eval_episodes: int, repeats: int) -> dict:
     from dcsl_jax.agents.downstream import DownstreamConfig, make_train
     from dcsl_jax.config import get_config
     from dcsl_jax.model import init_params
     from dcsl_jax.skills import SkillSet
     cfg = get_config(task)
     skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
-    dcfg = DownstreamConfig(task=task, num_envs=num_envs, eval_every=num_envs,
-                            eval_episodes=num_envs, updates_per_episode=updates_per_episode,
-                            episode_length=episode_length, buffer_capacity=200_000)
+    dcfg = DownstreamConfig.for_task(task, num_envs=num_envs, eval_every=num_envs,
+                                     eval_episodes=eval_episodes,
+                                     updates_per_episode=updates_per_episode,
+                                     episode_length=episode_length, buffer_capacity=200_000)
     init, chunk, _ = make_train(dcfg, skills)
     keys = jnp.stack([jax.random.PRNGKey(k) for k in range(seeds)])
     state = jax.jit(jax.vmap(init))(keys)
@@ -56,15 +57,17 @@ def loop_rate(task: str, num_envs: int, seeds: int, updates_per_episode: int,
     state, _ = jax.block_until_ready(step(state, jnp.int32(num_envs)))
     compile_s = time.perf_counter() - t0
     times = []
-    for _ in range(3):
+    for _ in range(repeats):
         t0 = time.perf_counter()
         state, _ = jax.block_until_ready(step(state, jnp.int32(num_envs)))
         times.append(time.perf_counter() - t0)
-    t = sorted(times)[1]
-    # a chunk = one training episode per env + one evaluation episode per env
-    env_steps = 2 * num_envs * dcfg.steps_per_episode * seeds
+    t = sorted(times)[len(times) // 2]
+    # a chunk = one training episode per env + the evaluation episodes, for every seed
+    env_steps = (num_envs + eval_episodes) * dcfg.steps_per_episode * seeds
+    chunks = -(-dcfg.episodes // num_envs)          # the paper's 4000 episodes per seed
     return {"chunk_s": t, "loop_env_steps_per_s": env_steps / t, "compile_s": compile_s,
-            "updates_per_s": seeds * num_envs * updates_per_episode / t}
+            "updates_per_s": seeds * num_envs * updates_per_episode / t,
+            "paper_budget_s_est": chunks * t}
 
 
 def main():
@@ -74,23 +77,29 @@ def main():
     p.add_argument("--seeds", default="1,5")
     p.add_argument("--updates-per-episode", type=int, default=1)
     p.add_argument("--episode-length", type=int, default=None)
+    p.add_argument("--eval-episodes", type=int, default=32)
+    p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--quick", action="store_true", help="pointmaze-medium, 16 envs, 100 steps")
     args = p.parse_args()
     if args.quick:
         args.task, args.envs, args.seeds, args.episode_length = "pointmaze-medium", "16", "1,2", 100
+        args.eval_episodes = 16
     rows = []
     for e in (int(x) for x in args.envs.split(",")):
         raw, raw_compile = raw_env_rate(args.task, e, args.episode_length or 200)
         one = None
         for n in (int(x) for x in args.seeds.split(",")):
-            r = loop_rate(args.task, e, n, args.updates_per_episode, args.episode_length)
+            r = loop_rate(args.task, e, n, args.updates_per_episode, args.episode_length,
+                          args.eval_episodes, args.repeats)
             one = one or r["chunk_s"]
             rows.append({"task": args.task, "envs": e, "seeds": n,
                          "raw_env_steps_per_s": raw, "loop_env_steps_per_s": r["loop_env_steps_per_s"],
                          # vs the raw env at the same batch (goal <= 1.5); 1 seed only
                          "loop_cost_x": raw / r["loop_env_steps_per_s"] if n == 1 else None,
                          "wall_vs_1_seed": r["chunk_s"] / one, "updates_per_s": r["updates_per_s"],
-                         "compile_s": r["compile_s"]})
+                         "compile_s": r["compile_s"],
+                         # chunk time x chunks of the paper's 4000 episodes (an estimate)
+                         "paper_budget_s_est": r["paper_budget_s_est"]})
     write_results(f"downstream_speed_{args.task}", rows,
                   {"updates_per_episode": args.updates_per_episode})
 

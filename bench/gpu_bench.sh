@@ -18,6 +18,11 @@
 #   mwspeed    pickspeed pegspeed (B=50: mwsuccess)
 #   mwbest     pick-place at 4096 (20-step rollouts), then peg-insert at 4096 (3-step
 #              rollouts), CPU baselines of both: the best-batch rows in one short call (~5-7 min)
+#   downstream SAC loop vs raw env, antmaze-large, 256 envs/seed, 1 and 5 vmapped seeds (~4 min)
+#   results    experiments/downstream_sweep.py on $RESULT_TASKS (default pointmaze-medium)
+#              with $RESULT_ARGS (default: 5 seeds, the paper's budgets); the run dirs
+#              (checkpoints left out) come back as $OUT/results.tgz, tables/figures as
+#              $OUT/results_tables.md + figures (~3 min for pointmaze-medium)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
@@ -61,6 +66,11 @@ for s in "${sections[@]}"; do
       pegspeed)    run bench/env_speed.py --tag pegspeed --envs peginsert --batches 4096 --steps 5 --budget-s 600 ;;
       mwbest)      run bench/env_speed.py --tag pickbest --envs pickplace --batches 4096 --steps 20
                    run bench/env_speed.py --tag pegbest --envs peginsert --batches 4096 --steps 3 --budget-s 600 ;;
+      downstream)  run bench/downstream_speed.py --task antmaze-large --envs 256 --seeds 1,5 --repeats 2 ;;
+      results)     run experiments/downstream_sweep.py --tasks "${RESULT_TASKS:-pointmaze-medium}" \
+                     --out /tmp/results --no-progress ${RESULT_ARGS:---seeds 5}
+                   run experiments/make_results.py /tmp/results --docs /tmp/results_docs
+                   tar czf "${OUT:-/tmp}/results.tgz" --exclude=checkpoints -C /tmp results results_docs ;;
       *) echo "unknown section $what" >&2 ;;
     esac
   done

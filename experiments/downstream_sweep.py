@@ -1,0 +1,66 @@
+"""Run the seed sweeps behind docs/results.md: for each task, an extraction on our
+generated dataset, then n seeds of skill-prior SAC in one vmapped program.
+
+    python experiments/downstream_sweep.py --tasks antmaze-medium,antmaze-large \
+        --seeds 5 --out runs/results                     # the paper's budgets (GPU)
+    python experiments/downstream_sweep.py --tasks pointmaze-medium --seeds 2 \
+        --episodes 1024 --extract-steps 2000 --set updates_per_episode=4   # CPU-sized
+
+Each task writes <out>/<task>-<agent>/ (its extraction in ./extract); a finished one is
+skipped, an unfinished one resumed, so the script can be rerun after a cut. Then
+`python experiments/make_results.py <out>` redraws the tables and figures.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
+
+cpu_workaround()
+
+
+def main(argv=None) -> int:
+    from dcsl_jax.agents.stage import downstream, format_summary
+    from dcsl_jax.cli import _override, downstream_config
+    from dcsl_jax.config import get_config
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", default="antmaze-medium,antmaze-large,pickplace-me,"
+                                      "pickplace-mr,pickplace-rp")
+    p.add_argument("--agent", default="sac")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--episodes", type=int, help="per seed (default: the paper's 4000)")
+    p.add_argument("--extract-steps", type=int, help="default: the paper's 100000")
+    p.add_argument("--generator-backend", choices=("mujoco", "mjx"),
+                   help="simulator of the generated datasets (mjx: antmaze on the GPU)")
+    p.add_argument("--out", type=Path, default=Path("runs/results"))
+    p.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    for task in args.tasks.split(","):
+        overrides = {"seeds": args.seeds, "agent": args.agent, **dict(args.set)}
+        if args.episodes:
+            overrides["episodes"] = args.episodes
+        dcfg = downstream_config(task, overrides)
+        extract = {"generator_backend": args.generator_backend} if args.generator_backend else {}
+        if args.extract_steps:
+            extract["steps"] = args.extract_steps
+        run = args.out / f"{task}-{args.agent}"
+        if (run / "summary.json").exists():
+            print(f"{run}: done, skipped")
+            continue
+        t0 = time.perf_counter()
+        _, summary = downstream(dcfg, run, extract_cfg=get_config(task, **extract),
+                                resume=(run / "config.json").exists(),
+                                progress=not args.no_progress)
+        print(format_summary(summary), f"\n  wall {time.perf_counter() - t0:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""Redraw docs/results.md's tables and figures from the run directories of
+experiments/downstream_sweep.py (their summary.json and metrics.csv).
+
+    python experiments/make_results.py runs/results [--docs docs]
+
+Writes <docs>/results_tables.md (included by docs/results.md), one success-curve figure
+per task under <docs>/figures/ (mean ± std over seeds, the references dashed) and
+<docs>/bench_results/results_<date>.json with the device and date of every run.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+# The paper's Ours-SAC numbers (Tables 1 and 2): success % and timesteps to complete.
+PAPER = {"antmaze-medium": ("68.0 ± 36.9 %", "453.6 ± 143.7"),
+         "antmaze-large": ("73.7 ± 5.9 %", "672.2 ± 72.9"),
+         "kitchen": ("94.7 ± 1.5 (subtasks %)", "165.1 ± 4.4"),
+         "pickplace-me": ("—", "80.1 ± 13.7"), "pickplace-mr": ("—", "56.1 ± 5.1"),
+         "pickplace-rp": ("—", "64.4 ± 16.3")}
+
+
+def load_runs(root: Path) -> list[dict]:
+    runs = []
+    for summary_file in sorted(root.glob("*/summary.json")):
+        summary = json.loads(summary_file.read_text())
+        with (summary_file.parent / "metrics.csv").open() as f:
+            summary["rows"] = list(csv.DictReader(f))
+        summary["dir"] = str(summary_file.parent)
+        runs.append(summary)
+    return runs
+
+
+def table(runs: list[dict]) -> str:
+    pm = lambda d, scale=1.0, fmt="{:.1f}": (f"{fmt.format(d['mean'] * scale)} ± "
+                                            f"{fmt.format(d['std'] * scale)}")
+    lines = ["| task | agent | seeds | episodes | success (ours, generated data) | "
+             "timesteps | prior-drawn | random | paper success | paper timesteps | device |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        f, ref = r["final"], r["references"]
+        paper = PAPER.get(r["task"], ("—", "—"))
+        lines.append(
+            f"| {r['task']} | {r['agent']} | {r['seeds']} | {r['episodes']} | "
+            f"{pm(f['success'], 100)} % | {pm(f['timesteps'])} | "
+            f"{100 * ref['prior']['success']:.1f} % / {ref['prior']['timesteps']:.0f} | "
+            f"{100 * ref['random']['success']:.1f} % / {ref['random']['timesteps']:.0f} | "
+            f"{paper[0]} | {paper[1]} | {r['device']} |")
+    return "\n".join(lines)
+
+
+def figure(run: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = run["rows"]
+    x = np.array([float(r["episode"]) for r in rows])
+    mean = np.array([float(r["eval_success"]) for r in rows])
+    std = np.array([float(r.get("eval_success_std", 0.0)) for r in rows])
+    fig, ax = plt.subplots(figsize=(5, 3.4), dpi=120)
+    ax.plot(x, mean, label=f"{run['agent']} ({run['seeds']} seeds)")
+    ax.fill_between(x, mean - std, mean + std, alpha=0.25)
+    for (name, ref), color in zip(run["references"].items(), ("tab:green", "tab:gray")):
+        ax.axhline(ref["success"], color=color, ls="--", lw=1, label=f"{name} skills")
+    ax.set_xlabel("episodes")
+    ax.set_ylabel("eval success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"{run['task']} (generated data)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("runs", type=Path)
+    p.add_argument("--docs", type=Path, default=Path("docs"))
+    args = p.parse_args(argv)
+    runs = load_runs(args.runs)
+    if not runs:
+        print(f"{args.runs}: no finished runs (summary.json)", file=sys.stderr)
+        return 2
+    (args.docs / "figures").mkdir(parents=True, exist_ok=True)
+    for run in runs:
+        figure(run, args.docs / "figures" / f"{run['task']}-{run['agent']}-success.png")
+    (args.docs / "results_tables.md").write_text(table(runs) + "\n")
+    date = datetime.date.today().isoformat()
+    out = args.docs / "bench_results" / f"results_{date}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps([{k: v for k, v in r.items() if k != "rows"} for r in runs],
+                              indent=2))
+    print(table(runs))
+    print(f"-> {args.docs / 'results_tables.md'}, {out}, figures")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
