@@ -48,10 +48,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="override any Config field, e.g. --set eps=5.0 --set use_relabel=False")
     ex.add_argument("--no-progress", action="store_true")
 
-    dn = sub.add_parser("downstream", help="train a skill-level agent (SAC) with the "
+    dn = sub.add_parser("downstream", help="train a skill-level agent (SAC or CEM) with the "
                         "extracted skills; runs the extraction first if none is named")
     dn.add_argument("--env", default=DEFAULT_PRESET, choices=presets, help="task / preset")
-    dn.add_argument("--agent", default="sac", help="sac")
+    dn.add_argument("--agent", default="sac", help="sac | cem")
     dn.add_argument("--seeds", type=int, default=1, help="seeds in one vmapped program")
     dn.add_argument("--seed", type=int, default=0, help="first seed (seeds seed..seed+n-1)")
     dn.add_argument("--episodes", type=int, help="episodes per seed (paper: 4000)")
@@ -67,7 +67,7 @@ def _parser() -> argparse.ArgumentParser:
     dn.add_argument("--resume", action="store_true")
     dn.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE",
                     help="override a downstream setting, e.g. --set updates_per_episode=4 "
-                         "--set sac.target_kl=2.0")
+                         "--set sac.target_kl=2.0 --set cem.num_samples=256 --set model.batch_size=128")
     dn.add_argument("--extract-set", type=_override, action="append", default=[],
                     metavar="KEY=VALUE", help="override an extraction Config field")
     dn.add_argument("--no-progress", action="store_true")
@@ -98,22 +98,23 @@ def _extract(args) -> int:
 
 
 def downstream_config(task: str, overrides: dict):
-    """DownstreamConfig for `task` with `overrides` (`sac.<field>` for the SAC settings)."""
+    """DownstreamConfig for `task` with `overrides` (`sac.<field>`, `cem.<field>`,
+    `model.<field>` for the SAC, CEM planner and skill-model settings)."""
     import dataclasses
 
-    from dcsl_jax.agents.downstream import DownstreamConfig
-    from dcsl_jax.agents.sac import SACConfig
-    top = {f.name for f in dataclasses.fields(DownstreamConfig)} - {"sac"}
-    sac_fields = {f.name for f in dataclasses.fields(SACConfig)}
-    flat, sac = {}, {}
+    from dcsl_jax.agents.downstream import SUB_CONFIGS, DownstreamConfig
+    top = {f.name for f in dataclasses.fields(DownstreamConfig)} - set(SUB_CONFIGS)
+    sub_fields = {name: {f.name for f in dataclasses.fields(c)} for name, c in SUB_CONFIGS.items()}
+    flat, subs = {}, {name: {} for name in SUB_CONFIGS}
     for key, value in overrides.items():
-        if key.startswith("sac.") and key[4:] in sac_fields:
-            sac[key[4:]] = value
+        prefix, _, field = key.partition(".")
+        if field and field in sub_fields.get(prefix, ()):
+            subs[prefix][field] = value
         elif key in top:
             flat[key] = value
         else:
             raise ValueError(f"unknown downstream setting {key!r}")
-    return DownstreamConfig.for_task(task, sac=sac, **flat)
+    return DownstreamConfig.for_task(task, **subs, **flat)
 
 
 def _downstream(args) -> int:

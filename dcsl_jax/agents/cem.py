@@ -65,12 +65,20 @@ class CEMConfig:
     min_std_start: float = 0.5     # skimo.yaml: max_std (start of the std floor)
     min_std_end: float = 0.05      # skimo.yaml: min_std (skimo_maze/kitchen.yaml: 0.01)
     min_std_steps: int = 25_000    # skimo.yaml: std_step (skimo_maze.yaml: 1e6)
+    # --- the CEM agent's acting (agents/cem_agent.py) -------------------------------------
+    score: str = "tdmpc"           # sequence_score's form ("tdmpc" | "paper")
+    warmup_episodes: int | None = None  # act with pi first; None: ceil(5000 / episode
+    #                                     length) (skimo.yaml warm_up_step 5000 env steps)
+    plan_all: bool = False         # True: plan every env at every low-level step
+    plan_chunk: int | None = None  # envs planned per gather (None: max(1, E // 8))
 
     def __post_init__(self):
         if not 0 < self.num_elites <= self.num_samples + self.num_policy:
             raise ValueError("need 0 < num_elites <= num_samples + num_policy")
         if self.horizon < 1 or self.iterations < 1:
             raise ValueError("horizon and iterations must be >= 1")
+        if self.score not in ("paper", "tdmpc"):
+            raise ValueError("score must be 'paper' or 'tdmpc'")
 
 
 def linear_schedule(start: float, end: float, steps: int, step) -> jax.Array:

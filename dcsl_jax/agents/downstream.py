@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from importlib import import_module
 from dataclasses import dataclass, field
 from typing import Any, Callable, NamedTuple, Optional
 
@@ -30,7 +31,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from dcsl_jax.agents import replay, skill_env
+from dcsl_jax.agents.cem import CEMConfig
 from dcsl_jax.agents.sac import SACConfig
+from dcsl_jax.agents.skill_model import SkillModelConfig
 from dcsl_jax.skills import SkillSet
 from dcsl_jax.tasks import get_task
 
@@ -38,7 +41,7 @@ from dcsl_jax.tasks import get_task
 @dataclass(frozen=True)
 class DownstreamConfig:
     task: str = "pointmaze-medium"
-    agent: str = "sac"                    # "sac" (SPiRL-style skill-prior SAC)
+    agent: str = "sac"                    # "sac" (SPiRL's skill-prior SAC) | "cem" (SkiMo's CEM)
     episodes: int = 4000                  # the paper's 4,000 global steps (module docstring)
     num_envs: int = 16                    # episodes rolled out at once
     updates_per_episode: int = 1          # gradient updates per collected episode
@@ -47,12 +50,14 @@ class DownstreamConfig:
     eval_seed: int = 2025                 # fixes the evaluation episodes (all seeds/refs)
     max_skill_steps: Optional[int] = None  # None: delta_max of the extraction (30)
     episode_length: Optional[int] = None  # None: the task's time limit
-    buffer_capacity: int = 1_000_000      # skill transitions
+    buffer_capacity: int = 1_000_000      # skill transitions (cem: // episode_skills episodes)
     backend: str = "mjx"
     seed: int = 0
     seeds: int = 1                        # > 1: a vmapped sweep of seeds seed..seed+n-1
     checkpoint_every: Optional[int] = None  # episodes; None: every evaluation
     sac: SACConfig = field(default_factory=SACConfig)
+    cem: CEMConfig = field(default_factory=CEMConfig)               # agent "cem": planning
+    model: SkillModelConfig = field(default_factory=SkillModelConfig)  # agent "cem": model
 
     def __post_init__(self):
         problems = []
@@ -72,13 +77,16 @@ class DownstreamConfig:
             raise ValueError("invalid DownstreamConfig: " + "; ".join(problems))
 
     @classmethod
-    def for_task(cls, task: str, sac: Optional[dict] = None, **overrides) -> "DownstreamConfig":
+    def for_task(cls, task: str, sac: Optional[dict] = None, cem: Optional[dict] = None,
+                 model: Optional[dict] = None, **overrides) -> "DownstreamConfig":
         """The task's downstream settings: SAC batch = the preset's downstream batch
         (table C.2: 256 AntMaze/Kitchen, 128 pick-place), target divergence from the task
-        table (SPiRL: 1 mazes, 5 kitchen); `sac` / `overrides` win."""
+        table (SPiRL: 1 mazes, 5 kitchen); `sac` / `cem` / `model` / `overrides` win.
+        CEM and the skill model keep SkiMo's defaults."""
         t = get_task(task)
         sac_fields = {"batch_size": t.batch_size, "target_kl": t.target_kl, **(sac or {})}
-        return cls(task=task, sac=SACConfig(**sac_fields), **overrides)
+        return cls(task=task, sac=SACConfig(**sac_fields), cem=CEMConfig(**(cem or {})),
+                   model=SkillModelConfig(**(model or {})), **overrides)
 
     @property
     def num_eval(self) -> int:
@@ -94,10 +102,14 @@ class DownstreamConfig:
     @classmethod
     def from_json(cls, text: str) -> "DownstreamConfig":
         raw = json.loads(text)
-        raw["sac"] = SACConfig(**{k: v for k, v in raw.get("sac", {}).items()
-                                  if k in {f.name for f in dataclasses.fields(SACConfig)}})
+        for name, sub in SUB_CONFIGS.items():
+            fields = {f.name for f in dataclasses.fields(sub)}
+            raw[name] = sub(**{k: v for k, v in raw.get(name, {}).items() if k in fields})
         known = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in raw.items() if k in known})
+
+
+SUB_CONFIGS = {"sac": SACConfig, "cem": CEMConfig, "model": SkillModelConfig}
 
 
 class Agent(NamedTuple):
@@ -153,7 +165,9 @@ def make_sac_agent(dcfg: DownstreamConfig, skills: SkillSet) -> Agent:
         **flat_replay(dcfg, skills, scfg.batch_size))
 
 
-AGENTS: dict[str, Callable[[DownstreamConfig, SkillSet], Agent]] = {"sac": make_sac_agent}
+AGENTS: dict[str, Callable[[DownstreamConfig, SkillSet], Agent]] = {
+    "sac": make_sac_agent,
+    "cem": lambda d, s: import_module("dcsl_jax.agents.cem_agent").make_cem_agent(d, s)}
 
 
 class TrainState(struct.PyTreeNode):
@@ -266,5 +280,5 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     return init, chunk, train
 
 
-__all__ = ["DownstreamConfig", "Agent", "AGENTS", "TrainState", "make_sac_agent",
+__all__ = ["DownstreamConfig", "SUB_CONFIGS", "Agent", "AGENTS", "TrainState", "make_sac_agent",
            "make_train", "make_evaluate", "prior_policy", "random_policy"]

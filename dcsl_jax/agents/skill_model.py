@@ -93,6 +93,8 @@ class SkillModelConfig:
     q_target_latent: str = "online"   # "online": sg E(s') (SkiMo) | "target": E_bar(s')
     discount: str = "skill"           # "skill": gamma per skill | "duration": gamma^duration
     distill_steps: int = 1000         # updates distilling p(z|s) into pi(z|h) first
+    batch_size: int = 64              # skimo.yaml: batch_size (rows of `horizon` skills)
+    episode_skills: int | None = None  # seq_replay cap S per episode; None: episode length // 2
 
     def __post_init__(self):
         if self.q_target_latent not in ("online", "target"):

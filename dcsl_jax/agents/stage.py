@@ -70,8 +70,11 @@ def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None):
         return summary
 
     checkpoint_every = dcfg.checkpoint_every or dcfg.eval_every
+    # committed to the device like a state restored from a checkpoint, so a resumed run
+    # hits the same compiled chunk (jit keys on committedness: else one more compile)
+    init_committed = lambda: jax.device_put(init_all(keys), jax.devices()[0])
     return Stage(name=f"{dcfg.agent} {dcfg.task}", config_json=dcfg.to_json(),
-                 total=dcfg.episodes, chunk=dcfg.eval_every, init=lambda: init_all(keys),
+                 total=dcfg.episodes, chunk=dcfg.eval_every, init=init_committed,
                  advance=advance, count=lambda s: int(np.asarray(s.episodes).reshape(-1)[0]),
                  finish=finish, checkpoint_every=checkpoint_every, unit="episode",
                  may_change=("episodes",), run_files=RUN_FILES,

@@ -1,0 +1,146 @@
+"""The model-based downstream agent: SkiMo's CEM planning over DCSL skills, as an `Agent`.
+
+Pieces: skill_model.py learns E, T (from the extraction), R, twin Q and pi(z|h) from
+windows of consecutive skills (seq_replay.py); cem.py plans skill sequences with them.
+This file wires them into downstream.make_train (`AGENTS["cem"]`).
+
+Acting (`policy(state, explore)`), per low-level step of E envs:
+  * h = E(s) with the model's (fine-tuned) encoder, on the model's input scale (the
+    extraction's observation normalisation, as SkillSet applies it).
+  * Only envs whose skill just ended (`need`) get a skill. Default: the needing envs are
+    gathered M at a time (`cem.plan_where`, jnp.nonzero(size=M)), planned with vmap and
+    scattered back, in a `lax.while_loop` that runs ceil(#need / M) times (zero when no
+    env needs a skill) -- so a step costs what its requests cost, not E plans.
+    `CEMConfig.plan_all` plans all E envs every step and keeps the needing ones (the
+    naive form; bench/cem_speed.py measures both). Env e always plans with key e, so
+    both give the same skills (tested).
+  * The per-env acting state is each env's last plan mean [E, K, Z] (CEM's warm start);
+    `policy_state(E)` is zeros, which is what a rollout starts every episode with.
+  * Horizon ramp 1 -> K and the std floor (cem.planning_horizon / min_std_schedule) run
+    on the env-step counter (SkiMo's schedules use its global env step).
+  * Warm-up (SkiMo: `warm_up_step` 5000 env steps act with the policy, not the planner):
+    while fewer than `warmup_episodes` episodes were collected, exploring acts with pi
+    sampled; the gate is a jnp.where on the scalar counter, and the warm-up also empties
+    the planning loop's request set, so no planning runs then. pi starts random and is
+    distilled from p(z|s) during the first `distill_steps` updates (skill_model.py), which
+    run from the first collected episode on.
+  * explore=False (evaluation): the plan without exploration noise. SkiMo's evaluation
+    (`plan(is_train=False)`) still draws the executed elite from the softmax weights and
+    only drops the std[0] noise; we follow it (cem.plan explore=False). Evaluation always
+    plans (also during warm-up): the planner is the agent being evaluated.
+
+The counters. make_train changes the agent state only through `update`, and the policy
+sees only the agent state, so `update` copies the buffer's episode and env-step counts
+into it: a rollout's policy sees the counts of everything collected before it.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dcsl_jax.agents import seq_replay, skill_model
+from dcsl_jax.agents.cem import min_std_schedule, plan, plan_where, planning_horizon
+from dcsl_jax.agents.downstream import Agent, DownstreamConfig
+from dcsl_jax.model import apply as extraction_apply
+from dcsl_jax.skills import SkillSet
+
+WARMUP_ENV_STEPS = 5000   # skimo.yaml warm_up_step
+
+
+class CEMAgentState(struct.PyTreeNode):
+    model: skill_model.SkillModelState
+    episodes: jax.Array     # i32 episodes collected before the last update
+    env_steps: jax.Array    # i32 env steps (stored skills' durations) likewise
+
+
+def warmup_episodes(dcfg: DownstreamConfig) -> int:
+    w = dcfg.cem.warmup_episodes
+    return math.ceil(WARMUP_ENV_STEPS / dcfg.steps_per_episode) if w is None else w
+
+
+def make_policy(dcfg: DownstreamConfig, skills: SkillSet):
+    """policy(state, explore) -> skill_env Policy (module docstring)."""
+    ccfg, mcfg = dcfg.cem, dcfg.model
+    warmup = warmup_episodes(dcfg)
+
+    def policy(state: CEMAgentState, explore: bool):
+        enc, score_fn, policy_fn = skill_model.planning_fns(mcfg, state.model, ccfg.horizon,
+                                                            ccfg.score)
+        horizon = planning_horizon(ccfg, state.env_steps)
+        min_std = min_std_schedule(ccfg, state.env_steps)
+        warm = (state.episodes < warmup) if explore else jnp.zeros((), bool)
+
+        def act(obs, need, rng, prev_mean):
+            num_envs = obs.shape[0]
+            h = enc(model_input(skills, obs))
+            k_pi, k_plan = jax.random.split(rng)
+            mean, log_std = skill_model.actor_dist(mcfg, state.model.actor, h)
+            z_pi = skill_model.sample_skill(mean, log_std, k_pi) if explore else jnp.tanh(mean)
+            keys = jax.random.split(k_plan, num_envs)
+            request = need & ~warm
+            if ccfg.plan_all:
+                plan_one = lambda h_e, key, m_e: plan(ccfg, score_fn, policy_fn, h_e, key, m_e,
+                                                      horizon, min_std, explore)
+                z_all, mean_all = jax.vmap(plan_one)(h, keys, prev_mean)
+                z = jnp.where(request[:, None], z_all, z_pi)
+                return z, jnp.where(request[:, None, None], mean_all, prev_mean)
+            size = ccfg.plan_chunk or max(1, num_envs // 8)
+
+            def body(carry):
+                z, means, left = carry
+                z, means, planned = plan_where(ccfg, score_fn, policy_fn, h, keys, means, z,
+                                               left, size, horizon, min_std, explore)
+                return z, means, left & ~planned
+            z, means, _ = jax.lax.while_loop(lambda c: jnp.any(c[2]), body,
+                                             (z_pi, prev_mean, request))
+            return z, means
+        return act
+    return policy
+
+
+def model_input(skills: SkillSet, obs):
+    """Raw observations -> the extraction model's input scale (SkillSet's normalisation)."""
+    return obs if skills.obs_shift is None else (obs - skills.obs_shift) / skills.obs_scale
+
+
+def make_cem_agent(dcfg: DownstreamConfig, skills: SkillSet) -> Agent:
+    """SkiMo-style CEM agent over `skills` (module docstring); registered as AGENTS["cem"]."""
+    ccfg, mcfg = dcfg.cem, dcfg.model
+    ecfg = skills.cfg
+    max_skills = mcfg.episode_skills or max(1, dcfg.steps_per_episode // 2)
+    capacity = max(1, dcfg.buffer_capacity // max_skills)     # episodes
+    frozen = jax.lax.stop_gradient(skills.params)
+    # the prior on the model's input scale (the batch is normalised before the update)
+    prior_fn = lambda x: extraction_apply(ecfg, frozen, "skill_prior", x)
+
+    def init(rng):
+        model = skill_model.init_skill_model(rng, mcfg, ecfg, skills.params, skills.obs_dim,
+                                             skills.skill_dim)
+        zero = jnp.zeros((), jnp.int32)
+        return CEMAgentState(model=model, episodes=zero, env_steps=zero)
+
+    def update(state: CEMAgentState, buffer: seq_replay.SeqBuffer, rng):
+        k_batch, k_update = jax.random.split(rng)
+        batch = seq_replay.sample(buffer, k_batch, mcfg.batch_size, mcfg.horizon)
+        batch = {**batch, "obs": model_input(skills, batch["obs"])}
+        model, metrics = skill_model.update(mcfg, state.model, batch, prior_fn, k_update)
+        metrics = {**metrics,
+                   "plan_horizon": planning_horizon(ccfg, buffer.env_steps).astype(jnp.float32),
+                   "skills_dropped": buffer.dropped.astype(jnp.float32)}
+        return CEMAgentState(model=model, episodes=buffer.episodes,
+                             env_steps=buffer.env_steps), metrics
+
+    return Agent(
+        init=init, policy=make_policy(dcfg, skills),
+        policy_state=lambda num_envs: jnp.zeros((num_envs, ccfg.horizon, skills.skill_dim)),
+        init_buffer=lambda: seq_replay.init_buffer(capacity, max_skills, skills.obs_dim,
+                                                   skills.skill_dim),
+        remember=lambda buffer, out: seq_replay.add(buffer, out.transition, out.valid),
+        ready=seq_replay.has_data, update=update)
+
+
+__all__ = ["CEMAgentState", "make_cem_agent", "make_policy", "model_input",
+           "warmup_episodes"]

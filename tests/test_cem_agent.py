@@ -1,0 +1,159 @@
+"""The CEM agent inside make_train: end to end on MJX PointMaze (tiny nets); the vmapped
+seed sweep of the downstream stage, killed and resumed, equals single-seed runs; planning
+only the envs that need a skill equals planning all of them; warm-up does not plan.
+(CPU compile time dominates: the stand-in env and one compile per program keep it down.)"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcsl_jax.agents import cem_agent, downstream
+from dcsl_jax.agents.cem import CEMConfig
+from dcsl_jax.agents.downstream import DownstreamConfig, make_train
+from dcsl_jax.agents.skill_model import SkillModelConfig
+from dcsl_jax.envs.core import Env, EpisodeWrapper, State, SuccessTermination
+from dcsl_jax.model import init_params
+from dcsl_jax.skills import SkillSet
+from tests.conftest import tiny_config
+
+GOAL = jnp.array([0.6, 0.6])
+
+
+class PointGoal(Env):
+    """A pure-jnp stand-in for PointMaze (compiles in a fraction of MJX's time): 4-d obs
+    (position, velocity), pos += 0.1 a, success and reward 1 within 0.3 of GOAL."""
+    observation_size, action_size = 4, 2
+
+    def reset(self, rng):
+        pos = jax.random.uniform(rng, (2,), minval=-0.1, maxval=0.1)
+        return State(data=pos, obs=jnp.concatenate([pos, jnp.zeros(2)]),
+                     reward=jnp.float32(0), done=jnp.float32(0),
+                     info={"success": jnp.float32(0)})
+
+    def step(self, state, action):
+        pos = state.data + 0.1 * action
+        success = (jnp.linalg.norm(pos - GOAL) < 0.3).astype(jnp.float32)
+        return State(data=pos, obs=jnp.concatenate([pos, 0.1 * action]), reward=success,
+                     done=jnp.float32(0), info={"success": success})
+
+
+def toy_env(length=40):
+    return EpisodeWrapper(SuccessTermination(PointGoal()), length)
+
+
+CFG = tiny_config()
+SKILLS = SkillSet(params=init_params(jax.random.PRNGKey(0), CFG), cfg=CFG)
+TINY_CEM = dict(iterations=2, num_samples=16, num_policy=4, num_elites=4, horizon=3,
+                horizon_steps=200, min_std_steps=200, warmup_episodes=4)
+TINY_MODEL = dict(horizon=3, heads_hidden=16, heads_layers=2, batch_size=8, distill_steps=2)
+
+
+def dcfg_for(**kw):
+    base = dict(task="pointmaze-medium", agent="cem", episodes=12, num_envs=4, eval_every=4,
+                eval_episodes=4, episode_length=40, buffer_capacity=400,
+                cem=CEMConfig(**TINY_CEM), model=SkillModelConfig(**TINY_MODEL))
+    return DownstreamConfig(**{**base, **kw})
+
+
+def test_cem_agent_runs_in_make_train_on_pointmaze():
+    dcfg = dcfg_for(episodes=8)
+    _, _, train = make_train(dcfg, SKILLS)
+    state, m = jax.jit(train)(jax.random.PRNGKey(0))
+    m = jax.device_get(m)
+    assert all(np.all(np.isfinite(v)) for v in m.values())
+    assert int(state.episodes) == 8 and int(state.updates) == 8
+    assert int(state.agent.model.step) == 8 and int(state.agent.episodes) == 8
+    buf = state.buffer
+    # every env's episode is stored, each with the skills it completed
+    assert int(buf.size) == 8 and int(buf.dropped) == 0
+    assert np.array_equal(np.asarray(buf.count).sum(), np.sum(m["skill_transitions"]))
+    assert int(state.agent.env_steps) == int(buf.env_steps) > 0
+    assert m["plan_horizon"][-1] >= m["plan_horizon"][0]
+    assert np.isfinite(m["model_loss"]).all() and np.all(m["eval_skills"] >= 1)
+
+
+@pytest.fixture(scope="module")
+def singles():
+    """Single-seed runs (one compile of `train`) with keys 0 and 1 on the stand-in env."""
+    dcfg = dcfg_for()
+    _, _, train = make_train(dcfg, SKILLS, toy_env())
+    run = jax.jit(train)
+    return [run(jax.random.PRNGKey(k)) for k in (0, 1)]
+
+
+def _close(a, b, rtol=1e-4, atol=1e-5):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64),
+                                   rtol=rtol, atol=atol)
+
+
+class Killed(Exception):
+    pass
+
+
+def test_vmapped_sweep_killed_and_resumed_equals_single_seed_runs(tmp_path, singles):
+    """The downstream stage (agents/stage.py: jit(vmap(chunk)) over seeds 0, 1, checkpoints
+    through the runner) killed after its first chunk and resumed ends where the single-seed
+    runs of `train` with keys 0 and 1 end. One Stage object serves both runs, so the
+    vmapped chunk compiles once (stage.downstream is make_stage + runner.run)."""
+    from dcsl_jax.agents.stage import make_stage
+    from dcsl_jax.runner import run
+    dcfg = dcfg_for(seeds=2)
+    stage = make_stage(dcfg, SKILLS, toy_env())
+
+    def kill_after_first(count, state):
+        if count == dcfg.eval_every:
+            raise Killed()
+    with pytest.raises(Killed):
+        run(stage, tmp_path / "run", progress=False, on_chunk=kill_after_first)
+    resumed, summary = run(stage, tmp_path / "run", progress=False, resume=True)
+    assert np.asarray(resumed.episodes).tolist() == [dcfg.episodes] * 2
+    for k, (state, metrics) in enumerate(singles):
+        _close(jax.tree.map(lambda x: x[k], resumed), state)
+    # the seeds differ (the sweep does not repeat one seed)
+    assert not np.allclose(np.asarray(resumed.buffer.data.obs[0]),
+                           np.asarray(resumed.buffer.data.obs[1]))
+    rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
+    col = rows[0].split(",").index("eval_success/s1")
+    assert [int(float(r.split(",")[0])) for r in rows[1:]] == [4, 8, 12]
+    np.testing.assert_allclose(float(rows[-1].split(",")[col]),
+                               float(singles[1][1]["eval_success"][-1]), atol=1e-6)
+    assert summary["agent"] == "cem" and set(summary["references"]) == {"prior", "random"}
+
+
+def test_planning_only_the_needing_envs_equals_planning_all():
+    dcfg = dcfg_for()
+    agent = downstream.AGENTS["cem"](dcfg, SKILLS)
+    state = agent.init(jax.random.PRNGKey(0))
+    state = state.replace(episodes=jnp.int32(100), env_steps=jnp.int32(150))  # past warm-up
+    e = 7
+    obs = jax.random.normal(jax.random.PRNGKey(1), (e, 4))
+    need = jnp.array([1, 0, 1, 1, 0, 0, 1], bool)
+    prev = 0.3 * jnp.ones((e, 3, CFG.skill_dim))
+    rng = jax.random.PRNGKey(2)
+    out, policies = {}, {}
+    for plan_all in (False, True):
+        cfg = dcfg_for(cem=CEMConfig(**{**TINY_CEM, "plan_all": plan_all, "plan_chunk": 2}))
+        make = cem_agent.make_policy(cfg, SKILLS)
+        policies[plan_all] = jax.jit(lambda s, *a, make=make: make(s, True)(*a))
+        out[plan_all] = policies[plan_all](state, obs, need, rng, prev)
+    (z_some, m_some), (z_all, m_all) = out[False], out[True]
+    np.testing.assert_allclose(z_some[need], z_all[need], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m_some, m_all, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(m_some[~need], prev[~need])      # untouched means
+    assert not np.allclose(m_some[need], prev[need])
+    # warm-up: no planning, pi's skills, means untouched
+    z_w, m_w = policies[False](state.replace(episodes=jnp.int32(0)), obs, need, rng, prev)
+    np.testing.assert_array_equal(m_w, prev)
+    assert not np.allclose(z_w[need], z_some[need])
+
+
+def test_config_round_trip_and_cli_settings():
+    from dcsl_jax.cli import downstream_config
+    d = downstream_config("pointmaze-medium", {"agent": "cem", "cem.num_samples": 64,
+                                               "model.batch_size": 32, "sac.target_kl": 2.0})
+    assert (d.agent, d.cem.num_samples, d.model.batch_size, d.sac.target_kl) == ("cem", 64, 32, 2.0)
+    assert DownstreamConfig.from_json(d.to_json()) == d
+    with pytest.raises(ValueError, match="unknown downstream setting"):
+        downstream_config("pointmaze-medium", {"cem.nope": 1})
+    assert cem_agent.warmup_episodes(dcfg_for(cem=CEMConfig())) == 125    # 5000 / 40 steps
