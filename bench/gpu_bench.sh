@@ -18,6 +18,7 @@
 #   mwspeed    pickspeed pegspeed (B=50: mwsuccess)
 #   mwbest     pick-place at 4096 (20-step rollouts), then peg-insert at 4096 (3-step
 #              rollouts), CPU baselines of both: the best-batch rows in one short call (~5-7 min)
+#   cem        CEM agent decision speed, antmaze-large E=1024: needing envs vs plan_all (~2 min)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
@@ -55,6 +56,7 @@ for s in "${sections[@]}"; do
       antvariants) run bench/env_speed.py --tag antvariants --envs antmaze-large --batches 4096 --no-vector ;;
       generator)   run bench/generate_speed.py --backend mjx --episodes 1000 ;;
       mwhull)      run bench/metaworld_policy_success.py --envs peg-insert-side-v3 --skip-cpu --variants "hand_hull=128;hand_hull=64" ;;
+      cem)         run bench/cem_speed.py --task antmaze-large --envs 1024 --need 0.1 ;;
       mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
       antmedium)   run bench/env_speed.py --tag antmedium --envs antmaze-medium --batches 1,128,1024,4096 ;;
       pickspeed)   run bench/env_speed.py --tag pickspeed --envs pickplace --batches 1024,4096 --steps 20 ;;
