@@ -1,7 +1,7 @@
 # dcsl_jax — every target works on a fresh clone (each depends on setup).
 #   make extract [ENV=pointmaze-medium] [STEPS=..] [RUN=dir] [SEED=0] [DATASET=file] [DATA=dir]
 #                [RELABEL_EVERY=..] [N=generated episodes] [BACKEND=mujoco|mjx] [RESUME=1]
-#   make downstream [ENV=pointmaze-medium] [AGENT=sac] [SEEDS=1] [EPISODES=..] [EXTRACT_RUN=dir]
+#   make downstream [ENV=pointmaze-medium] [AGENT=sac|cem] [SEEDS=1] [EPISODES=..] [EXTRACT_RUN=dir]
 #                [EXTRACT_STEPS=..] [RUN=dir] [NUM_ENVS=..] [BACKEND=mjx|mujoco] [RESUME=1]
 #                (runs the extraction first, into RUN/extract, when EXTRACT_RUN is not given)
 #   make data    [ENV=pointmaze-medium] [N=episodes] [DATA=dir] [BACKEND=mujoco|mjx]
