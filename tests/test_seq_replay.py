@@ -87,7 +87,6 @@ def test_sample_windows_stay_in_one_episode_and_mask_ends_and_terminals():
     valid = np.ones((8, 3), bool)
     valid[5:, 1] = False                                  # env 1: 5 skills
     tr, v = rollout(valid, tag=1, terminal_at=[(2, 2)])   # env 2 terminates at skill 2
-    tr = tr.replace(terminal=tr.terminal)                 # (terminal rows kept as given)
     buf = sr.add(buf, tr, v)
     buf = sr.add(buf, *rollout(VALID, tag=2))
     k = 4
