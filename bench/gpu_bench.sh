@@ -23,6 +23,7 @@
 #              with $RESULT_ARGS (default: 5 seeds, the paper's budgets); the run dirs
 #              (checkpoints left out) come back as $OUT/results.tgz, tables/figures as
 #              $OUT/results_tables.md + figures (~3 min for pointmaze-medium)
+#   cem        CEM agent decision speed, antmaze-large E=1024: needing envs vs plan_all (~2 min)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
@@ -60,6 +61,7 @@ for s in "${sections[@]}"; do
       antvariants) run bench/env_speed.py --tag antvariants --envs antmaze-large --batches 4096 --no-vector ;;
       generator)   run bench/generate_speed.py --backend mjx --episodes 1000 ;;
       mwhull)      run bench/metaworld_policy_success.py --envs peg-insert-side-v3 --skip-cpu --variants "hand_hull=128;hand_hull=64" ;;
+      cem)         run bench/cem_speed.py --task antmaze-large --envs 1024 --need 0.1 ;;
       mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
       antmedium)   run bench/env_speed.py --tag antmedium --envs antmaze-medium --batches 1,128,1024,4096 ;;
       pickspeed)   run bench/env_speed.py --tag pickspeed --envs pickplace --batches 1024,4096 --steps 20 ;;
