@@ -74,16 +74,25 @@ def test_mixed_plans_never_hold_the_full_ordering():
     assert G.HELD_OUT not in plans
     assert {len(p) for p in plans} == set(G.SUBSET_SIZES)
     assert all(len(set(p)) == len(p) for p in plans)
-    assert len(set(plans)) > 20                      # orderings vary
+    assert len(set(plans)) == 12                     # every ordered pair occurs
 
 
 @pytest.mark.parametrize("task", K.SUBTASKS)
 def test_scripted_subtask_succeeds(task):
+    """Each subtask alone, no noise, with the default per-episode style jitter."""
     env = K.Kitchen(terminate_on_success=False)
-    for e in range(2):
-        r = G.run_episode(seed=7, episode=e, noise=0.0, length=160, plan=(task,),
-                          jitter=0.0, env=env)
+    for e in range(3):
+        r = G.run_episode(seed=7, episode=e, noise=0.0, length=120, plan=(task,), env=env)
         assert r["done"][K.SUBTASKS.index(task)], (task, e)
+        assert r["done"].sum() == 1, (task, e, r["done"])     # nothing else turned
+
+
+@pytest.mark.parametrize("plan", [("kettle", "microwave"), ("bottom burner", "light switch")])
+def test_scripted_pair_succeeds(plan):
+    """Two subtasks in one 280-step episode (the second starts from the joint-space home)."""
+    r = G.run_episode(seed=7, episode=0, noise=0.0, plan=plan, env=K.Kitchen(
+        terminate_on_success=False))
+    assert all(r["done"][K.SUBTASKS.index(t)] for t in plan), (plan, r["done"])
 
 
 def test_generator_is_seeded_and_records_plans():
