@@ -4,6 +4,7 @@
 #   make downstream [ENV=pointmaze-medium] [AGENT=sac|cem] [SEEDS=1] [EPISODES=..] [EXTRACT_RUN=dir]
 #                [EXTRACT_STEPS=..] [RUN=dir] [NUM_ENVS=..] [BACKEND=mjx|mujoco] [RESUME=1]
 #                [SET="key=value ..."] (downstream settings, e.g. SET="updates_per_episode=4")
+#                [EXTRACT_SET="key=value ..."] (settings of that extraction, e.g. "hidden=64")
 #                (runs the extraction first, into RUN/extract, when EXTRACT_RUN is not given)
 #   make data    [ENV=pointmaze-medium] [N=episodes] [DATA=dir] [BACKEND=mujoco|mjx]
 #   (BACKEND=mjx: batched MJX generation, antmaze only -- the GPU path)
@@ -41,7 +42,7 @@ downstream: setup
 	  $(call opt,--extract-run,$(EXTRACT_RUN)) $(call opt,--extract-steps,$(EXTRACT_STEPS)) \
 	  $(call opt,--num-envs,$(NUM_ENVS)) $(call opt,--backend,$(BACKEND)) \
 	  $(call opt,--dataset,$(DATASET)) $(call opt,--data-dir,$(DATA)) $(if $(RESUME),--resume) \
-	  $(foreach s,$(SET),--set $(s))
+	  $(foreach s,$(SET),--set $(s)) $(foreach s,$(EXTRACT_SET),--extract-set $(s))
 
 data: setup
 	$(PY) -m dcsl_jax data --env $(ENV) $(call opt,--episodes,$(N)) $(call opt,--data-dir,$(DATA)) \
