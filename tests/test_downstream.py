@@ -165,3 +165,23 @@ def test_downstream_cli_end_to_end(tmp_path):
     assert again.returncode == 2 and "already holds a run" in again.stderr
     bad = _cli("downstream", "--run", str(tmp_path / "r2"), "--set", "nonsense=1")
     assert bad.returncode == 2 and "unknown downstream setting" in bad.stderr
+
+
+@pytest.mark.slow
+def test_cem_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_path):
+    """The CEM agent (SkiMo's planner, shrunk: 64 + 8 sequences x 3 iterations, horizon 3)
+    on the same easy goal; 64 episodes (32 of them warm-up with pi). Measured 2026-12-15 on
+    the 2-core CPU: 0.97 after 64 episodes (0.81 after 256) vs prior 0.06 / random 0.44."""
+    cfg, state, _ = pointmaze_skills
+    dcfg = ds.DownstreamConfig.for_task(
+        "pointmaze-medium", agent="cem", episodes=64, num_envs=16, eval_every=64,
+        updates_per_episode=4, episode_length=100,
+        cem=dict(iterations=3, num_samples=64, num_policy=8, num_elites=8, horizon=3,
+                 warmup_episodes=32),
+        model=dict(horizon=3, distill_steps=200, batch_size=64))
+    env = make_task_env("pointmaze-medium", "mjx", 100, goal_cell=(1, 2))
+    _, summary = downstream(dcfg, tmp_path / "cem", skills=SkillSet.from_state(cfg, state),
+                            env=env, progress=False)
+    refs = summary["references"]
+    learned = summary["final"]["success"]["mean"]
+    assert learned >= max(refs["prior"]["success"], refs["random"]["success"]) + 0.15, summary
