@@ -57,6 +57,9 @@ def _parser() -> argparse.ArgumentParser:
     dn.add_argument("--episodes", type=int, help="episodes per seed (paper: 4000)")
     dn.add_argument("--num-envs", type=int, help="episodes rolled out at once (default 16)")
     dn.add_argument("--backend", choices=BACKENDS, help="env physics (default mjx)")
+    dn.add_argument("--env-workers", type=int, default=0,
+                    help="plain-MuJoCo envs (kitchen, --backend mujoco): step them in this "
+                         "many processes (default 0: in this process; same results)")
     dn.add_argument("--run", type=Path, help="run directory (default runs/<env>-<agent>)")
     dn.add_argument("--extract-run", type=Path,
                     help="extraction run whose skills to use (default: run the extraction "
@@ -134,7 +137,7 @@ def _downstream(args) -> int:
     _, summary = downstream(dcfg, run_dir, extract_run=args.extract_run,
                             extract_cfg=extract_cfg, dataset_path=args.dataset,
                             data_dir=args.data_dir, resume=args.resume,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, env_workers=args.env_workers)
     print(format_summary(summary))
     return 0
 

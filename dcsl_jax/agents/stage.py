@@ -105,9 +105,12 @@ def format_summary(summary: dict) -> str:
     lines = [f"DCSL downstream — {summary['agent']} on {summary['task']} "
              f"({summary['seeds']} seed(s), {summary['episodes']} episodes, {summary['device']})",
              f"  eval ({summary['eval_episodes']} fixed episodes): success {pm(f['success'])}, "
-             f"timesteps {pm(f['timesteps'])}, return {pm(f['return'])}",
+             f"timesteps {pm(f['timesteps'])}, return {pm(f['return'])}"
+             + (f", subtasks {pm(f['subtasks'])}" if "subtasks" in f else ""),
              *(f"  reference {name:6s}: success {v['success']:.3f}, timesteps "
-               f"{v['timesteps']:.1f}, return {v['return']:.3f}" for name, v in r.items()),
+               f"{v['timesteps']:.1f}, return {v['return']:.3f}"
+               + (f", subtasks {v['subtasks']:.3f}" if "subtasks" in v else "")
+               for name, v in r.items()),
              f"  beats both references: {summary['beats_references']}"]
     if summary.get("run_dir"):
         lines.append(f"  run directory: {summary['run_dir']} (config.json, metrics.csv, "
@@ -117,8 +120,13 @@ def format_summary(summary: dict) -> str:
 
 def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills: Optional[SkillSet] = None,
                extract_run=None, extract_cfg=None, dataset_path=None, data_dir=None,
-               resume: bool = False, progress: bool = True, on_chunk=None, env=None):
+               resume: bool = False, progress: bool = True, on_chunk=None, env=None,
+               env_workers: int = 0):
     """Train dcfg.seeds seeds of the downstream agent; returns (state, summary).
+
+    Tasks whose env cannot run under MJX (kitchen) and `dcfg.backend == "mujoco"` run
+    the host loop (agents/host_train.py; `env_workers` > 0: env steps in that many
+    processes, same results); the others the jitted make_train.
 
     Skills come from `skills`, else the extraction run `extract_run`, else an extraction
     with `extract_cfg` (default: the task's preset) run first into `<run_dir>/extract`
@@ -132,8 +140,10 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills: Optional[SkillSe
     if skills is None:
         skills = _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress,
                          dict(dataset_path=dataset_path, data_dir=data_dir))
-    state, summary = run(make_stage(dcfg, skills, env), run_dir, resume=resume,
-                         progress=progress, on_chunk=on_chunk)
+    from dcsl_jax.agents.host_train import make_host_stage, needs_host
+    stage = (make_host_stage(dcfg, skills, env, env_workers) if needs_host(dcfg)
+             else make_stage(dcfg, skills, env))
+    state, summary = run(stage, run_dir, resume=resume, progress=progress, on_chunk=on_chunk)
     if run_dir:
         (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
     return state, summary
