@@ -23,6 +23,8 @@
 #              with $RESULT_ARGS (default: 5 seeds, the paper's budgets); the run dirs
 #              (checkpoints left out) come back as $OUT/results.tgz, tables/figures as
 #              $OUT/results_tables.md + figures (~3 min for pointmaze-medium)
+#   kitchen    kitchen downstream SAC on the host loop (a CPU job: 16 envs, 0 / 16 worker
+#              processes on the host's 16 cores; no GPU used)                    (~3-5 min)
 #   cem        CEM agent decision speed, antmaze-large E=1024: needing envs vs plan_all (~2 min)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
@@ -61,6 +63,7 @@ for s in "${sections[@]}"; do
       antvariants) run bench/env_speed.py --tag antvariants --envs antmaze-large --batches 4096 --no-vector ;;
       generator)   run bench/generate_speed.py --backend mjx --episodes 1000 ;;
       mwhull)      run bench/metaworld_policy_success.py --envs peg-insert-side-v3 --skip-cpu --variants "hand_hull=128;hand_hull=64" ;;
+      kitchen)     JAX_PLATFORMS=cpu run bench/kitchen_downstream.py --envs 16 --workers 0,16 --chunks 1 ;;
       cem)         run bench/cem_speed.py --task antmaze-large --envs 1024 --need 0.1 ;;
       mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
       antmedium)   run bench/env_speed.py --tag antmedium --envs antmaze-medium --batches 1,128,1024,4096 ;;
