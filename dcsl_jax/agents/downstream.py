@@ -214,6 +214,37 @@ def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     return evaluate
 
 
+def make_learn(dcfg: DownstreamConfig, agent: Agent):
+    """(init(rng) -> TrainState, learn(state, out, rng, rng_upd) -> (state, metrics)):
+    what follows a rollout of num_envs episodes (`out`: its [T, E] StepOut): remember
+    them, then num_envs * updates_per_episode updates (kept only once the buffer is
+    `ready`). Shared by make_train (MJX, all jitted) and host_train (plain MuJoCo)."""
+    num_updates = dcfg.num_envs * dcfg.updates_per_episode
+
+    def init(rng):
+        rng_agent, rng = jax.random.split(rng)
+        return TrainState(agent=agent.init(rng_agent), buffer=agent.init_buffer(), rng=rng,
+                          episodes=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32))
+
+    def learn(state: TrainState, out, rng, rng_upd):
+        buffer = agent.remember(state.buffer, out)
+        ready = agent.ready(buffer)
+
+        def one_update(agent_state, k):
+            new, metrics = agent.update(agent_state, buffer, k)
+            keep = jax.tree_util.tree_map(lambda a, b: jnp.where(ready, a, b), new, agent_state)
+            return keep, metrics
+        agent_state, metrics = jax.lax.scan(one_update, state.agent,
+                                            jax.random.split(rng_upd, num_updates))
+        new = TrainState(agent=agent_state, buffer=buffer, rng=rng,
+                         episodes=state.episodes + dcfg.num_envs,
+                         updates=state.updates + jnp.where(ready, num_updates, 0))
+        info = {k: jnp.mean(v) for k, v in metrics.items()}
+        info["skill_transitions"] = jnp.sum(out.valid).astype(jnp.float32)
+        return new, info
+    return init, learn
+
+
 def make_train(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     """(init(rng) -> TrainState, chunk(state, n_active) -> (state, metrics),
     train(rng) -> (state, metrics [chunks])), all pure and jittable; `train` is what a
@@ -230,12 +261,7 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     max_skill = dcfg.max_skill_steps or skills.max_skill_steps
     steps = dcfg.steps_per_episode
     iters = dcfg.eval_every // dcfg.num_envs
-    num_updates = dcfg.num_envs * dcfg.updates_per_episode
-
-    def init(rng):
-        rng_agent, rng = jax.random.split(rng)
-        return TrainState(agent=agent.init(rng_agent), buffer=agent.init_buffer(), rng=rng,
-                          episodes=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32))
+    init, learn = make_learn(dcfg, agent)
 
     def iteration(state: TrainState):
         rng, rng_reset, rng_roll, rng_upd = jax.random.split(state.rng, 4)
@@ -243,22 +269,9 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, env=None):
         carry, out = skill_env.rollout(env, skills, agent.policy(state.agent, True), keys,
                                        rng_roll, steps, max_skill,
                                        agent.policy_state(dcfg.num_envs))
-        buffer = agent.remember(state.buffer, out)
-        ready = agent.ready(buffer)
-
-        def one_update(agent_state, k):
-            new, metrics = agent.update(agent_state, buffer, k)
-            keep = jax.tree_util.tree_map(lambda a, b: jnp.where(ready, a, b), new, agent_state)
-            return keep, metrics
-        agent_state, metrics = jax.lax.scan(one_update, state.agent,
-                                            jax.random.split(rng_upd, num_updates))
-        new = TrainState(agent=agent_state, buffer=buffer, rng=rng,
-                         episodes=state.episodes + dcfg.num_envs,
-                         updates=state.updates + jnp.where(ready, num_updates, 0))
-        info = {f"train_{k}": jnp.mean(v) for k, v in
-                skill_env.episode_stats(carry, steps).items()}
-        info.update({k: jnp.mean(v) for k, v in metrics.items()})
-        info["skill_transitions"] = jnp.sum(out.valid).astype(jnp.float32)
+        new, info = learn(state, out, rng, rng_upd)
+        info.update({f"train_{k}": jnp.mean(v) for k, v in
+                     skill_env.episode_stats(carry, steps).items()})
         return new, info
 
     def chunk(state: TrainState, n_active):
@@ -285,5 +298,5 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     return init, chunk, train
 
 
-__all__ = ["DownstreamConfig", "SUB_CONFIGS", "Agent", "AGENTS", "TrainState", "make_sac_agent",
-           "make_train", "make_evaluate", "prior_policy", "random_policy"]
+__all__ = ["DownstreamConfig", "SUB_CONFIGS", "Agent", "AGENTS", "TrainState", "make_learn",
+           "make_sac_agent", "make_train", "make_evaluate", "prior_policy", "random_policy"]

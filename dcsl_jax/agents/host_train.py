@@ -42,8 +42,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcsl_jax.agents import skill_env
-from dcsl_jax.agents.downstream import (AGENTS, DownstreamConfig, TrainState, prior_policy,
-                                        random_policy)
+from dcsl_jax.agents.downstream import (AGENTS, DownstreamConfig, TrainState, make_learn,
+                                        prior_policy, random_policy)
 from dcsl_jax.agents.replay import SkillTransition
 from dcsl_jax.envs.core import _index, _stack, batched
 from dcsl_jax.skills import SkillSet
@@ -241,32 +241,11 @@ def make_host_train(dcfg: DownstreamConfig, skills: SkillSet, env=None, workers:
     agent = AGENTS[dcfg.agent](dcfg, skills)
     max_skill = dcfg.max_skill_steps or skills.max_skill_steps
     steps = dcfg.steps_per_episode
-    num_updates = dcfg.num_envs * dcfg.updates_per_episode
     explore = make_host_rollout(envs, skills, lambda a: agent.policy(a, True), steps, max_skill)
     evaluate = make_host_evaluate(dcfg, skills, envs, lambda a: agent.policy(a, False))
 
-    def init(rng):
-        rng_agent, rng = jax.random.split(rng)
-        return TrainState(agent=agent.init(rng_agent), buffer=agent.init_buffer(), rng=rng,
-                          episodes=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32))
-
-    @jax.jit
-    def learn(state: TrainState, out, rng, rng_upd):
-        buffer = agent.remember(state.buffer, out)
-        ready = agent.ready(buffer)
-
-        def one_update(agent_state, k):
-            new, metrics = agent.update(agent_state, buffer, k)
-            keep = jax.tree_util.tree_map(lambda a, b: jnp.where(ready, a, b), new, agent_state)
-            return keep, metrics
-        agent_state, metrics = jax.lax.scan(one_update, state.agent,
-                                            jax.random.split(rng_upd, num_updates))
-        new = TrainState(agent=agent_state, buffer=buffer, rng=rng,
-                         episodes=state.episodes + dcfg.num_envs,
-                         updates=state.updates + jnp.where(ready, num_updates, 0))
-        info = {k: jnp.mean(v) for k, v in metrics.items()}
-        info["skill_transitions"] = jnp.sum(out.valid).astype(jnp.float32)
-        return new, info
+    init, learn = make_learn(dcfg, agent)
+    learn = jax.jit(learn)
 
     def iteration(state: TrainState):
         rng, rng_reset, rng_roll, rng_upd = jax.random.split(state.rng, 4)
