@@ -132,6 +132,22 @@ def make_extract(cfg: Config, dataset: Dataset):
     return train
 
 
+def sweep_extract(cfg: Config, dataset: Dataset, keys: jax.Array, mesh=None):
+    """A seed sweep of the whole extraction: `make_extract`'s train vmapped over `keys`
+    [S, 2], returning (TrainState, metrics) with a leading seed axis. With a mesh of
+    several devices (sharding.seed_mesh) the seeds are split over them (S must be a
+    multiple of the device count) and the dataset is replicated: one copy per device,
+    passed as an argument (not baked into the program as a constant). One call, no
+    checkpoints (the runner-driven `make extract SEEDS=n` is another issue)."""
+    from dcsl_jax import sharding
+    sweep = sharding.seed_vmap(lambda key, data: make_extract(cfg, data)(key), mesh,
+                               in_axes=(0, None))
+    if mesh is not None and mesh.size > 1:
+        sharding.check_even(keys.shape[0], mesh)
+        keys, dataset = sharding.shard_seeds(keys, mesh), sharding.replicate(dataset, mesh)
+    return sweep(keys, dataset)
+
+
 # ====================================================================== the stage
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "skill_lengths.png",
              "training_curves.png", "skill_lengths.npy", "summary.txt")

@@ -34,7 +34,9 @@ class Stage:
     chunk masks the rest, so nothing recompiles) and returns (state, {name: float}).
     finish(state, rows, run_dir, first_chunk_s) writes the stage's own artifacts and
     returns its summary dict (also written as summary.json). `may_change` lists the
-    config.json keys a resume may change (e.g. the budget).
+    config.json keys a resume may change (e.g. the budget). `target()`, if given, is
+    the abstract state a checkpoint restores into (ShapeDtypeStructs with shardings, for
+    a sharded sweep); default `jax.eval_shape(init)` (which carries no shardings).
     """
     name: str
     config_json: str
@@ -50,6 +52,7 @@ class Stage:
     may_change: tuple[str, ...] = ("steps",)
     postfix: Callable[[dict], dict] = field(default=lambda row: {})
     run_files: tuple[str, ...] = ("config.json", "metrics.csv", "checkpoints", "summary.json")
+    target: Optional[Callable[[], Any]] = None
 
 
 def prepare_run_dir(run_dir: Path, stage: Stage, resume: bool) -> None:
@@ -134,7 +137,8 @@ def run(stage: Stage, run_dir=None, *, resume: bool = False, progress: bool = Tr
     mngr = ckpt.manager(run_dir / "checkpoints", stage.keep_checkpoints) if run_dir else None
     state, start = None, 0
     if resume and mngr is not None and mngr.latest_step() is not None:
-        state, _ = ckpt.restore(mngr, jax.eval_shape(stage.init))
+        target = stage.target() if stage.target else jax.eval_shape(stage.init)
+        state, _ = ckpt.restore(mngr, target)
         start = stage.count(state)
     if state is None:
         state = stage.init()

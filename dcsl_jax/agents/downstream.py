@@ -54,6 +54,8 @@ class DownstreamConfig:
     backend: str = "mjx"
     seed: int = 0
     seeds: int = 1                        # > 1: a vmapped sweep of seeds seed..seed+n-1
+    devices: Any = None                   # None: one device; "all" | int: seeds sharded
+                                          # over that many local devices (sharding.py)
     checkpoint_every: Optional[int] = None  # episodes; None: every evaluation
     sac: SACConfig = field(default_factory=SACConfig)
     cem: CEMConfig = field(default_factory=CEMConfig)               # agent "cem": planning
@@ -73,6 +75,11 @@ class DownstreamConfig:
             problems.append("eval_every must be a multiple of num_envs")
         if (self.checkpoint_every or self.eval_every) % self.eval_every:
             problems.append("checkpoint_every must be a multiple of eval_every")
+        try:
+            from dcsl_jax.sharding import check_devices
+            check_devices(self.devices)
+        except ValueError as err:
+            problems.append(str(err))
         if problems:
             raise ValueError("invalid DownstreamConfig: " + "; ".join(problems))
 

@@ -51,11 +51,38 @@ def _row(metrics: dict) -> dict:
 
 
 def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None):
+    """The downstream sweep as a runner Stage. With dcfg.devices asking for more than one
+    device, the seed axis of the state (and of the metrics) lives on a 1-D mesh
+    (sharding.py `seed_vmap`: each device runs the vmapped init / chunk on its own
+    seeds), and a checkpoint restores into the current mesh (Stage.target), so a sweep
+    saved on 4 devices resumes on 2 or on one. devices None: one device, as before."""
     from dcsl_jax.runner import Stage
+    from dcsl_jax import sharding
     init, chunk, _ = make_train(dcfg, skills, env)
-    init_all = jax.jit(jax.vmap(init))
-    chunk_all = jax.jit(jax.vmap(chunk, in_axes=(0, None)))
     keys = seed_keys(dcfg)
+    mesh = sharding.seed_mesh(dcfg.devices) if dcfg.devices is not None else None
+    if mesh is not None and mesh.size > 1:
+        sharding.check_even(dcfg.seeds, mesh)
+        init_all = sharding.seed_vmap(init, mesh)
+        chunk_all = sharding.seed_vmap(chunk, mesh, in_axes=(0, None))
+        keys = sharding.shard_seeds(keys, mesh)
+        init_committed = lambda: init_all(keys)
+        # jax.eval_shape drops shardings: restore into this mesh explicitly
+        target = lambda: sharding.on_mesh(jax.eval_shape(init_all, keys), mesh)
+    else:
+        mesh = None
+        init_all = jax.jit(jax.vmap(init))
+        chunk_all = jax.jit(jax.vmap(chunk, in_axes=(0, None)))
+        # committed to the device like a state restored from a checkpoint, so a resumed
+        # run hits the same compiled chunk (jit keys on committedness: else one more
+        # compile)
+        init_committed = lambda: jax.device_put(init_all(keys), jax.devices()[0])
+        # a checkpoint (from any mesh) restores whole onto that device
+        one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        target = lambda: jax.tree_util.tree_map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=one),
+            jax.eval_shape(init_all, keys))
+    num_devices = mesh.size if mesh is not None else 1
 
     def advance(state, n):
         state, metrics = chunk_all(state, jnp.int32(n))
@@ -64,20 +91,19 @@ def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     def finish(state, rows, run_dir, first_chunk_s):
         refs = references(dcfg, skills, env)
         summary = summarize(dcfg, rows, refs, first_chunk_s, run_dir)
+        summary["devices"] = num_devices
         if run_dir:
             from dcsl_jax.plots import plot_learning_curves
             plot_learning_curves(rows, refs, dcfg, run_dir / "learning_curves.png")
         return summary
 
     checkpoint_every = dcfg.checkpoint_every or dcfg.eval_every
-    # committed to the device like a state restored from a checkpoint, so a resumed run
-    # hits the same compiled chunk (jit keys on committedness: else one more compile)
-    init_committed = lambda: jax.device_put(init_all(keys), jax.devices()[0])
     return Stage(name=f"{dcfg.agent} {dcfg.task}", config_json=dcfg.to_json(),
                  total=dcfg.episodes, chunk=dcfg.eval_every, init=init_committed,
                  advance=advance, count=lambda s: int(np.asarray(s.episodes).reshape(-1)[0]),
                  finish=finish, checkpoint_every=checkpoint_every, unit="episode",
-                 may_change=("episodes",), run_files=RUN_FILES,
+                 target=target,
+                 may_change=("episodes", "devices"), run_files=RUN_FILES,
                  postfix=lambda row: {"eval_success": f"{row['eval_success']:.2f}"})
 
 
