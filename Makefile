@@ -4,6 +4,7 @@
 #   make downstream [ENV=pointmaze-medium] [AGENT=sac|cem] [SEEDS=1] [EPISODES=..] [EXTRACT_RUN=dir]
 #                [EXTRACT_STEPS=..] [RUN=dir] [NUM_ENVS=..] [BACKEND=mjx|mujoco] [RESUME=1]
 #                [SET="key=value ..."] (downstream settings, e.g. SET="updates_per_episode=4")
+#                [DEVICES=all|N] (split the SEEDS over that many local GPUs; SEEDS a multiple)
 #                (runs the extraction first, into RUN/extract, when EXTRACT_RUN is not given)
 #   make data    [ENV=pointmaze-medium] [N=episodes] [DATA=dir] [BACKEND=mujoco|mjx]
 #   (BACKEND=mjx: batched MJX generation, antmaze only -- the GPU path)
@@ -37,7 +38,8 @@ extract: setup
 
 downstream: setup
 	$(PY) -m dcsl_jax downstream --env $(ENV) --seed $(SEED) $(call opt,--agent,$(AGENT)) \
-	  $(call opt,--seeds,$(SEEDS)) $(call opt,--episodes,$(EPISODES)) $(call opt,--run,$(RUN)) \
+	  $(call opt,--seeds,$(SEEDS)) $(call opt,--devices,$(DEVICES)) \
+	  $(call opt,--episodes,$(EPISODES)) $(call opt,--run,$(RUN)) \
 	  $(call opt,--extract-run,$(EXTRACT_RUN)) $(call opt,--extract-steps,$(EXTRACT_STEPS)) \
 	  $(call opt,--num-envs,$(NUM_ENVS)) $(call opt,--backend,$(BACKEND)) \
 	  $(call opt,--dataset,$(DATASET)) $(call opt,--data-dir,$(DATA)) $(if $(RESUME),--resume) \

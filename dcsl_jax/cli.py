@@ -28,6 +28,18 @@ def _override(text: str):
     return key.strip(), value
 
 
+def _devices(text: str):
+    if text == "all":
+        return "all"
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--devices expects 'all' or a count, got {text!r}")
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--devices expects 'all' or a count >= 1, got {n}")
+    return n
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dcsl_jax",
                                 description="DCSL skill extraction in JAX")
@@ -54,6 +66,9 @@ def _parser() -> argparse.ArgumentParser:
     dn.add_argument("--agent", default="sac", help="sac | cem")
     dn.add_argument("--seeds", type=int, default=1, help="seeds in one vmapped program")
     dn.add_argument("--seed", type=int, default=0, help="first seed (seeds seed..seed+n-1)")
+    dn.add_argument("--devices", type=_devices,
+                    help="split the seeds over 'all' local devices or N of them (seeds "
+                         "must be a multiple; default: one device)")
     dn.add_argument("--episodes", type=int, help="episodes per seed (paper: 4000)")
     dn.add_argument("--num-envs", type=int, help="episodes rolled out at once (default 16)")
     dn.add_argument("--backend", choices=BACKENDS, help="env physics (default mjx)")
@@ -122,7 +137,7 @@ def _downstream(args) -> int:
     overrides = dict(args.set)
     for key, value in (("seeds", args.seeds), ("seed", args.seed), ("agent", args.agent),
                        ("episodes", args.episodes), ("num_envs", args.num_envs),
-                       ("backend", args.backend)):
+                       ("backend", args.backend), ("devices", args.devices)):
         if value is not None:
             overrides.setdefault(key, value)
     dcfg = downstream_config(args.env, overrides)

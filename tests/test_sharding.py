@@ -223,6 +223,20 @@ def test_extraction_sweep_sharded_with_the_dataset_replicated(sharded):
     assert out["diff"] < 1e-4 and out["loss_diff"] < 1e-4, out
 
 
+def test_cli_devices_reach_the_sweep_and_fail_before_the_extraction(tmp_path):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT),
+           "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    cli = lambda *a: subprocess.run([sys.executable, "-m", "dcsl_jax", "downstream", *a,
+                                     "--run", str(tmp_path / "run"), "--no-progress"],
+                                    cwd=ROOT, env=env, text=True, capture_output=True,
+                                    timeout=120)
+    out = cli("--seeds", "3", "--devices", "all")
+    assert out.returncode == 2 and "3 seeds cannot be split evenly over 4 devices" in out.stderr
+    assert not (tmp_path / "run").exists()            # nothing ran, nothing was written
+    out = cli("--seeds", "4", "--devices", "0")
+    assert out.returncode == 2 and "--devices" in out.stderr
+
+
 # ------------------------------------------------------------------ several processes
 DISTRIBUTED = """
 os.environ["JAX_COORDINATOR_ADDRESS"] = "127.0.0.1:" + sys.argv[1]

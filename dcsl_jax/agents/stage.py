@@ -155,6 +155,9 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills: Optional[SkillSe
     if run_dir is not None and not resume and any((run_dir / f).exists() for f in RUN_FILES):
         raise RunDirError(f"{run_dir}: already holds a run; pass --resume to continue it "
                           "or choose another --run directory (nothing was overwritten)")
+    if dcfg.devices is not None:   # a device count that cannot work fails before extraction
+        from dcsl_jax import sharding
+        sharding.check_even(dcfg.seeds, sharding.seed_mesh(dcfg.devices))
     if skills is None:
         skills = _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress,
                          dict(dataset_path=dataset_path, data_dir=data_dir))
