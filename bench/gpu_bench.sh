@@ -23,6 +23,11 @@
 #              with $RESULT_ARGS (default: 5 seeds, the paper's budgets); the run dirs
 #              (checkpoints left out) come back as $OUT/results.tgz, tables/figures as
 #              $OUT/results_tables.md + figures (~3 min for pointmaze-medium)
+#   multigpu   issue #15, needs a multi-GPU kind (nvidia-h100-x8): sharded seed sweeps on
+#              1/2/4/8 GPUs, 8 seeds (strong scaling), extraction (antmaze-large, 1000
+#              steps/seed/call) then downstream SAC (antmaze-large, 256 envs/seed): seed-steps/s,
+#              call wall time, speedup, scaling efficiency; then weak scaling (2 seeds/GPU)
+#              (~8-10 min: 4 device counts x 2 compiles each; BENCH_TIMEOUT=500 suggested)
 #   cem        CEM agent decision speed, antmaze-large E=1024: needing envs vs plan_all (~2 min)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
@@ -68,6 +73,9 @@ for s in "${sections[@]}"; do
       pegspeed)    run bench/env_speed.py --tag pegspeed --envs peginsert --batches 4096 --steps 5 --budget-s 600 ;;
       mwbest)      run bench/env_speed.py --tag pickbest --envs pickplace --batches 4096 --steps 20
                    run bench/env_speed.py --tag pegbest --envs peginsert --batches 4096 --steps 3 --budget-s 600 ;;
+      multigpu)    run bench/sharded_sweep_speed.py --what extract --devices 1,2,4,8 --seeds 8 --tag extract
+                   run bench/sharded_sweep_speed.py --what downstream --devices 1,2,4,8 --seeds 8 --tag downstream
+                   run bench/sharded_sweep_speed.py --what downstream --devices 1,2,4,8 --seeds-per-device 2 --tag downstream_weak ;;
       downstream)  run bench/downstream_speed.py --task antmaze-large --envs 256 --seeds 1,5 --repeats 2 ;;
       results)     run experiments/downstream_sweep.py --tasks "${RESULT_TASKS:-pointmaze-medium}" \
                      --out /tmp/results --no-progress ${RESULT_ARGS:---seeds 5}
