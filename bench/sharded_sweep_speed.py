@@ -33,20 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax
 import jax.numpy as jnp
 
-from common import write_results
+from common import timed, write_results
 from dcsl_jax import sharding
-
-
-def _time(fn, *args, repeats: int):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return first, sorted(times)[len(times) // 2], out
 
 
 # --quick: tiny networks (the tests' sizes), so the CPU smoke compiles in seconds
@@ -65,7 +53,7 @@ def extract_rate(preset: str, seeds: int, mesh, steps: int, data_size: int, repe
     sweep = sharding.seed_vmap(lambda k, d: make_extract(cfg, d)(k), mesh, in_axes=(0, None))
     if mesh is not None:
         keys, dataset = sharding.shard_seeds(keys, mesh), sharding.replicate(dataset, mesh)
-    first, t, _ = _time(sweep, keys, dataset, repeats=repeats)
+    first, t, _ = timed(sweep, keys, dataset, repeats=repeats)
     return first, t, seeds * steps
 
 
