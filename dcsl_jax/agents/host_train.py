@@ -9,9 +9,9 @@ updates); reset `num_envs` envs with `split(reset, num_envs)`; one synchronous e
 jitted `lax.scan`. Evaluation: the greedy policy on the fixed episodes of
 `make_evaluate` (keys from `dcfg.eval_seed`); the references likewise.
 
-The low-level step is `skill_env.step` cut in two around the env: `_choose` (observe,
-policy, new skill where the last one ended, decoder action) and `_advance` (skill end
-test, the skill transition, episode bookkeeping) are the same jnp expressions, jitted
+The low-level step is `skill_env.step`'s two halves around the env, `skill_env.choose`
+(observe, policy, new skill where the last one ended, decoder action) and
+`skill_env.advance` (skill end test, the skill transition, episode bookkeeping), jitted
 once each; only `env.step` runs on the host. Env stepping (`HostEnvs`):
   * workers=0: in this process, one env object over the batch (`core.LoopWrapper`, what
     skill_env.rollout does for backend "mujoco");
@@ -44,7 +44,6 @@ import numpy as np
 from dcsl_jax.agents import skill_env
 from dcsl_jax.agents.downstream import (AGENTS, DownstreamConfig, TrainState, make_learn,
                                         prior_policy, random_policy)
-from dcsl_jax.agents.replay import SkillTransition
 from dcsl_jax.envs.core import _index, _stack, batched
 from dcsl_jax.skills import SkillSet
 from dcsl_jax.tasks import ENVS, get_task
@@ -142,55 +141,14 @@ class HostEnvs:
         return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
 
 
-# ------------------------------------------------------------------ the step, cut in two
-def _choose(skills, policy, carry, obs_env, rng):
-    """skill_env.step up to the env: (carry with the new skills, decoder action)."""
-    rng_policy, rng_act = jax.random.split(rng)
-    obs = skills.observe(obs_env)
-    need = carry.need
-    fresh, policy_state = policy(obs, need & carry.alive, rng_policy, carry.policy_state)
-    pick = lambda new, old: jnp.where(need[:, None], new, old)
-    z = pick(fresh, carry.z)
-    carry = carry.replace(z=z, s0=pick(obs, carry.s0),
-                          target=pick(skills.target(obs, fresh), carry.target),
-                          steps=jnp.where(need, 0, carry.steps) + 1,
-                          ret=jnp.where(need, 0.0, carry.ret), policy_state=policy_state)
-    return carry, skills.act(obs, z, rng_act)
-
-
+# ------------------------------------------------------------------ the step around the env
 @functools.partial(jax.jit, static_argnums=(1,))
 def _advance(skills, max_skill_steps, carry, completed, nxt):
-    """skill_env.step after the env (carry.need / alive still the step's old ones)."""
-    reward = jnp.asarray(nxt["reward"], jnp.float32)
-    done = jnp.asarray(nxt["done"]) > 0
-    truncated = jnp.asarray(nxt["truncation"]) > 0
-    next_obs = skills.observe(jnp.asarray(nxt["obs"]))
-    ret = carry.ret + reward
-    ended = skills.reached(carry.target, next_obs) | (carry.steps >= max_skill_steps) | done
-    transition = SkillTransition(obs=carry.s0, z=carry.z, reward=ret, next_obs=next_obs,
-                                 terminal=(done & ~truncated).astype(jnp.float32),
-                                 duration=carry.steps.astype(jnp.float32))
-    out = skill_env.StepOut(transition, ended & carry.alive)
-    success = (jnp.asarray(nxt["success"]) > 0) & carry.alive
-    first = success & (carry.success_step < 0)
+    """skill_env.advance, plus the subtasks completed by the last live step."""
     completed = jnp.where(carry.alive, nxt["completed"], completed)
-    carry = carry.replace(
-        ret=ret, need=ended, alive=carry.alive & ~done,
-        episode_return=carry.episode_return + jnp.where(carry.alive, reward, 0.0),
-        success_step=jnp.where(first, carry.t + 1, carry.success_step),
-        num_skills=carry.num_skills + (carry.need & carry.alive), t=carry.t + 1)
+    carry, out = skill_env.advance(skills, max_skill_steps, carry, nxt["obs"], nxt["reward"],
+                                   nxt["done"], nxt["truncation"], nxt["success"])
     return carry, completed, out
-
-
-def _start(skills, e, policy_state) -> skill_env.SkillCarry:
-    """skill_env.start's carry without the env state (that stays with HostEnvs)."""
-    zeros = lambda *shape: jnp.zeros((e,) + shape, jnp.float32)
-    return skill_env.SkillCarry(
-        env_state=None, z=zeros(skills.skill_dim), s0=zeros(skills.obs_dim),
-        target=zeros(skills.obs_dim), steps=jnp.zeros(e, jnp.int32), ret=zeros(),
-        need=jnp.ones(e, bool), alive=jnp.ones(e, bool), episode_return=zeros(),
-        success_step=jnp.full(e, -1, jnp.int32), num_skills=jnp.zeros(e, jnp.int32),
-        t=jnp.zeros((), jnp.int32), policy_state=policy_state)
 
 
 def make_host_rollout(envs: HostEnvs, skills: SkillSet, make_policy, num_steps: int,
@@ -198,12 +156,13 @@ def make_host_rollout(envs: HostEnvs, skills: SkillSet, make_policy, num_steps: 
     """rollout(params, keys, rng, policy_state=()) -> (final SkillCarry (env_state None),
     stats {success, timesteps, return, skills[, subtasks]} [E], StepOut [T, E]):
     skill_env.rollout's episode with the policy `make_policy(params)` (jitted steps)."""
-    choose = jax.jit(lambda params, c, o, k: _choose(skills, make_policy(params), c, o, k))
+    choose = jax.jit(lambda params, c, o, k: skill_env.choose(skills, make_policy(params),
+                                                               c, o, k))
     advance = functools.partial(_advance, skills, max_skill_steps)   # one compile for all
 
     def rollout(params, keys, rng, policy_state=()):
         state = envs.reset(keys)
-        carry = _start(skills, len(keys), policy_state)
+        carry = skill_env.initial_carry(skills, len(keys), policy_state)
         flags = sum(k.startswith("task_") for k in state.info)
         has_completed = "completed" in state.info and flags > 0
         obs = state.obs

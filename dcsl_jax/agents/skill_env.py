@@ -83,9 +83,13 @@ class StepOut(NamedTuple):
 def start(env: Env, skills: SkillSet, keys, policy_state=()) -> SkillCarry:
     """Reset E envs (one key each); every env takes a new skill at its first step."""
     state = batched(env).reset(keys)
-    e = state.obs.shape[0]
+    return initial_carry(skills, state.obs.shape[0], policy_state).replace(env_state=state)
+
+
+def initial_carry(skills: SkillSet, e: int, policy_state=()) -> SkillCarry:
+    """The carry of E envs at an episode's start (env_state None: the caller's)."""
     zeros = lambda *shape: jnp.zeros((e,) + shape, jnp.float32)
-    return SkillCarry(env_state=state, z=zeros(skills.skill_dim), s0=zeros(skills.obs_dim),
+    return SkillCarry(env_state=None, z=zeros(skills.skill_dim), s0=zeros(skills.obs_dim),
                       target=zeros(skills.obs_dim), steps=jnp.zeros(e, jnp.int32),
                       ret=zeros(), need=jnp.ones(e, bool), alive=jnp.ones(e, bool),
                       episode_return=zeros(), success_step=jnp.full(e, -1, jnp.int32),
@@ -93,43 +97,54 @@ def start(env: Env, skills: SkillSet, keys, policy_state=()) -> SkillCarry:
                       policy_state=policy_state)
 
 
-def step(env: Env, skills: SkillSet, policy: Policy, carry: SkillCarry, rng,
-         max_skill_steps: int) -> tuple[SkillCarry, StepOut]:
-    """One low-level step of every env (choosing new skills where the last one ended)."""
+def choose(skills: SkillSet, policy: Policy, carry: SkillCarry, env_obs, rng):
+    """The half of a step before the env: new skills where the last one ended, and the
+    decoder's actions. Returns (carry, action); `carry.need` keeps the step's old value
+    (`advance` reads it)."""
     rng_policy, rng_act = jax.random.split(rng)
-    obs = skills.observe(jnp.asarray(carry.env_state.obs))
+    obs = skills.observe(jnp.asarray(env_obs))
     need = carry.need
     fresh, policy_state = policy(obs, need & carry.alive, rng_policy, carry.policy_state)
     pick = lambda new, old: jnp.where(need[:, None], new, old)
     z = pick(fresh, carry.z)
-    s0 = pick(obs, carry.s0)
-    target = pick(skills.target(obs, fresh), carry.target)
-    steps = jnp.where(need, 0, carry.steps) + 1
-    ret = jnp.where(need, 0.0, carry.ret)
+    carry = carry.replace(z=z, s0=pick(obs, carry.s0),
+                          target=pick(skills.target(obs, fresh), carry.target),
+                          steps=jnp.where(need, 0, carry.steps) + 1,
+                          ret=jnp.where(need, 0.0, carry.ret), policy_state=policy_state)
+    return carry, skills.act(obs, z, rng_act)
 
-    action = skills.act(obs, z, rng_act)
-    nxt = batched(env).step(carry.env_state, _host_if_needed(env, action))
-    reward = jnp.asarray(nxt.reward, jnp.float32)
-    done = jnp.asarray(nxt.done) > 0
-    truncated = jnp.asarray(nxt.info["truncation"]) > 0
-    next_obs = skills.observe(jnp.asarray(nxt.obs))
-    ret = ret + reward
 
-    ended = skills.reached(target, next_obs) | (steps >= max_skill_steps) | done
-    valid = ended & carry.alive
-    transition = SkillTransition(obs=s0, z=z, reward=ret, next_obs=next_obs,
+def advance(skills: SkillSet, max_skill_steps: int, carry: SkillCarry, env_obs, reward,
+            done, truncated, success) -> tuple[SkillCarry, StepOut]:
+    """The half of a step after the env (its [E] results): where each skill ended, its
+    transition, and the episode bookkeeping."""
+    reward = jnp.asarray(reward, jnp.float32)
+    done = jnp.asarray(done) > 0
+    truncated = jnp.asarray(truncated) > 0
+    next_obs = skills.observe(jnp.asarray(env_obs))
+    ret = carry.ret + reward
+    ended = skills.reached(carry.target, next_obs) | (carry.steps >= max_skill_steps) | done
+    transition = SkillTransition(obs=carry.s0, z=carry.z, reward=ret, next_obs=next_obs,
                                  terminal=(done & ~truncated).astype(jnp.float32),
-                                 duration=steps.astype(jnp.float32))
-    alive = carry.alive & ~done
-    success = (jnp.asarray(nxt.info["success"]) > 0) & carry.alive
-    first = success & (carry.success_step < 0)
-    carry = SkillCarry(env_state=nxt, z=z, s0=s0, target=target, steps=steps, ret=ret,
-                       need=ended, alive=alive,
-                       episode_return=carry.episode_return + jnp.where(carry.alive, reward, 0.0),
-                       success_step=jnp.where(first, carry.t + 1, carry.success_step),
-                       num_skills=carry.num_skills + (need & carry.alive),
-                       t=carry.t + 1, policy_state=policy_state)
-    return carry, StepOut(transition, valid)
+                                 duration=carry.steps.astype(jnp.float32))
+    out = StepOut(transition, ended & carry.alive)
+    first = (jnp.asarray(success) > 0) & carry.alive & (carry.success_step < 0)
+    carry = carry.replace(
+        ret=ret, need=ended, alive=carry.alive & ~done,
+        episode_return=carry.episode_return + jnp.where(carry.alive, reward, 0.0),
+        success_step=jnp.where(first, carry.t + 1, carry.success_step),
+        num_skills=carry.num_skills + (carry.need & carry.alive), t=carry.t + 1)
+    return carry, out
+
+
+def step(env: Env, skills: SkillSet, policy: Policy, carry: SkillCarry, rng,
+         max_skill_steps: int) -> tuple[SkillCarry, StepOut]:
+    """One low-level step of every env (choosing new skills where the last one ended)."""
+    carry, action = choose(skills, policy, carry, carry.env_state.obs, rng)
+    nxt = batched(env).step(carry.env_state, _host_if_needed(env, action))
+    carry, out = advance(skills, max_skill_steps, carry, nxt.obs, nxt.reward, nxt.done,
+                         nxt.info["truncation"], nxt.info["success"])
+    return carry.replace(env_state=nxt), out
 
 
 def _host_if_needed(env: Env, action):
@@ -172,5 +187,6 @@ def flatten(out: StepOut) -> tuple[SkillTransition, jax.Array]:
     return jax.tree_util.tree_map(flat, out.transition), flat(out.valid)
 
 
-__all__ = ["Policy", "stateless", "SkillCarry", "StepOut", "make_task_env", "start", "step", "rollout",
+__all__ = ["Policy", "stateless", "SkillCarry", "StepOut", "make_task_env", "start",
+           "initial_carry", "choose", "advance", "step", "rollout",
            "episode_stats", "flatten"]
