@@ -30,6 +30,9 @@
 #              steps/seed/call) then downstream SAC (antmaze-large, 256 envs/seed): seed-steps/s,
 #              call wall time, speedup, scaling efficiency; then weak scaling (2 seeds/GPU)
 #              (~8-10 min: 4 device counts x 2 compiles each; BENCH_TIMEOUT=500 suggested)
+#   e2e        issue #14: `python -m dcsl_jax extract --env antmaze-large` with the MJX generator
+#              from an empty data dir (generation + 100k steps + 5 relabels + artifacts), timed
+#              by phase (bench/extract_e2e.py)                                   (~4 min)
 #   cem        CEM agent decision speed, antmaze-large E=1024: needing envs vs plan_all (~2 min)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
@@ -69,6 +72,7 @@ for s in "${sections[@]}"; do
       generator)   run bench/generate_speed.py --backend mjx --episodes 1000 ;;
       mwhull)      run bench/metaworld_policy_success.py --envs peg-insert-side-v3 --skip-cpu --variants "hand_hull=128;hand_hull=64" ;;
       kitchen)     JAX_PLATFORMS=cpu run bench/kitchen_downstream.py --envs 16 --workers 0,16 --chunks 1 ;;
+      e2e)         run bench/extract_e2e.py --env antmaze-large --backend mjx ;;
       cem)         run bench/cem_speed.py --task antmaze-large --envs 1024 --need 0.1 ;;
       mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
       antmedium)   run bench/env_speed.py --tag antmedium --envs antmaze-medium --batches 1,128,1024,4096 ;;

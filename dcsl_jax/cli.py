@@ -28,6 +28,23 @@ def _override(text: str):
     return key.strip(), value
 
 
+def parse_variants(text: str) -> dict[str, dict]:
+    """`"base:;ema:target_encoder=ema,obs_norm=True"` -> {"base": {}, "ema": {...}}: named
+    sets of Config overrides (values parsed as by --set), for the experiment scripts."""
+    variants = {}
+    for item in filter(None, (part.strip() for part in text.split(";"))):
+        name, sep, body = item.partition(":")
+        if not sep or not name.strip():
+            raise ValueError(f"variant {item!r}: expected name:key=value,key=value")
+        if name.strip() in variants:
+            raise ValueError(f"variant {name.strip()!r} named twice")
+        try:
+            variants[name.strip()] = dict(_override(kv) for kv in filter(None, body.split(",")))
+        except argparse.ArgumentTypeError as err:
+            raise ValueError(f"variant {name.strip()!r}: {err}") from None
+    return variants
+
+
 def _devices(text: str):
     if text == "all":
         return "all"

@@ -6,9 +6,14 @@ generated dataset, then n seeds of skill-prior SAC in one vmapped program.
     python experiments/downstream_sweep.py --tasks pointmaze-medium --seeds 2 \
         --episodes 1024 --extract-steps 2000 --set updates_per_episode=4   # CPU-sized
 
-Each task writes <out>/<task>-<agent>/ (its extraction in ./extract); a finished one is
-skipped, an unfinished one resumed, so the script can be rerun after a cut. Then
-`python experiments/make_results.py <out>` redraws the tables and figures.
+    python experiments/downstream_sweep.py --tasks antmaze-medium,pickplace-rp --seeds 3 \
+        --variants "paper:;norm:obs_norm=True;ema:target_encoder=ema"   # extraction switches
+
+Each task writes <out>/<task>-<agent>/ (its extraction in ./extract); with --variants,
+one <out>/<task>-<agent>-<variant>/ per named set of extraction overrides (values parsed as
+by --set; `name:` alone is the preset). A finished run is skipped, an unfinished one
+resumed, so the script can be rerun after a cut. Then `python experiments/make_results.py
+<out>` redraws the tables and figures (a variant table with the relabeled lengths).
 """
 from __future__ import annotations
 
@@ -26,7 +31,7 @@ cpu_workaround()
 
 def main(argv=None) -> int:
     from dcsl_jax.agents.stage import downstream, format_summary
-    from dcsl_jax.cli import _override, downstream_config
+    from dcsl_jax.cli import _override, downstream_config, parse_variants
     from dcsl_jax.config import get_config
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -40,9 +45,15 @@ def main(argv=None) -> int:
                    help="simulator of the generated datasets (mjx: antmaze on the GPU)")
     p.add_argument("--out", type=Path, default=Path("runs/results"))
     p.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--extract-set", type=_override, action="append", default=[],
+                   metavar="KEY=VALUE", help="extraction Config override for every run")
+    p.add_argument("--variants", type=parse_variants, default={"": {}},
+                   help='named extraction overrides, "name:key=value,key=value;name2:..."')
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    for task in args.tasks.split(","):
+    runs = [(task, name, overrides) for task in args.tasks.split(",")
+            for name, overrides in args.variants.items()]
+    for task, variant, variant_overrides in runs:
         overrides = {"seeds": args.seeds, "agent": args.agent, **dict(args.set)}
         if args.episodes:
             overrides["episodes"] = args.episodes
@@ -50,7 +61,8 @@ def main(argv=None) -> int:
         extract = {"generator_backend": args.generator_backend} if args.generator_backend else {}
         if args.extract_steps:
             extract["steps"] = args.extract_steps
-        run = args.out / f"{task}-{args.agent}"
+        extract.update(dict(args.extract_set), **variant_overrides)
+        run = args.out / "-".join(filter(None, (task, args.agent, variant)))
         if (run / "summary.json").exists():
             print(f"{run}: done, skipped")
             continue

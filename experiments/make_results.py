@@ -33,6 +33,13 @@ def load_runs(root: Path) -> list[dict]:
         with (summary_file.parent / "metrics.csv").open() as f:
             summary["rows"] = list(csv.DictReader(f))
         summary["dir"] = str(summary_file.parent)
+        # downstream_sweep.py --variants names a run <task>-<agent>-<variant>
+        prefix = f"{summary['task']}-{summary['agent']}"
+        summary["variant"] = summary_file.parent.name[len(prefix) + 1:] \
+            if summary_file.parent.name.startswith(prefix + "-") else ""
+        extract_summary = summary_file.parent / "extract" / "summary.json"
+        if extract_summary.exists():
+            summary["extract_lengths"] = json.loads(extract_summary.read_text())["lengths"]
         runs.append(summary)
     return runs
 
@@ -40,14 +47,19 @@ def load_runs(root: Path) -> list[dict]:
 def table(runs: list[dict]) -> str:
     pm = lambda d, scale=1.0, fmt="{:.1f}": (f"{fmt.format(d['mean'] * scale)} ± "
                                             f"{fmt.format(d['std'] * scale)}")
-    lines = ["| task | agent | seeds | episodes | success (ours, generated data) | "
+    lines = ["| task | agent | variant | seeds | episodes | skill lengths H: mean (p5/p50/p95) | "
+             "success (ours, generated data) | "
              "timesteps | prior-drawn | random | paper success | paper timesteps | device |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         f, ref = r["final"], r["references"]
         paper = PAPER.get(r["task"], ("—", "—"))
+        L = r.get("extract_lengths")
+        lengths = (f"{L['H_mean']:.1f} ({L['H_p5']:.0f}/{L['H_p50']:.0f}/{L['H_p95']:.0f})"
+                   if L else "—")
         lines.append(
-            f"| {r['task']} | {r['agent']} | {r['seeds']} | {r['episodes']} | "
+            f"| {r['task']} | {r['agent']} | {r.get('variant') or 'preset'} | {r['seeds']} | "
+            f"{r['episodes']} | {lengths} | "
             f"{pm(f['success'], 100)} % | {pm(f['timesteps'])} | "
             f"{100 * ref['prior']['success']:.1f} % / {ref['prior']['timesteps']:.0f} | "
             f"{100 * ref['random']['success']:.1f} % / {ref['random']['timesteps']:.0f} | "
@@ -71,7 +83,7 @@ def figure(run: dict, path: Path) -> None:
     ax.set_xlabel("episodes")
     ax.set_ylabel("eval success rate")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_title(f"{run['task']} (generated data)", fontsize=9)
+    ax.set_title(f"{run['task']} {run.get('variant') or ''} (generated data)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path)
@@ -89,7 +101,8 @@ def main(argv=None) -> int:
         return 2
     (args.docs / "figures").mkdir(parents=True, exist_ok=True)
     for run in runs:
-        figure(run, args.docs / "figures" / f"{run['task']}-{run['agent']}-success.png")
+        name = "-".join(filter(None, (run["task"], run["agent"], run.get("variant"))))
+        figure(run, args.docs / "figures" / f"{name}-success.png")
     (args.docs / "results_tables.md").write_text(table(runs) + "\n")
     date = datetime.date.today().isoformat()
     out = args.docs / "bench_results" / f"results_{date}.json"
