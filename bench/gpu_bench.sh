@@ -16,8 +16,9 @@
 #   pickspeed  pick-place env speed at 1024/4096 envs + CPU baselines       (~3 min)
 #   pegspeed   peg-insert env speed at 4096 envs, 5-step rollouts (slow step) (~3-5 min)
 #   mwspeed    pickspeed pegspeed (B=50: mwsuccess)
-#   mwbest     pick-place at 4096 (20-step rollouts), then peg-insert at 4096 (3-step
-#              rollouts), CPU baselines of both: the best-batch rows in one short call (~5-7 min)
+#   mwbest     pick-place at 4096 (20-step rollouts), then peg-insert at 1024 (3-step
+#              rollouts; at 4096 its reset runs out of memory on an H200 with the 883-vertex hand
+#              hull), CPU baselines of both: the best-batch rows in one short call (~5 min)
 #   downstream SAC loop vs raw env, antmaze-large, 256 envs/seed, 1 and 5 vmapped seeds (~4 min)
 #   results    experiments/downstream_sweep.py on $RESULT_TASKS (default pointmaze-medium)
 #              with $RESULT_ARGS (default: 5 seeds, the paper's budgets); the run dirs
@@ -79,7 +80,7 @@ for s in "${sections[@]}"; do
       pickspeed)   run bench/env_speed.py --tag pickspeed --envs pickplace --batches 1024,4096 --steps 20 ;;
       pegspeed)    run bench/env_speed.py --tag pegspeed --envs peginsert --batches 4096 --steps 5 --budget-s 600 ;;
       mwbest)      run bench/env_speed.py --tag pickbest --envs pickplace --batches 4096 --steps 20
-                   run bench/env_speed.py --tag pegbest --envs peginsert --batches 4096 --steps 3 --budget-s 600 ;;
+                   run bench/env_speed.py --tag pegbest --envs peginsert --batches 1024 --steps 3 --budget-s 600 ;;
       multigpu)    run bench/sharded_sweep_speed.py --what extract --devices 1,2,4,8 --seeds 8 --tag extract
                    run bench/sharded_sweep_speed.py --what downstream --devices 1,2,4,8 --seeds 8 --tag downstream
                    run bench/sharded_sweep_speed.py --what downstream --devices 1,2,4,8 --seeds-per-device 2 --tag downstream_weak ;;
