@@ -63,12 +63,27 @@ class Config:
 
     # --- decisions the paper leaves open (see losses.py / data/dataset.py) ---------------
     bc_scope: str = "window"              # "window": every step t..t+H_t-1 | "key_states"
-    target_stop_grad: bool = False        # sg on E(s_{t+H}) in L_target (paper: none)
 
     # --- ablation switches ---------------------------------------------------------------
     use_relabel: bool = True              # False = fixed-length skills ("w/o relabel")
-    use_contrastive: bool = True          # False = no L_contrastive ("w/o sim")
+    use_contrastive: bool = True          # False = no L_contrastive ("w/o sim"); needs
+                                          # use_relabel=False (checked below)
     num_key_states: int = 4               # 4 in the paper; 10 in its key-state ablation
+
+    # --- readings: L_target's target, BC loss, observation normalisation (issue #14) ---
+    # L_target's target E(s_{t+H}): "online" (today: the trained E, gradient flows, the
+    # paper writes no sg) | "stop_grad" (the online E, no gradient) | "ema" (SkiMo: an EMA
+    # copy of E's params, no gradient; tau and every-k from clvrai/skimo
+    # config/algo/skimo.yaml target_update_tau 0.99, target_update_freq 2).
+    target_encoder: str = "online"
+    target_reduction: str = "sum"         # ||T(E(s),z) - E(s')||^2 over latent dims: "sum" |
+                                          # "mean" (SkiMo's consistency loss)
+    target_ema_tau: float = 0.99          # target <- tau * target + (1 - tau) * E
+    target_ema_every: int = 2             # ... after every k-th update
+    bc_loss: str = "nll"                  # "nll": Gaussian -log pi | "mse": SkiMo's MSE of
+                                          # the decoder's mean, averaged over action dims
+    obs_norm: bool = False                # normalise states by the dataset's mean / std
+    obs_norm_min_std: float = 1e-2        # floor on that std (raw units)
 
     # --- engineering ---------------------------------------------------------------------
     seed: int = 0
@@ -103,6 +118,24 @@ class Config:
             problems.append("state_encoder must be 'lstm_cell' or 'mlp'")
         if self.bc_scope not in ("window", "key_states"):
             problems.append("bc_scope must be 'window' or 'key_states'")
+        # readings (issue #14)
+        if self.target_encoder not in ("online", "stop_grad", "ema"):
+            problems.append("target_encoder must be 'online', 'stop_grad' or 'ema'")
+        if self.target_reduction not in ("sum", "mean"):
+            problems.append("target_reduction must be 'sum' or 'mean'")
+        if not 0.0 <= self.target_ema_tau <= 1.0:
+            problems.append("target_ema_tau must be in [0, 1]")
+        if self.target_ema_every < 1:
+            problems.append("target_ema_every must be >= 1")
+        if self.bc_loss not in ("nll", "mse"):
+            problems.append("bc_loss must be 'nll' or 'mse'")
+        if not self.obs_norm_min_std > 0.0:
+            problems.append("obs_norm_min_std must be > 0")
+        if self.use_relabel and not self.use_contrastive:
+            problems.append("use_contrastive=False needs use_relabel=False too: without "
+                            "L_contrastive the similarity f stays at its random init and "
+                            "relabeling would follow it; the 'w/o sim' ablation is "
+                            "fixed-length skills (set use_relabel=False)")
         if self.generator_backend not in (None,) + BACKENDS:
             problems.append(f"generator_backend must be None or one of {BACKENDS}")
         if any(d < 0 or d >= self.obs_dim for d in self.termination_dims):
@@ -125,6 +158,8 @@ class Config:
     def from_json(cls, text: str) -> "Config":
         raw = json.loads(text)
         known = {f.name: f for f in dataclasses.fields(cls)}
+        if raw.pop("target_stop_grad", False) and "target_encoder" not in raw:
+            raw["target_encoder"] = "stop_grad"     # the bool that target_encoder replaced
         kwargs = {}
         for key, value in raw.items():
             if key not in known:

@@ -19,10 +19,26 @@ Decisions the paper leaves open:
   * Negatives (eq. 3) are in-batch: for window i, the positive states s_{t_j+b_j} of the
     other windows j != i, i.e. states of other skills' trajectories.
   * ||.||^2 is the squared L2 norm summed over dimensions, averaged over the batch.
-  * E(s_{t+H}) is not stop-gradded (the paper writes none); cfg.target_stop_grad=True adds it.
+  * BC is the decoder's Gaussian NLL (cfg.bc_loss="nll", the paper's log pi), with a learned
+    state-dependent sigma: the mean's gradient scales with 1/sigma^2 (up to e^10 at
+    log sigma = -5). cfg.bc_loss="mse" is SkiMo's behaviour cloning instead: the squared
+    error of the decoder's MEAN action, averaged over action dims (clvrai/skimo
+    skimo_agent.py `_pretrain`: nn.MSELoss(...).mean() of actor.act(deterministic=True),
+    weighted by scalars.ll_actor = 2 in config/skimo_maze.yaml -- our lambda_BC = 2),
+    masked over the window exactly as the NLL. The decoder's log-std then gets no gradient.
+  * L_target's target E(s_{t+H}) (cfg.target_encoder): "online" (default) is the trained E
+    with its gradient, as the paper writes it (no sg); "stop_grad" the same values without
+    gradient; "ema" an exponential moving average of E's parameters without gradient, as
+    SkiMo's consistency loss (skimo_agent.py `_pretrain`: `model_target.encoder` under
+    no_grad, soft-copied with tau 0.99 every 2 updates, config/algo/skimo.yaml). The
+    latent error is summed over the state_latent dims (cfg.target_reduction="sum", the
+    paper's ||.||^2) or averaged ("mean", SkiMo's `mse(...).mean(dim=1)`). With a summed,
+    gradient-carrying target E can lower the loss by shrinking its outputs; the metric
+    `latent_norm` (mean ||E(s_t)||_2) shows it in metrics.csv.
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -60,7 +76,8 @@ def embedding_terms(params, batch: SkillBatch, skill: Skill, cfg):
         mask = jnp.ones(act.shape[:2], jnp.float32)
     z = jnp.broadcast_to(skill.z[:, None, :], obs.shape[:2] + skill.z.shape[-1:])
     a_mean, a_log_std = apply(cfg, params, "skill_decoder", obs, z)
-    bc = masked_mean(-gaussian_log_prob(act, a_mean, a_log_std), mask)
+    nll = masked_mean(-gaussian_log_prob(act, a_mean, a_log_std), mask)
+    bc = nll if cfg.bc_loss == "nll" else masked_mean(jnp.mean((a_mean - act) ** 2, -1), mask)
 
     zeros = jnp.zeros_like(skill.mean)
     kl_reg = jnp.mean(kl_tanh_gaussians(skill.mean, skill.log_std, zeros, zeros))
@@ -69,7 +86,7 @@ def embedding_terms(params, batch: SkillBatch, skill: Skill, cfg):
     kl_prior = jnp.mean(kl_tanh_gaussians(*q_sg, p_mean, p_log_std))
 
     loss = cfg.lambda_bc * bc + cfg.beta * kl_reg + cfg.lambda_sp * kl_prior
-    return loss, {"bc_nll": bc, "kl_q_prior": kl_reg, "kl_skill_prior": kl_prior,
+    return loss, {"bc": bc, "bc_nll": nll, "kl_q_prior": kl_reg, "kl_skill_prior": kl_prior,
                   "action_mse": masked_mean(jnp.sum((a_mean - act) ** 2, -1), mask)}
 
 
@@ -103,23 +120,43 @@ def contrastive_terms(params, batch: SkillBatch, skill: Skill, cfg):
 
 
 # ---------------------------------------------------------------- L_target
-def target_terms(params, batch: SkillBatch, skill: Skill, cfg):
+def state_encoder_params(params) -> dict:
+    """E's part of the model's variables ({"params": {"state_encoder_*": ...}}): what the
+    EMA target encoder keeps. A partial variables dict, enough for `apply(...,
+    "state_encoder", ...)`."""
+    return {"params": {k: v for k, v in params["params"].items()
+                       if k.startswith("state_encoder")}}
+
+
+def target_terms(params, batch: SkillBatch, skill: Skill, cfg, target_params=None):
+    """lambda_RE ||s_t - O(E(s_t))||^2 + lambda_ST ||T(E(s_t), z) - E'(s_{t+H})||^2, where
+    E' is cfg.target_encoder's reading of E (module docstring); `target_params` are the
+    EMA encoder's variables (`state_encoder_params` shape), needed for "ema" only."""
     s_t = batch.key_states[:, 0]
-    both = apply(cfg, params, "state_encoder", jnp.stack([s_t, batch.target_state]))
-    h_t, h_target = both[0], both[1]
-    if cfg.target_stop_grad:
+    if cfg.target_encoder == "ema":
+        if target_params is None:
+            raise ValueError("target_encoder='ema' needs the EMA encoder's target_params "
+                             "(extract.TrainState.target_params)")
+        h_t = apply(cfg, params, "state_encoder", s_t)
+        h_target = apply(cfg, target_params, "state_encoder", batch.target_state)
+    else:
+        both = apply(cfg, params, "state_encoder", jnp.stack([s_t, batch.target_state]))
+        h_t, h_target = both[0], both[1]
+    if cfg.target_encoder != "online":
         h_target = jax.lax.stop_gradient(h_target)
     recon = jnp.mean(jnp.sum((s_t - apply(cfg, params, "obs_decoder", h_t)) ** 2, -1))
     pred = apply(cfg, params, "target_predictor", h_t, skill.z)
-    target = jnp.mean(jnp.sum((pred - h_target) ** 2, -1))
+    reduce = jnp.sum if cfg.target_reduction == "sum" else jnp.mean
+    target = jnp.mean(reduce((pred - h_target) ** 2, -1))
     loss = cfg.lambda_re * recon + cfg.lambda_st * target
-    return loss, {"reconstruction": recon, "target_prediction": target}
+    return loss, {"reconstruction": recon, "target_prediction": target,
+                  "latent_norm": jnp.mean(jnp.linalg.norm(h_t, axis=-1))}
 
 
 # ---------------------------------------------------------------- public losses
 def _single(terms):
-    def loss_fn(params, batch: SkillBatch, rng: jax.Array, cfg):
-        return terms(params, batch, encode_skill(params, batch, rng, cfg), cfg)
+    def loss_fn(params, batch: SkillBatch, rng: jax.Array, cfg, **kwargs):
+        return terms(params, batch, encode_skill(params, batch, rng, cfg), cfg, **kwargs)
     loss_fn.__name__ = terms.__name__.replace("_terms", "_loss")
     loss_fn.__doc__ = f"`{terms.__name__}` with z sampled from q using `rng`."
     return loss_fn
@@ -130,13 +167,15 @@ contrastive_loss = _single(contrastive_terms)
 target_loss = _single(target_terms)
 
 
-def total_loss(params, batch: SkillBatch, rng: jax.Array, cfg):
-    """L_total with one skill sample shared by the three terms."""
+def total_loss(params, batch: SkillBatch, rng: jax.Array, cfg, target_params=None):
+    """L_total with one skill sample shared by the three terms (`target_params`: the EMA
+    state encoder's variables, for cfg.target_encoder="ema")."""
     skill = encode_skill(params, batch, rng, cfg)
     metrics = {}
     total = 0.0
     for name, terms in (("embedding", embedding_terms), ("contrastive", contrastive_terms),
-                        ("target", target_terms)):
+                        ("target", functools.partial(target_terms,
+                                                     target_params=target_params))):
         loss, m = terms(params, batch, skill, cfg)
         total = total + loss
         metrics[f"loss_{name}"] = loss

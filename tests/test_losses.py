@@ -61,7 +61,9 @@ def test_contrastive_negatives_are_other_windows(params, batch, cfg):
     assert changed[2] and not changed[np.arange(len(changed)) != 2].any()
 
 
-def test_bc_ignores_steps_past_the_skill_length(params, batch, cfg):
+@pytest.mark.parametrize("bc_loss", ["nll", "mse"])
+def test_bc_ignores_steps_past_the_skill_length(params, batch, bc_loss):
+    cfg = tiny_config(bc_loss=bc_loss)
     rng = jax.random.PRNGKey(5)
     loss, _ = losses.embedding_loss(params, batch, rng, cfg)
     past = batch.window_mask == 0
@@ -106,9 +108,16 @@ def test_skill_prior_term_does_not_train_the_encoder(params, batch):
 
 
 def test_contrastive_switch_removes_the_term(params, batch):
-    off = tiny_config(use_contrastive=False)
+    off = tiny_config(use_contrastive=False, use_relabel=False)
     _, m = losses.total_loss(params, batch, jax.random.PRNGKey(0), off)
     assert float(m["loss_contrastive"]) == 0.0 and float(m["nce"]) > 0.0
+
+
+def test_without_contrastive_relabeling_is_refused():
+    """'w/o sim' would relabel with a random f: the Config says to turn relabel off."""
+    with pytest.raises(ValueError, match="use_relabel=False"):
+        tiny_config(use_contrastive=False)
+    assert not tiny_config(use_contrastive=False, use_relabel=False).use_contrastive
 
 
 def test_key_state_bc_scope_uses_only_key_actions(params, batch):
@@ -124,3 +133,129 @@ def test_predicted_target_state_has_the_observation_shape(params, batch, cfg):
     z = jnp.zeros((batch.key_states.shape[0], cfg.skill_dim))
     pred = predicted_target_state(cfg, params, batch.key_states[:, 0], z)
     assert pred.shape == batch.key_states[:, 0].shape and bool(jnp.all(jnp.isfinite(pred)))
+
+
+# ---------------------------------------------------------------- readings (issue #14)
+def _masked_np(x, mask):
+    x, mask = np.asarray(x, np.float64), np.asarray(mask, np.float64)
+    return np.mean(np.sum(x * mask, -1) / np.maximum(np.sum(mask, -1), 1.0))
+
+
+def test_default_bc_is_the_gaussian_nll_bit_for_bit(params, batch, cfg):
+    from dcsl_jax.nets import gaussian_log_prob
+    skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), cfg)
+    loss, m = losses.embedding_terms(params, batch, skill, cfg)
+    z = jnp.broadcast_to(skill.z[:, None, :], batch.window_obs.shape[:2] + skill.z.shape[-1:])
+    mean, log_std = apply(cfg, params, "skill_decoder", batch.window_obs, z)
+    nll = losses.masked_mean(-gaussian_log_prob(batch.window_actions, mean, log_std),
+                             batch.window_mask)
+    assert np.asarray(m["bc"]) == np.asarray(nll) == np.asarray(m["bc_nll"])
+    expected = cfg.lambda_bc * nll + cfg.beta * m["kl_q_prior"] + cfg.lambda_sp * m["kl_skill_prior"]
+    assert np.asarray(loss) == np.asarray(expected)
+
+
+def test_bc_mse_is_the_masked_mean_squared_error_of_the_decoder_mean(params, batch):
+    cfg = tiny_config(bc_loss="mse")
+    skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), cfg)
+    loss, m = losses.embedding_terms(params, batch, skill, cfg)
+    z = jnp.broadcast_to(skill.z[:, None, :], batch.window_obs.shape[:2] + skill.z.shape[-1:])
+    mean, _ = apply(cfg, params, "skill_decoder", batch.window_obs, z)
+    sq = np.mean(np.square(np.asarray(mean, np.float64) - np.asarray(batch.window_actions)), -1)
+    expected = _masked_np(sq, batch.window_mask)
+    assert float(m["bc"]) == pytest.approx(expected, rel=1e-5)
+    assert float(loss) == pytest.approx(cfg.lambda_bc * expected + cfg.beta * float(m["kl_q_prior"])
+                                        + cfg.lambda_sp * float(m["kl_skill_prior"]), rel=1e-5)
+    # the decoder's log-std gets no gradient from the MSE
+    only_bc = tiny_config(bc_loss="mse", beta=0.0, lambda_sp=0.0)
+    g = jax.grad(lambda p: losses.embedding_terms(p, batch, skill, only_bc)[0])(params)
+    out = g["params"]["skill_decoder_head"]["mlp"][f"dense_{cfg.mlp_layers - 1}"]
+    a = cfg.action_dim            # the head's last layer: [mean (a) | log_std (a)]
+    assert float(jnp.abs(out["kernel"][:, a:]).max()) == 0.0
+    assert float(jnp.abs(out["bias"][a:]).max()) == 0.0
+    assert float(jnp.abs(out["kernel"][:, :a]).max()) > 0.0
+
+
+def _today_target_terms(params, batch, skill, cfg):
+    """L_target as it was before the readings switches (online target, summed)."""
+    s_t = batch.key_states[:, 0]
+    both = apply(cfg, params, "state_encoder", jnp.stack([s_t, batch.target_state]))
+    h_t, h_target = both[0], both[1]
+    recon = jnp.mean(jnp.sum((s_t - apply(cfg, params, "obs_decoder", h_t)) ** 2, -1))
+    pred = apply(cfg, params, "target_predictor", h_t, skill.z)
+    target = jnp.mean(jnp.sum((pred - h_target) ** 2, -1))
+    return cfg.lambda_re * recon + cfg.lambda_st * target
+
+
+def test_default_target_terms_are_todays_bit_for_bit(params, batch, cfg):
+    skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), cfg)
+    loss, m = losses.target_terms(params, batch, skill, cfg)
+    assert np.asarray(loss) == np.asarray(_today_target_terms(params, batch, skill, cfg))
+    g_now = jax.grad(lambda p: losses.target_terms(p, batch, skill, cfg)[0])(params)
+    g_old = jax.grad(lambda p: _today_target_terms(p, batch, skill, cfg))(params)
+    for a, b in zip(jax.tree_util.tree_leaves(g_now), jax.tree_util.tree_leaves(g_old)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    h = np.asarray(apply(cfg, params, "state_encoder", batch.key_states[:, 0]), np.float64)
+    assert float(m["latent_norm"]) == pytest.approx(np.mean(np.linalg.norm(h, axis=-1)), rel=1e-5)
+
+
+def test_mean_reduction_averages_the_latent_error(params, batch):
+    summed, mean = tiny_config(), tiny_config(target_reduction="mean")
+    skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), summed)
+    _, m_sum = losses.target_terms(params, batch, skill, summed)
+    loss, m_mean = losses.target_terms(params, batch, skill, mean)
+    h_t = apply(summed, params, "state_encoder", batch.key_states[:, 0])
+    h_T = np.asarray(apply(summed, params, "state_encoder", batch.target_state), np.float64)
+    pred = np.asarray(apply(summed, params, "target_predictor", h_t, skill.z), np.float64)
+    expected = np.mean(np.mean(np.square(pred - h_T), -1))
+    assert float(m_mean["target_prediction"]) == pytest.approx(expected, rel=1e-5)
+    assert float(m_mean["target_prediction"]) == pytest.approx(
+        float(m_sum["target_prediction"]) / summed.state_latent, rel=1e-5)
+    assert float(loss) == pytest.approx(mean.lambda_re * float(m_mean["reconstruction"])
+                                        + mean.lambda_st * expected, rel=1e-5)
+
+
+def test_stop_grad_and_ema_targets_send_no_gradient_into_e_through_the_target(params, batch):
+    """online = stop_grad + the through-target path; ema (with E's own values) = stop_grad;
+    nothing reaches the EMA params."""
+    only_st = dict(lambda_re=0.0)
+    online, sg = tiny_config(**only_st), tiny_config(target_encoder="stop_grad", **only_st)
+    ema = tiny_config(target_encoder="ema", **only_st)
+    skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), online)
+    target = losses.state_encoder_params(params)
+    grad = lambda c, **kw: jax.grad(lambda p: losses.target_terms(p, batch, skill, c, **kw)[0])(params)
+    g_on, g_sg, g_ema = grad(online), grad(sg), grad(ema, target_params=target)
+
+    def through_target(p):          # lambda_ST ||sg(T(E(s_t), z)) - E(s_{t+H})||^2
+        h_t = apply(online, params, "state_encoder", batch.key_states[:, 0])
+        pred = jax.lax.stop_gradient(apply(online, params, "target_predictor", h_t, skill.z))
+        h_T = apply(online, p, "state_encoder", batch.target_state)
+        return online.lambda_st * jnp.mean(jnp.sum((pred - h_T) ** 2, -1))
+    g_path = jax.grad(through_target)(params)
+    enc = lambda g: g["params"]["state_encoder_cell"]
+    for on, s, path in zip(*(jax.tree_util.tree_leaves(enc(g)) for g in (g_on, g_sg, g_path))):
+        np.testing.assert_allclose(np.asarray(on), np.asarray(s + path), rtol=1e-4, atol=1e-6)
+    assert max(float(jnp.abs(x).max()) for x in jax.tree_util.tree_leaves(enc(g_path))) > 1e-4
+    for a, b in zip(jax.tree_util.tree_leaves(g_sg), jax.tree_util.tree_leaves(g_ema)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    # same values as online (E's own params as the target)
+    for c, kw in ((sg, {}), (ema, {"target_params": target})):
+        assert float(losses.target_terms(params, batch, skill, c, **kw)[0]) == pytest.approx(
+            float(losses.target_terms(params, batch, skill, online)[0]), rel=1e-6)
+    g_target = jax.grad(lambda t: losses.target_terms(params, batch, skill, ema,
+                                                      target_params=t)[0])(target)
+    assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree_util.tree_leaves(g_target))
+    with pytest.raises(ValueError, match="target_params"):
+        losses.target_terms(params, batch, skill, ema)
+
+
+def test_ema_target_reads_the_target_params_not_e(params, batch):
+    """With EMA params different from E, the target is E_ema(s_{t+H}), E(s_t) stays online."""
+    ema = tiny_config(target_encoder="ema")
+    skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), ema)
+    other = losses.state_encoder_params(jax.tree_util.tree_map(lambda x: x * 0.5, params))
+    _, m = losses.target_terms(params, batch, skill, ema, target_params=other)
+    h_t = apply(ema, params, "state_encoder", batch.key_states[:, 0])
+    h_T = np.asarray(apply(ema, other, "state_encoder", batch.target_state), np.float64)
+    pred = np.asarray(apply(ema, params, "target_predictor", h_t, skill.z), np.float64)
+    assert float(m["target_prediction"]) == pytest.approx(
+        np.mean(np.sum(np.square(pred - h_T), -1)), rel=1e-5)
