@@ -23,18 +23,29 @@ from flax import struct
 from dcsl_jax.config import Config
 from dcsl_jax.data.dataset import (Dataset, initial_lengths, sample_batch, start_table,
                                    valid_starts)
-from dcsl_jax.losses import total_loss
+from dcsl_jax.data.normalize import ObsNorm, dataset_obs_norm, model_view
+from dcsl_jax.losses import state_encoder_params, total_loss
 from dcsl_jax.model import init_params
 from dcsl_jax.relabel import length_stats, relabel
 
 
 class TrainState(struct.PyTreeNode):
-    """Everything a run needs to continue bit-identically; what Orbax saves."""
+    """Everything a run needs to continue bit-identically; what Orbax saves.
+
+    The two optional parts are None (absent from the pytree, so the state and its
+    checkpoints are exactly today's) unless their switch is on:
+      target_params  cfg.target_encoder="ema": the EMA copy of the state encoder E's
+                     variables (`losses.state_encoder_params` shape), L_target's target
+      obs_norm       cfg.obs_norm: the dataset's per-dim mean / std (data/normalize.py);
+                     saved as {"mean", "std"}, read by skills.SkillSet
+    """
     params: dict
     opt_state: optax.OptState
     lengths: jax.Array       # [N] i32 skill length H_t per start
     step: jax.Array          # i32 number of updates done
     rng: jax.Array           # PRNG key (raw uint32[2])
+    target_params: Optional[dict] = None
+    obs_norm: Optional[ObsNorm] = None
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
@@ -51,31 +62,51 @@ def init_train_state(rng: jax.Array, cfg: Config, dataset: Dataset) -> TrainStat
                          f"config expects {cfg.obs_dim}/{cfg.action_dim}")
     rng_params, rng = jax.random.split(rng)
     params = init_params(rng_params, cfg)
+    # The EMA target starts as a copy of E (SkiMo: copy_network(model_target, model)).
+    target = state_encoder_params(params) if cfg.target_encoder == "ema" else None
     return TrainState(params=params, opt_state=make_optimizer(cfg).init(params),
                       lengths=initial_lengths(dataset, cfg), step=jnp.zeros((), jnp.int32),
-                      rng=rng)
+                      rng=rng, target_params=target, obs_norm=dataset_obs_norm(dataset, cfg))
+
+
+def ema_update(target: dict, params: dict, step: jax.Array, cfg: Config) -> dict:
+    """After update number `step` (1-based): target <- tau target + (1 - tau) E when
+    step % cfg.target_ema_every == 0, else unchanged. SkiMo's schedule and blend
+    (skimo_agent.py: `_update_iter += 1; if _update_iter % target_update_freq == 0:
+    soft_copy_network(target, model, tau)`; rolf/utils/pytorch.py: target = tau target +
+    (1 - tau) source)."""
+    tau, online = cfg.target_ema_tau, state_encoder_params(params)
+    due = step % cfg.target_ema_every == 0
+    return jax.tree_util.tree_map(
+        lambda t, p: jnp.where(due, tau * t + (1.0 - tau) * p, t), target, online)
 
 
 def _update(state: TrainState, dataset: Dataset, starts, num_starts, cfg: Config):
+    """One update; `dataset` is the model's view (normalised when cfg.obs_norm)."""
     rng, rng_batch, rng_loss = jax.random.split(state.rng, 3)
     batch = sample_batch(rng_batch, dataset, state.lengths, starts, num_starts, cfg)
     grad_fn = jax.value_and_grad(total_loss, has_aux=True)
-    (_, metrics), grads = grad_fn(state.params, batch, rng_loss, cfg)
+    (_, metrics), grads = grad_fn(state.params, batch, rng_loss, cfg, state.target_params)
     updates, opt_state = make_optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
-    return state.replace(params=params, opt_state=opt_state, step=state.step + 1,
-                         rng=rng), metrics
+    step = state.step + 1
+    target = (None if state.target_params is None
+              else ema_update(state.target_params, params, step, cfg))
+    return state.replace(params=params, opt_state=opt_state, step=step, rng=rng,
+                         target_params=target), metrics
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
 def train_step(state: TrainState, dataset: Dataset, cfg: Config):
     """One gradient step on a batch of valid skill windows: (state, metrics)."""
-    return _update(state, dataset, *start_table(valid_starts(dataset, state.lengths)), cfg)
+    data = model_view(dataset, state.obs_norm)
+    return _update(state, data, *start_table(valid_starts(dataset, state.lengths)), cfg)
 
 
 def _train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
     starts, num_starts = start_table(valid_starts(dataset, state.lengths))
+    dataset = model_view(dataset, state.obs_norm)     # once per chunk, not per step
 
     def body(carry, i):
         new, metrics = _update(carry, dataset, starts, num_starts, cfg)
@@ -94,10 +125,14 @@ train_chunk.__doc__ = """cfg.chunk_steps updates in one lax.scan; steps >= num_a
 masked out (state unchanged). Returns (state, metrics averaged over the active steps)."""
 
 
-@functools.partial(jax.jit, static_argnames="cfg")
-def relabel_state(state: TrainState, dataset: Dataset, cfg: Config) -> TrainState:
-    """The state with lengths relabeled by the current similarity function."""
-    return state.replace(lengths=relabel(state.params, dataset, state.lengths, cfg))
+def _relabel(state: TrainState, dataset: Dataset, cfg: Config) -> TrainState:
+    data = model_view(dataset, state.obs_norm)        # f sees the states the losses see
+    return state.replace(lengths=relabel(state.params, data, state.lengths, cfg))
+
+
+relabel_state = jax.jit(_relabel, static_argnames="cfg")
+relabel_state.__doc__ = """The state with lengths relabeled by the current similarity
+function (on normalised states when cfg.obs_norm)."""
 
 
 @jax.jit
@@ -125,8 +160,8 @@ def make_extract(cfg: Config, dataset: Dataset):
         def body(state, xs):
             n, again = xs
             state, metrics = _train_chunk(state, dataset, cfg, n)
-            state = jax.lax.cond(again, lambda s: s.replace(
-                lengths=relabel(s.params, dataset, s.lengths, cfg)), lambda s: s, state)
+            state = jax.lax.cond(again, lambda s: _relabel(s, dataset, cfg),
+                                 lambda s: s, state)
             return state, metrics
         return jax.lax.scan(body, state, (jnp.asarray(plan), jnp.asarray(relabel_after)))
     return train

@@ -18,7 +18,11 @@ Decisions the paper leaves open:
     keeps 18 of metaworld's 39 dims, kitchen 30), the layout they were trained on.
   * Observation normalisation: `obs_shift` / `obs_scale` (None = identity) map raw states
     to the model's inputs, and `target` maps O's output back to raw units, so the
-    termination threshold stays in the units the paper states.
+    termination threshold stays in the units the paper states. They are the extraction's
+    dataset mean / floored std when it ran with cfg.obs_norm (data/normalize.py; the
+    TrainState's `obs_norm`, saved in the checkpoint as {"mean", "std"}), else None.
+  * With cfg.bc_loss="mse" the decoder's log-std was never trained (only its mean), so
+    `decoder="sample"` is refused for such skills.
 
 Built from an extraction run directory (`SkillSet.load(run_dir)`, Orbax, no dataset
 needed) or from a TrainState in memory (`SkillSet.from_state(cfg, state)`).
@@ -33,6 +37,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dcsl_jax.config import Config
+from dcsl_jax.data.normalize import ObsNorm, denormalize, normalize
 from dcsl_jax.model import apply
 
 
@@ -50,7 +55,7 @@ class SkillSet(struct.PyTreeNode):
         norm = getattr(state, "obs_norm", None)
         shift, scale = (None, None) if norm is None else (norm.mean, norm.std)
         return cls(params=state.params, obs_shift=shift, obs_scale=scale, cfg=cfg,
-                   decoder=_check_decoder(decoder))
+                   decoder=_check_decoder(decoder, cfg))
 
     @classmethod
     def load(cls, run_dir, step: Optional[int] = None, decoder: str = "mean") -> "SkillSet":
@@ -67,7 +72,7 @@ class SkillSet(struct.PyTreeNode):
         shift, scale = (None, None) if not norm else (jnp.asarray(norm["mean"]),
                                                       jnp.asarray(norm["std"]))
         return cls(params=params, obs_shift=shift, obs_scale=scale, cfg=cfg,
-                   decoder=_check_decoder(decoder))
+                   decoder=_check_decoder(decoder, cfg))
 
     # ---- sizes
     @property
@@ -89,15 +94,18 @@ class SkillSet(struct.PyTreeNode):
         """The skills' view of an env observation: its first obs_dim dims."""
         return env_obs[..., : self.cfg.obs_dim]
 
-    def _in(self, obs):
+    @property
+    def obs_norm(self) -> Optional[ObsNorm]:
+        """The extraction's normalisation (None: the model saw raw states)."""
         if self.obs_shift is None:
-            return obs
-        return (obs - self.obs_shift) / self.obs_scale
+            return None
+        return ObsNorm(mean=self.obs_shift, std=self.obs_scale)
+
+    def _in(self, obs):
+        return normalize(obs, self.obs_norm)
 
     def _out(self, model_obs):
-        if self.obs_shift is None:
-            return model_obs
-        return model_obs * self.obs_scale + self.obs_shift
+        return denormalize(model_obs, self.obs_norm)
 
     # ---- the frozen networks (all broadcast over leading axes)
     def prior(self, obs):
@@ -126,9 +134,13 @@ class SkillSet(struct.PyTreeNode):
         return self.distance(s_hat, obs) < self.cfg.termination_threshold
 
 
-def _check_decoder(decoder: str) -> str:
+def _check_decoder(decoder: str, cfg: Config) -> str:
     if decoder not in ("mean", "sample"):
         raise ValueError(f"decoder must be 'mean' or 'sample', got {decoder!r}")
+    if decoder == "sample" and cfg.bc_loss == "mse":
+        raise ValueError("decoder='sample' needs a trained decoder std; these skills were "
+                         "extracted with bc_loss='mse' (only the mean is trained): use "
+                         "decoder='mean'")
     return decoder
 
 

@@ -78,8 +78,10 @@ class Killed(Exception):
     pass
 
 
-def test_resume_after_a_kill_is_bit_identical(tmp_path, dataset):
-    cfg = tiny_config(**RUN_CFG)
+@pytest.mark.parametrize("readings", [{}, {"target_encoder": "ema", "obs_norm": True}],
+                         ids=["default", "ema+obs_norm"])
+def test_resume_after_a_kill_is_bit_identical(tmp_path, dataset, readings):
+    cfg = tiny_config(**RUN_CFG, **readings)
     full, _ = extract(cfg, tmp_path / "full", dataset=dataset, progress=False)
 
     def kill_at_15(step, state):
@@ -94,6 +96,9 @@ def test_resume_after_a_kill_is_bit_identical(tmp_path, dataset):
     assert _leaves_equal(full.params, resumed.params)
     assert _leaves_equal(full.opt_state, resumed.opt_state)
     np.testing.assert_array_equal(full.lengths, resumed.lengths)
+    assert _leaves_equal(full.target_params, resumed.target_params)
+    assert _leaves_equal(full.obs_norm, resumed.obs_norm)
+    assert (full.target_params is None) == (not readings)
     rows = (tmp_path / "cut" / "metrics.csv").read_text().splitlines()[1:]
     assert [int(float(r.split(",")[0])) for r in rows] == [5, 10, 15, 20]
 
@@ -156,3 +161,53 @@ def test_make_extract_is_the_run_as_one_pure_function_and_vmaps_over_seeds(datas
         np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b), rtol=1e-5, atol=1e-6)
     leaf = np.asarray(jax.tree_util.tree_leaves(swept.params)[0])
     assert not np.allclose(leaf[0], leaf[1])                  # the seeds differ
+
+
+# ---------------------------------------------------------------- readings (issue #14)
+def test_default_state_has_no_ema_encoder_and_no_normalisation(dataset, cfg):
+    state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
+    assert state.target_params is None and state.obs_norm is None
+
+
+def test_ema_target_follows_its_schedule_and_arithmetic(dataset):
+    """Four updates with tau 0.5 every 2: the target moves after updates 2 and 4 only,
+    to tau * target + (1 - tau) * E of that update's params (NumPy reference)."""
+    from dcsl_jax.losses import state_encoder_params
+    cfg = tiny_config(target_encoder="ema", target_ema_tau=0.5, target_ema_every=2)
+    state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
+    leaves = lambda tree: [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(tree)]
+    expected = leaves(state_encoder_params(state.params))
+    assert all(np.array_equal(a, b) for a, b in zip(expected, leaves(state.target_params)))
+    for step in range(1, 5):
+        before = leaves(state.target_params)
+        state, _ = train_step(state, dataset, cfg)
+        online = leaves(state_encoder_params(state.params))
+        if step % 2 == 0:
+            expected = [0.5 * t + 0.5 * p for t, p in zip(expected, online)]
+        else:
+            assert all(np.array_equal(a, b) for a, b in zip(before, leaves(state.target_params)))
+        for a, b in zip(expected, leaves(state.target_params)):
+            np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-7)
+    assert not all(np.allclose(a, b) for a, b in zip(expected, online))   # it lags E
+
+
+def test_ema_masked_chunk_equals_single_steps(dataset):
+    cfg = tiny_config(target_encoder="ema", target_ema_every=3)
+    state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
+    chunked, _ = train_chunk(state, dataset, cfg, jnp.int32(4))     # 4 of 5 steps active
+    for _ in range(4):
+        state, _ = train_step(state, dataset, cfg)
+    for a, b in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(chunked)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert int(chunked.step) == 4
+
+
+def test_make_extract_equals_the_runner_with_the_readings_switches_on(dataset):
+    from dcsl_jax.extract import make_extract
+    cfg = tiny_config(**{**RUN_CFG, "steps": 20}, target_encoder="ema", obs_norm=True,
+                      bc_loss="mse", target_reduction="mean")
+    single, _ = jax.jit(make_extract(cfg, dataset))(jax.random.PRNGKey(cfg.seed))
+    looped, _ = extract(cfg, None, dataset=dataset, progress=False)
+    assert single.obs_norm is not None and single.target_params is not None
+    for a, b in zip(jax.tree_util.tree_leaves(single), jax.tree_util.tree_leaves(looped)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)

@@ -1,0 +1,93 @@
+"""Observation normalisation (issue #14): statistics, the extraction's view of the states,
+and SkillSet's mapping back to raw units, in memory and through a run directory."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dcsl_jax.data.dataset import from_arrays
+from dcsl_jax.data.normalize import model_view, obs_norm_stats
+from dcsl_jax.extract import extract, init_train_state, relabel_state, train_step
+from dcsl_jax.model import apply, predicted_target_state
+from dcsl_jax.skills import SkillSet
+from tests.conftest import random_arrays, tiny_config
+
+NORM = dict(obs_norm=True, steps=5, scan_steps=5, relabel_every=5, checkpoint_every=5)
+
+
+@pytest.fixture(scope="module")
+def far_dataset():
+    """Random walks far from the origin on two dims (AntMaze-like x, y)."""
+    arrays = random_arrays(seed=4)
+    arrays["observations"][:, :2] += np.float32(30.0)
+    return from_arrays(arrays)
+
+
+def test_obs_norm_statistics_equal_numpys_with_the_floor():
+    rng = np.random.default_rng(0)
+    obs = rng.normal([30.0, -2.0, 0.0], [5.0, 0.1, 0.0], size=(500, 3)).astype(np.float32)
+    obs[:, 2] = 1.5 + rng.normal(0.0, 1e-5, 500)                 # (almost) constant dim
+    norm = obs_norm_stats(jnp.asarray(obs), min_std=1e-2)
+    x = obs.astype(np.float64)
+    np.testing.assert_allclose(norm.mean, x.mean(0), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(norm.std, np.maximum(x.std(0), 1e-2), rtol=1e-5)
+    assert float(norm.std[2]) == pytest.approx(1e-2)
+
+
+def test_extraction_sees_normalised_states_in_the_losses_and_in_relabel(far_dataset):
+    """A normalised run = a plain run on the pre-normalised dataset (same params)."""
+    cfg = tiny_config(obs_norm=True)
+    state = init_train_state(jax.random.PRNGKey(0), cfg, far_dataset)
+    plain, view = state.replace(obs_norm=None), model_view(far_dataset, state.obs_norm)
+    assert float(jnp.abs(jnp.mean(view.observations, 0)).max()) < 1e-4
+    a, _ = train_step(state, far_dataset, cfg)
+    b, _ = train_step(plain, view, cfg)
+    for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_array_equal(relabel_state(state, far_dataset, cfg).lengths,
+                                  relabel_state(plain, view, cfg).lengths)
+
+
+def test_a_normalised_skillset_maps_targets_back_to_raw_units(far_dataset):
+    cfg = tiny_config(obs_norm=True)
+    state = init_train_state(jax.random.PRNGKey(0), cfg, far_dataset)
+    skills = SkillSet.from_state(cfg, state)
+    norm = state.obs_norm
+    obs = far_dataset.observations[:7]
+    z = jnp.tanh(jax.random.normal(jax.random.PRNGKey(1), (7, cfg.skill_dim)))
+    model_obs = (obs - norm.mean) / norm.std
+    expected = predicted_target_state(cfg, state.params, model_obs, z) * norm.std + norm.mean
+    np.testing.assert_allclose(skills.target(obs, z), expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(skills.prior(obs)[0],
+                               apply(cfg, state.params, "skill_prior", model_obs)[0], rtol=1e-6)
+    raw = SkillSet(params=state.params, cfg=cfg)          # the same nets without the norm
+    np.testing.assert_allclose(skills.target(obs, z),
+                               raw.target(model_obs, z) * norm.std + norm.mean, rtol=1e-5)
+    # the threshold is in raw units: a state 0.5 x threshold away on a termination dim
+    s_hat = skills.target(obs, z)
+    dim = cfg.termination_dims[0]
+    assert bool(jnp.all(skills.reached(s_hat, s_hat.at[:, dim].add(0.5 * cfg.termination_threshold))))
+    assert not bool(jnp.any(skills.reached(s_hat, s_hat.at[:, dim].add(2 * cfg.termination_threshold))))
+
+
+def test_obs_norm_round_trips_through_a_run_directory(tmp_path, far_dataset):
+    cfg = tiny_config(**NORM)
+    state, _ = extract(cfg, tmp_path / "norm", dataset=far_dataset, progress=False)
+    loaded = SkillSet.load(tmp_path / "norm")
+    np.testing.assert_array_equal(loaded.obs_shift, state.obs_norm.mean)
+    np.testing.assert_array_equal(loaded.obs_scale, state.obs_norm.std)
+    obs = far_dataset.observations[:5]
+    z = jnp.zeros((5, cfg.skill_dim))
+    np.testing.assert_array_equal(loaded.target(obs, z),
+                                  SkillSet.from_state(cfg, state).target(obs, z))
+    extract(tiny_config(**{**NORM, "obs_norm": False}), tmp_path / "raw", dataset=far_dataset,
+            progress=False)
+    assert SkillSet.load(tmp_path / "raw").obs_shift is None
+
+
+def test_mse_skills_refuse_the_sampling_decoder(far_dataset):
+    cfg = tiny_config(bc_loss="mse")
+    state = init_train_state(jax.random.PRNGKey(0), cfg, far_dataset)
+    with pytest.raises(ValueError, match="bc_loss='mse'"):
+        SkillSet.from_state(cfg, state, decoder="sample")
+    assert SkillSet.from_state(cfg, state).decoder == "mean"
