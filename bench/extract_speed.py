@@ -1,15 +1,20 @@
 """Train steps/s per preset at its batch size (synthetic data of the preset's dims).
 
-    python bench/extract_speed.py [--presets antmaze-large,...] [--steps 2000] [--quick]
+    python bench/extract_speed.py [--presets antmaze-large,...] [--variants flat,flat-fused]
+        [--chunk 1000] [--tag NAME] [--quick]
 
 The number is the median over timed chunks of one jitted lax.scan of `--chunk` updates
 (sampling + forward + backward + Adam), i.e. what `extract` runs between host visits.
+Each row also has the compile time and the chunk's kernel counts (bench/extract_profile.py
+`kernel_counts`: kernels one step launches, fusions, custom calls).
 Goal (issue #2): >= 3000 steps/s on an H100 for antmaze-large at batch 256.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -33,17 +38,30 @@ def synthetic(cfg, n: int, episode: int = 1000, seed: int = 0):
                             actions=rng.uniform(-1, 1, (n, cfg.action_dim)).astype(np.float32)))
 
 
+# variant tokens -> Config overrides (besides unrollN = scan_unroll N)
+TOKENS = {
+    "flat": {"flat_optimizer": True},                 # flattened Adam (the default)
+    "plain": {"flat_optimizer": False},               # per-leaf Adam
+    "mlpenc": {"skill_encoder": "mlp"},
+    "fusedlstm": {"fused_lstm": True},
+    "fusedheads": {"fused_heads": True},
+    "fused": {"fused_lstm": True, "fused_heads": True},
+    "flatparams": {"flat_params": True},
+    "bf16": {"matmul_dtype": "bfloat16"},
+}
+
+
 def variant_overrides(variant: str) -> dict:
+    """Config overrides of a '-'-joined variant name, e.g. 'flat-fused-unroll4'."""
     out = {"flat_optimizer": True}
     for token in variant.split("-"):
-        if token in ("flat", "plain"):
-            out["flat_optimizer"] = token == "flat"
-        elif token.startswith("unroll"):
+        if token.startswith("unroll"):
             out["scan_unroll"] = int(token[len("unroll"):])
-        elif token == "mlpenc":
-            out["skill_encoder"] = "mlp"
+        elif token in TOKENS:
+            out.update(TOKENS[token])
         else:
-            raise SystemExit(f"unknown variant token {token!r}")
+            raise SystemExit(f"unknown variant token {token!r}; known: unrollN, "
+                             + ", ".join(TOKENS))
     return out
 
 
@@ -56,9 +74,13 @@ def main():
     ap.add_argument("--variants", default="flat",
                     help="comma list of variants, each '-'-joined tokens: plain (per-leaf Adam) "
                          "| flat (flattened Adam, the default), unrollN (scan unroll N), "
-                         "mlpenc (skill_encoder='mlp'); e.g. flat,flat-unroll4,flat-mlpenc")
+                         "mlpenc (skill_encoder='mlp'), fusedlstm (fused_lstm), fusedheads "
+                         "(fused_heads), fused (both), bf16 (matmul_dtype='bfloat16'); "
+                         "e.g. flat,flat-unroll4,flat-fused,flat-fused-bf16")
+    ap.add_argument("--tag", default="", help="suffix of the JSON file name")
     ap.add_argument("--quick", action="store_true", help="CPU smoke run: tiny chunk and data")
     args = ap.parse_args()
+    from extract_profile import kernel_counts     # (it imports this file's helpers)
     if args.quick:
         args.chunk, args.repeats, args.n = 20, 2, 20_000
     rows = []
@@ -69,14 +91,21 @@ def main():
                              **variant_overrides(variant))
             ds = synthetic(cfg, args.n)
             state = init_train_state(jax.random.PRNGKey(0), cfg, ds)
-            fn = lambda s: train_chunk(s, ds, cfg, jnp.int32(cfg.chunk_steps))
-            first, med, _ = timed(fn, state, repeats=args.repeats)
+            n = jnp.int32(cfg.chunk_steps)
+            t0 = time.perf_counter()
+            compiled = train_chunk.lower(state, ds, cfg, n).compile()
+            compile_s = time.perf_counter() - t0
+            first, med, _ = timed(lambda s: compiled(s, ds, n), state, repeats=args.repeats)
+            counts = kernel_counts(compiled.as_text())
             rows.append({"preset": preset, "variant": variant, "batch": cfg.batch_size,
                          "obs_dim": cfg.obs_dim, "chunk": cfg.chunk_steps,
                          "steps_per_s": cfg.chunk_steps / med,
-                         "ms_per_step": 1e3 * med / cfg.chunk_steps, "first_call_s": first})
+                         "ms_per_step": 1e3 * med / cfg.chunk_steps, "compile_s": compile_s,
+                         "first_call_s": first, "kernels_per_step": counts["kernels_per_step"],
+                         "fusions": counts["fusions"], "custom_calls": counts["custom_calls"]})
             print(rows[-1], flush=True)
-    write_results("extract_speed", rows, {"dataset_size": args.n})
+    write_results("extract_speed" + (f"_{args.tag}" if args.tag else ""), rows,
+                  {"dataset_size": args.n, "xla_flags": os.environ.get("XLA_FLAGS", "")})
 
 
 if __name__ == "__main__":

@@ -31,6 +31,21 @@
 #              call wall time, speedup, scaling efficiency; then weak scaling (2 seeds/GPU)
 #              (~8-10 min: 4 device counts x 2 compiles each; BENCH_TIMEOUT=500 suggested)
 #   cem        CEM agent decision speed, antmaze-large E=1024: needing envs vs plan_all (~2 min)
+#   extractspeed  issue #14, antmaze-large, batch 256, 1M synthetic states (~5-6 min;
+#              BENCH_DEADLINE=570 drops the flag rows at the end if time runs short):
+#              (1) bench/extract_profile.py, default config: us/step of each component in a
+#                  300-step scan (update = the whole train step; sample = sample_batch + window
+#                  gathers; start_table = the valid-start table over all states; embedding /
+#                  contrastive / target = fwd+bwd of one loss term incl. q; skill_encoder, lstm
+#                  = fwd+bwd of q, of its LSTM; sgd = the per-leaf update those grad rows
+#                  carry, subtract it; adam = the optimizer alone), 1 seed and 8 vmapped
+#                  seeds, with the kernels one step launches (kernels_per_step, matmuls, ...)
+#              (2) the same profile, update only, per speed switch (fused_lstm, fused_heads,
+#                  both, flat_params, all three, all three + bf16): which lever pays
+#              (3) bench/extract_speed.py steps/s (1000-step chunks) of the default, the
+#                  same-math levers together, + bf16, + scan_unroll=4
+#              (4) rows (3) default / levers under XLA_FLAGS: command buffers incl. WHILE
+#                  (CUDA graphs of the loop body), then Triton gemm fusion off (cuBLAS only)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
@@ -70,6 +85,16 @@ for s in "${sections[@]}"; do
       mwhull)      run bench/metaworld_policy_success.py --envs peg-insert-side-v3 --skip-cpu --variants "hand_hull=128;hand_hull=64" ;;
       kitchen)     JAX_PLATFORMS=cpu run bench/kitchen_downstream.py --envs 16 --workers 0,16 --chunks 1 ;;
       cem)         run bench/cem_speed.py --task antmaze-large --envs 1024 --need 0.1 ;;
+      extractspeed) levers=flat-fused-flatparams
+                   run bench/extract_profile.py --tag components
+                   run bench/extract_profile.py --components update --tag variants \
+                     --variants flat-fusedlstm,flat-fusedheads,flat-fused,flat-flatparams,$levers,$levers-bf16
+                   run bench/extract_speed.py --presets antmaze-large --tag variants \
+                     --variants flat,$levers,$levers-bf16,$levers-unroll4
+                   XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL \
+                     run bench/extract_speed.py --presets antmaze-large --variants flat,$levers --tag cmdbuf
+                   XLA_FLAGS=--xla_gpu_enable_triton_gemm=false \
+                     run bench/extract_speed.py --presets antmaze-large --variants flat,$levers --tag notriton ;;
       mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
       antmedium)   run bench/env_speed.py --tag antmedium --envs antmaze-medium --batches 1,128,1024,4096 ;;
       pickspeed)   run bench/env_speed.py --tag pickspeed --envs pickplace --batches 1024,4096 --steps 20 ;;

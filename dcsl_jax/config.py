@@ -80,6 +80,17 @@ class Config:
     # vector gives the same update; unrolling only changes the loop structure).
     flat_optimizer: bool = True           # optax.flatten: Adam on one vector, fewer kernels
     scan_unroll: int = 1                  # lax.scan(unroll=...) of the train chunk
+    # --- single-seed speed (issue #14) ---
+    # Same parameters and layout, fewer kernels (model.py / nets.py fast paths; tested
+    # equal to the default path to float tolerance). Off until GPU numbers say they pay.
+    fused_lstm: bool = False              # LSTM input projections in one matmul, no
+                                          # recurrent matmul of the zero carry
+    fused_heads: bool = False             # O(h)+T(h,z), phi(s,z)+psi(s') as stacked MLPs
+    flat_params: bool = False             # the train chunk carries the params as one flat
+                                          # vector (needs flat_optimizer; extract.py)
+    # Opt-in, changes the numbers: matmul operands in bf16, float32 accumulation and
+    # everything else float32; applies wherever the model is applied with this Config.
+    matmul_dtype: str = "float32"         # "float32" | "bfloat16"
     checkpoint_every: int = 10_000
     keep_checkpoints: int = 3
 
@@ -103,6 +114,10 @@ class Config:
             problems.append("state_encoder must be 'lstm_cell' or 'mlp'")
         if self.bc_scope not in ("window", "key_states"):
             problems.append("bc_scope must be 'window' or 'key_states'")
+        if self.flat_params and not self.flat_optimizer:
+            problems.append("flat_params needs flat_optimizer=True (Adam on the flat vector)")
+        if self.matmul_dtype not in ("float32", "bfloat16"):
+            problems.append("matmul_dtype must be 'float32' or 'bfloat16'")
         if self.generator_backend not in (None,) + BACKENDS:
             problems.append(f"generator_backend must be None or one of {BACKENDS}")
         if any(d < 0 or d >= self.obs_dim for d in self.termination_dims):

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from dcsl_jax.config import Config
 from dcsl_jax.data.dataset import (Dataset, initial_lengths, sample_batch, start_table,
@@ -56,10 +57,14 @@ def init_train_state(rng: jax.Array, cfg: Config, dataset: Dataset) -> TrainStat
                       rng=rng)
 
 
-def _update(state: TrainState, dataset: Dataset, starts, num_starts, cfg: Config):
+def _update(state: TrainState, dataset: Dataset, starts, num_starts, cfg: Config,
+            unravel=None):
+    """One update; with `unravel` (cfg.flat_params, inside `_train_chunk`) state.params is
+    the flat vector that `unravel` maps back to the parameter tree."""
     rng, rng_batch, rng_loss = jax.random.split(state.rng, 3)
     batch = sample_batch(rng_batch, dataset, state.lengths, starts, num_starts, cfg)
-    grad_fn = jax.value_and_grad(total_loss, has_aux=True)
+    loss = total_loss if unravel is None else lambda p, *a: total_loss(unravel(p), *a)
+    grad_fn = jax.value_and_grad(loss, has_aux=True)
     (_, metrics), grads = grad_fn(state.params, batch, rng_loss, cfg)
     updates, opt_state = make_optimizer(cfg).update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
@@ -76,15 +81,23 @@ def train_step(state: TrainState, dataset: Dataset, cfg: Config):
 
 def _train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
     starts, num_starts = start_table(valid_starts(dataset, state.lengths))
+    # cfg.flat_params: the scan carries the parameters as the one vector flattened Adam
+    # already works on (same order, same Adam state), so no per-leaf op is left in a step
+    unravel = None
+    if cfg.flat_params:
+        flat, unravel = ravel_pytree(state.params)
+        state = state.replace(params=flat)
 
     def body(carry, i):
-        new, metrics = _update(carry, dataset, starts, num_starts, cfg)
+        new, metrics = _update(carry, dataset, starts, num_starts, cfg, unravel)
         active = i < num_active
         carry = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, carry)
         return carry, jax.tree_util.tree_map(lambda m: jnp.where(active, m, 0.0), metrics)
 
     state, metrics = jax.lax.scan(body, state, jnp.arange(cfg.chunk_steps),
                                   unroll=cfg.scan_unroll)
+    if unravel is not None:
+        state = state.replace(params=unravel(state.params))
     count = jnp.maximum(jnp.minimum(num_active, cfg.chunk_steps), 1).astype(jnp.float32)
     return state, jax.tree_util.tree_map(lambda m: jnp.sum(m, 0) / count, metrics)
 

@@ -76,8 +76,8 @@ def embedding_terms(params, batch: SkillBatch, skill: Skill, cfg):
 # ---------------------------------------------------------------- L_contrastive
 def contrastive_logits(params, batch: SkillBatch, skill: Skill, cfg) -> jax.Array:
     """[B, B] f(s_t^i, z^i, s^j): the diagonal holds positives, the rest negatives."""
-    phi = apply(cfg, params, "skill_state_rep", batch.key_states[:, 0], skill.z)
-    psi = apply(cfg, params, "state_rep", batch.positive_state)
+    phi, psi = apply(cfg, params, "contrastive_reps", batch.key_states[:, 0], skill.z,
+                     batch.positive_state)
     return phi @ psi.T
 
 
@@ -109,8 +109,8 @@ def target_terms(params, batch: SkillBatch, skill: Skill, cfg):
     h_t, h_target = both[0], both[1]
     if cfg.target_stop_grad:
         h_target = jax.lax.stop_gradient(h_target)
-    recon = jnp.mean(jnp.sum((s_t - apply(cfg, params, "obs_decoder", h_t)) ** 2, -1))
-    pred = apply(cfg, params, "target_predictor", h_t, skill.z)
+    decoded, pred = apply(cfg, params, "target_heads", h_t, skill.z)   # O(h_t), T(h_t, z)
+    recon = jnp.mean(jnp.sum((s_t - decoded) ** 2, -1))
     target = jnp.mean(jnp.sum((pred - h_target) ** 2, -1))
     loss = cfg.lambda_re * recon + cfg.lambda_st * target
     return loss, {"reconstruction": recon, "target_prediction": target}

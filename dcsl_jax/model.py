@@ -16,6 +16,20 @@ Names follow the paper (section 4.1, appendix C.1):
 The paper calls the skill encoder both "LSTM-based" (sec. 4.1) and "a 4-layer MLP"
 (appendix); the default is the LSTM followed by the appendix's MLP as the Gaussian head.
 Skills are tanh-squashed Gaussians; every head returns the pre-tanh (mean, log_std).
+
+Speed switches (Config, issue #14; the parameter layout never changes, so checkpoints,
+SkillSet and the downstream agents see the same tree): with `fused_lstm`, `fused_heads`
+or `matmul_dtype="bfloat16"` on, `apply` computes the same sub-networks as pure
+functions of the parameter dict (`_fast_apply`, built from dcsl_jax/nets.py's fast
+paths) instead of through the Flax modules:
+  fused_lstm    both LSTMs do their input projections in one matmul and skip the
+                recurrent matmul of the zero carry (E becomes one matmul)
+  fused_heads   the sub-networks one step applies to inputs of the same batch run as one
+                batched (stacked) MLP: O(h_t) with T(h_t, z) (`target_heads`), phi(s_t, z)
+                with psi(s_{t+b}) (`contrastive_reps`)
+  matmul_dtype  "bfloat16": every matmul's operands in bf16, float32 accumulation (opt-in:
+                this one changes the numbers)
+The first two are the same math (tested equal to the modules to float tolerance).
 """
 from __future__ import annotations
 
@@ -23,6 +37,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from dcsl_jax import nets
 from dcsl_jax.nets import MLP, GaussianHead, LSTMEncoder
 
 
@@ -84,6 +99,16 @@ class DCSLModel(nn.Module):
         """f(s, z, s') = <phi(s, z), psi(s')>, broadcasting over leading axes."""
         return jnp.sum(self.skill_state_rep(obs, z) * self.state_rep(next_obs), -1)
 
+    def target_heads(self, latent, z):
+        """(O(h), T(h, z)): the two sub-networks L_target applies to h_t, in one call so
+        that cfg.fused_heads can run them as one stacked MLP."""
+        return self.obs_decoder(latent), self.target_predictor(latent, z)
+
+    def contrastive_reps(self, obs, z, next_obs):
+        """(phi(s, z), psi(s')) for inputs of the same batch shape, in one call so that
+        cfg.fused_heads can run them as one stacked MLP."""
+        return self.skill_state_rep(obs, z), self.state_rep(next_obs)
+
     def __call__(self, key_states, obs, z):
         """Touches every sub-network once (used only by init)."""
         h = self.state_encoder(obs)
@@ -100,9 +125,78 @@ def init_params(rng: jax.Array, cfg) -> dict:
     return model.init(rng, key_states, obs, z)
 
 
+def uses_fast_path(cfg) -> bool:
+    """Whether `apply` runs `_fast_apply` (any speed switch on) rather than the modules."""
+    return cfg.fused_lstm or cfg.fused_heads or cfg.matmul_dtype != "float32"
+
+
 def apply(cfg, params, method: str, *args):
     """`apply(cfg, params, "similarity", s, z, s2)`: one sub-network of the model."""
+    if uses_fast_path(cfg):
+        return _fast_apply(cfg, params["params"], method, *args)
     return DCSLModel(cfg).apply(params, *args, method=getattr(DCSLModel, method))
+
+
+def _fast_apply(cfg, p: dict, method: str, *args):
+    """DCSLModel's methods as pure functions of its parameter dict `p` (see the module
+    docstring): the same functions, computed with dcsl_jax/nets.py's fast paths."""
+    dtype = cfg.matmul_dtype
+    cat = lambda *xs: jnp.concatenate(xs, -1)
+    layers = lambda name: nets.mlp_layers(p[name])
+    mlp = lambda name, x, act="elu": nets.mlp_forward(layers(name), x, act, dtype)
+    lstm = lambda cell, seq: nets.lstm_last_hidden(cell, seq, dtype, hoist=cfg.fused_lstm)
+
+    def head(name, x):                                 # GaussianHead: MLP, split, clip
+        y = nets.mlp_forward(nets.mlp_layers(p[name]["mlp"]), x, "elu", dtype)
+        mean, log_std = jnp.split(y, 2, axis=-1)
+        return mean, jnp.clip(log_std, cfg.log_std_min, cfg.log_std_max)
+
+    def skill_encoder(key_states):
+        if cfg.skill_encoder == "lstm":
+            features = lstm(p["key_state_lstm"]["cell"], key_states)
+        else:
+            features = key_states.reshape(key_states.shape[:-2] + (-1,))
+        return head("skill_encoder_head", features)
+
+    def state_encoder(obs):
+        if cfg.state_encoder == "lstm_cell":
+            return lstm(p["state_encoder_cell"], obs[..., None, :])
+        return mlp("state_encoder_mlp", obs)
+
+    skill_state_rep = lambda obs, z: mlp("skill_state_rep_mlp", cat(obs, z), "relu")
+    state_rep = lambda obs: mlp("state_rep_mlp", obs, "relu")
+    obs_decoder = lambda latent: mlp("obs_decoder_mlp", latent)
+    target_predictor = lambda latent, z: mlp("target_predictor_mlp", cat(latent, z))
+
+    def target_heads(latent, z):
+        if not cfg.fused_heads:
+            return obs_decoder(latent), target_predictor(latent, z)
+        return tuple(nets.stacked_mlp([(layers("obs_decoder_mlp"), latent),
+                                       (layers("target_predictor_mlp"), cat(latent, z))],
+                                      "elu", dtype))
+
+    def contrastive_reps(obs, z, next_obs):
+        if not cfg.fused_heads:
+            return skill_state_rep(obs, z), state_rep(next_obs)
+        return tuple(nets.stacked_mlp([(layers("skill_state_rep_mlp"), cat(obs, z)),
+                                       (layers("state_rep_mlp"), next_obs)], "relu", dtype))
+
+    methods = {
+        "skill_encoder": skill_encoder,
+        "skill_decoder": lambda obs, z: head("skill_decoder_head", cat(obs, z)),
+        "skill_prior": lambda obs: head("skill_prior_head", obs),
+        "skill_state_rep": skill_state_rep,
+        "state_rep": state_rep,
+        "state_encoder": state_encoder,
+        "obs_decoder": obs_decoder,
+        "target_predictor": target_predictor,
+        "similarity": lambda obs, z, nxt: jnp.sum(skill_state_rep(obs, z) * state_rep(nxt), -1),
+        "target_heads": target_heads,
+        "contrastive_reps": contrastive_reps,
+    }
+    if method not in methods:
+        raise ValueError(f"unknown DCSLModel method {method!r}")
+    return methods[method](*args)
 
 
 def predicted_target_state(cfg, params, obs, z):
