@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, Callable, Optional
 
 import jax
+import numpy as np
 
 
 class RunDirError(ValueError):
@@ -94,15 +95,19 @@ class MetricsLog:
 
     def append(self, row: dict) -> None:
         self.rows.append(row)
-        if self.path is None:
-            return
-        fields = list(dict.fromkeys(k for r in self.rows for k in r))
-        tmp = self.path.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(self.rows)
-        os.replace(tmp, self.path)
+        if self.path is not None:
+            write_csv(self.path, self.rows)
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    """rows as a CSV (header: every key in first-seen order), replaced atomically."""
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
 
 
 def chunk_plan(start: int, total: int, chunk: int, boundary: int) -> list[int]:
@@ -114,6 +119,34 @@ def chunk_plan(start: int, total: int, chunk: int, boundary: int) -> list[int]:
         plan.append(n)
         s += n
     return plan
+
+
+def seed_row(metrics: dict) -> dict:
+    """One metrics row of a seed sweep: `<key>` the mean over seeds, and with more than
+    one seed `<key>_std` and per-seed columns `<key>/s<k>` (k = position in the sweep).
+    A single value (no seed axis) gives just `<key>`."""
+    row = {}
+    for key, values in jax.device_get(metrics).items():
+        values = np.atleast_1d(np.asarray(values, np.float64))
+        row[key] = float(values.mean())
+        if values.size > 1:
+            row[f"{key}_std"] = float(values.std())
+            row.update({f"{key}/s{k}": float(v) for k, v in enumerate(values)})
+    return row
+
+
+def seed_slice(row: dict, k: int, shared: tuple[str, ...] = ()) -> dict:
+    """Seed k's own row out of a `seed_row` (a metrics.csv row, values maybe strings):
+    its `<key>/s<k>` columns under their plain names, plus the `shared` columns (those
+    without a seed axis, e.g. the count and the wall clock)."""
+    out = {}
+    for key, value in row.items():
+        name, sep, index = key.rpartition("/s")
+        if key in shared:
+            out[key] = value
+        elif sep and index == str(k):
+            out[name] = float(value)
+    return out
 
 
 def run(stage: Stage, run_dir=None, *, resume: bool = False, progress: bool = True,
@@ -181,4 +214,4 @@ def run(stage: Stage, run_dir=None, *, resume: bool = False, progress: bool = Tr
 
 
 __all__ = ["Stage", "RunDirError", "MetricsLog", "run", "chunk_plan", "prepare_run_dir",
-           "write_atomic"]
+           "write_atomic", "write_csv", "seed_row", "seed_slice"]

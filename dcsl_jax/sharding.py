@@ -123,6 +123,31 @@ def seed_vmap(fn, mesh: Optional[Mesh] = None, in_axes=0):
                                  out_specs=P(AXIS), check_vma=False))
 
 
+def seed_init(init, keys, mesh: Optional[Mesh] = None, *shared):
+    """The initial state of a seed sweep and its checkpoint restore target:
+    `(make, target)` with `make()` = `init(key_k, *shared)` stacked over `keys` [S, 2]
+    and `target()` its ShapeDtypeStructs carrying the shardings a checkpoint restores
+    into (`runner.Stage.target`). `shared` (e.g. a dataset) has no seed axis.
+
+    With a mesh of several devices the state is born sharded over "seeds" (no copy on
+    one device first), `shared` replicated, and the target is on this mesh (so a sweep
+    saved on 4 devices resumes on 2 or on one). Else everything lives on the first
+    device, committed to it like a state restored from a checkpoint, so a resumed run
+    hits the same compiled programs (jit keys on committedness: else one more compile).
+    Raises on an uneven split."""
+    init_all = seed_vmap(init, mesh, in_axes=(0,) + (None,) * len(shared))
+    if mesh is not None and mesh.size > 1:
+        check_even(keys.shape[0], mesh)
+        keys, shared = shard_seeds(keys, mesh), replicate(shared, mesh)
+        return (lambda: init_all(keys, *shared),
+                lambda: on_mesh(jax.eval_shape(init_all, keys, *shared), mesh))
+    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return (lambda: jax.device_put(init_all(keys, *shared), jax.devices()[0]),
+            lambda: jax.tree_util.tree_map(
+                lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=one),
+                jax.eval_shape(init_all, keys, *shared)))
+
+
 def on_mesh(abstract, mesh: Mesh):
     """ShapeDtypeStructs of a seed-stacked tree carrying its seed shardings on `mesh`: the
     target a checkpoint restores into (Orbax then reads each device's slice), whatever
@@ -168,5 +193,5 @@ def initialize_distributed(num_processes: Optional[int] = None,
 
 
 __all__ = ["AXIS", "seed_mesh", "mesh_size", "check_devices", "check_even",
-           "seed_shardings", "shard_seeds", "replicate", "seed_vmap", "on_mesh",
+           "seed_shardings", "shard_seeds", "replicate", "seed_vmap", "seed_init", "on_mesh",
            "distributed_env", "initialize_distributed"]

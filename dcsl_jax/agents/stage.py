@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dcsl_jax.runner import seed_row as _row   # per-seed columns <key>/s<k>
 from dcsl_jax.agents.downstream import (DownstreamConfig, make_evaluate, make_train,
                                         prior_policy, random_policy)
 from dcsl_jax.skills import SkillSet
@@ -38,18 +39,6 @@ def references(dcfg: DownstreamConfig, skills: SkillSet, env=None) -> dict:
     return out
 
 
-def _row(metrics: dict) -> dict:
-    """Per-seed columns `<key>/s<k>` and their mean / std over seeds."""
-    row = {}
-    for key, values in jax.device_get(metrics).items():
-        values = np.atleast_1d(np.asarray(values, np.float64))
-        row[key] = float(values.mean())
-        if values.size > 1:
-            row[f"{key}_std"] = float(values.std())
-            row.update({f"{key}/s{k}": float(v) for k, v in enumerate(values)})
-    return row
-
-
 def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     """The downstream sweep as a runner Stage. With dcfg.devices asking for more than one
     device, the seed axis of the state (and of the metrics) lives on a 1-D mesh
@@ -59,29 +48,10 @@ def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None):
     from dcsl_jax.runner import Stage
     from dcsl_jax import sharding
     init, chunk, _ = make_train(dcfg, skills, env)
-    keys = seed_keys(dcfg)
     mesh = sharding.seed_mesh(dcfg.devices) if dcfg.devices is not None else None
-    if mesh is not None and mesh.size > 1:
-        sharding.check_even(dcfg.seeds, mesh)
-        init_all = sharding.seed_vmap(init, mesh)
-        chunk_all = sharding.seed_vmap(chunk, mesh, in_axes=(0, None))
-        keys = sharding.shard_seeds(keys, mesh)
-        init_committed = lambda: init_all(keys)
-        # jax.eval_shape drops shardings: restore into this mesh explicitly
-        target = lambda: sharding.on_mesh(jax.eval_shape(init_all, keys), mesh)
-    else:
-        mesh = None
-        init_all = jax.jit(jax.vmap(init))
-        chunk_all = jax.jit(jax.vmap(chunk, in_axes=(0, None)))
-        # committed to the device like a state restored from a checkpoint, so a resumed
-        # run hits the same compiled chunk (jit keys on committedness: else one more
-        # compile)
-        init_committed = lambda: jax.device_put(init_all(keys), jax.devices()[0])
-        # a checkpoint (from any mesh) restores whole onto that device
-        one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        target = lambda: jax.tree_util.tree_map(
-            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=one),
-            jax.eval_shape(init_all, keys))
+    mesh = mesh if mesh is not None and mesh.size > 1 else None
+    init_committed, target = sharding.seed_init(init, seed_keys(dcfg), mesh)
+    chunk_all = sharding.seed_vmap(chunk, mesh, in_axes=(0, None))
     num_devices = mesh.size if mesh is not None else 1
 
     def advance(state, n):
