@@ -49,8 +49,15 @@ def _parser() -> argparse.ArgumentParser:
     ex = sub.add_parser("extract", help="learn skills and relabel their lengths")
     ex.add_argument("--env", default=DEFAULT_PRESET, choices=presets, help="preset")
     ex.add_argument("--steps", type=int, help="training steps (preset: 100000)")
-    ex.add_argument("--seed", type=int, default=0)
-    ex.add_argument("--run", type=Path, help="run directory (default runs/<env>-s<seed>)")
+    ex.add_argument("--seed", type=int, default=0, help="seed (first seed of a sweep)")
+    ex.add_argument("--seeds", type=int, default=1,
+                    help="seeds seed..seed+n-1 in one vmapped program sharing the dataset "
+                         "(per-seed results in <run>/seed_<s>/)")
+    ex.add_argument("--devices", type=_devices,
+                    help="split the seeds over 'all' local devices or N of them (seeds "
+                         "must be a multiple; default: one device)")
+    ex.add_argument("--run", type=Path, help="run directory (default runs/<env>-s<seed>, "
+                    "a sweep runs/<env>-s<first>-<last>)")
     ex.add_argument("--dataset", type=Path,
                     help="a D4RL .hdf5 file or Minari dataset folder (default: the preset's "
                          "generated dataset, made on first use)")
@@ -108,8 +115,10 @@ def _extract(args) -> int:
     if args.steps is not None:
         overrides["steps"] = args.steps
     cfg = get_config(args.env, seed=args.seed, **overrides)
-    run_dir = args.run or Path("runs") / f"{cfg.env}-s{cfg.seed}"
-    _, summary = extract(cfg, run_dir, dataset_path=args.dataset, data_dir=args.data_dir,
+    last = f"-{cfg.seed + args.seeds - 1}" if args.seeds > 1 else ""
+    run_dir = args.run or Path("runs") / f"{cfg.env}-s{cfg.seed}{last}"
+    _, summary = extract(cfg, run_dir, seeds=args.seeds, devices=args.devices,
+                         dataset_path=args.dataset, data_dir=args.data_dir,
                          resume=args.resume, progress=not args.no_progress)
     print(format_summary(summary))
     return 0

@@ -10,9 +10,11 @@ the same compiled scan with the surplus steps masked out (no recompile).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
+import json
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -151,40 +153,152 @@ def sweep_extract(cfg: Config, dataset: Dataset, keys: jax.Array, mesh=None):
 # ====================================================================== the stage
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "skill_lengths.png",
              "training_curves.png", "skill_lengths.npy", "summary.txt")
+SWEEP_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.txt", "summary.json")
+SHARED_COLUMNS = ("step", "steps_per_s", "wall_s")   # metrics.csv columns without a seed axis
 
 
-def make_stage(cfg: Config, dataset: Dataset) -> "Stage":
+def seed_config(cfg: Config, k: int) -> Config:
+    """The Config of seed k of a sweep that starts at cfg.seed (its single-seed run)."""
+    return dataclasses.replace(cfg, seed=cfg.seed + k)
+
+
+def sweep_json(cfg: Config, seeds: int, devices) -> str:
+    """config.json of a sweep: the first seed's Config plus `seeds` and `devices`
+    (Config.from_json ignores both, so it reads back the first seed's Config)."""
+    return json.dumps({**json.loads(cfg.to_json()), "seeds": seeds, "devices": devices},
+                      indent=2, sort_keys=True)
+
+
+def sweep_mesh(seeds: int, devices=None):
+    """The seed mesh of a sweep of `seeds` over `devices` (None: one device), or None when
+    that is one device. Raises before anything runs when seeds < 1 or the seeds do not
+    split evenly (sharding.check_even's message)."""
+    from dcsl_jax import sharding
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"seeds must be an int >= 1, got {seeds!r}")
+    if devices is None:
+        return None
+    mesh = sharding.seed_mesh(devices)
+    sharding.check_even(seeds, mesh)
+    return mesh if mesh.size > 1 else None
+
+
+class SweepPrograms(NamedTuple):
+    """The jitted programs of an extraction Stage of `seeds` seeds (sweep_programs)."""
+    seeds: int
+    mesh: Any                 # the seed mesh, None on one device
+    data: Dataset             # the dataset as the programs take it (replicated on a mesh)
+    init: Callable            # () -> the initial state
+    target: Optional[Callable]  # () -> the checkpoint restore target (None: eval_shape)
+    chunk: Callable           # (state, data, n) -> (state, metrics)
+    relabel: Callable         # (state, data) -> state
+    stats: Callable           # (lengths, data) -> length summary
+
+
+def sweep_programs(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None) -> SweepPrograms:
+    """seeds = 1: today's single-seed programs (`train_chunk`, `relabel_state`,
+    `lengths_summary`; no seed axis). seeds = n: the same maths vmapped over a leading
+    seed axis (sharding.seed_vmap: one `jit(vmap(...))`, on a mesh `shard_map`ped),
+    seed k keyed `PRNGKey(cfg.seed + k)`, the dataset shared (an argument, not a
+    program constant). Raises on an uneven split of the seeds over `devices`."""
+    from dcsl_jax import sharding
+    mesh = sweep_mesh(seeds, devices)
+    if seeds == 1:
+        return SweepPrograms(
+            1, None, dataset, lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset),
+            None, lambda state, d, n: train_chunk(state, d, cfg, n),
+            lambda state, d: relabel_state(state, d, cfg), lengths_summary)
+    data = sharding.replicate(dataset, mesh) if mesh is not None else dataset
+    keys = jnp.stack([jax.random.PRNGKey(cfg.seed + k) for k in range(seeds)])
+    init, target = sharding.seed_init(lambda key, d: init_train_state(key, cfg, d),
+                                      keys, mesh, data)
+    return SweepPrograms(
+        seeds, mesh, data, init, target,
+        sharding.seed_vmap(lambda state, d, n: _train_chunk(state, d, cfg, n), mesh,
+                           in_axes=(0, None, None)),
+        sharding.seed_vmap(lambda state, d: state.replace(
+            lengths=relabel(state.params, d, state.lengths, cfg)), mesh, in_axes=(0, None)),
+        sharding.seed_vmap(lambda lengths, d: length_stats(lengths, valid_starts(d, lengths)),
+                           mesh, in_axes=(0, None)))
+
+
+def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
+               programs: Optional[SweepPrograms] = None) -> "Stage":
     """Skill extraction as a runner Stage: chunks of cfg.chunk_steps updates, a relabel
-    after every chunk that ends on a multiple of cfg.relabel_every."""
-    from dcsl_jax.runner import Stage
+    after every chunk that ends on a multiple of cfg.relabel_every.
+
+    seeds = 1: the state is one TrainState (today's run, files and numbers). seeds = n:
+    seed k (k = 0..n-1) is the single-seed run with `seed = cfg.seed + k`; the state is a
+    TrainState with a leading seed axis, advanced by one `jit(vmap(chunk))` over the one
+    dataset on the device (each seed its own params, Adam state, lengths, PRNG stream;
+    the relabel and the length summary vmapped the same way); metrics rows carry
+    `<key>/s<k>` columns and the mean / std over seeds (runner.seed_row); checkpoints hold
+    the seed axis. With `devices` ("all" or N, seeds a multiple) the seed axis is split
+    over a device mesh (sharding.seed_vmap / seed_init: dataset replicated, a checkpoint
+    restores into the current mesh, so `devices` may change on resume).
+
+    Host work between chunks (the issue's single-seed lever): the lengths only change at
+    a relabel, so their summary (mean, percentiles over valid starts: a sort of all N
+    lengths) is computed after a relabel and at a run's first chunk (start or resume) and
+    reused in between. The cache is keyed by the step of the lengths' last change
+    (0 or the last multiple of relabel_every), which fixes them for this stage's
+    deterministic run, so it is never stale, even when the stage runs twice.
+
+    `programs`: `sweep_programs(cfg, dataset, seeds, devices)` built already (of these
+    same arguments), so a caller that also runs them directly (bench/) compiles once.
+    """
+    from dcsl_jax.runner import Stage, seed_row, seed_slice
+    progs = programs or sweep_programs(cfg, dataset, seeds, devices)
+    seeds, mesh, data = progs.seeds, progs.mesh, progs.data
+    count = lambda state: int(np.asarray(state.step).reshape(-1)[0])
+    cache = {}
+
+    def lengths_row(state, step):
+        changed = step // cfg.relabel_every * cfg.relabel_every if cfg.use_relabel else 0
+        if cache.get("at") != changed:
+            cache.update(at=changed, row=seed_row(progs.stats(state.lengths, data)))
+        return cache["row"]
 
     def advance(state, n):
-        state, metrics = train_chunk(state, dataset, cfg, jnp.int32(n))
-        if cfg.use_relabel and int(state.step) % cfg.relabel_every == 0:
-            state = relabel_state(state, dataset, cfg)
-        row = {k: float(v) for k, v in jax.device_get(metrics).items()}
-        row.update({k: float(v) for k, v in
-                    jax.device_get(lengths_summary(state.lengths, dataset)).items()})
-        return state, row
+        state, metrics = progs.chunk(state, data, jnp.int32(n))
+        step = count(state)
+        if cfg.use_relabel and step % cfg.relabel_every == 0:
+            state = progs.relabel(state, data)
+        return state, {**seed_row(metrics), **lengths_row(state, step)}
 
     def finish(state, rows, run_dir, first_chunk_s):
-        summary = _summarize(cfg, state, dataset, rows, first_chunk_s, run_dir)
+        if seeds == 1:
+            return _finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s)
+        host = jax.device_get(state)
+        per_seed = []
+        for k in range(seeds):
+            seed_dir = run_dir / f"seed_{cfg.seed + k}" if run_dir else None
+            if seed_dir:
+                seed_dir.mkdir(exist_ok=True)
+            per_seed.append(_finish_one(
+                seed_config(cfg, k), jax.tree_util.tree_map(lambda x: x[k], host), dataset,
+                [seed_slice(r, k, SHARED_COLUMNS) for r in rows], seed_dir, first_chunk_s,
+                sweep=(run_dir, k)))
+        summary = _sweep_summary(cfg, per_seed, mesh.size if mesh else 1, run_dir)
         if run_dir:
-            _write_artifacts(run_dir, cfg, state, dataset, rows, summary)
+            (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
         return summary
 
-    return Stage(name=f"extract {cfg.env}", config_json=cfg.to_json(), total=cfg.steps,
-                 chunk=cfg.chunk_steps,
-                 init=lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset),
-                 advance=advance, count=lambda state: int(state.step), finish=finish,
-                 checkpoint_every=cfg.checkpoint_every, keep_checkpoints=cfg.keep_checkpoints,
-                 unit="step", may_change=("steps",), run_files=RUN_FILES,
+    sweep = seeds > 1
+    return Stage(name=f"extract {cfg.env}" + (f" x{seeds} seeds" if sweep else ""),
+                 config_json=sweep_json(cfg, seeds, devices) if sweep else cfg.to_json(),
+                 total=cfg.steps, chunk=cfg.chunk_steps, init=progs.init, advance=advance,
+                 count=count, finish=finish, checkpoint_every=cfg.checkpoint_every,
+                 keep_checkpoints=cfg.keep_checkpoints, unit="step", target=progs.target,
+                 may_change=("steps", "devices") if sweep else ("steps",),
+                 run_files=SWEEP_FILES if sweep else RUN_FILES,
                  postfix=lambda row: {"loss": f"{row['loss_total']:.3f}",
                                       "H": f"{row['H_mean']:.1f}"})
 
 
-def extract(cfg: Config, run_dir=None, *, dataset: Optional[Dataset] = None,
-            dataset_path=None, data_dir=None, resume: bool = False, progress: bool = True,
+def extract(cfg: Config, run_dir=None, *, seeds: int = 1, devices=None,
+            dataset: Optional[Dataset] = None, dataset_path=None, data_dir=None,
+            resume: bool = False, progress: bool = True,
             on_chunk: Optional[Callable[[int, TrainState], None]] = None):
     """Run skill extraction for cfg.steps updates; returns (final TrainState, summary dict).
 
@@ -194,14 +308,60 @@ def extract(cfg: Config, run_dir=None, *, dataset: Optional[Dataset] = None,
     continues from the latest checkpoint in run_dir and ends bit-identical to an
     uninterrupted run. `on_chunk(step, state)` is called after every chunk (tests use it
     to interrupt a run).
+
+    `seeds` > 1: a sweep of seeds cfg.seed .. cfg.seed + seeds - 1 in one vmapped program
+    (make_stage); the state has a leading seed axis; run_dir holds the sweep's
+    config.json, metrics.csv (per-seed columns), checkpoints and summary, and
+    `seed_<s>/` every seed's own config.json, metrics.csv, skill_lengths.png/.npy,
+    training_curves.png, summary.txt/.json (`SkillSet.load(run_dir / "seed_<s>")`).
+    `devices` ("all" or N) splits the seeds over local devices; an uneven split is
+    refused before the dataset is loaded.
     """
     from dcsl_jax.data import load_dataset
     from dcsl_jax.runner import run
 
+    sweep_mesh(seeds, devices)     # fail before loading (or generating) the dataset
     if dataset is None:
         dataset = load_dataset(dataset_path, cfg, data_dir=data_dir, progress=progress)
-    return run(make_stage(cfg, dataset), run_dir, resume=resume, progress=progress,
-               on_chunk=on_chunk)
+    return run(make_stage(cfg, dataset, seeds, devices), run_dir, resume=resume,
+               progress=progress, on_chunk=on_chunk)
+
+
+def _finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s, sweep=None) -> dict:
+    """One seed's summary, and with run_dir its artifacts (and, for seed k of a sweep,
+    `sweep=(sweep run_dir, k)`: its config.json, metrics.csv and summary.json, which the
+    runner writes for a single run)."""
+    summary = _summarize(cfg, state, dataset, rows, first_chunk_s, run_dir)
+    if sweep is not None:
+        summary["sweep"] = {"run_dir": str(sweep[0]) if sweep[0] else None, "index": sweep[1]}
+    if run_dir:
+        from dcsl_jax.runner import write_atomic, write_csv
+        if sweep is not None:
+            write_atomic(run_dir / "config.json", cfg.to_json())
+            write_csv(run_dir / "metrics.csv", rows)
+            write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
+        _write_artifacts(run_dir, cfg, state, dataset, rows, summary)
+    return summary
+
+
+def _sweep_summary(cfg, per_seed: list, num_devices: int, run_dir) -> dict:
+    """The sweep's summary: every number of the per-seed summaries as mean / std /
+    per-seed list."""
+    spread = lambda values: {"mean": float(np.mean(values)), "std": float(np.std(values)),
+                             "per_seed": [float(v) for v in values]}
+    first = per_seed[0]
+    return {"env": cfg.env, "seeds": len(per_seed),
+            "seed_list": [cfg.seed + k for k in range(len(per_seed))],
+            "devices": num_devices, "steps": first["steps"],
+            "dataset_size": first["dataset_size"],
+            "final": {k: spread([s["final"][k] for s in per_seed]) for k in first["final"]},
+            "lengths": {k: spread([s["lengths"][k] for s in per_seed])
+                        for k in first["lengths"]},
+            "steps_per_s": first["steps_per_s"],
+            "seed_steps_per_s": len(per_seed) * first["steps_per_s"],
+            "first_chunk_s": first["first_chunk_s"], "device": first["device"],
+            "run_dir": str(run_dir) if run_dir else None,
+            "seed_dirs": [s["run_dir"] for s in per_seed] if run_dir else None}
 
 
 def _summarize(cfg, state, dataset, rows, compile_s, run_dir) -> dict:
@@ -228,6 +388,8 @@ def _write_artifacts(run_dir: Path, cfg, state, dataset, rows, summary) -> None:
 
 
 def format_summary(summary: dict) -> str:
+    if "seeds" in summary:
+        return _format_sweep(summary)
     L = summary["lengths"]
     lines = [f"DCSL skill extraction — {summary['env']}  ({summary['device']})",
              f"  steps {summary['steps']}, dataset {summary['dataset_size']} transitions, "
@@ -237,7 +399,31 @@ def format_summary(summary: dict) -> str:
              f"  skill length H over {int(L['valid_starts'])} valid starts: mean {L['H_mean']:.2f}, "
              f"p5 {L['H_p5']:.0f}, median {L['H_p50']:.0f}, p95 {L['H_p95']:.0f}, "
              f"range [{L['H_min']:.0f}, {L['H_max']:.0f}]"]
-    if summary.get("run_dir"):
+    sweep = summary.get("sweep")
+    if summary.get("run_dir") and sweep:
+        lines.append(f"  run directory: {summary['run_dir']} (position {sweep['index']} in the "
+                     f"sweep {sweep['run_dir']}, whose checkpoints/ hold every seed)")
+    elif summary.get("run_dir"):
         lines.append(f"  run directory: {summary['run_dir']} (config.json, metrics.csv, "
                      "checkpoints/, skill_lengths.png, training_curves.png, summary.txt)")
+    return "\n".join(lines)
+
+
+def _format_sweep(summary: dict) -> str:
+    pm = lambda d, f=".4f": f"{d['mean']:{f}} ± {d['std']:{f}}"
+    L, seeds = summary["lengths"], summary["seed_list"]
+    lines = [f"DCSL skill extraction — {summary['env']}, {summary['seeds']} seeds "
+             f"{seeds[0]}..{seeds[-1]} on {summary['devices']} device(s)  ({summary['device']})",
+             f"  steps {summary['steps']} per seed, dataset {summary['dataset_size']} "
+             f"transitions, {summary['seed_steps_per_s']:.0f} seed-steps/s "
+             f"({summary['steps_per_s']:.0f} steps/s; first chunk incl. compile "
+             f"{(summary['first_chunk_s'] or 0):.1f} s)",
+             "  final losses (mean ± std over seeds): "
+             + ", ".join(f"{k} {pm(v)}" for k, v in summary["final"].items()),
+             f"  skill length H: mean {pm(L['H_mean'], '.2f')}, median "
+             f"{pm(L['H_p50'], '.1f')}, per seed {[round(v, 2) for v in L['H_mean']['per_seed']]}"]
+    if summary.get("run_dir"):
+        lines.append(f"  run directory: {summary['run_dir']} (config.json, metrics.csv with "
+                     "per-seed columns <key>/s<k>, checkpoints/ with the seed axis, summary.txt; "
+                     f"seed_<s>/ per seed: {', '.join(Path(d).name for d in summary['seed_dirs'])})")
     return "\n".join(lines)

@@ -21,10 +21,13 @@ Decisions the paper leaves open:
     termination threshold stays in the units the paper states.
 
 Built from an extraction run directory (`SkillSet.load(run_dir)`, Orbax, no dataset
-needed) or from a TrainState in memory (`SkillSet.from_state(cfg, state)`).
+needed; one seed of a sweep: `SkillSet.load(run_dir, seed=s)` or
+`SkillSet.load(run_dir / "seed_<s>")`) or from a TrainState in memory
+(`SkillSet.from_state(cfg, state)`).
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Optional
 
@@ -53,15 +56,41 @@ class SkillSet(struct.PyTreeNode):
                    decoder=_check_decoder(decoder))
 
     @classmethod
-    def load(cls, run_dir, step: Optional[int] = None, decoder: str = "mean") -> "SkillSet":
-        """From an extraction run directory (its config.json and latest checkpoint)."""
+    def load(cls, run_dir, step: Optional[int] = None, decoder: str = "mean",
+             seed: Optional[int] = None) -> "SkillSet":
+        """From an extraction run directory (its config.json and latest checkpoint).
+
+        A seed sweep (`extract --seeds n`: config.json has "seeds", the checkpoint a
+        leading seed axis) needs `seed=` (one of the sweep's seeds, cfg.seed ..
+        cfg.seed + n - 1), or is named by one seed's folder `<run>/seed_<s>`; a single
+        run takes `seed=` only as its own seed."""
+        import json
+
+        import numpy as np
+
         from dcsl_jax import checkpoint as ckpt
         run_dir = Path(run_dir)
         config_file = run_dir / "config.json"
         if not config_file.exists():
             raise FileNotFoundError(f"{run_dir}: not an extraction run (no config.json)")
+        raw = json.loads(config_file.read_text())
         cfg = Config.from_json(config_file.read_text())
+        if not (run_dir / "checkpoints").exists() and (run_dir.parent / "checkpoints").exists() \
+                and "seeds" in json.loads((run_dir.parent / "config.json").read_text()):
+            if seed is not None and seed != cfg.seed:   # <run>/seed_<s>: seed s of the sweep
+                raise ValueError(f"{run_dir} holds seed {cfg.seed}, not seed {seed}")
+            return cls.load(run_dir.parent, step, decoder, seed=cfg.seed)
+        seeds = raw.get("seeds", 1)
+        first = cfg.seed
+        if seeds > 1 and seed is None:
+            raise ValueError(f"{run_dir} is a sweep of {seeds} seeds ({first}..{first + seeds - 1}): "
+                             f"pass seed=<s> or load {run_dir}/seed_<s>")
+        if seed is not None and not first <= seed < first + seeds:
+            raise ValueError(f"{run_dir} holds seed(s) {first}..{first + seeds - 1}, not {seed}")
         saved = ckpt.load_tree(run_dir / "checkpoints", step)
+        if seeds > 1:   # every leaf of a sweep's state has the seed axis first
+            saved = jax.tree_util.tree_map(lambda x: np.asarray(x)[seed - first], saved)
+            cfg = dataclasses.replace(cfg, seed=seed)
         params = jax.tree_util.tree_map(jnp.asarray, saved["params"])
         norm = saved.get("obs_norm")
         shift, scale = (None, None) if not norm else (jnp.asarray(norm["mean"]),
