@@ -1,0 +1,253 @@
+"""Seed sweeps of the extraction under the runner (issue #14): `extract(..., seeds=n)`,
+`python -m dcsl_jax extract --seeds n`, per-seed artifacts, SkillSet.load of one seed,
+and the cached length summary of the single-seed stage."""
+import csv
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from dcsl_jax.data.d4rl import write_d4rl
+from dcsl_jax.extract import extract
+from dcsl_jax.relabel import length_stats
+from dcsl_jax.data.dataset import valid_starts
+from dcsl_jax.runner import RunDirError
+from dcsl_jax.skills import SkillSet
+from tests.conftest import TINY, random_arrays, tiny_config
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN_CFG = dict(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)   # relabels at 10, 20
+LOSSES = ("loss_total", "bc_nll", "nce", "loss_target", "grad_norm")
+H_COLUMNS = ("H_mean", "H_p5", "H_p50", "H_p95", "H_min", "H_max", "valid_starts")
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+class Killed(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, dataset):
+    """A 2-seed sweep (seeds 0, 1), the two single-seed runs, and the sweep killed after
+    step 15 then resumed. Single run 0 records its lengths after every chunk."""
+    tmp = tmp_path_factory.mktemp("sweep")
+    cfg = tiny_config(**RUN_CFG)
+    sweep, summary = extract(cfg, tmp / "sweep", seeds=2, dataset=dataset, progress=False)
+    seen = []
+    single = [extract(cfg, tmp / "single0", dataset=dataset, progress=False,
+                      on_chunk=lambda step, s: seen.append(np.asarray(s.lengths)))[0],
+              extract(dataclasses.replace(cfg, seed=1), None, dataset=dataset,
+                      progress=False)[0]]
+
+    def kill_at_15(step, state):
+        if step == 15:
+            raise Killed()
+    with pytest.raises(Killed):
+        extract(cfg, tmp / "cut", seeds=2, dataset=dataset, progress=False, on_chunk=kill_at_15)
+    saved = sorted(int(s) for s in os.listdir(tmp / "cut" / "checkpoints"))
+    resumed, _ = extract(cfg, tmp / "cut", seeds=2, dataset=dataset, progress=False,
+                         resume=True)
+    return dict(tmp=tmp, cfg=cfg, sweep=sweep, summary=summary, single=single,
+                single_lengths=seen, cut_saved=saved, resumed=resumed)
+
+
+def test_seed_k_of_a_sweep_equals_the_single_seed_run(runs):
+    """Params to float tolerance: the sweep runs the vmapped program (batched matmuls,
+    another reduction order on XLA:CPU: ~1e-6 apart after 20 steps), the single run the
+    unbatched one. Lengths exactly: they are integers from thresholding similarities, so
+    those ~1e-7 differences would have to straddle eps to change one (they do not here)."""
+    sweep, single = runs["sweep"], runs["single"]
+    assert np.asarray(sweep.step).tolist() == [20, 20]
+    for k in (0, 1):
+        for a, b in zip(_leaves(sweep), _leaves(single[k])):
+            np.testing.assert_allclose(a[k], b, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(sweep.lengths)[k], single[k].lengths)
+    first = _leaves(sweep.params)[0]
+    assert not np.allclose(first[0], first[1])                 # the seeds differ
+    assert not np.array_equal(*np.asarray(sweep.lengths))       # ... and so do their lengths
+
+
+def test_sweep_run_directory_and_per_seed_artifacts(runs):
+    run, cfg = runs["tmp"] / "sweep", runs["cfg"]
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["seeds"] == 2 and saved["devices"] is None and saved["seed"] == 0
+    assert sorted(os.listdir(run / "checkpoints")) == ["10", "20"]
+    rows = _rows(run / "metrics.csv")
+    assert [r["step"] for r in rows] == ["5", "10", "15", "20"]
+    for col in ("loss_total", "loss_total_std", "loss_total/s0", "loss_total/s1", "H_mean/s1"):
+        assert col in rows[0], col
+    single_rows = _rows(runs["tmp"] / "single0" / "metrics.csv")
+    for k in (0, 1):
+        seed_dir = run / f"seed_{k}"
+        for name in ("config.json", "metrics.csv", "skill_lengths.png", "skill_lengths.npy",
+                     "training_curves.png", "summary.txt", "summary.json"):
+            assert (seed_dir / name).stat().st_size > 0, (k, name)
+        assert json.loads((seed_dir / "config.json").read_text()) == json.loads(
+            dataclasses.replace(cfg, seed=k).to_json())
+        np.testing.assert_array_equal(np.load(seed_dir / "skill_lengths.npy"),
+                                      np.asarray(runs["sweep"].lengths)[k])
+        own = _rows(seed_dir / "metrics.csv")
+        assert list(own[0]) == list(single_rows[0])            # a single run's columns
+        assert [float(r["loss_total"]) for r in own] == [float(r[f"loss_total/s{k}"])
+                                                          for r in rows]
+        assert json.loads((seed_dir / "summary.json").read_text())["steps"] == 20
+    for a, b in zip(_rows(run / "seed_0" / "metrics.csv"), single_rows):   # seed 0 = single 0
+        for col in LOSSES + H_COLUMNS:
+            assert abs(float(a[col]) - float(b[col])) <= 1e-4 * (1 + abs(float(b[col]))), col
+    summary = runs["summary"]
+    assert summary["seeds"] == 2 and summary["seed_list"] == [0, 1]
+    assert len(summary["final"]["loss_total"]["per_seed"]) == 2
+    assert json.loads((run / "summary.json").read_text())["seeds"] == 2
+    assert "2 seeds" in (run / "summary.txt").read_text()
+
+
+def test_sweep_kill_and_resume_ends_equal_to_the_uninterrupted_one(runs):
+    assert runs["cut_saved"][-1] == 15                  # the interrupted state was kept
+    resumed, full = runs["resumed"], runs["sweep"]
+    for a, b in zip(_leaves(resumed), _leaves(full)):   # same compiled programs: bit-equal
+        np.testing.assert_array_equal(a, b)
+    rows = _rows(runs["tmp"] / "cut" / "metrics.csv")
+    assert [r["step"] for r in rows] == ["5", "10", "15", "20"]
+    assert rows[-1] == {**_rows(runs["tmp"] / "sweep" / "metrics.csv")[-1],
+                        "steps_per_s": rows[-1]["steps_per_s"], "wall_s": rows[-1]["wall_s"]}
+
+
+def test_skillset_loads_one_seed_of_a_sweep(runs):
+    run, sweep = runs["tmp"] / "sweep", runs["sweep"]
+    by_arg, by_dir = SkillSet.load(run, seed=1), SkillSet.load(run / "seed_1")
+    for skills in (by_arg, by_dir):
+        assert skills.cfg.seed == 1
+        for a, b in zip(_leaves(skills.params), _leaves(sweep.params)):
+            np.testing.assert_array_equal(a, b[1])
+    with pytest.raises(ValueError, match="sweep of 2 seeds"):
+        SkillSet.load(run)
+    with pytest.raises(ValueError, match="not 5"):
+        SkillSet.load(run, seed=5)
+    single = SkillSet.load(runs["tmp"] / "single0")          # a single run: as before
+    for a, b in zip(_leaves(single.params), _leaves(runs["single"][0].params)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_length_summary_is_cached_between_relabels_and_still_exact(runs, dataset):
+    """The single-seed stage sorts the lengths only after a relabel (and at the start);
+    every row's H columns still equal the summary of that chunk's lengths."""
+    rows = _rows(runs["tmp"] / "single0" / "metrics.csv")
+    chunk_lengths = runs["single_lengths"]
+    assert len(rows) == len(chunk_lengths) == 4
+    assert not np.array_equal(chunk_lengths[0], chunk_lengths[1])    # relabeled at 10
+    np.testing.assert_array_equal(chunk_lengths[1], chunk_lengths[2])
+    for row, lengths in zip(rows, chunk_lengths):
+        stats = length_stats(lengths, valid_starts(dataset, lengths))
+        for col in H_COLUMNS:
+            assert float(row[col]) == float(stats[col]), col
+
+
+def test_changing_the_seed_count_on_resume_is_refused(runs, dataset):
+    with pytest.raises(RunDirError, match="differs in seeds"):
+        extract(runs["cfg"], runs["tmp"] / "sweep", seeds=3, dataset=dataset,
+                progress=False, resume=True)
+
+
+# ------------------------------------------------------------------ CLI, Makefile, devices
+def _env(**extra):
+    """The subprocess environment: CPU, and this session's XLA cache (the CLI sweep below
+    compiles the fixture's programs again: loads instead of compiles)."""
+    return {"JAX_PLATFORMS": "cpu", "MPLBACKEND": "Agg", "PATH": "/usr/bin:/bin",
+            "HOME": "/tmp", "PYTHONPATH": str(ROOT),
+            "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or "",
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1", **extra}
+
+
+def _cli(*args, **env):
+    return subprocess.run([sys.executable, "-m", "dcsl_jax", "extract", *args], cwd=ROOT,
+                          text=True, capture_output=True, env=_env(**env), timeout=900)
+
+
+def _sets(**extra):
+    return [a for k, v in {**TINY, **extra}.items() for a in ("--set", f"{k}={v!r}")]
+
+
+def test_cli_sweep_end_to_end(runs, tmp_path):
+    data = write_d4rl(tmp_path / "mine.hdf5", random_arrays(), {})   # the fixture's data
+    run = tmp_path / "run"
+    out = _cli("--dataset", str(data), "--run", str(run), "--seeds", "2", "--no-progress",
+               *_sets(**RUN_CFG))
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "2 seeds 0..1" in out.stdout and "seed_0, seed_1" in out.stdout
+    for k in (0, 1):
+        assert (run / f"seed_{k}" / "skill_lengths.png").exists()
+        np.testing.assert_array_equal(np.load(run / f"seed_{k}" / "skill_lengths.npy"),
+                                      np.asarray(runs["sweep"].lengths)[k])
+
+
+def test_makefile_passes_seeds_and_devices():
+    out = subprocess.run(["make", "-n", "extract", "SEEDS=5", "DEVICES=all", "SEED=3"],
+                         cwd=ROOT, text=True, capture_output=True, timeout=60)
+    line = out.stdout.replace("\\\n", " ")
+    assert out.returncode == 0, out.stderr
+    assert "dcsl_jax extract" in line and "--seed 3" in line
+    assert "--seeds 5" in line and "--devices all" in line
+
+
+def test_uneven_seeds_over_devices_is_refused_before_anything_runs(tmp_path):
+    run = tmp_path / "run"
+    out = _cli("--seeds", "3", "--devices", "all", "--run", str(run), "--no-progress",
+               "--dataset", str(tmp_path / "never-read.hdf5"),
+               XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    assert out.returncode == 2, out.stderr
+    assert "3 seeds cannot be split evenly over 4 devices" in out.stderr
+    assert "Traceback" not in out.stderr and not run.exists()
+
+
+SHARDED = """
+import json, sys
+import jax, numpy as np
+jax.config.update("jax_disable_most_optimizations", True)   # compile time: tiny programs
+from dcsl_jax.data.dataset import from_arrays
+from dcsl_jax.extract import extract
+from tests.conftest import random_arrays, tiny_config
+cfg = tiny_config(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)
+dataset = from_arrays(random_arrays())
+seen = {}
+def kill(step, state):
+    if step == 15:
+        seen["devices"] = sorted({x.sharding.num_devices for x in jax.tree_util.tree_leaves(state)})
+        raise KeyboardInterrupt
+try:
+    extract(cfg, RUN, seeds=2, devices=2, dataset=dataset, progress=False, on_chunk=kill)
+except KeyboardInterrupt:
+    pass
+state, _ = extract(cfg, RUN, seeds=2, dataset=dataset, progress=False, resume=True)
+print(json.dumps({"devices": seen["devices"],
+                  "final": [np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(state)]}))
+"""
+
+
+def test_sweep_split_over_two_devices_resumes_on_one(runs, tmp_path):
+    """devices=2 (forced CPU devices): every leaf of the state lives on both devices (one
+    seed each); killed at step 15 and resumed on one device it ends where the one-device
+    sweep does (to float tolerance: the subprocess compiles with optimizations off)."""
+    script = tmp_path / "sharded.py"
+    script.write_text(SHARDED.replace("RUN", repr(str(tmp_path / "run"))))
+    out = subprocess.run([sys.executable, str(script)], cwd=ROOT, text=True,
+                         capture_output=True, timeout=900,
+                         env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["devices"] == [2]
+    for a, b in zip(got["final"], _leaves(runs["sweep"])):
+        np.testing.assert_allclose(np.asarray(a, np.float64), b, rtol=1e-4, atol=1e-4)
