@@ -78,9 +78,17 @@ def test_losses_metrics_and_gradients_equal_the_default(params, batch, cfg, swit
     _close(want_grads, got_grads, rtol=1e-4, atol=1e-6)    # the same parameter tree
 
 
-def test_a_train_chunk_with_every_same_math_switch_gives_the_same_params(dataset, cfg):
+READINGS = dict(target_encoder="ema", target_ema_every=1, target_reduction="mean",
+                obs_norm=True, bc_loss="mse")
+
+
+@pytest.mark.parametrize("readings", [{}, READINGS], ids=["default", "ema-norm-mse"])
+def test_a_train_chunk_with_every_same_math_switch_gives_the_same_params(dataset, cfg,
+                                                                         readings):
     """fused_lstm + fused_heads + flat_params (the chunk carries one flat vector): the same
-    params, Adam state and metrics; and the fused program has fewer matmuls."""
+    params, Adam state, EMA target and metrics -- also with the readings switches on (the
+    EMA blends the unravelled params); and the fused program has fewer matmuls."""
+    cfg = dataclasses.replace(cfg, **readings)
     fast = dataclasses.replace(cfg, fused_lstm=True, fused_heads=True, flat_params=True)
     state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
     n = jnp.int32(cfg.chunk_steps)
@@ -93,6 +101,7 @@ def test_a_train_chunk_with_every_same_math_switch_gives_the_same_params(dataset
     assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
     _close(want.params, got.params, rtol=1e-4, atol=1e-5)
     _close(want.opt_state, got.opt_state, rtol=1e-4, atol=1e-6)
+    _close(want.target_params, got.target_params, rtol=1e-4, atol=1e-5)
     _close(want_m, got_m, rtol=1e-4, atol=1e-5)
     assert int(got.step) == cfg.chunk_steps
     assert counts[1]["matmuls"] < counts[0]["matmuls"]
