@@ -70,6 +70,22 @@ class Config:
     use_contrastive: bool = True          # False = no L_contrastive ("w/o sim")
     num_key_states: int = 4               # 4 in the paper; 10 in its key-state ablation
 
+    # --- lengths (issue #14): contrastive negatives, NCE temperature, relabel stats -----
+    # Same-episode negatives (losses.py, data/dataset.py): M states of the window's own
+    # episode beyond it, s_{t+H_t-1+k} with k ~ U{1..episode_negative_gap}, masked where
+    # that leaves the episode. 0 = off (only in-batch negatives: the paper's "states of
+    # other skill trajectories", read as the other windows' s_{t+b}).
+    episode_negatives: int = 0
+    episode_negative_gap: int = 30
+    # NCE logits f / tau (1.0 = the paper's plain f). Relabel compares the same logit to eps.
+    nce_temperature: float = 1.0
+    # f(s, z, s'): "dot" = <phi, psi> (the paper); "cosine" = <phi, psi> / (|phi| |psi|).
+    similarity: str = "dot"
+    # Relabel statistics (relabel.relabel_stats): a fixed probe of starts, f looked at
+    # for alpha = 1..relabel_probe_horizon (the first alpha with f <= eps).
+    relabel_probe: int = 2048
+    relabel_probe_horizon: int = 120
+
     # --- engineering ---------------------------------------------------------------------
     seed: int = 0
     # Train steps per jitted host call (one lax.scan). Results do not depend on it: the
@@ -107,6 +123,17 @@ class Config:
             problems.append(f"generator_backend must be None or one of {BACKENDS}")
         if any(d < 0 or d >= self.obs_dim for d in self.termination_dims):
             problems.append("termination_dims must index the observation")
+        # --- lengths (issue #14)
+        if self.episode_negatives < 0:
+            problems.append("episode_negatives must be >= 0 (0 = in-batch negatives only)")
+        if self.episode_negative_gap < 1:
+            problems.append("episode_negative_gap must be >= 1 (k ~ U{1..gap} steps past the window)")
+        if not self.nce_temperature > 0:
+            problems.append("nce_temperature must be > 0")
+        if self.similarity not in ("dot", "cosine"):
+            problems.append("similarity must be 'dot' or 'cosine'")
+        if self.relabel_probe < 1 or self.relabel_probe_horizon < 1:
+            problems.append("relabel_probe and relabel_probe_horizon must be >= 1")
         if problems:
             raise ValueError("invalid Config: " + "; ".join(problems))
 

@@ -25,7 +25,7 @@ from dcsl_jax.data.dataset import (Dataset, initial_lengths, sample_batch, start
                                    valid_starts)
 from dcsl_jax.losses import total_loss
 from dcsl_jax.model import init_params
-from dcsl_jax.relabel import length_stats, relabel
+from dcsl_jax.relabel import length_stats, make_probe, relabel, relabel_stats
 
 
 class TrainState(struct.PyTreeNode):
@@ -100,9 +100,9 @@ def relabel_state(state: TrainState, dataset: Dataset, cfg: Config) -> TrainStat
     return state.replace(lengths=relabel(state.params, dataset, state.lengths, cfg))
 
 
-@jax.jit
-def lengths_summary(lengths, dataset: Dataset) -> dict:
-    return length_stats(lengths, valid_starts(dataset, lengths))
+@functools.partial(jax.jit, static_argnames="cfg")
+def lengths_summary(lengths, dataset: Dataset, cfg: Config) -> dict:
+    return length_stats(lengths, valid_starts(dataset, lengths), cfg)
 
 
 def make_extract(cfg: Config, dataset: Dataset):
@@ -150,27 +150,44 @@ def sweep_extract(cfg: Config, dataset: Dataset, keys: jax.Array, mesh=None):
 
 # ====================================================================== the stage
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "skill_lengths.png",
-             "training_curves.png", "skill_lengths.npy", "summary.txt")
+             "training_curves.png", "skill_lengths.npy", "summary.txt", "relabels.jsonl",
+             "skill_lengths_history.png", "lengths_along_trajectories.png")
 
 
-def make_stage(cfg: Config, dataset: Dataset) -> "Stage":
+def relabel_with_stats(state: TrainState, dataset: Dataset, cfg: Config, probe, log):
+    """relabel_state plus its statistics (relabel.relabel_stats on `probe`) recorded in
+    `log` (relabel_log.RelabelLog); returns (state, the metrics.csv scalars)."""
+    before = state.lengths
+    state = relabel_state(state, dataset, cfg)
+    stats = relabel_stats(state.params, dataset, before, state.lengths, probe, cfg)
+    return state, log.record(int(state.step), stats, cfg)
+
+
+def make_stage(cfg: Config, dataset: Dataset, run_dir=None) -> "Stage":
     """Skill extraction as a runner Stage: chunks of cfg.chunk_steps updates, a relabel
-    after every chunk that ends on a multiple of cfg.relabel_every."""
+    after every chunk that ends on a multiple of cfg.relabel_every, its statistics in
+    <run_dir>/relabels.jsonl (kept in memory without a run_dir)."""
+    from dcsl_jax.relabel_log import RelabelLog
     from dcsl_jax.runner import Stage
 
+    log = RelabelLog(Path(run_dir) / "relabels.jsonl" if run_dir is not None else None)
+    probe = make_probe(dataset, cfg)
+
     def advance(state, n):
+        log.start(int(state.step))
         state, metrics = train_chunk(state, dataset, cfg, jnp.int32(n))
-        if cfg.use_relabel and int(state.step) % cfg.relabel_every == 0:
-            state = relabel_state(state, dataset, cfg)
         row = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        if cfg.use_relabel and int(state.step) % cfg.relabel_every == 0:
+            state, stats = relabel_with_stats(state, dataset, cfg, probe, log)
+            row.update(stats)
         row.update({k: float(v) for k, v in
-                    jax.device_get(lengths_summary(state.lengths, dataset)).items()})
+                    jax.device_get(lengths_summary(state.lengths, dataset, cfg)).items()})
         return state, row
 
     def finish(state, rows, run_dir, first_chunk_s):
         summary = _summarize(cfg, state, dataset, rows, first_chunk_s, run_dir)
         if run_dir:
-            _write_artifacts(run_dir, cfg, state, dataset, rows, summary)
+            _write_artifacts(run_dir, cfg, state, dataset, rows, summary, log.records)
         return summary
 
     return Stage(name=f"extract {cfg.env}", config_json=cfg.to_json(), total=cfg.steps,
@@ -200,12 +217,13 @@ def extract(cfg: Config, run_dir=None, *, dataset: Optional[Dataset] = None,
 
     if dataset is None:
         dataset = load_dataset(dataset_path, cfg, data_dir=data_dir, progress=progress)
-    return run(make_stage(cfg, dataset), run_dir, resume=resume, progress=progress,
+    return run(make_stage(cfg, dataset, run_dir), run_dir, resume=resume, progress=progress,
                on_chunk=on_chunk)
 
 
 def _summarize(cfg, state, dataset, rows, compile_s, run_dir) -> dict:
-    stats = {k: float(v) for k, v in jax.device_get(lengths_summary(state.lengths, dataset)).items()}
+    stats = {k: float(v) for k, v in
+             jax.device_get(lengths_summary(state.lengths, dataset, cfg)).items()}
     last = rows[-1] if rows else {}
     timed = [float(r["steps_per_s"]) for r in rows[1:]] or [float(last.get("steps_per_s", 0))]
     return {"env": cfg.env, "steps": int(state.step), "dataset_size": int(dataset.size),
@@ -217,13 +235,18 @@ def _summarize(cfg, state, dataset, rows, compile_s, run_dir) -> dict:
             "run_dir": str(run_dir) if run_dir else None}
 
 
-def _write_artifacts(run_dir: Path, cfg, state, dataset, rows, summary) -> None:
-    from dcsl_jax.plots import plot_skill_lengths, plot_training_curves
+def _write_artifacts(run_dir: Path, cfg, state, dataset, rows, summary, relabels) -> None:
+    from dcsl_jax.plots import (plot_lengths_along_trajectories, plot_length_history,
+                                plot_skill_lengths, plot_training_curves)
     lengths = np.asarray(state.lengths)
     valid = np.asarray(valid_starts(dataset, state.lengths))
     np.save(run_dir / "skill_lengths.npy", lengths)
     plot_skill_lengths(lengths[valid], cfg, run_dir / "skill_lengths.png")
     plot_training_curves(rows, cfg, run_dir / "training_curves.png")
+    plot_length_history(relabels, cfg, run_dir / "skill_lengths_history.png")
+    plot_lengths_along_trajectories(np.asarray(dataset.observations),
+                                    np.asarray(dataset.episode_end), lengths, valid, cfg,
+                                    run_dir / "lengths_along_trajectories.png")
     (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
 
 

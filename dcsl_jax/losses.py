@@ -17,7 +17,13 @@ Decisions the paper leaves open:
   * KL terms of tanh-Gaussians are the closed-form KL of the pre-tanh Gaussians (tanh is a
     bijection, KL is invariant under it). The skill prior is fitted to sg(q) (eq. 2).
   * Negatives (eq. 3) are in-batch: for window i, the positive states s_{t_j+b_j} of the
-    other windows j != i, i.e. states of other skills' trajectories.
+    other windows j != i, i.e. states of other skills' trajectories. With
+    cfg.episode_negatives = M > 0, also M states of window i's own episode past its end
+    (data.dataset.episode_negative_index); the negative term is the mean over all valid
+    negatives of the row (B - 1 in-batch + the unmasked episode ones).
+  * The logit is f / cfg.nce_temperature (1 = the paper's f); cfg.similarity = "cosine"
+    uses unit-length phi and psi (f in [-1, 1], the logit in [-1/tau, 1/tau]). Relabel
+    compares the same logit with eps (relabel.py), so eps is a log-odds threshold.
   * ||.||^2 is the squared L2 norm summed over dimensions, averaged over the batch.
   * E(s_{t+H}) is not stop-gradded (the paper writes none); cfg.target_stop_grad=True adds it.
 """
@@ -74,30 +80,71 @@ def embedding_terms(params, batch: SkillBatch, skill: Skill, cfg):
 
 
 # ---------------------------------------------------------------- L_contrastive
+def _unit(x: jax.Array, cfg) -> jax.Array:
+    if cfg.similarity == "cosine":
+        return x * jax.lax.rsqrt(jnp.maximum(jnp.sum(x * x, -1, keepdims=True), 1e-12))
+    return x
+
+
+def phi_logit_rep(params, obs: jax.Array, z: jax.Array, cfg) -> jax.Array:
+    """phi(s, z) as the logits use it: unit length for "cosine", divided by tau, so that
+    <phi_logit_rep, psi_logit_rep> is the NCE logit (relabel uses the same two)."""
+    phi = _unit(apply(cfg, params, "skill_state_rep", obs, z), cfg)
+    return phi if cfg.nce_temperature == 1.0 else phi / cfg.nce_temperature
+
+
+def psi_logit_rep(params, obs: jax.Array, cfg) -> jax.Array:
+    """psi(s') as the logits use it (unit length for "cosine")."""
+    return _unit(apply(cfg, params, "state_rep", obs), cfg)
+
+
 def contrastive_logits(params, batch: SkillBatch, skill: Skill, cfg) -> jax.Array:
-    """[B, B] f(s_t^i, z^i, s^j): the diagonal holds positives, the rest negatives."""
-    phi = apply(cfg, params, "skill_state_rep", batch.key_states[:, 0], skill.z)
-    psi = apply(cfg, params, "state_rep", batch.positive_state)
-    return phi @ psi.T
+    """[B, B] logits f(s_t^i, z^i, s^j) / tau: the diagonal holds positives, the rest negatives."""
+    phi = phi_logit_rep(params, batch.key_states[:, 0], skill.z, cfg)
+    return phi @ psi_logit_rep(params, batch.positive_state, cfg).T
 
 
-def nce_binary_loss(logits: jax.Array) -> jax.Array:
-    """-log s(f_ii) - mean_{j != i} log(1 - s(f_ij)), averaged over rows i."""
+def episode_negative_logits(params, batch: SkillBatch, skill: Skill, cfg) -> jax.Array:
+    """[B, M] logits of window i against its own same-episode negatives."""
+    phi = phi_logit_rep(params, batch.key_states[:, 0], skill.z, cfg)
+    return jnp.einsum("br,bmr->bm", phi, psi_logit_rep(params, batch.negative_states, cfg))
+
+
+def nce_binary_loss(logits: jax.Array, extra: jax.Array | None = None,
+                    extra_mask: jax.Array | None = None) -> jax.Array:
+    """-log s(f_ii) - mean over row i's negatives of log(1 - s(f)), averaged over rows i.
+
+    Row i's negatives are f_ij, j != i, and (if given) the extra logits [B, M] where
+    extra_mask [B, M] is 1: mean over (B - 1 + sum_m extra_mask) negatives.
+    """
     b = logits.shape[0]
     eye = jnp.eye(b, dtype=bool)
     positive = -jax.nn.log_sigmoid(jnp.diagonal(logits))
-    negative = -jnp.sum(jnp.where(eye, 0.0, jax.nn.log_sigmoid(-logits)), -1) / (b - 1)
-    return jnp.mean(positive + negative)
+    in_batch = jnp.sum(jnp.where(eye, 0.0, jax.nn.log_sigmoid(-logits)), -1)
+    if extra is None:
+        return jnp.mean(positive + -in_batch / (b - 1))
+    more = jnp.sum(extra_mask * jax.nn.log_sigmoid(-extra), -1)
+    return jnp.mean(positive - (in_batch + more) / (b - 1 + jnp.sum(extra_mask, -1)))
 
 
 def contrastive_terms(params, batch: SkillBatch, skill: Skill, cfg):
     logits = contrastive_logits(params, batch, skill, cfg)
     eye = jnp.eye(logits.shape[0], dtype=bool)
-    nce = nce_binary_loss(logits)
-    metrics = {"nce": nce,
-               "sim_positive": jnp.mean(jnp.diagonal(logits)),
+    metrics = {"sim_positive": jnp.mean(jnp.diagonal(logits)),
                "sim_negative": jnp.sum(jnp.where(eye, 0.0, logits)) / jnp.sum(~eye),
                "contrastive_acc": jnp.mean(jnp.argmax(logits, -1) == jnp.arange(logits.shape[0]))}
+    if cfg.episode_negatives > 0:
+        extra, mask = episode_negative_logits(params, batch, skill, cfg), batch.negative_mask
+        nce = nce_binary_loss(logits, extra, mask)
+        count = jnp.maximum(jnp.sum(mask), 1.0)
+        # the positive against its own episode's negatives: does f rank s_{t+b} first?
+        beats = jnp.all((extra < jnp.diagonal(logits)[:, None]) | (mask == 0), -1)
+        metrics.update(sim_episode_negative=jnp.sum(mask * extra) / count,
+                       episode_negative_acc=jnp.mean(beats),
+                       episode_negative_valid=jnp.mean(mask))
+    else:
+        nce = nce_binary_loss(logits)
+    metrics["nce"] = nce
     weight = cfg.lambda_cl if cfg.use_contrastive else 0.0
     return weight * nce, metrics
 

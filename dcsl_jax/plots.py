@@ -76,3 +76,146 @@ def plot_learning_curves(rows: list[dict], refs: dict, dcfg, path: Path) -> None
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_length_history(records: list[dict], cfg, path: Path) -> None:
+    """The relabels of a run (relabels.jsonl records, relabel_log.to_record): the length
+    histogram after each relabel (fraction of valid starts per H, one line per relabel,
+    later = lighter), the median f(s_t, z_t, s_{t+alpha}) against alpha on the probe
+    (relabel cuts at the first alpha with f <= eps), and mean H / fractions at delta_max
+    and delta_min against the step."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4), dpi=110)
+    if not records:
+        for ax in axes:
+            ax.text(0.5, 0.5, "no relabel in this run", ha="center", va="center")
+            ax.set_axis_off()
+    else:
+        colors = plt.cm.viridis(np.linspace(0.0, 0.9, len(records)))
+        ax = axes[0]
+        for rec, color in zip(records, colors):
+            count = np.asarray(rec["hist"]["count"], float)
+            ax.plot(rec["hist"]["H"], count / max(count.sum(), 1.0), color=color, marker=".",
+                    label=f"step {rec['step']}")
+        ax.axvline(cfg.init_length, color="tab:red", ls="--", lw=1, label=f"initial H={cfg.init_length}")
+        ax.set_xlabel("skill length H_t")
+        ax.set_ylabel("fraction of valid starts")
+        ax.set_title("length histogram after each relabel", fontsize=9)
+        ax.legend(fontsize=7, ncol=2)
+        ax = axes[1]
+        for rec, color in zip(records, colors):
+            prof = rec["f_profile"]
+            q50 = np.array([np.nan if v is None else v for v in prof["q50"]], float)
+            ax.plot(prof["alpha"], q50, color=color, label=f"step {rec['step']}")
+        last = records[-1]["f_profile"]
+        lo = np.array([np.nan if v is None else v for v in last["q25"]], float)
+        hi = np.array([np.nan if v is None else v for v in last["q75"]], float)
+        ax.fill_between(last["alpha"], lo, hi, color=colors[-1], alpha=0.2, label="25-75 % (last)")
+        ax.axhline(cfg.eps, color="k", lw=1, label=f"eps = {cfg.eps:g}")
+        ax.axvline(cfg.delta_max, color="tab:red", ls=":", lw=1, label="delta_max")
+        ax.set_xscale("log")
+        ax.set_xlabel("alpha (steps after s_t)")
+        ax.set_ylabel("logit f(s_t, z_t, s_t+alpha)")
+        ax.set_title("median f on the probe (z_t from the lengths before the relabel)", fontsize=9)
+        ax.legend(fontsize=7)
+        ax = axes[2]
+        steps = [r["step"] for r in records]
+        ax.plot(steps, [r["lengths"]["H_mean"] for r in records], marker="o", label="mean H")
+        ax.plot(steps, [r["lengths"]["H_p50"] for r in records], marker=".", label="median H")
+        ax.set_ylim(cfg.delta_min - 1, cfg.delta_max + 1)
+        ax.set_xlabel("step")
+        ax.set_ylabel("H")
+        twin = ax.twinx()
+        twin.plot(steps, [r["lengths"]["frac_at_max"] for r in records], color="tab:red",
+                  ls="--", marker="^", label="frac at delta_max")
+        twin.plot(steps, [r["lengths"]["frac_at_min"] for r in records], color="tab:purple",
+                  ls="--", marker="v", label="frac at delta_min")
+        twin.set_ylim(0, 1)
+        twin.set_ylabel("fraction of valid starts")
+        ax.legend(loc="upper left", fontsize=7)
+        twin.legend(loc="upper right", fontsize=7)
+        ax.set_title("lengths over relabels", fontsize=9)
+    fig.suptitle(f"{cfg.env}: skill lengths at every relabel", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def trajectory_view(env: str) -> str:
+    """How lengths_along_trajectories draws an env: "maze" (the (x, y) path, obs dims 0, 1),
+    "manipulation" (H_t against time with Meta-World's gripper / hand and object height,
+    obs dims 3 / 2, 6) or "time" (H_t against time)."""
+    if env.startswith(("pointmaze", "antmaze")):
+        return "maze"
+    if env.startswith(("pickplace", "peginsert")):
+        return "manipulation"
+    return "time"
+
+
+# Meta-World's observation: [hand xyz, gripper opening, obj xyz, obj quat, ...]
+_MANIPULATION_DIMS = {"gripper opening (3)": 3, "hand z (2)": 2, "object z (6)": 6}
+
+
+def trajectory_episodes(episode_end: np.ndarray, count: int = 4) -> list[tuple[int, int]]:
+    """(first, last) index of `count` episodes spread over the dataset (at 20 %..95 % of
+    the episode list: for Meta-World RP that is from noisy to near-expert episodes)."""
+    ends = np.unique(np.asarray(episode_end))
+    firsts = np.concatenate([[0], ends[:-1] + 1])
+    picks = np.unique(np.round(np.linspace(0.2, 0.95, count) * (len(ends) - 1)).astype(int))
+    return [(int(firsts[i]), int(ends[i])) for i in picks]
+
+
+def plot_lengths_along_trajectories(observations: np.ndarray, episode_end: np.ndarray,
+                                    lengths: np.ndarray, valid: np.ndarray, cfg,
+                                    path: Path) -> None:
+    """Relabeled H_t along a few episodes (trajectory_episodes): for mazes the (x, y) path
+    coloured by H_t; for Meta-World H_t against time with the gripper opening, hand and
+    object height (grasp / transport / release phases); otherwise H_t against time.
+    Starts that cannot hold a skill (episode end) are grey."""
+    plt = _pyplot()
+    view = trajectory_view(cfg.env)
+    episodes = trajectory_episodes(episode_end)
+    cols = 2
+    rows = -(-len(episodes) // cols)
+    size = (11, 4.8 * rows) if view == "maze" else (13, 3.2 * rows)
+    fig, axes = plt.subplots(rows, cols, figsize=size, dpi=110, squeeze=False)
+    norm = plt.Normalize(cfg.delta_min, cfg.delta_max)
+    for ax, (first, last) in zip(axes.flat, episodes):
+        t = np.arange(first, last + 1)
+        h, ok = lengths[t].astype(float), valid[t]
+        if view == "maze":
+            xy = observations[t][:, :2]
+            ax.plot(xy[:, 0], xy[:, 1], color="0.8", lw=0.8, zorder=1)
+            ax.scatter(xy[~ok, 0], xy[~ok, 1], s=4, color="0.6", zorder=2)
+            sc = ax.scatter(xy[ok, 0], xy[ok, 1], c=h[ok], cmap="viridis", norm=norm, s=6,
+                            zorder=3)
+            ax.scatter(xy[:1, 0], xy[:1, 1], marker="*", s=80, color="tab:red", zorder=4,
+                       label="episode start")
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.set_xlabel("x (obs 0)", fontsize=8)
+            ax.set_ylabel("y (obs 1)", fontsize=8)
+            ax.legend(fontsize=7, loc="best")
+            fig.colorbar(sc, ax=ax, label="H_t", shrink=0.8)
+        else:
+            steps = t - first
+            ax.step(steps, np.where(ok, h, np.nan), where="post", color="tab:blue", lw=1.2,
+                    label="H_t")
+            ax.set_ylim(cfg.delta_min - 1, cfg.delta_max + 1)
+            ax.set_ylabel("H_t", color="tab:blue", fontsize=8)
+            ax.set_xlabel("step in episode", fontsize=8)
+            if view == "manipulation":
+                twin = ax.twinx()
+                for (name, dim), color in zip(_MANIPULATION_DIMS.items(),
+                                              ("tab:orange", "tab:gray", "tab:green")):
+                    if dim < observations.shape[1]:
+                        twin.plot(steps, observations[t, dim], color=color, lw=0.9, label=name)
+                twin.set_ylabel("obs value", fontsize=8)
+                twin.legend(fontsize=7, loc="upper right")
+        ax.set_title(f"episode steps {first}..{last}", fontsize=9)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(episodes):]:
+        ax.set_axis_off()
+    fig.suptitle(f"{cfg.env}: relabeled skill lengths along trajectories", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

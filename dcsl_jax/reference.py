@@ -64,7 +64,11 @@ class NumpyModel:
         return _mlp(self.p["state_rep_mlp"], s, "relu")
 
     def similarity(self, s, z, s_next):
-        return float(self.phi(s, z) @ self.psi(s_next))
+        """The NCE logit: <phi, psi> / tau, with unit phi, psi for cfg.similarity="cosine"."""
+        phi, psi = self.phi(s, z), self.psi(s_next)
+        if self.cfg.similarity == "cosine":
+            phi, psi = phi / np.linalg.norm(phi), psi / np.linalg.norm(psi)
+        return float(phi @ psi) / self.cfg.nce_temperature
 
 
 def episode_bounds(timeouts):

@@ -4,6 +4,11 @@
 
 clipped to [delta_min, delta_max] and to what t's episode has left (s_{t+H'} must exist).
 
+"f" is the NCE logit the loss trains (losses.phi_logit_rep / psi_logit_rep): the paper's
+<phi, psi> by default, with cfg.similarity / cfg.nce_temperature the normalised / scaled
+one; eps is compared with that logit, i.e. it is a threshold on the log-odds the binary
+NCE classifier assigns to "s' is a positive of (s_t, z_t)".
+
 Decisions:
   * The paper's equation says "1 + max{alpha | f > eps}" and its text says "the maximum
     number of consecutive time steps where the similarity remains above eps"; its
@@ -24,11 +29,14 @@ so memory is O(chunk * delta_max * 16) beyond the dataset.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dcsl_jax.data.dataset import Dataset, even_key_offsets, steps_left
+from dcsl_jax.losses import phi_logit_rep, psi_logit_rep
 from dcsl_jax.model import apply
 
 
@@ -41,9 +49,9 @@ def _chunked(fn, n: int, chunk: int):
 
 
 def state_reps(params, observations: jax.Array, cfg) -> jax.Array:
-    """psi(s) for every state: [N, rep_dim]."""
+    """psi(s) for every state as the logits use it (losses.psi_logit_rep): [N, rep_dim]."""
     chunk = min(cfg.relabel_chunk, observations.shape[0])
-    return _chunked(lambda i: apply(cfg, params, "state_rep", observations[i]),
+    return _chunked(lambda i: psi_logit_rep(params, observations[i], cfg),
                     observations.shape[0], chunk)
 
 
@@ -66,7 +74,7 @@ def similarity_run_lengths(params, dataset: Dataset, lengths: jax.Array, left: j
     """[C] number of consecutive alpha >= 1 with f(s_t, z_t, s_{t+alpha}) > eps."""
     n = dataset.size
     z = relabel_skill(params, dataset, lengths, left, index, cfg)
-    phi = apply(cfg, params, "skill_state_rep", dataset.observations[index], z)   # [C, R]
+    phi = phi_logit_rep(params, dataset.observations[index], z, cfg)              # [C, R]
     alpha = jnp.arange(1, cfg.delta_max, dtype=jnp.int32)                        # [W-1]
     future = jnp.minimum(index[:, None] + alpha[None, :], n - 1)
     sims = jnp.einsum("cr,cwr->cw", phi, psi[future])
@@ -97,12 +105,108 @@ def relabel(params, dataset: Dataset, lengths: jax.Array, cfg) -> jax.Array:
     return clip_lengths(run, left, cfg)
 
 
-def length_stats(lengths: jax.Array, valid: jax.Array) -> dict:
-    """Mean and percentiles of H over valid starts (for metrics.csv)."""
+def masked_quantiles(x: jax.Array, mask: jax.Array, qs) -> jax.Array:
+    """Quantiles [len(qs)] of x over mask == 1 (all axes), NumPy's method="lower":
+    the sorted value at floor(q (n - 1)). NaN where the mask is empty."""
+    x, mask = jnp.ravel(x).astype(jnp.float32), jnp.ravel(mask).astype(bool)
+    count = jnp.sum(mask)
+    ordered = jnp.sort(jnp.where(mask, x, jnp.inf))
+    at = jnp.floor(jnp.asarray(qs, jnp.float32) * (jnp.maximum(count, 1) - 1)).astype(jnp.int32)
+    return jnp.where(count > 0, ordered[jnp.clip(at, 0)], jnp.nan)
+
+
+def length_stats(lengths: jax.Array, valid: jax.Array, cfg=None) -> dict:
+    """Mean and percentiles of H over valid starts (for metrics.csv); with cfg also the
+    fractions of valid starts at delta_max and at delta_min."""
     h = lengths.astype(jnp.float32)
     w = valid.astype(jnp.float32)
     count = jnp.maximum(jnp.sum(w), 1.0)
-    sorted_h = jnp.sort(jnp.where(valid, h, jnp.inf))
-    q = lambda p: sorted_h[jnp.clip(jnp.floor(p * (count - 1)).astype(jnp.int32), 0)]
-    return {"H_mean": jnp.sum(h * w) / count, "H_p5": q(0.05), "H_p50": q(0.5),
-            "H_p95": q(0.95), "H_min": q(0.0), "H_max": q(1.0), "valid_starts": jnp.sum(w)}
+    p5, p50, p95, lo, hi = masked_quantiles(h, valid, (0.05, 0.5, 0.95, 0.0, 1.0))
+    out = {"H_mean": jnp.sum(h * w) / count, "H_p5": p5, "H_p50": p50,
+           "H_p95": p95, "H_min": lo, "H_max": hi, "valid_starts": jnp.sum(w)}
+    if cfg is not None:
+        out["frac_at_max"] = jnp.sum(w * (lengths == cfg.delta_max)) / count
+        out["frac_at_min"] = jnp.sum(w * (lengths == cfg.delta_min)) / count
+    return out
+
+
+# ====================================================================== relabel statistics
+QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+PROBE_RANDOM = 8          # random states per probe start (the "random negatives")
+PROBE_SEED = 0            # the probe is the same for every run, variant and relabel
+
+
+class Probe(NamedTuple):
+    starts: jax.Array     # [P] i32 start indices with >= delta_min steps left
+    randoms: jax.Array    # [P, PROBE_RANDOM] i32 uniform dataset indices
+
+
+def make_probe(dataset: Dataset, cfg) -> Probe:
+    """cfg.relabel_probe starts (uniform with replacement over the starts that can hold a
+    skill, i.e. valid under every relabel) and PROBE_RANDOM uniform states for each, from
+    the fixed seed PROBE_SEED (NumPy, on the host: nothing to compile): every relabel, and
+    every variant of a study on the same data, looks at the same starts."""
+    rng = np.random.default_rng(PROBE_SEED)
+    end = np.asarray(dataset.episode_end)
+    (table,) = np.nonzero(end - np.arange(len(end)) >= cfg.delta_min)
+    table = table if len(table) else np.zeros(1, np.int64)
+    starts = table[rng.integers(0, len(table), cfg.relabel_probe)]
+    randoms = rng.integers(0, len(end), (cfg.relabel_probe, PROBE_RANDOM))
+    return Probe(jnp.asarray(starts, jnp.int32), jnp.asarray(randoms, jnp.int32))
+
+
+def probe_logits(params, dataset: Dataset, lengths: jax.Array, probe: Probe, cfg):
+    """What relabel sees on the probe, with z_t from `lengths` (the lengths relabel used):
+    f [P, A] at alpha = 1..A (A = cfg.relabel_probe_horizon), in_episode [P, A], and
+    f_random [P, PROBE_RANDOM] against uniform dataset states."""
+    n, left, idx = dataset.size, steps_left(dataset), probe.starts
+    z = relabel_skill(params, dataset, lengths, left, idx, cfg)
+    phi = phi_logit_rep(params, dataset.observations[idx], z, cfg)
+    alpha = jnp.arange(1, cfg.relabel_probe_horizon + 1, dtype=jnp.int32)
+    future = dataset.observations[jnp.minimum(idx[:, None] + alpha[None, :], n - 1)]
+    f = jnp.einsum("pr,par->pa", phi, psi_logit_rep(params, future, cfg))
+    f_random = jnp.einsum("pr,pkr->pk", phi,
+                          psi_logit_rep(params, dataset.observations[probe.randoms], cfg))
+    return f, alpha[None, :] <= left[idx][:, None], f_random
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def relabel_stats(params, dataset: Dataset, lengths: jax.Array, new_lengths: jax.Array,
+                  probe: Probe, cfg) -> dict:
+    """Statistics of one relabel `lengths` -> `new_lengths` (pure, jitted).
+
+    Over all valid starts of new_lengths: `hist` [delta_max - delta_min + 1] (counts of
+    H = delta_min..delta_max), and length_stats (mean, p5/p50/p95, frac_at_max/min).
+    On the probe, with z_t from `lengths` (as relabel computed it) and H = lengths[t]:
+      f_pos_b        f(s_t, z_t, s_{t+b}), b the even key offset relabel's z used
+      f_pos_window   f(s_t, z_t, s_{t+alpha}) for 1 <= alpha < H (inside the window)
+      f_neg_episode  f(s_t, z_t, s_{t+H-1+k}), 1 <= k <= episode_negative_gap, in episode
+                     (the same-episode negatives' range, whether they are switched on)
+      f_neg_random   f(s_t, z_t, s_r) for PROBE_RANDOM uniform states r
+    each as QUANTILES (method "lower"); `first_fail`: QUANTILES of the first alpha <=
+    relabel_probe_horizon with f <= eps over the probe starts that have one inside their
+    episode, and `frac_fail`: the fraction that do; `f_profile` [3, A]: the 25/50/75 %
+    quantiles of f at each alpha over the probe starts whose episode reaches it.
+    """
+    valid = new_lengths <= steps_left(dataset)
+    counts = jnp.zeros(cfg.delta_max + 1, jnp.float32).at[new_lengths].add(
+        valid.astype(jnp.float32))[cfg.delta_min:]
+    f, in_ep, f_random = probe_logits(params, dataset, lengths, probe, cfg)
+    h = lengths[probe.starts][:, None]
+    alpha = jnp.arange(1, cfg.relabel_probe_horizon + 1)[None, :]
+    offsets = jax.vmap(even_key_offsets, in_axes=(0, None))(h[:, 0], cfg.num_key_states)
+    b = offsets[:, -2]
+    f_b = jnp.take_along_axis(f, jnp.clip(b - 1, 0, f.shape[1] - 1)[:, None], 1)[:, 0]
+    fails = (f <= cfg.eps) & in_ep
+    has_fail = jnp.any(fails, -1)
+    first = jnp.argmax(fails, -1) + 1
+    q = lambda x, m: masked_quantiles(x, m, QUANTILES)
+    profile = jax.vmap(lambda col, m: masked_quantiles(col, m, (0.25, 0.5, 0.75)),
+                       in_axes=1, out_axes=1)(f, in_ep)
+    return {**length_stats(new_lengths, valid, cfg), "hist": counts,
+            "f_pos_b": q(f_b, b <= cfg.relabel_probe_horizon),
+            "f_pos_window": q(f, in_ep & (alpha < h)),
+            "f_neg_episode": q(f, in_ep & (alpha >= h) & (alpha <= h - 1 + cfg.episode_negative_gap)),
+            "f_neg_random": q(f_random, jnp.ones_like(f_random, bool)),
+            "first_fail": q(first, has_fail), "frac_fail": jnp.mean(has_fail),
+            "f_profile": profile}

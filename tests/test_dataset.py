@@ -64,3 +64,47 @@ def test_from_arrays_optional_fields(arrays):
     ds = from_arrays({k: v for k, v in arrays.items() if k != "rewards"})
     assert ds.rewards is None and ds.observations.dtype == jnp.float32
     assert ds.episode_end.dtype == jnp.int32
+
+
+def _batch(dataset, cfg, seed=0):
+    lengths = initial_lengths(dataset, cfg)
+    starts, count = start_table(valid_starts(dataset, lengths))
+    return sample_batch(jax.random.PRNGKey(seed), dataset, lengths, starts, count, cfg)
+
+
+def test_episode_negatives_lie_in_the_episode_past_the_window(dataset, arrays):
+    from tests.conftest import tiny_config
+    cfg = tiny_config(episode_negatives=8, episode_negative_gap=40, batch_size=64)
+    b = _batch(dataset, cfg)
+    idx, h = np.asarray(b.index)[:, None], np.asarray(b.length)[:, None]
+    neg, mask = np.asarray(b.negative_index), np.asarray(b.negative_mask)
+    end = np.asarray(dataset.episode_end)[idx]
+    assert neg.shape == mask.shape == (64, 8)
+    inside = mask == 1
+    assert inside.any() and (~inside).any()            # the gap of 40 overruns some episodes
+    first_out = np.broadcast_to(idx + h, neg.shape)                # s_{t+H}: first past the window
+    assert np.all(neg[inside] >= first_out[inside])
+    assert np.all(neg <= end) and np.all(neg > idx)                 # same episode, after t
+    assert np.all(neg[~inside] == np.broadcast_to(end, neg.shape)[~inside])       # clipped, masked
+    np.testing.assert_allclose(np.asarray(b.negative_states), arrays["observations"][neg])
+
+
+def test_episode_negatives_are_masked_without_room(dataset):
+    """A window ending one step before its episode's end has room for k = 1 only."""
+    from dcsl_jax.data.dataset import episode_negative_index
+    from tests.conftest import tiny_config
+    cfg = tiny_config(episode_negatives=64, episode_negative_gap=5)
+    end = int(np.asarray(dataset.episode_end)[0])
+    index, length = jnp.array([end - 6, 0]), jnp.array([6, 6])
+    neg, mask = map(np.asarray, episode_negative_index(jax.random.PRNGKey(0), dataset,
+                                                       index, length, cfg))
+    assert np.all(neg[0] == end) and 0 < mask[0].sum() < 64     # only k = 1 (s_end) is kept
+    assert np.all(mask[1] == 1) and np.all((neg[1] >= 6) & (neg[1] <= 10))
+
+
+def test_episode_negatives_off_adds_nothing_and_keep_the_windows(dataset, cfg):
+    from tests.conftest import tiny_config
+    off, on = _batch(dataset, cfg), _batch(dataset, tiny_config(episode_negatives=4))
+    assert off.negative_index is None and off.negative_states is None
+    for name in ("index", "length", "key_offsets", "positive_state", "target_state"):
+        np.testing.assert_array_equal(np.asarray(getattr(off, name)), np.asarray(getattr(on, name)))

@@ -59,12 +59,23 @@ def test_extract_writes_the_run_directory(tmp_path, dataset):
     state, summary = extract(cfg, tmp_path / "run", dataset=dataset, progress=False)
     run = tmp_path / "run"
     for name in ("config.json", "metrics.csv", "skill_lengths.png", "training_curves.png",
-                 "summary.txt", "skill_lengths.npy"):
+                 "summary.txt", "skill_lengths.npy", "skill_lengths_history.png",
+                 "lengths_along_trajectories.png"):
         assert (run / name).stat().st_size > 0, name
+    # one relabels.jsonl line per relabel (steps 10 and 20), its histogram = the lengths
+    from dcsl_jax.relabel_log import read_relabel_log
+    records = read_relabel_log(run / "relabels.jsonl")
+    assert [r["step"] for r in records] == [10, 20]
+    final = np.load(run / "skill_lengths.npy")
+    ok = final <= np.asarray(dataset.episode_end) - np.arange(dataset.size)
+    assert records[-1]["hist"]["count"] == np.bincount(final[ok], minlength=cfg.delta_max + 1)[
+        cfg.delta_min:].tolist()
+    assert len(records[0]["f"]["pos_b"]) == 5 and len(records[0]["f_profile"]["q50"]) == 120
     assert sorted(os.listdir(run / "checkpoints")) == ["10", "20"]
     header = (run / "metrics.csv").read_text().splitlines()[0].split(",")
     for col in ("step", "loss_total", "loss_embedding", "loss_contrastive", "loss_target",
-                "grad_norm", "H_mean", "H_p5", "H_p50", "H_p95", "steps_per_s"):
+                "grad_norm", "H_mean", "H_p5", "H_p50", "H_p95", "steps_per_s", "frac_at_max",
+                "frac_at_min", "f_pos_b_p50", "f_neg_random_p50", "first_fail_p50"):
         assert col in header, col
     assert len((run / "metrics.csv").read_text().splitlines()) == 1 + 4
     assert json.loads((run / "config.json").read_text())["steps"] == 20
@@ -96,6 +107,10 @@ def test_resume_after_a_kill_is_bit_identical(tmp_path, dataset):
     np.testing.assert_array_equal(full.lengths, resumed.lengths)
     rows = (tmp_path / "cut" / "metrics.csv").read_text().splitlines()[1:]
     assert [int(float(r.split(",")[0])) for r in rows] == [5, 10, 15, 20]
+    # the relabel log of the resumed run is the uninterrupted run's
+    from dcsl_jax.relabel_log import read_relabel_log
+    assert read_relabel_log(tmp_path / "cut" / "relabels.jsonl") == \
+        read_relabel_log(tmp_path / "full" / "relabels.jsonl")
 
 
 def test_occupied_run_dir_is_not_overwritten(tmp_path, dataset):

@@ -124,3 +124,80 @@ def test_predicted_target_state_has_the_observation_shape(params, batch, cfg):
     z = jnp.zeros((batch.key_states.shape[0], cfg.skill_dim))
     pred = predicted_target_state(cfg, params, batch.key_states[:, 0], z)
     assert pred.shape == batch.key_states[:, 0].shape and bool(jnp.all(jnp.isfinite(pred)))
+
+
+# ---------------------------------------------------------------- issue #14 switches
+def _np_nce(L, E=None, M=None):
+    """The binary NCE of a row-wise logit matrix in float64, one row at a time."""
+    sig = lambda x: 1 / (1 + np.exp(-x))
+    b = L.shape[0]
+    rows = []
+    for i in range(b):
+        neg = [np.log(1 - sig(L[i, j])) for j in range(b) if j != i]
+        if E is not None:
+            neg += [np.log(1 - sig(E[i, m])) for m in range(E.shape[1]) if M[i, m] == 1]
+        rows.append(-np.log(sig(L[i, i])) - np.mean(neg))
+    return np.mean(rows)
+
+
+@pytest.mark.parametrize("similarity,tau,m", [("dot", 1.0, 4), ("dot", 2.5, 0),
+                                              ("dot", 0.5, 6), ("cosine", 0.2, 4)])
+def test_nce_with_temperature_and_episode_negatives_equals_numpy(dataset, params, similarity, tau, m):
+    cfg = tiny_config(similarity=similarity, nce_temperature=tau, episode_negatives=m,
+                      episode_negative_gap=40)
+    lengths = initial_lengths(dataset, cfg)
+    starts, count = start_table(valid_starts(dataset, lengths))
+    batch = sample_batch(jax.random.PRNGKey(4), dataset, lengths, starts, count, cfg)
+    skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), cfg)
+    phi = np.asarray(apply(cfg, params, "skill_state_rep", batch.key_states[:, 0], skill.z), np.float64)
+    psi = np.asarray(apply(cfg, params, "state_rep", batch.positive_state), np.float64)
+    unit = (lambda x: x / np.linalg.norm(x, axis=-1, keepdims=True)) if similarity == "cosine" \
+        else (lambda x: x)
+    L = unit(phi) @ unit(psi).T / tau
+    E = M = None
+    if m:
+        psi_neg = np.asarray(apply(cfg, params, "state_rep", batch.negative_states), np.float64)
+        E = np.einsum("br,bmr->bm", unit(phi), unit(psi_neg)) / tau
+        M = np.asarray(batch.negative_mask)
+        assert 0 < M.sum() < M.size                      # some masked, some not
+    _, metrics = losses.contrastive_terms(params, batch, skill, cfg)
+    assert float(metrics["nce"]) == pytest.approx(_np_nce(L, E, M), rel=1e-5)
+    np.testing.assert_allclose(np.asarray(losses.contrastive_logits(params, batch, skill, cfg)),
+                               L, rtol=1e-4, atol=1e-5)
+
+
+def test_masked_episode_negatives_do_not_count(params, batch):
+    cfg = tiny_config(episode_negatives=3)
+    logits = jax.random.normal(jax.random.PRNGKey(1), (6, 6))
+    extra = jax.random.normal(jax.random.PRNGKey(2), (6, 3))
+    mask = jnp.array([[1, 0, 1]] * 6, jnp.float32)
+    got = losses.nce_binary_loss(logits, extra, mask)
+    junk = losses.nce_binary_loss(logits, extra.at[:, 1].set(40.0), mask)
+    assert float(got) == pytest.approx(float(junk), rel=1e-6)
+    none = losses.nce_binary_loss(logits, extra, jnp.zeros_like(mask))
+    assert float(none) == pytest.approx(float(losses.nce_binary_loss(logits)), rel=1e-6)
+
+
+def _todays_contrastive(params, batch, skill, cfg):
+    """The contrastive term as it was before issue #14 (in-batch negatives, plain dot)."""
+    phi = apply(cfg, params, "skill_state_rep", batch.key_states[:, 0], skill.z)
+    logits = phi @ apply(cfg, params, "state_rep", batch.positive_state).T
+    b = logits.shape[0]
+    eye = jnp.eye(b, dtype=bool)
+    positive = -jax.nn.log_sigmoid(jnp.diagonal(logits))
+    negative = -jnp.sum(jnp.where(eye, 0.0, jax.nn.log_sigmoid(-logits)), -1) / (b - 1)
+    return cfg.lambda_cl * jnp.mean(positive + negative)
+
+
+def test_switches_off_are_bit_equal_to_todays_loss(params, batch, cfg):
+    assert (cfg.episode_negatives, cfg.nce_temperature, cfg.similarity) == (0, 1.0, "dot")
+    rng = jax.random.PRNGKey(0)
+
+    today = lambda p: _todays_contrastive(p, batch, losses.encode_skill(p, batch, rng, cfg), cfg)
+    now = lambda p: losses.contrastive_loss(p, batch, rng, cfg)[0]
+    # separate programs, so XLA cannot merge the two computations into one
+    new, old = jax.jit(now)(params), jax.jit(today)(params)
+    assert np.asarray(new).tobytes() == np.asarray(old).tobytes()
+    g_new, g_old = jax.jit(jax.grad(now))(params), jax.jit(jax.grad(today))(params)
+    for a, b in zip(jax.tree_util.tree_leaves(g_new), jax.tree_util.tree_leaves(g_old)):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()

@@ -1,4 +1,6 @@
 """relabel against the NumPy loop of the paper's equation, and its invariants."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,17 +21,20 @@ def _random_lengths(seed, dataset, cfg):
     return jnp.asarray(np.where(left >= cfg.delta_min, np.minimum(h, left), cfg.delta_min), jnp.int32)
 
 
-@pytest.mark.parametrize("seed,eps_quantile", [(0, 0.3), (1, 0.5), (2, 0.8)])
-def test_relabel_equals_numpy_reference(seed, eps_quantile):
+@pytest.mark.parametrize("seed,eps_quantile,switches", [
+    (0, 0.3, {}), (1, 0.5, {}), (2, 0.8, {}),
+    (3, 0.5, {"similarity": "cosine", "nce_temperature": 0.25})])
+def test_relabel_equals_numpy_reference(seed, eps_quantile, switches):
     arrays = random_arrays(seed, n=240, episode_lengths=[37, 103, 100])
     ds = from_arrays(arrays)
-    base = tiny_config()
+    base = tiny_config(**switches)
     params = init_params(jax.random.PRNGKey(seed), base)
-    # choose eps inside the similarity range so that runs have varied lengths
-    from dcsl_jax.model import apply
+    # choose eps inside the logit range so that runs have varied lengths
+    from dcsl_jax.losses import phi_logit_rep, psi_logit_rep
     z = jnp.zeros((ds.size, base.skill_dim))
-    sims = np.asarray(apply(base, params, "similarity", ds.observations, z, ds.observations))
-    cfg = tiny_config(eps=float(np.quantile(sims, eps_quantile)))
+    sims = np.sum(np.asarray(phi_logit_rep(params, ds.observations, z, base))
+                  * np.asarray(psi_logit_rep(params, ds.observations, base)), -1)
+    cfg = tiny_config(eps=float(np.quantile(sims, eps_quantile)), **switches)
     lengths = _random_lengths(seed, ds, cfg)
     got = np.asarray(relabel(params, ds, lengths, cfg))
     want = relabel_reference(params, arrays["observations"], arrays["timeouts"], np.asarray(lengths), cfg)
@@ -96,3 +101,88 @@ def test_relabel_invariants(seed, cuts, scale):
     t = np.arange(n)
     assert np.all((h >= PROPERTY_CFG.delta_min) & (h <= PROPERTY_CFG.delta_max))
     assert np.all(t[fits] + h[fits] <= np.asarray(ds.episode_end)[fits])
+
+
+# ---------------------------------------------------------------- relabel statistics (issue #14)
+STATS_CFG = tiny_config(relabel_probe=96, relabel_probe_horizon=40, episode_negative_gap=9)
+
+
+@pytest.fixture(scope="module")
+def stats_case(dataset, params):
+    from dcsl_jax.relabel import make_probe, relabel_stats
+    from dcsl_jax.relabel import probe_logits
+    cfg = STATS_CFG
+    lengths = _random_lengths(3, dataset, cfg)
+    probe = make_probe(dataset, cfg)
+    # eps at the median logit so that some alphas fail and some pass
+    f, _, _ = probe_logits(params, dataset, lengths, probe, cfg)
+    cfg = dataclasses.replace(cfg, eps=float(np.median(np.asarray(f))))
+    new = relabel(params, dataset, lengths, cfg)
+    return cfg, lengths, new, probe, relabel_stats(params, dataset, lengths, new, probe, cfg)
+
+
+def test_relabel_stats_histogram_counts_the_valid_starts(dataset, stats_case):
+    cfg, _, new, _, stats = stats_case
+    h = np.asarray(new)
+    valid = h <= np.asarray(steps_left(dataset))
+    counts = np.asarray(stats["hist"])
+    assert counts.sum() == valid.sum() == float(stats["valid_starts"])
+    want, _ = np.histogram(h[valid], bins=np.arange(cfg.delta_min, cfg.delta_max + 2))
+    np.testing.assert_array_equal(counts, want)
+    assert float(stats["frac_at_max"]) == pytest.approx(np.mean(h[valid] == cfg.delta_max))
+    assert float(stats["frac_at_min"]) == pytest.approx(np.mean(h[valid] == cfg.delta_min))
+    assert float(stats["H_p50"]) == np.quantile(h[valid], 0.5, method="lower")
+
+
+def test_relabel_stats_f_quantiles_match_numpy(dataset, params, stats_case):
+    """f on the probe recomputed in NumPy from phi, psi and z of the model."""
+    from dcsl_jax.data.dataset import even_key_offsets
+    from dcsl_jax.model import apply
+    from dcsl_jax.relabel import PROBE_RANDOM, QUANTILES
+    cfg, lengths, _, probe, stats = stats_case
+    obs, n = np.asarray(dataset.observations), dataset.size
+    left = np.asarray(steps_left(dataset))
+    t, r = np.asarray(probe.starts), np.asarray(probe.randoms)
+    assert r.shape == (cfg.relabel_probe, PROBE_RANDOM) and np.all(left[t] >= cfg.delta_min)
+    h = np.asarray(lengths)[t]
+    offsets = np.stack([np.asarray(even_key_offsets(jnp.int32(x), cfg.num_key_states)) for x in h])
+    mean, _ = apply(cfg, params, "skill_encoder", jnp.asarray(obs[t[:, None] + offsets]))
+    z = np.tanh(np.asarray(mean))
+    phi = np.asarray(apply(cfg, params, "skill_state_rep", jnp.asarray(obs[t]), jnp.asarray(z)), np.float64)
+    psi = np.asarray(apply(cfg, params, "state_rep", dataset.observations), np.float64)
+    A = cfg.relabel_probe_horizon
+    alpha = np.arange(1, A + 1)
+    f = np.einsum("pr,par->pa", phi, psi[np.minimum(t[:, None] + alpha, n - 1)])
+    in_ep = alpha[None] <= left[t][:, None]
+    H = h[:, None]
+    lower = lambda x: np.quantile(x, QUANTILES, method="lower")
+    b = offsets[:, -2]
+    want = {"f_pos_b": lower(f[np.arange(len(t)), b - 1]),
+            "f_pos_window": lower(f[in_ep & (alpha < H)]),
+            "f_neg_episode": lower(f[in_ep & (alpha >= H) & (alpha <= H - 1 + cfg.episode_negative_gap)]),
+            "f_neg_random": lower(np.einsum("pr,pkr->pk", phi, psi[r]))}
+    for key, value in want.items():
+        np.testing.assert_allclose(np.asarray(stats[key]), value, rtol=1e-4, atol=1e-5, err_msg=key)
+    fails = (f <= cfg.eps) & in_ep
+    has = fails.any(1)
+    assert 0 < has.sum() < len(t) or has.all()
+    np.testing.assert_array_equal(np.asarray(stats["first_fail"]), lower((np.argmax(fails, 1) + 1)[has]))
+    assert float(stats["frac_fail"]) == pytest.approx(has.mean())
+    col = 5
+    np.testing.assert_allclose(np.asarray(stats["f_profile"])[:, col],
+                               np.quantile(f[in_ep[:, col], col], (0.25, 0.5, 0.75), method="lower"),
+                               rtol=1e-4, atol=1e-5)
+
+
+def test_relabel_cuts_where_the_probe_first_fails(dataset, params, stats_case):
+    """On the probe, relabel's H' is the first alpha whose f fails (or that leaves the
+    episode), clipped to [delta_min, delta_max] and to the steps left."""
+    from dcsl_jax.relabel import probe_logits
+    cfg, lengths, new, probe, _ = stats_case
+    f, in_ep, _ = map(np.asarray, probe_logits(params, dataset, lengths, probe, cfg))
+    t = np.asarray(probe.starts)
+    stop = ~((f > cfg.eps) & in_ep)[:, : cfg.delta_max - 1]
+    first = np.where(stop.any(1), np.argmax(stop, 1) + 1, cfg.delta_max)
+    want = np.minimum(np.clip(first, cfg.delta_min, cfg.delta_max), np.asarray(steps_left(dataset))[t])
+    np.testing.assert_array_equal(np.asarray(new)[t], want)
+    assert len(np.unique(want)) > 2

@@ -134,6 +134,10 @@ class SkillBatch:
     window_mask: jax.Array    # [B, W] f32: 1 for offsets < H_t
     target_state: jax.Array   # [B, D] s_{t+H_t}
     positive_state: jax.Array  # [B, D] s_{t+b}: the last intermediate key state
+    # same-episode negatives (cfg.episode_negatives = M > 0; None when off)
+    negative_index: Optional[jax.Array] = None   # [B, M] i32 t + H_t - 1 + k
+    negative_states: Optional[jax.Array] = None  # [B, M, D]
+    negative_mask: Optional[jax.Array] = None    # [B, M] f32: 1 where inside t's episode
 
 
 def sample_batch(rng: jax.Array, dataset: Dataset, lengths: jax.Array,
@@ -145,7 +149,35 @@ def sample_batch(rng: jax.Array, dataset: Dataset, lengths: jax.Array,
     length = lengths[index]
     offsets = jax.vmap(random_key_offsets, in_axes=(0, 0, None, None))(
         jax.random.split(rng_key, cfg.batch_size), length, cfg.num_key_states, cfg.delta_max)
-    return gather_windows(dataset, index, length, offsets, cfg.delta_max)
+    batch = gather_windows(dataset, index, length, offsets, cfg.delta_max)
+    if cfg.episode_negatives > 0:
+        # its own stream (fold_in), so the windows drawn are those of the switch off
+        neg_index, neg_mask = episode_negative_index(jax.random.fold_in(rng, 1), dataset,
+                                                     index, length, cfg)
+        batch = batch.replace(negative_index=neg_index, negative_mask=neg_mask,
+                              negative_states=dataset.observations[neg_index])
+    return batch
+
+
+def episode_negative_index(rng: jax.Array, dataset: Dataset, index: jax.Array,
+                           length: jax.Array, cfg) -> tuple[jax.Array, jax.Array]:
+    """Same-episode negatives of windows (index, length): indices [B, M] and mask [B, M].
+
+    Negative m of window t is s_{t+H_t-1+k}, k ~ U{1..cfg.episode_negative_gap} i.i.d.
+    (M = cfg.episode_negatives, with replacement): a state of t's own episode that lies
+    past the window s_t..s_{t+H_t-1}, so k = 1 is s_{t+H_t} (the target state). The paper
+    (eq. 3) draws negatives from "states of other skill trajectories" and its Figure 2
+    marks them on the skill's own trajectory; these are such states right after the
+    skill, where relabeling must decide whether the behaviour goes on. Uniform k over a
+    range as long as delta_max covers every alpha relabel can look at past H_t. Where the
+    episode ends first (t + H_t - 1 + k > episode_end[t]) the negative is masked (index
+    clipped to the episode end, mask 0); a window ending at its episode's end has none.
+    """
+    k = jax.random.randint(rng, (index.shape[0], cfg.episode_negatives), 1,
+                           cfg.episode_negative_gap + 1)
+    want = index[:, None] + length[:, None] - 1 + k
+    end = dataset.episode_end[index][:, None]
+    return jnp.minimum(want, end).astype(jnp.int32), (want <= end).astype(jnp.float32)
 
 
 def gather_windows(dataset: Dataset, index: jax.Array, length: jax.Array,
