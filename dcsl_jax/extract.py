@@ -29,7 +29,7 @@ from dcsl_jax.data.dataset import (Dataset, initial_lengths, sample_batch, start
 from dcsl_jax.data.normalize import ObsNorm, dataset_obs_norm, model_view
 from dcsl_jax.losses import state_encoder_params, total_loss
 from dcsl_jax.model import init_params
-from dcsl_jax.relabel import length_stats, relabel
+from dcsl_jax.relabel import length_stats, make_probe, relabel, relabel_stats
 
 
 class TrainState(struct.PyTreeNode):
@@ -151,9 +151,9 @@ relabel_state.__doc__ = """The state with lengths relabeled by the current simil
 function (on normalised states when cfg.obs_norm)."""
 
 
-@jax.jit
-def lengths_summary(lengths, dataset: Dataset) -> dict:
-    return length_stats(lengths, valid_starts(dataset, lengths))
+@functools.partial(jax.jit, static_argnames="cfg")
+def lengths_summary(lengths, dataset: Dataset, cfg: Config) -> dict:
+    return length_stats(lengths, valid_starts(dataset, lengths), cfg)
 
 
 def make_extract(cfg: Config, dataset: Dataset):
@@ -201,7 +201,8 @@ def sweep_extract(cfg: Config, dataset: Dataset, keys: jax.Array, mesh=None):
 
 # ====================================================================== the stage
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "skill_lengths.png",
-             "training_curves.png", "skill_lengths.npy", "summary.txt")
+             "training_curves.png", "skill_lengths.npy", "summary.txt", "relabels.jsonl",
+             "skill_lengths_history.png", "lengths_along_trajectories.png")
 SWEEP_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.txt", "summary.json")
 SHARED_COLUMNS = ("step", "steps_per_s", "wall_s")   # metrics.csv columns without a seed axis
 
@@ -256,7 +257,8 @@ def sweep_programs(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None) 
         return SweepPrograms(
             1, None, dataset, lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset),
             None, lambda state, d, n: train_chunk(state, d, cfg, n),
-            lambda state, d: relabel_state(state, d, cfg), lengths_summary)
+            lambda state, d: relabel_state(state, d, cfg),
+            lambda lengths, d: lengths_summary(lengths, d, cfg))
     data = sharding.replicate(dataset, mesh) if mesh is not None else dataset
     keys = jnp.stack([jax.random.PRNGKey(cfg.seed + k) for k in range(seeds)])
     init, target = sharding.seed_init(lambda key, d: init_train_state(key, cfg, d),
@@ -267,14 +269,33 @@ def sweep_programs(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None) 
                            in_axes=(0, None, None)),
         sharding.seed_vmap(lambda state, d: state.replace(
             lengths=relabel(state.params, d, state.lengths, cfg)), mesh, in_axes=(0, None)),
-        sharding.seed_vmap(lambda lengths, d: length_stats(lengths, valid_starts(d, lengths)),
-                           mesh, in_axes=(0, None)))
+        sharding.seed_vmap(lambda lengths, d: length_stats(lengths, valid_starts(d, lengths),
+                                                           cfg), mesh, in_axes=(0, None)))
+
+
+def relabel_records(state, before, dataset: Dataset, probe, logs: list, cfg: Config) -> dict:
+    """After a relabel (`before` -> state.lengths): relabel.relabel_stats of every seed on
+    the fixed `probe`, on the states the model sees (normalised when cfg.obs_norm),
+    recorded in that seed's log (relabel_log.RelabelLog); returns the metrics.csv scalars
+    (runner.seed_row over the seeds)."""
+    step = int(np.asarray(state.step).reshape(-1)[0])
+    pick = (lambda x, k: x) if len(logs) == 1 else (lambda x, k: x[k])
+    scalars = []
+    for k, log in enumerate(logs):
+        one = jax.tree_util.tree_map(lambda x: pick(x, k), state)
+        view = model_view(dataset, one.obs_norm)
+        stats = relabel_stats(one.params, view, pick(before, k), one.lengths, probe, cfg)
+        scalars.append(log.record(step, stats, cfg))
+    from dcsl_jax.runner import seed_row
+    return seed_row({key: np.array([s[key] for s in scalars]) for key in scalars[0]})
 
 
 def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
-               programs: Optional[SweepPrograms] = None) -> "Stage":
+               programs: Optional[SweepPrograms] = None, run_dir=None) -> "Stage":
     """Skill extraction as a runner Stage: chunks of cfg.chunk_steps updates, a relabel
-    after every chunk that ends on a multiple of cfg.relabel_every.
+    after every chunk that ends on a multiple of cfg.relabel_every, its statistics
+    (relabel.relabel_stats on a fixed probe of starts) in relabels.jsonl of every seed's
+    run directory (`run_dir` or `run_dir/seed_<s>`; kept in memory without a run_dir).
 
     seeds = 1: the state is one TrainState (today's run, files and numbers). seeds = n:
     seed k (k = 0..n-1) is the single-seed run with `seed = cfg.seed + k`; the state is a
@@ -299,8 +320,14 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
     from dcsl_jax.runner import Stage, seed_row, seed_slice
     progs = programs or sweep_programs(cfg, dataset, seeds, devices)
     seeds, mesh, data = progs.seeds, progs.mesh, progs.data
+    from dcsl_jax.relabel_log import RelabelLog
     count = lambda state: int(np.asarray(state.step).reshape(-1)[0])
     cache = {}
+    seed_dirs = ([Path(run_dir)] if seeds == 1 else
+                 [Path(run_dir) / f"seed_{cfg.seed + k}" for k in range(seeds)]) \
+        if run_dir is not None else [None] * seeds
+    logs = [RelabelLog(d / "relabels.jsonl" if d is not None else None) for d in seed_dirs]
+    probe = make_probe(dataset, cfg)
 
     def lengths_row(state, step):
         changed = step // cfg.relabel_every * cfg.relabel_every if cfg.use_relabel else 0
@@ -308,16 +335,25 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
             cache.update(at=changed, row=seed_row(progs.stats(state.lengths, data)))
         return cache["row"]
 
+    log = RelabelLog(Path(run_dir) / "relabels.jsonl" if run_dir is not None else None)
+    probe = make_probe(dataset, cfg)
+
     def advance(state, n):
+        for log in logs:
+            log.start(count(state))
         state, metrics = progs.chunk(state, data, jnp.int32(n))
         step = count(state)
+        row = seed_row(metrics)
         if cfg.use_relabel and step % cfg.relabel_every == 0:
+            before = state.lengths
             state = progs.relabel(state, data)
-        return state, {**seed_row(metrics), **lengths_row(state, step)}
+            row.update(relabel_records(state, before, data, probe, logs, cfg))
+        return state, {**row, **lengths_row(state, step)}
 
     def finish(state, rows, run_dir, first_chunk_s):
         if seeds == 1:
-            return _finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s)
+            return _finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s,
+                               relabels=logs[0].records)
         host = jax.device_get(state)
         per_seed = []
         for k in range(seeds):
@@ -327,7 +363,7 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
             per_seed.append(_finish_one(
                 seed_config(cfg, k), jax.tree_util.tree_map(lambda x: x[k], host), dataset,
                 [seed_slice(r, k, SHARED_COLUMNS) for r in rows], seed_dir, first_chunk_s,
-                sweep=(run_dir, k)))
+                sweep=(run_dir, k), relabels=logs[k].records))
         summary = _sweep_summary(cfg, per_seed, mesh.size if mesh else 1, run_dir)
         if run_dir:
             (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
@@ -372,11 +408,12 @@ def extract(cfg: Config, run_dir=None, *, seeds: int = 1, devices=None,
     sweep_mesh(seeds, devices)     # fail before loading (or generating) the dataset
     if dataset is None:
         dataset = load_dataset(dataset_path, cfg, data_dir=data_dir, progress=progress)
-    return run(make_stage(cfg, dataset, seeds, devices), run_dir, resume=resume,
-               progress=progress, on_chunk=on_chunk)
+    return run(make_stage(cfg, dataset, seeds, devices, run_dir=run_dir), run_dir,
+               resume=resume, progress=progress, on_chunk=on_chunk)
 
 
-def _finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s, sweep=None) -> dict:
+def _finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s, sweep=None,
+                relabels=()) -> dict:
     """One seed's summary, and with run_dir its artifacts (and, for seed k of a sweep,
     `sweep=(sweep run_dir, k)`: its config.json, metrics.csv and summary.json, which the
     runner writes for a single run)."""
@@ -389,7 +426,7 @@ def _finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s, sweep=None) -
             write_atomic(run_dir / "config.json", cfg.to_json())
             write_csv(run_dir / "metrics.csv", rows)
             write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
-        _write_artifacts(run_dir, cfg, state, dataset, rows, summary)
+        _write_artifacts(run_dir, cfg, state, dataset, rows, summary, relabels)
     return summary
 
 
@@ -414,7 +451,8 @@ def _sweep_summary(cfg, per_seed: list, num_devices: int, run_dir) -> dict:
 
 
 def _summarize(cfg, state, dataset, rows, compile_s, run_dir) -> dict:
-    stats = {k: float(v) for k, v in jax.device_get(lengths_summary(state.lengths, dataset)).items()}
+    stats = {k: float(v) for k, v in
+             jax.device_get(lengths_summary(state.lengths, dataset, cfg)).items()}
     last = rows[-1] if rows else {}
     timed = [float(r["steps_per_s"]) for r in rows[1:]] or [float(last.get("steps_per_s", 0))]
     return {"env": cfg.env, "steps": int(state.step), "dataset_size": int(dataset.size),
@@ -426,13 +464,18 @@ def _summarize(cfg, state, dataset, rows, compile_s, run_dir) -> dict:
             "run_dir": str(run_dir) if run_dir else None}
 
 
-def _write_artifacts(run_dir: Path, cfg, state, dataset, rows, summary) -> None:
-    from dcsl_jax.plots import plot_skill_lengths, plot_training_curves
+def _write_artifacts(run_dir: Path, cfg, state, dataset, rows, summary, relabels) -> None:
+    from dcsl_jax.plots import (plot_lengths_along_trajectories, plot_length_history,
+                                plot_skill_lengths, plot_training_curves)
     lengths = np.asarray(state.lengths)
     valid = np.asarray(valid_starts(dataset, state.lengths))
     np.save(run_dir / "skill_lengths.npy", lengths)
     plot_skill_lengths(lengths[valid], cfg, run_dir / "skill_lengths.png")
     plot_training_curves(rows, cfg, run_dir / "training_curves.png")
+    plot_length_history(relabels, cfg, run_dir / "skill_lengths_history.png")
+    plot_lengths_along_trajectories(np.asarray(dataset.observations),
+                                    np.asarray(dataset.episode_end), lengths, valid, cfg,
+                                    run_dir / "lengths_along_trajectories.png")
     (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
 
 
