@@ -31,6 +31,10 @@
 #              call wall time, speedup, scaling efficiency; then weak scaling (2 seeds/GPU)
 #              (~8-10 min: 4 device counts x 2 compiles each; BENCH_TIMEOUT=500 suggested)
 #   cem        CEM agent decision speed, antmaze-large E=1024: needing envs vs plan_all (~2 min)
+#   sweep      issue #14: extraction seed sweeps under the runner (antmaze-large, batch 256,
+#              1M states), 1/5/32 then 8/4 seeds: chunk, relabel, length summary, stage host
+#              work, a whole 4000-step run; fixed vs per-seed fits, the two goals
+#              (estimated ~6-9 min, not run yet: one call alone, BENCH_TIMEOUT=560)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
@@ -70,6 +74,7 @@ for s in "${sections[@]}"; do
       mwhull)      run bench/metaworld_policy_success.py --envs peg-insert-side-v3 --skip-cpu --variants "hand_hull=128;hand_hull=64" ;;
       kitchen)     JAX_PLATFORMS=cpu run bench/kitchen_downstream.py --envs 16 --workers 0,16 --chunks 1 ;;
       cem)         run bench/cem_speed.py --task antmaze-large --envs 1024 --need 0.1 ;;
+      sweep)       run bench/extract_sweep_speed.py --seeds 1,5,32,8,4 --repeats 2 ;;
       mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
       antmedium)   run bench/env_speed.py --tag antmedium --envs antmaze-medium --batches 1,128,1024,4096 ;;
       pickspeed)   run bench/env_speed.py --tag pickspeed --envs pickplace --batches 1024,4096 --steps 20 ;;
