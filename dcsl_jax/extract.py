@@ -7,6 +7,10 @@ The device side is pure: `train_step(state, dataset, cfg)` and
 cfg.relabel_every steps, after that step's update, as in Algorithm 1) and checkpoints fall
 on chunk boundaries: cfg.chunk_steps divides both intervals. A final partial chunk runs
 the same compiled scan with the surplus steps masked out (no recompile).
+
+Seed sweeps: `make_extract`'s train vmapped over keys (`sweep_extract`, one call), or under
+the runner with checkpoints and per-seed artifacts: `make_stage(cfg, dataset, seeds=n)` /
+`extract(cfg, run_dir, seeds=n)` (`python -m dcsl_jax extract --seeds n`).
 """
 from __future__ import annotations
 
