@@ -50,6 +50,10 @@
 #                  same-math levers together, + bf16, + scan_unroll=4
 #              (4) rows (3) default / levers under XLA_FLAGS: command buffers incl. WHILE
 #                  (CUDA graphs of the loop body), then Triton gemm fusion off (cuBLAS only)
+#   sweep      issue #14: extraction seed sweeps under the runner (antmaze-large, batch 256,
+#              1M states), 1/5/32 then 8/4 seeds: chunk, relabel, length summary, stage host
+#              work, a whole 4000-step run; fixed vs per-seed fits, the two goals
+#              (estimated ~6-9 min, not run yet: one call alone, BENCH_TIMEOUT=560)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
@@ -100,6 +104,7 @@ for s in "${sections[@]}"; do
                      run bench/extract_speed.py --presets antmaze-large --variants flat,$levers --tag cmdbuf
                    XLA_FLAGS=--xla_gpu_enable_triton_gemm=false \
                      run bench/extract_speed.py --presets antmaze-large --variants flat,$levers --tag notriton ;;
+      sweep)       run bench/extract_sweep_speed.py --seeds 1,5,32,8,4 --repeats 2 ;;
       mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
       antmedium)   run bench/env_speed.py --tag antmedium --envs antmaze-medium --batches 1,128,1024,4096 ;;
       pickspeed)   run bench/env_speed.py --tag pickspeed --envs pickplace --batches 1024,4096 --steps 20 ;;
