@@ -1,0 +1,199 @@
+"""Skill extraction's device side (Algorithm 1): the train state, the jitted train step,
+lax.scan chunks, the relabel of a state, and the whole run as one pure function.
+
+Everything here is pure: `train_step(state, dataset, cfg)` and
+`train_chunk(state, dataset, cfg, num_active)` are jitted once per Config (cfg static).
+Relabeling (every cfg.relabel_every steps, after that step's update, as in Algorithm 1)
+and checkpoints fall on chunk boundaries: cfg.chunk_steps divides both intervals. A final
+partial chunk runs the same compiled scan with the surplus steps masked out (no
+recompile). `make_extract(cfg, dataset) -> train(rng)` is the whole run; a seed sweep is
+`jax.jit(jax.vmap(train))(keys)` (`sweep_extract`). The host side -- the runner Stage,
+run directories, per-seed artifacts -- is dcsl_jax/extract.py, which re-exports these
+names (`from dcsl_jax.extract import train_chunk` keeps working).
+"""
+from __future__ import annotations
+
+import functools
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.flatten_util import ravel_pytree
+
+from dcsl_jax.config import Config
+from dcsl_jax.data.dataset import (Dataset, initial_lengths, sample_batch, start_table,
+                                   valid_starts)
+from dcsl_jax.data.normalize import ObsNorm, dataset_obs_norm, model_view
+from dcsl_jax.losses import state_encoder_params, total_loss
+from dcsl_jax.model import init_params
+from dcsl_jax.relabel import length_stats, relabel
+
+
+class TrainState(struct.PyTreeNode):
+    """Everything a run needs to continue bit-identically; what Orbax saves.
+
+    The two optional parts are None (absent from the pytree, so the state and its
+    checkpoints are exactly today's) unless their switch is on:
+      target_params  cfg.target_encoder="ema": the EMA copy of the state encoder E's
+                     variables (`losses.state_encoder_params` shape), L_target's target
+      obs_norm       cfg.obs_norm: the dataset's per-dim mean / std (data/normalize.py);
+                     saved as {"mean", "std"}, read by skills.SkillSet
+    """
+    params: dict
+    opt_state: optax.OptState
+    lengths: jax.Array       # [N] i32 skill length H_t per start
+    step: jax.Array          # i32 number of updates done
+    rng: jax.Array           # PRNG key (raw uint32[2])
+    target_params: Optional[dict] = None
+    obs_norm: Optional[ObsNorm] = None
+
+
+def make_optimizer(cfg: Config) -> optax.GradientTransformation:
+    """Adam(lr) as in the paper; with cfg.flat_optimizer the ~60 parameter leaves are
+    updated as one flat vector (same arithmetic, far fewer GPU kernel launches)."""
+    adam = optax.adam(cfg.lr)
+    return optax.flatten(adam) if cfg.flat_optimizer else adam
+
+
+def init_train_state(rng: jax.Array, cfg: Config, dataset: Dataset) -> TrainState:
+    """Fresh parameters, Adam state, initial lengths H_t = cfg.init_length (where it fits)."""
+    if dataset.obs_dim != cfg.obs_dim or dataset.action_dim != cfg.action_dim:
+        raise ValueError(f"dataset has obs/action dims {dataset.obs_dim}/{dataset.action_dim}, "
+                         f"config expects {cfg.obs_dim}/{cfg.action_dim}")
+    rng_params, rng = jax.random.split(rng)
+    params = init_params(rng_params, cfg)
+    # The EMA target starts as a copy of E (SkiMo: copy_network(model_target, model)).
+    target = state_encoder_params(params) if cfg.target_encoder == "ema" else None
+    return TrainState(params=params, opt_state=make_optimizer(cfg).init(params),
+                      lengths=initial_lengths(dataset, cfg), step=jnp.zeros((), jnp.int32),
+                      rng=rng, target_params=target, obs_norm=dataset_obs_norm(dataset, cfg))
+
+
+def ema_update(target: dict, params: dict, step: jax.Array, cfg: Config) -> dict:
+    """After update number `step` (1-based): target <- tau target + (1 - tau) E when
+    step % cfg.target_ema_every == 0, else unchanged. SkiMo's schedule and blend
+    (skimo_agent.py: `_update_iter += 1; if _update_iter % target_update_freq == 0:
+    soft_copy_network(target, model, tau)`; rolf/utils/pytorch.py: target = tau target +
+    (1 - tau) source)."""
+    tau, online = cfg.target_ema_tau, state_encoder_params(params)
+    due = step % cfg.target_ema_every == 0
+    return jax.tree_util.tree_map(
+        lambda t, p: jnp.where(due, tau * t + (1.0 - tau) * p, t), target, online)
+
+
+def _update(state: TrainState, dataset: Dataset, starts, num_starts, cfg: Config,
+            unravel=None):
+    """One update; `dataset` is the model's view (normalised when cfg.obs_norm). With
+    `unravel` (cfg.flat_params, inside `_train_chunk`) state.params is the flat vector that
+    `unravel` maps back to the parameter tree."""
+    rng, rng_batch, rng_loss = jax.random.split(state.rng, 3)
+    batch = sample_batch(rng_batch, dataset, state.lengths, starts, num_starts, cfg)
+    loss = total_loss if unravel is None else lambda p, *a: total_loss(unravel(p), *a)
+    grad_fn = jax.value_and_grad(loss, has_aux=True)
+    (_, metrics), grads = grad_fn(state.params, batch, rng_loss, cfg, state.target_params)
+    updates, opt_state = make_optimizer(cfg).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
+    step = state.step + 1
+    target = (None if state.target_params is None
+              else ema_update(state.target_params,
+                              params if unravel is None else unravel(params), step, cfg))
+    return state.replace(params=params, opt_state=opt_state, step=step, rng=rng,
+                         target_params=target), metrics
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def train_step(state: TrainState, dataset: Dataset, cfg: Config):
+    """One gradient step on a batch of valid skill windows: (state, metrics)."""
+    data = model_view(dataset, state.obs_norm)
+    return _update(state, data, *start_table(valid_starts(dataset, state.lengths)), cfg)
+
+
+def _train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
+    starts, num_starts = start_table(valid_starts(dataset, state.lengths))
+    dataset = model_view(dataset, state.obs_norm)     # once per chunk, not per step
+    # cfg.flat_params: the scan carries the parameters as the one vector flattened Adam
+    # already works on (same order, same Adam state), so no per-leaf op is left in a step
+    unravel = None
+    if cfg.flat_params:
+        flat, unravel = ravel_pytree(state.params)
+        state = state.replace(params=flat)
+
+    def body(carry, i):
+        new, metrics = _update(carry, dataset, starts, num_starts, cfg, unravel)
+        active = i < num_active
+        carry = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, carry)
+        return carry, jax.tree_util.tree_map(lambda m: jnp.where(active, m, 0.0), metrics)
+
+    state, metrics = jax.lax.scan(body, state, jnp.arange(cfg.chunk_steps),
+                                  unroll=cfg.scan_unroll)
+    if unravel is not None:
+        state = state.replace(params=unravel(state.params))
+    count = jnp.maximum(jnp.minimum(num_active, cfg.chunk_steps), 1).astype(jnp.float32)
+    return state, jax.tree_util.tree_map(lambda m: jnp.sum(m, 0) / count, metrics)
+
+
+train_chunk = jax.jit(_train_chunk, static_argnames="cfg")
+train_chunk.__doc__ = """cfg.chunk_steps updates in one lax.scan; steps >= num_active are
+masked out (state unchanged). Returns (state, metrics averaged over the active steps)."""
+
+
+def _relabel(state: TrainState, dataset: Dataset, cfg: Config) -> TrainState:
+    data = model_view(dataset, state.obs_norm)        # f sees the states the losses see
+    return state.replace(lengths=relabel(state.params, data, state.lengths, cfg))
+
+
+relabel_state = jax.jit(_relabel, static_argnames="cfg")
+relabel_state.__doc__ = """The state with lengths relabeled by the current similarity
+function (on normalised states when cfg.obs_norm)."""
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def lengths_summary(lengths, dataset: Dataset, cfg: Config) -> dict:
+    return length_stats(lengths, valid_starts(dataset, lengths), cfg)
+
+
+def make_extract(cfg: Config, dataset: Dataset):
+    """The whole extraction as one pure function: `train(rng) -> (TrainState, metrics
+    per chunk)`, cfg.steps updates in lax.scan chunks with the relabels of Algorithm 1.
+
+    A seed sweep is `jax.jit(jax.vmap(train))(keys)`: one program, one dataset on the
+    device, each seed its own params, optimizer state, lengths and PRNG stream. Relabels
+    fall on the same chunks for every seed, so the relabel branch is chosen by the
+    (unbatched) chunk schedule, not by the (batched) step counter: under vmap it stays a
+    real branch. Equal to `extract(cfg, dataset=dataset)` with `cfg.seed` = the key's seed
+    (tested)."""
+    from dcsl_jax.runner import chunk_plan
+    plan = np.array(chunk_plan(0, cfg.steps, cfg.chunk_steps, cfg.checkpoint_every), np.int32)
+    relabel_after = cfg.use_relabel & (np.cumsum(plan) % cfg.relabel_every == 0)
+
+    def train(rng):
+        state = init_train_state(rng, cfg, dataset)
+
+        def body(state, xs):
+            n, again = xs
+            state, metrics = _train_chunk(state, dataset, cfg, n)
+            state = jax.lax.cond(again, lambda s: _relabel(s, dataset, cfg),
+                                 lambda s: s, state)
+            return state, metrics
+        return jax.lax.scan(body, state, (jnp.asarray(plan), jnp.asarray(relabel_after)))
+    return train
+
+
+def sweep_extract(cfg: Config, dataset: Dataset, keys: jax.Array, mesh=None):
+    """A seed sweep of the whole extraction: `make_extract`'s train vmapped over `keys`
+    [S, 2], returning (TrainState, metrics) with a leading seed axis. With a mesh of
+    several devices (sharding.seed_mesh) the seeds are split over them (S must be a
+    multiple of the device count) and the dataset is replicated: one copy per device,
+    passed as an argument (not baked into the program as a constant). One call, no
+    checkpoints (the runner-driven `make extract SEEDS=n` is another issue)."""
+    from dcsl_jax import sharding
+    sweep = sharding.seed_vmap(lambda key, data: make_extract(cfg, data)(key), mesh,
+                               in_axes=(0, None))
+    if mesh is not None and mesh.size > 1:
+        sharding.check_even(keys.shape[0], mesh)
+        keys, dataset = sharding.shard_seeds(keys, mesh), sharding.replicate(dataset, mesh)
+    return sweep(keys, dataset)
