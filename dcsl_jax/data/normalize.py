@@ -14,10 +14,10 @@ per dimension over ALL N states of the dataset (population std, two-pass, float3
 device: jittable and vmappable, so `make_extract` computes them inside its pure train).
 The floor keeps (almost) constant dimensions -- an object the data never moves, a joint
 at a limit -- from being blown up: a state downstream that moves such a dimension by d
-reaches the networks as d / floor, not d / 1e-8. Our floor is 1e-2 raw units (rolf's
-running normaliser, clvrai/skimo's robot-learning submodule rolf/utils/normalizer.py,
-floors at eps = 1e-6; we found no value that fits held-out downstream states, so we
-chose one that bounds them).
+reaches the networks as d / floor, not d / 1e-8. The floor, 1e-2 raw units by default,
+is our choice: rolf's running normaliser (SkiMo's robot-learning submodule,
+rolf/utils/normalizer.py) floors at eps = 1e-6, which bounds nothing for states the
+dataset never shows.
 
 The stats live in the extraction's TrainState (`obs_norm`, saved by Orbax as
 {"mean", "std"}); the model sees `normalize(s)` everywhere in extraction (losses and
