@@ -34,6 +34,9 @@
 #   e2e        issue #14: `python -m dcsl_jax extract --env antmaze-large` with the MJX generator
 #              from an empty data dir (generation + 100k steps + 5 relabels + artifacts), timed
 #              by phase (bench/extract_e2e.py)                                   (~4 min)
+#   lengthstudy issue #14: relabeled lengths of 4 extraction variants at the paper's budget,
+#              antmaze-large (MJX data), relabels.jsonl + figures per variant (docs/length_study.md;
+#              ~100 s per variant on an H200; study.md/json + figures copied to $OUT)  (~8 min)
 #   cem        CEM agent decision speed, antmaze-large E=1024: needing envs vs plan_all (~2 min)
 #   extractspeed  issue #14, antmaze-large, batch 256, 1M synthetic states (~5-6 min;
 #              BENCH_DEADLINE=570 drops the flag rows at the end if time runs short):
@@ -93,6 +96,10 @@ for s in "${sections[@]}"; do
       mwhull)      run bench/metaworld_policy_success.py --envs peg-insert-side-v3 --skip-cpu --variants "hand_hull=128;hand_hull=64" ;;
       kitchen)     JAX_PLATFORMS=cpu run bench/kitchen_downstream.py --envs 16 --workers 0,16 --chunks 1 ;;
       e2e)         run bench/extract_e2e.py --env antmaze-large --backend mjx ;;
+      lengthstudy) run experiments/length_study.py --task antmaze-large --steps 100000 \
+                     --set generator_backend=mjx --out /tmp/length_study --no-progress \
+                     --variants "baseline:;epneg64:episode_negatives=64;eps2:eps=2.0;epneg64_cos:episode_negatives=64,similarity='cosine',nce_temperature=0.1"
+                   tar czf "${OUT:-/tmp}/length_study.tgz" --exclude=checkpoints --exclude='*.npy' -C /tmp length_study ;;
       cem)         run bench/cem_speed.py --task antmaze-large --envs 1024 --need 0.1 ;;
       extractspeed) levers=flat-fused-flatparams
                    run bench/extract_profile.py --tag components
