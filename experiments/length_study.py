@@ -16,21 +16,28 @@ positives and negatives, the first alpha with f <= eps, contrastive accuracy, fi
 losses, and whether the lengths follow the behaviour: `alignment`) and
 <out>/length_study.png (histograms and f profiles of all variants); every run dir keeps
 its own relabels.jsonl, skill_lengths_history.png and lengths_along_trajectories.png.
+--eps-sweep (default the paper's -30,-5,0,5,30 and 2) also relabels each final state once more
+with every eps of the grid, without training: where that eps would put the lengths
+under the run's learned f.
 
 Alignment (host NumPy, computed on the final lengths of the valid starts):
   * mazes: straightness of the next W = delta_max steps of the (x, y) path,
     |p_{t+W} - p_t| / sum |p_{i+1} - p_i| (1 = a straight line, about 0 = a U-turn), a
     property of the data that does not depend on H; reported as the Spearman
     correlation of H_t with it (> 0: longer skills on straight stretches) and the mean H
-    on the most curved / the straightest quarter of the starts.
+    on the most curved / the straightest quarter of the starts; and the steps to the
+    next turn of the path (heading change > 45 deg between the 5 steps before and after,
+    capped at delta_max): Spearman of H_t with it, mean H of the starts with a turn
+    within 10 steps and of those with none within delta_max.
   * Meta-World (obs = hand xyz, gripper, object xyz, ...): the phase of the start from the
-    state and the next 10 steps: "grasp" (hand within 4 cm of the object, object on the
+    state and the next steps: "grasp" (hand within 6 cm of the object, object on the
     table, gripper closing by > 0.1 within 10 steps), "release" (gripper opening by > 0.1
     within 10 steps with the object lifted), "transport" (object lifted > 2 cm above its
-    episode's first height, hand within 4 cm of it, no release coming), "reach" (hand
-    > 4 cm from an object on the table), "other"; mean H per phase. metaworld's scripted
-    pick-place policy never opens the gripper at the goal, so "release" occurs only in
-    the noisy / random segments.
+    episode's first height, hand within 6 cm of it, no release coming, object moving
+    > 1 cm in the next 5 steps), "hold" (the same, object not moving), "reach" (hand
+    > 6 cm from an object on the table), "other"; mean H per phase. metaworld's scripted
+    pick-place policy never opens the gripper at the goal (it holds the object there),
+    so "release" occurs only in the noisy / random segments.
 """
 from __future__ import annotations
 
@@ -48,12 +55,15 @@ from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
 
 cpu_workaround()
 
+# the CPU study's variants (docs/length_study.md) plus eps = 2 and dot with tau = 2, which
+# it did not train (the eps sweep covers eps = 2 for one relabel)
 DEFAULT_VARIANTS = ("baseline:;"
-                    "epneg16:episode_negatives=16;"
-                    "eps5:eps=5.0;"
-                    "eps-5:eps=-5.0;"
-                    "cos_t0.2:similarity='cosine',nce_temperature=0.2;"
-                    "epneg16_cos_t0.2:episode_negatives=16,similarity='cosine',nce_temperature=0.2")
+                    "epneg64:episode_negatives=64;"
+                    "epneg128:episode_negatives=128;"
+                    "eps2:eps=2.0;"
+                    "epneg64_eps2:episode_negatives=64,eps=2.0;"
+                    "cos_t0.1:similarity='cosine',nce_temperature=0.1;"
+                    "dot_t2:nce_temperature=2.0")
 
 
 def parse_variants(text: str) -> list[tuple[str, dict]]:
@@ -84,6 +94,27 @@ def straightness(xy: np.ndarray, episode_end: np.ndarray, window: int):
     return np.where(ok & (path > 1e-9), chord / np.maximum(path, 1e-9), np.nan)
 
 
+def steps_to_next_turn(xy: np.ndarray, episode_end: np.ndarray, cap: int, lag: int = 5,
+                       angle: float = 45.0) -> np.ndarray:
+    """[N] steps from t to the next turn of the (x, y) path, at most `cap` (also where the
+    episode ends first). A turn is a step u where the heading of p_u - p_{u-lag} and of
+    p_{u+lag} - p_u differ by more than `angle` degrees (both moves longer than 1e-3)."""
+    n = len(xy)
+    u = np.arange(n)
+    first = np.r_[0, np.unique(episode_end)[:-1] + 1][np.searchsorted(np.unique(episode_end),
+                                                                      episode_end)]
+    ok = (u - lag >= first) & (u + lag <= episode_end)
+    d1 = xy[u] - xy[np.maximum(u - lag, 0)]
+    d2 = xy[np.minimum(u + lag, n - 1)] - xy[u]
+    n1, n2 = np.linalg.norm(d1, axis=1), np.linalg.norm(d2, axis=1)
+    cos = np.sum(d1 * d2, 1) / np.maximum(n1 * n2, 1e-12)
+    turn = ok & (n1 > 1e-3) & (n2 > 1e-3) & (cos < np.cos(np.radians(angle)))
+    nxt = np.full(n + 1, n + cap + 1)                   # index of the next turn after t
+    for t in range(n - 1, -1, -1):
+        nxt[t] = t + 1 if turn[min(t + 1, n - 1)] and t + 1 < n else nxt[t + 1]
+    return np.minimum(np.minimum(nxt[:n] - u, episode_end - u), cap)
+
+
 def _spearman(a: np.ndarray, b: np.ndarray) -> float:
     ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
     if len(a) < 3 or ra.std() == 0 or rb.std() == 0:
@@ -100,13 +131,15 @@ def manipulation_phases(obs: np.ndarray, episode_end: np.ndarray, ahead: int = 1
     ends = np.unique(episode_end)
     firsts = np.r_[0, ends[:-1] + 1]
     rest_z = objp[firsts, 2][np.searchsorted(ends, episode_end)]
-    near = np.linalg.norm(hand - objp, axis=1) < 0.04
+    near = np.linalg.norm(hand - objp, axis=1) < 0.06
     lifted = objp[:, 2] > rest_z + 0.02
     closing = grip[later] - grip < -0.1
     opening = grip[later] - grip > 0.1
+    moving = np.linalg.norm(objp[np.minimum(t + 5, episode_end)] - objp, axis=1) > 0.01
     phase = np.full(n, "other", dtype=object)
     phase[~near & ~lifted] = "reach"
-    phase[lifted & near & ~opening] = "transport"
+    phase[lifted & near & ~opening] = "hold"
+    phase[lifted & near & ~opening & moving] = "transport"
     phase[near & ~lifted & closing] = "grasp"
     phase[lifted & opening] = "release"
     return phase
@@ -123,7 +156,20 @@ def alignment(cfg, observations: np.ndarray, episode_end: np.ndarray,
         if ok.sum() < 8:
             return {"kind": "maze", "starts": int(ok.sum())}
         lo, hi = np.quantile(s[ok], [0.25, 0.75])
+        turn = steps_to_next_turn(observations[:, :2], episode_end, cfg.delta_max)
+        soon, none = ok & (turn <= 10), ok & (turn >= cfg.delta_max)
         return {"kind": "maze", "starts": int(ok.sum()),
+                "spearman_H_next_turn": _spearman(h[ok], turn[ok]),
+                "H_mean_turn_within_10": float(h[soon].mean()) if soon.any() else float("nan"),
+                "H_mean_no_turn": float(h[none].mean()) if none.any() else float("nan"),
+                "starts_turn_within_10": int(soon.sum()), "starts_no_turn": int(none.sum()),
+                # at delta_max although a turn comes within 10 steps (too long) / with no
+                # turn within delta_max (as long as allowed): 0 and 1 for lengths that cut
+                # at every turn
+                "frac_at_max_turn_within_10": float(np.mean(h[soon] == cfg.delta_max))
+                if soon.any() else float("nan"),
+                "frac_at_max_no_turn": float(np.mean(h[none] == cfg.delta_max))
+                if none.any() else float("nan"),
                 "spearman_H_straightness": _spearman(h[ok], s[ok]),
                 "H_mean_curved_q1": float(h[ok & (s <= lo)].mean()),
                 "H_mean_straight_q4": float(h[ok & (s >= hi)].mean()),
@@ -131,7 +177,7 @@ def alignment(cfg, observations: np.ndarray, episode_end: np.ndarray,
     if view == "manipulation":
         phase = manipulation_phases(observations, episode_end)
         out = {"kind": "manipulation"}
-        for name in ("reach", "grasp", "transport", "release", "other"):
+        for name in ("reach", "grasp", "transport", "hold", "release", "other"):
             m = valid & (phase == name)
             out[f"H_mean_{name}"] = float(h[m].mean()) if m.any() else float("nan")
             out[f"starts_{name}"] = int(m.sum())
@@ -140,7 +186,30 @@ def alignment(cfg, observations: np.ndarray, episode_end: np.ndarray,
 
 
 # ---------------------------------------------------------------- one variant
-def summarize_variant(name: str, overrides: dict, cfg, run_dir: Path, dataset) -> dict:
+def eps_sweep(cfg, run_dir: Path, dataset, eps_values) -> dict:
+    """One more relabel of the finished run's final state with each eps (no training):
+    where the paper's eps grid would put the lengths under this run's f."""
+    import dataclasses
+
+    import jax
+    from dcsl_jax.checkpoint import load_stage
+    from dcsl_jax.data.dataset import valid_starts
+    from dcsl_jax.extract import init_train_state
+    from dcsl_jax.relabel import length_stats, relabel
+    state, _ = load_stage(run_dir / "checkpoints",
+                          lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset))
+    out = {}
+    for eps in eps_values:
+        c = dataclasses.replace(cfg, eps=float(eps))
+        new = relabel(state.params, dataset, state.lengths, c)
+        stats = jax.device_get(length_stats(new, valid_starts(dataset, new), c))
+        out[f"{eps:g}"] = {k: float(stats[k]) for k in ("H_mean", "H_p50", "frac_at_max",
+                                                        "frac_at_min")}
+    return out
+
+
+def summarize_variant(name: str, overrides: dict, cfg, run_dir: Path, dataset,
+                      eps_values=()) -> dict:
     from dcsl_jax.data.dataset import valid_starts
     from dcsl_jax.relabel_log import read_relabel_log
     import jax.numpy as jnp
@@ -158,6 +227,8 @@ def summarize_variant(name: str, overrides: dict, cfg, run_dir: Path, dataset) -
            "alignment": alignment(cfg, np.asarray(dataset.observations),
                                   np.asarray(dataset.episode_end), lengths, valid),
            "steps_per_s": summary.get("steps_per_s")}
+    if eps_values:
+        out["eps_sweep"] = eps_sweep(cfg, run_dir, dataset, eps_values)
     if records:
         last = records[-1]
         out["last_relabel"] = {"step": last["step"], "hist": last["hist"], "f": last["f"],
@@ -178,7 +249,7 @@ def run_variant(name, overrides, args, common, dataset, log) -> dict:
         log(f"[{name}] done in {time.perf_counter() - t0:.0f} s")
     else:
         log(f"[{name}] finished earlier, reusing {run_dir}")
-    return summarize_variant(name, overrides, cfg, run_dir, dataset)
+    return summarize_variant(name, overrides, cfg, run_dir, dataset, args.eps_sweep)
 
 
 # ---------------------------------------------------------------- table + figure
@@ -203,10 +274,14 @@ def markdown(results: list[dict], header: dict) -> str:
         a = r["alignment"]
         if a.get("kind") == "maze" and "spearman_H_straightness" in a:
             al = (f"ρ(H, straight) {a['spearman_H_straightness']:+.2f}; H curved/straight "
-                  f"{a['H_mean_curved_q1']:.1f}/{a['H_mean_straight_q4']:.1f}")
+                  f"{a['H_mean_curved_q1']:.1f}/{a['H_mean_straight_q4']:.1f}; "
+                  f"ρ(H, next turn) {a['spearman_H_next_turn']:+.2f}; H turn≤10/none "
+                  f"{a['H_mean_turn_within_10']:.1f}/{a['H_mean_no_turn']:.1f}; at δmax "
+                  f"turn≤10/none {a['frac_at_max_turn_within_10']:.2f}/"
+                  f"{a['frac_at_max_no_turn']:.2f}")
         elif a.get("kind") == "manipulation":
             al = " ".join(f"{k}:{_fmt(a[f'H_mean_{k}'], 1)}" for k in
-                          ("reach", "grasp", "transport", "release"))
+                          ("reach", "grasp", "transport", "hold", "release"))
         else:
             al = "–"
         lines.append(
@@ -218,6 +293,17 @@ def markdown(results: list[dict], header: dict) -> str:
             f"{_fmt(ff.get('frac')) if ff else '–'} | "
             f"{_fmt(r['final'].get('contrastive_acc'))} | {_fmt(r['final'].get('nce'), 3)} | "
             f"{_fmt(r['final'].get('bc_nll'), 3)} | {al} |")
+    sweep = [r for r in results if r.get("eps_sweep")]
+    if sweep:
+        grid = list(sweep[0]["eps_sweep"])
+        lines += ["", "One more relabel of each final state with the eps grid (no training; "
+                  "mean H / fraction at δmax / at δmin):", "",
+                  "| variant | " + " | ".join(f"ε = {e}" for e in grid) + " |",
+                  "|---|" + "---|" * len(grid)]
+        for r in sweep:
+            cells = [f"{v['H_mean']:.1f} / {v['frac_at_max']:.2f} / {v['frac_at_min']:.2f}"
+                     for v in r["eps_sweep"].values()]
+            lines.append(f"| {r['name']} | " + " | ".join(cells) + " |")
     lines += ["", "f quantiles are the NCE logit (f / τ) on the relabel probe at the last "
               "relabel (relabel.relabel_stats), medians shown; 'crosses' = fraction of probe "
               "starts with some α ≤ horizon where f ≤ ε inside their episode."]
@@ -267,6 +353,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path("runs/length_study"))
     p.add_argument("--dataset", type=Path, help="a D4RL / Minari file (default: generated)")
     p.add_argument("--data-dir", type=Path)
+    p.add_argument("--eps-sweep", default="-30,-5,0,2,5,30",
+                   type=lambda t: [float(x) for x in t.split(",") if x.strip()],
+                   help="eps values of one extra relabel of each final state ('' = none); "
+                        "write --eps-sweep=-5,0 (with '=') when the list starts with '-'")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
 
