@@ -11,13 +11,15 @@
 #                (runs the extraction first, into RUN/extract, when EXTRACT_RUN is not given)
 #   make data    [ENV=pointmaze-medium] [N=episodes] [DATA=dir] [BACKEND=mujoco|mjx]
 #   (BACKEND=mjx: batched MJX generation, antmaze only -- the GPU path)
-#   make test
+#   make test    [TEST_WORKERS=2] (pytest-xdist workers; 0 = one process)
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 ENV    ?= pointmaze-medium
 SEED   ?= 0
+# pytest-xdist workers of `make test` (a file's tests stay on one worker: module fixtures)
+TEST_WORKERS ?= 2
 
 opt = $(if $(2),$(1) $(2))
 
@@ -30,7 +32,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: setup
-	$(PY) -m pytest tests --durations=10
+	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 extract: setup
 	$(PY) -m dcsl_jax extract --env $(ENV) --seed $(SEED) $(call opt,--steps,$(STEPS)) \

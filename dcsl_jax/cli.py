@@ -30,12 +30,15 @@ def _override(text: str):
 
 def parse_variants(text: str) -> dict[str, dict]:
     """`"base:;ema:target_encoder=ema,obs_norm=True"` -> {"base": {}, "ema": {...}}: named
-    sets of Config overrides (values parsed as by --set), for the experiment scripts."""
+    sets of Config overrides (values parsed as by --set), for the experiment scripts. The
+    names become run directories, so they are letters, digits, '.', '_' and '-'."""
     variants = {}
     for item in filter(None, (part.strip() for part in text.split(";"))):
         name, sep, body = item.partition(":")
         if not sep or not name.strip():
             raise ValueError(f"variant {item!r}: expected name:key=value,key=value")
+        if not all(c.isalnum() or c in "._-" for c in name.strip()):
+            raise ValueError(f"variant name {name.strip()!r}: use letters, digits, '.', '_', '-'")
         if name.strip() in variants:
             raise ValueError(f"variant {name.strip()!r} named twice")
         try:

@@ -15,19 +15,22 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Optional
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcsl_jax.config import Config
+from dcsl_jax.config import Config, step_config
 from dcsl_jax.data.dataset import Dataset, valid_starts
 from dcsl_jax.data.normalize import model_view
 from dcsl_jax.relabel import length_stats, make_probe, relabel, relabel_stats
 from dcsl_jax.train import (TrainState, _train_chunk, ema_update, init_train_state,  # noqa: F401
                             lengths_summary, make_extract, make_optimizer, relabel_state,
                             sweep_extract, train_chunk, train_step)
+
+if TYPE_CHECKING:
+    from dcsl_jax.runner import Stage
 
 
 # ====================================================================== the stage
@@ -48,6 +51,16 @@ def sweep_json(cfg: Config, seeds: int, devices) -> str:
     (Config.from_json ignores both, so it reads back the first seed's Config)."""
     return json.dumps({**json.loads(cfg.to_json()), "seeds": seeds, "devices": devices},
                       indent=2, sort_keys=True)
+
+
+def read_run_config(text: str) -> dict:
+    """A saved config.json as today's Config writes it, for the resume check: fields added
+    since take their defaults (every switch's default is the behaviour before it existed),
+    renamed ones are mapped (Config.from_json), a sweep's `seeds` / `devices` kept. So a
+    run directory written before a new switch resumes instead of being refused."""
+    raw = json.loads(text)
+    return {**{k: raw[k] for k in ("seeds", "devices") if k in raw},
+            **json.loads(Config.from_json(text).to_json())}
 
 
 def sweep_mesh(seeds: int, devices=None):
@@ -84,24 +97,25 @@ def sweep_programs(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None) 
     program constant). Raises on an uneven split of the seeds over `devices`."""
     from dcsl_jax import sharding
     mesh = sweep_mesh(seeds, devices)
+    step_cfg = step_config(cfg)   # the programs' static cfg: no host-only field (config.py)
     if seeds == 1:
         return SweepPrograms(
             1, None, dataset, lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset),
-            None, lambda state, d, n: train_chunk(state, d, cfg, n),
-            lambda state, d: relabel_state(state, d, cfg),
-            lambda lengths, d: lengths_summary(lengths, d, cfg))
+            None, lambda state, d, n: train_chunk(state, d, step_cfg, n),
+            lambda state, d: relabel_state(state, d, step_cfg),
+            lambda lengths, d: lengths_summary(lengths, d, step_cfg))
     data = sharding.replicate(dataset, mesh) if mesh is not None else dataset
     keys = jnp.stack([jax.random.PRNGKey(cfg.seed + k) for k in range(seeds)])
     init, target = sharding.seed_init(lambda key, d: init_train_state(key, cfg, d),
                                       keys, mesh, data)
     return SweepPrograms(
         seeds, mesh, data, init, target,
-        sharding.seed_vmap(lambda state, d, n: _train_chunk(state, d, cfg, n), mesh,
+        sharding.seed_vmap(lambda state, d, n: _train_chunk(state, d, step_cfg, n), mesh,
                            in_axes=(0, None, None)),
         sharding.seed_vmap(lambda state, d: state.replace(
-            lengths=relabel(state.params, d, state.lengths, cfg)), mesh, in_axes=(0, None)),
+            lengths=relabel(state.params, d, state.lengths, step_cfg)), mesh, in_axes=(0, None)),
         sharding.seed_vmap(lambda lengths, d: length_stats(lengths, valid_starts(d, lengths),
-                                                           cfg), mesh, in_axes=(0, None)))
+                                                           step_cfg), mesh, in_axes=(0, None)))
 
 
 def relabel_records(state, before, dataset: Dataset, probe, logs: list, cfg: Config) -> dict:
@@ -122,7 +136,7 @@ def relabel_records(state, before, dataset: Dataset, probe, logs: list, cfg: Con
 
 
 def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
-               programs: Optional[SweepPrograms] = None, run_dir=None) -> "Stage":
+               programs: Optional[SweepPrograms] = None, run_dir=None) -> Stage:
     """Skill extraction as a runner Stage: chunks of cfg.chunk_steps updates, a relabel
     after every chunk that ends on a multiple of cfg.relabel_every, its statistics
     (relabel.relabel_stats on a fixed probe of starts) in relabels.jsonl of every seed's
@@ -204,6 +218,7 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
                  count=count, finish=finish, checkpoint_every=cfg.checkpoint_every,
                  keep_checkpoints=cfg.keep_checkpoints, unit="step", target=progs.target,
                  may_change=("steps", "devices") if sweep else ("steps",),
+                 read_config=read_run_config,
                  run_files=SWEEP_FILES if sweep else RUN_FILES,
                  postfix=lambda row: {"loss": f"{row['loss_total']:.3f}",
                                       "H": f"{row['H_mean']:.1f}"})

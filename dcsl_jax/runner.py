@@ -38,6 +38,8 @@ class Stage:
     config.json keys a resume may change (e.g. the budget). `target()`, if given, is
     the abstract state a checkpoint restores into (ShapeDtypeStructs with shardings, for
     a sharded sweep); default `jax.eval_shape(init)` (which carries no shardings).
+    `read_config(text)` reads a config.json into the dict the resume check compares (a
+    stage maps an older file onto today's fields with it); default json.loads.
     """
     name: str
     config_json: str
@@ -54,6 +56,7 @@ class Stage:
     postfix: Callable[[dict], dict] = field(default=lambda row: {})
     run_files: tuple[str, ...] = ("config.json", "metrics.csv", "checkpoints", "summary.json")
     target: Optional[Callable[[], Any]] = None
+    read_config: Callable[[str], dict] = json.loads
 
 
 def prepare_run_dir(run_dir: Path, stage: Stage, resume: bool) -> None:
@@ -62,7 +65,8 @@ def prepare_run_dir(run_dir: Path, stage: Stage, resume: bool) -> None:
     if resume:
         if not config_file.exists():
             raise RunDirError(f"{run_dir}: nothing to resume (no config.json)")
-        saved, now = json.loads(config_file.read_text()), json.loads(stage.config_json)
+        saved = stage.read_config(config_file.read_text())
+        now = stage.read_config(stage.config_json)
         differs = sorted(k for k in set(saved) | set(now)
                          if k not in stage.may_change and saved.get(k) != now.get(k))
         if differs:
@@ -84,14 +88,19 @@ def write_atomic(path: Path, text: str) -> None:
 
 class MetricsLog:
     """metrics.csv: one row per chunk; on resume, rows past the restored count are dropped.
-    With path None the rows are only kept in memory (for the summary)."""
+    With path None the rows are only kept in memory (for the summary).
+
+    Rows read back hold only the cells that were written: a column that only some chunks
+    report (e.g. the relabel statistics) is absent from the others' rows, as it was in
+    memory, not an empty string."""
 
     def __init__(self, path: Optional[Path], keep_until: Optional[int], key: str):
         self.path, self.key = path, key
         self.rows: list[dict] = []
         if path is not None and keep_until is not None and path.exists():
             with path.open() as f:
-                self.rows = [r for r in csv.DictReader(f) if int(float(r[key])) <= keep_until]
+                self.rows = [{k: v for k, v in r.items() if v != ""}
+                             for r in csv.DictReader(f) if int(float(r[key])) <= keep_until]
 
     def append(self, row: dict) -> None:
         self.rows.append(row)

@@ -115,12 +115,14 @@ def xla_libraries() -> list[Path]:
     return own + _plugin_libraries() if own else []
 
 
-def library_has_flag(path: str | os.PathLike) -> bool:
-    """Whether the library at ``path`` registers ``FLAG_NAME`` (its NUL-terminated name occurs
-    in the bytes; module docstring). Unreadable or empty files count as 'no'."""
+def library_has_flag(path: str | os.PathLike, name: str = FLAG_NAME) -> bool:
+    """Whether the library at ``path`` registers the flag ``name`` (default ``FLAG_NAME``;
+    its NUL-terminated name occurs in the bytes; module docstring). Unreadable or empty
+    files count as 'no'."""
+    needle = _FLAG_C_STRING if name == FLAG_NAME else b"\0" + name.encode() + b"\0"
     try:
         with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
-            return data.find(_FLAG_C_STRING) >= 0
+            return data.find(needle) >= 0
     except (OSError, ValueError):  # ValueError: mmap of an empty file
         return False
 

@@ -66,20 +66,6 @@ DEFAULT_VARIANTS = ("baseline:;"
                     "dot_t2:nce_temperature=2.0")
 
 
-def parse_variants(text: str) -> list[tuple[str, dict]]:
-    """'name:k=v,k=v;name2:' -> [(name, {k: v})] (values as Python literals)."""
-    from dcsl_jax.cli import _override
-    out = []
-    for item in filter(None, (s.strip() for s in text.split(";"))):
-        name, _, body = item.partition(":")
-        if not name or not all(c.isalnum() or c in "._-" for c in name):
-            raise ValueError(f"variant name {name!r}: use letters, digits, '.', '_', '-'")
-        out.append((name, dict(_override(kv) for kv in filter(None, body.split(",")))))
-    if len({n for n, _ in out}) != len(out):
-        raise ValueError("variant names must be unique")
-    return out
-
-
 # ---------------------------------------------------------------- alignment (NumPy)
 def straightness(xy: np.ndarray, episode_end: np.ndarray, window: int):
     """[N] |p_{t+W} - p_t| / path length over t..t+W, NaN where t + W leaves the episode."""
@@ -340,7 +326,7 @@ def plot_study(results: list[dict], header: dict, path: Path) -> None:
 
 
 def main(argv=None) -> int:
-    from dcsl_jax.cli import _override
+    from dcsl_jax.cli import _override, parse_variants
     from dcsl_jax.config import get_config
     from dcsl_jax.data import load_dataset
 
@@ -364,7 +350,7 @@ def main(argv=None) -> int:
     common = dict(args.set)
     if args.steps is not None:
         common["steps"] = args.steps
-    variants = parse_variants(args.variants)
+    variants = list(parse_variants(args.variants).items())
     base = get_config(args.task, **common)
     for name, overrides in variants:          # fail on a bad field before any run
         get_config(args.task, **{**common, **overrides})

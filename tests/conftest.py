@@ -4,20 +4,38 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
+from dcsl_jax.xla_flags import cpu_workaround, library_has_flag, xla_libraries  # noqa: E402
 
 cpu_workaround()  # before jax starts: MJX Meta-World on XLA:CPU (dcsl_jax/xla_flags.py)
+
+# The suite only (not the package): LLVM at -O1 instead of XLA:CPU's default -O2. Most of
+# the suite's time is compiling; measured 2026-12-17 on the 2-core CPU, one test each:
+# a compile-bound downstream sweep 115 -> 83 s, a run-bound 2000-step extraction 60 -> 55 s
+# (-O0 compiles faster still, 74 s, but runs the extraction at 101 s). Added only where
+# jaxlib registers the flag (an unknown XLA flag aborts); DCSL_TEST_XLA_OPT=2 keeps -O2.
+_OPT = "xla_backend_optimization_level"
+if (_OPT not in os.environ.get("XLA_FLAGS", "") and os.environ.get("DCSL_TEST_XLA_OPT") != "2"
+        and xla_libraries() and all(library_has_flag(p, _OPT) for p in xla_libraries())):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_OPT}=1".strip()
 
 import jax
 import numpy as np
 import pytest
 
-# One persistent XLA cache for the session: the downstream tests build several identical
+# One persistent XLA cache for the test run: the downstream tests build several identical
 # programs from fresh closures (each run, its resume, its references); the cache turns the
-# repeats into loads. A fresh folder per session, so no test depends on an earlier run.
+# repeats into loads. A fresh folder per run, so no test depends on an earlier run; under
+# pytest-xdist (`make test` runs 2 workers) the workers share it (the run's uid names it),
+# so a program both compile is compiled once. A size bound makes jax lock the folder
+# (filelock) around every read and write, which is what makes sharing it safe.
 import tempfile  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="dcsl_xla_cache_"))
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+_CACHE = (os.path.join(tempfile.gettempdir(), f"dcsl_xla_cache_{_RUN}") if _RUN
+          else tempfile.mkdtemp(prefix="dcsl_xla_cache_"))
+os.makedirs(_CACHE, exist_ok=True)
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_compilation_cache_max_size", 16 << 30)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 from dcsl_jax.config import get_config

@@ -19,7 +19,7 @@ def test_parse_variants_reads_names_and_typed_values():
     assert list(got) == ["paper", "norm", "neg"]          # order kept: run order
 
 
-@pytest.mark.parametrize("bad", ["nocolon", ":eps=1", "a:eps=1;a:eps=2", "a:eps"])
+@pytest.mark.parametrize("bad", ["nocolon", ":eps=1", "a:eps=1;a:eps=2", "a:eps", "../up:eps=1"])
 def test_parse_variants_refuses_malformed_text(bad):
     with pytest.raises(ValueError):
         parse_variants(bad)

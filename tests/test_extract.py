@@ -134,7 +134,7 @@ def test_occupied_run_dir_is_not_overwritten(tmp_path, dataset):
 def test_speed_switches_do_not_change_the_math(dataset):
     """Flattened Adam and an unrolled scan give the same parameters as the plain loop."""
     results = []
-    for flat, unroll in ((False, 1), (True, 1), (True, 5)):
+    for flat, unroll in ((False, 1), (True, 1), (True, 2)):   # 2 of 5: with a remainder
         cfg = tiny_config(flat_optimizer=flat, scan_unroll=unroll)
         state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
         state, _ = train_chunk(state, dataset, cfg, jnp.int32(cfg.chunk_steps))
@@ -226,3 +226,37 @@ def test_make_extract_equals_the_runner_with_the_readings_switches_on(dataset):
     assert single.obs_norm is not None and single.target_params is not None
     for a, b in zip(jax.tree_util.tree_leaves(single), jax.tree_util.tree_leaves(looped)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_a_run_dir_from_before_a_new_switch_resumes(tmp_path, dataset):
+    """config.json written before target_encoder / episode_negatives existed (the old bool
+    target_stop_grad, the new fields absent) resumes: the missing fields' defaults are
+    that run's behaviour. A real difference is still refused."""
+    cfg = tiny_config(**{**RUN_CFG, "steps": 5})
+    extract(cfg, tmp_path / "run", dataset=dataset, progress=False)
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    for new in ("target_encoder", "episode_negatives", "episode_negative_gap", "similarity"):
+        del saved[new]
+    (tmp_path / "run" / "config.json").write_text(json.dumps({**saved, "target_stop_grad": False}))
+    state, _ = extract(tiny_config(**{**RUN_CFG, "steps": 10}), tmp_path / "run",
+                       dataset=dataset, progress=False, resume=True)
+    assert int(state.step) == 10
+    assert "target_stop_grad" not in json.loads((tmp_path / "run" / "config.json").read_text())
+    with pytest.raises(RunDirError, match="differs in target_encoder"):
+        extract(tiny_config(**{**RUN_CFG, "steps": 15, "target_encoder": "ema"}),
+                tmp_path / "run", dataset=dataset, progress=False, resume=True)
+
+
+def test_runs_differing_only_in_host_fields_share_one_compiled_chunk(dataset):
+    """step_config drops what only the host loop reads (seed, step count, cadence), so a
+    second seed or a longer run does not compile the train chunk again."""
+    from dcsl_jax.config import step_config
+    a = tiny_config(**RUN_CFG)
+    b = tiny_config(**{**RUN_CFG, "seed": 3, "steps": 40, "checkpoint_every": 20})
+    assert a.chunk_steps == b.chunk_steps and step_config(a) == step_config(b)
+    assert step_config(a).chunk_steps == a.chunk_steps
+    assert step_config(tiny_config(**{**RUN_CFG, "lr": 1e-3})) != step_config(a)
+    extract(a, None, dataset=dataset, progress=False)
+    compiled = train_chunk._cache_size()
+    state, _ = extract(b, None, dataset=dataset, progress=False)
+    assert train_chunk._cache_size() == compiled and int(state.step) == 40

@@ -86,7 +86,6 @@ class _MicrowaveOpen:
 def test_env_workers_change_nothing_and_subtasks_are_counted(kitchen_skills):
     """Kitchen rollout with 2 worker processes == in-process, bit for bit; the subtask
     fraction reads info["completed"] / 4."""
-    dcfg = ds.DownstreamConfig.for_task("kitchen", **KITCHEN_DS)
     policy = lambda _: ds.random_policy(kitchen_skills)
     keys = jax.random.split(jax.random.PRNGKey(1), 3)
     results = []

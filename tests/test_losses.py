@@ -302,7 +302,6 @@ def test_nce_with_temperature_and_episode_negatives_equals_numpy(dataset, params
 
 
 def test_masked_episode_negatives_do_not_count(params, batch):
-    cfg = tiny_config(episode_negatives=3)
     logits = jax.random.normal(jax.random.PRNGKey(1), (6, 6))
     extra = jax.random.normal(jax.random.PRNGKey(2), (6, 3))
     mask = jnp.array([[1, 0, 1]] * 6, jnp.float32)

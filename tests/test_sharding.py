@@ -24,7 +24,7 @@ jax.config.update("jax_disable_most_optimizations", True)   # compile time: tiny
 """
 
 
-def _run(tmp_path, name, body, devices, env=None, timeout=240, wait=True, xla_flags=""):
+def _run(tmp_path, name, body, devices, env=None, timeout=900, wait=True, xla_flags=""):
     script = tmp_path / f"{name}.py"
     script.write_text(PRELUDE + textwrap.dedent(body))
     environ = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT),
@@ -37,7 +37,7 @@ def _run(tmp_path, name, body, devices, env=None, timeout=240, wait=True, xla_fl
     return _result(proc, timeout)
 
 
-def _result(proc, timeout=240):
+def _result(proc, timeout=900):
     out, err = proc.communicate(timeout=timeout)
     assert proc.returncode == 0, err[-3000:]
     return json.loads(out.strip().splitlines()[-1])
@@ -229,7 +229,7 @@ def test_cli_devices_reach_the_sweep_and_fail_before_the_extraction(tmp_path):
     cli = lambda *a: subprocess.run([sys.executable, "-m", "dcsl_jax", "downstream", *a,
                                      "--run", str(tmp_path / "run"), "--no-progress"],
                                     cwd=ROOT, env=env, text=True, capture_output=True,
-                                    timeout=120)
+                                    timeout=600)
     out = cli("--seeds", "3", "--devices", "all")
     assert out.returncode == 2 and "3 seeds cannot be split evenly over 4 devices" in out.stderr
     assert not (tmp_path / "run").exists()            # nothing ran, nothing was written
@@ -265,7 +265,7 @@ def test_two_processes_build_one_global_mesh(tmp_path):
     body = DISTRIBUTED.replace("sys.argv[1]", repr(str(port)))
     procs = [_run(tmp_path, f"proc{i}", body.replace("sys.argv[2]", repr(str(i))), devices=2,
                   wait=False) for i in range(2)]
-    outs = sorted((_result(p, timeout=120) for p in procs), key=lambda o: o["process"])
+    outs = sorted((_result(p, timeout=600) for p in procs), key=lambda o: o["process"])
     for i, o in enumerate(outs):
         assert (o["process"], o["processes"], o["global"], o["local"], o["mesh"]) == (i, 2, 4, 2, 4)
         assert o["x_shape"] == [4]

@@ -3,7 +3,6 @@ MJX against plain MuJoCo (agents/skill_env.py)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from dcsl_jax.agents import skill_env as se
 from dcsl_jax.envs.core import EpisodeWrapper

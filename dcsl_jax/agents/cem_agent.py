@@ -44,6 +44,7 @@ from flax import struct
 from dcsl_jax.agents import seq_replay, skill_model
 from dcsl_jax.agents.cem import min_std_schedule, plan, plan_where, planning_horizon
 from dcsl_jax.agents.downstream import Agent, DownstreamConfig
+from dcsl_jax.data.normalize import normalize
 from dcsl_jax.model import apply as extraction_apply
 from dcsl_jax.skills import SkillSet
 
@@ -103,7 +104,7 @@ def make_policy(dcfg: DownstreamConfig, skills: SkillSet):
 
 def model_input(skills: SkillSet, obs):
     """Raw observations -> the extraction model's input scale (SkillSet's normalisation)."""
-    return obs if skills.obs_shift is None else (obs - skills.obs_shift) / skills.obs_scale
+    return normalize(obs, skills.obs_norm)
 
 
 def make_cem_agent(dcfg: DownstreamConfig, skills: SkillSet) -> Agent:

@@ -14,7 +14,6 @@ import warnings
 from pathlib import Path
 from typing import Sequence
 
-import h5py
 import numpy as np
 
 from dcsl_jax.data.d4rl import check_hdf5_file, force_last_timeout, open_hdf5, read_d4rl

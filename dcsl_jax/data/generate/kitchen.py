@@ -407,7 +407,7 @@ class ScriptedKitchen:
 def run_episode(seed: int, episode: int, noise: float = ACTION_NOISE,
                 length: int | None = None, plan=None, jitter: float = JITTER, env=None) -> dict:
     """One seeded episode (rng = default_rng([seed, episode])) -> per-step arrays + stats."""
-    from dcsl_jax.envs.kitchen import EPISODE_LENGTH, INFO_KEYS, SUBTASKS, Kitchen
+    from dcsl_jax.envs.kitchen import EPISODE_LENGTH, INFO_KEYS, SUBTASKS
 
     env = env if env is not None else _worker_env()
     length = EPISODE_LENGTH if length is None else int(length)
