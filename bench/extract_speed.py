@@ -102,7 +102,8 @@ def main():
                          "steps_per_s": cfg.chunk_steps / med,
                          "ms_per_step": 1e3 * med / cfg.chunk_steps, "compile_s": compile_s,
                          "first_call_s": first, "kernels_per_step": counts["kernels_per_step"],
-                         "fusions": counts["fusions"], "custom_calls": counts["custom_calls"]})
+                         "fusions": counts["fusions"], "custom_calls": counts["custom_calls"],
+                         "matmuls": counts["matmuls"]})
             print(rows[-1], flush=True)
     write_results("extract_speed" + (f"_{args.tag}" if args.tag else ""), rows,
                   {"dataset_size": args.n, "xla_flags": os.environ.get("XLA_FLAGS", "")})

@@ -18,22 +18,30 @@ if (_OPT not in os.environ.get("XLA_FLAGS", "") and os.environ.get("DCSL_TEST_XL
         and xla_libraries() and all(library_has_flag(p, _OPT) for p in xla_libraries())):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_OPT}=1".strip()
 
-import jax
-import numpy as np
-import pytest
-
 # One persistent XLA cache for the test run: the downstream tests build several identical
 # programs from fresh closures (each run, its resume, its references); the cache turns the
 # repeats into loads. A fresh folder per run, so no test depends on an earlier run; under
 # pytest-xdist (`make test` runs 2 workers) the workers share it (the run's uid names it),
 # so a program both compile is compiled once. A size bound makes jax lock the folder
-# (filelock) around every read and write, which is what makes sharing it safe.
+# (filelock) around every read and write, which is what makes sharing it safe -- every
+# process that writes there needs it (an entry written without the bound lacks the access
+# time file the others' eviction scan reads, and their writes fail), so the settings are
+# also in os.environ for the subprocesses the tests start (CACHE_ENV for a clean env).
 import tempfile  # noqa: E402
 
 _RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID")
 _CACHE = (os.path.join(tempfile.gettempdir(), f"dcsl_xla_cache_{_RUN}") if _RUN
           else tempfile.mkdtemp(prefix="dcsl_xla_cache_"))
 os.makedirs(_CACHE, exist_ok=True)
+CACHE_ENV = {"JAX_COMPILATION_CACHE_DIR": _CACHE,
+             "JAX_COMPILATION_CACHE_MAX_SIZE": str(16 << 30),
+             "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"}
+os.environ.update(CACHE_ENV)
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_compilation_cache_max_size", 16 << 30)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

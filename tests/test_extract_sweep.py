@@ -19,7 +19,7 @@ from dcsl_jax.relabel import length_stats
 from dcsl_jax.data.dataset import valid_starts
 from dcsl_jax.runner import RunDirError
 from dcsl_jax.skills import SkillSet
-from tests.conftest import TINY, random_arrays, tiny_config
+from tests.conftest import CACHE_ENV, TINY, random_arrays, tiny_config
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_CFG = dict(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)   # relabels at 10, 20
@@ -168,8 +168,7 @@ def _env(**extra):
     compiles the fixture's programs again: loads instead of compiles)."""
     return {"JAX_PLATFORMS": "cpu", "MPLBACKEND": "Agg", "PATH": "/usr/bin:/bin",
             "HOME": "/tmp", "PYTHONPATH": str(ROOT),
-            "JAX_COMPILATION_CACHE_DIR": jax.config.jax_compilation_cache_dir or "",
-            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1", **extra}
+            **CACHE_ENV, **extra}
 
 
 def _cli(*args, **env):
