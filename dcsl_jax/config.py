@@ -209,19 +209,14 @@ class Config:
         return cls(**kwargs)
 
 
-# Fields that only the host loop reads (which seed to start from, how many steps, when to
-# relabel / checkpoint, where the data comes from): the jitted step, chunk, relabel and
-# length summary never look at them.
-HOST_FIELDS = ("seed", "steps", "relabel_every", "checkpoint_every", "keep_checkpoints",
-               "generator", "generator_episodes", "generator_backend")
-
-
 def step_config(cfg: Config) -> Config:
-    """`cfg` as the jitted programs take it (their static argument): the HOST_FIELDS set to
-    fixed values, with steps = scan_steps = relabel_every = checkpoint_every =
-    cfg.chunk_steps so the chunk length is kept. Two runs that differ only in the seed,
-    the step count or the relabel / checkpoint cadence (at the same chunk length) then
-    share one compiled train chunk instead of compiling it again."""
+    """`cfg` as the jitted programs take it (their static argument). The fields that only
+    the host loop reads -- which seed to start from, how many steps, when to relabel /
+    checkpoint, where the data comes from; the jitted step, chunk, relabel and length
+    summary never look at them -- are set to fixed values, with steps = scan_steps =
+    relabel_every = checkpoint_every = cfg.chunk_steps so the chunk length is kept. Two
+    runs that differ only in the seed, the step count or the relabel / checkpoint cadence
+    (at the same chunk length) then share one compiled train chunk."""
     c = cfg.chunk_steps
     return dataclasses.replace(cfg, seed=0, steps=c, scan_steps=c, relabel_every=c,
                                checkpoint_every=c, keep_checkpoints=1, generator=None,

@@ -47,7 +47,6 @@ from typing import Iterable, Mapping, MutableMapping
 
 FLAG_NAME = "xla_cpu_use_fusion_emitters"
 FLAG = f"--{FLAG_NAME}=false"
-_FLAG_C_STRING = b"\0" + FLAG_NAME.encode() + b"\0"
 _LIBRARY_SUFFIXES = (".so", ".dylib", ".pyd", ".dll")
 
 
@@ -119,7 +118,7 @@ def library_has_flag(path: str | os.PathLike, name: str = FLAG_NAME) -> bool:
     """Whether the library at ``path`` registers the flag ``name`` (default ``FLAG_NAME``;
     its NUL-terminated name occurs in the bytes; module docstring). Unreadable or empty
     files count as 'no'."""
-    needle = _FLAG_C_STRING if name == FLAG_NAME else b"\0" + name.encode() + b"\0"
+    needle = b"\0" + name.encode() + b"\0"
     try:
         with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
             return data.find(needle) >= 0

@@ -13,9 +13,9 @@ cpu_workaround()  # before jax starts: MJX Meta-World on XLA:CPU (dcsl_jax/xla_f
 # a compile-bound downstream sweep 115 -> 83 s, a run-bound 2000-step extraction 60 -> 55 s
 # (-O0 compiles faster still, 74 s, but runs the extraction at 101 s). Added only where
 # jaxlib registers the flag (an unknown XLA flag aborts); DCSL_TEST_XLA_OPT=2 keeps -O2.
-_OPT = "xla_backend_optimization_level"
+_OPT, _LIBS = "xla_backend_optimization_level", xla_libraries()
 if (_OPT not in os.environ.get("XLA_FLAGS", "") and os.environ.get("DCSL_TEST_XLA_OPT") != "2"
-        and xla_libraries() and all(library_has_flag(p, _OPT) for p in xla_libraries())):
+        and _LIBS and all(library_has_flag(p, _OPT) for p in _LIBS)):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_OPT}=1".strip()
 
 # One persistent XLA cache for the test run: the downstream tests build several identical
@@ -38,12 +38,12 @@ CACHE_ENV = {"JAX_COMPILATION_CACHE_DIR": _CACHE,
              "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"}
 os.environ.update(CACHE_ENV)
 
-import jax  # noqa: E402
+import jax  # noqa: E402  (already imported by the dcsl_jax package: set this process too)
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_compilation_cache_max_size", 16 << 30)
+jax.config.update("jax_compilation_cache_max_size", int(CACHE_ENV["JAX_COMPILATION_CACHE_MAX_SIZE"]))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 from dcsl_jax.config import get_config
