@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from dcsl_jax import nets
-from dcsl_jax.nets import MLP, GaussianHead, LSTMEncoder
+from dcsl_jax.nets import MLP, GaussianHead, LSTMEncoder, lstm_cell
 
 
 class DCSLModel(nn.Module):
@@ -56,7 +56,7 @@ class DCSLModel(nn.Module):
         self.skill_state_rep_mlp = MLP(c.rep_hidden, c.rep_layers, c.rep_dim, "relu")
         self.state_rep_mlp = MLP(c.rep_hidden, c.rep_layers, c.rep_dim, "relu")
         if c.state_encoder == "lstm_cell":
-            self.state_encoder_cell = nn.OptimizedLSTMCell(c.state_latent)
+            self.state_encoder_cell = lstm_cell(c.state_latent)
         else:
             self.state_encoder_mlp = MLP(c.hidden, c.mlp_layers, c.state_latent, "elu")
         self.obs_decoder_mlp = MLP(c.hidden, c.mlp_layers, c.obs_dim, "elu")

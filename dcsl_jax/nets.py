@@ -29,13 +29,44 @@ class MLP(nn.Module):
         return nn.Dense(self.out, name=f"dense_{self.layers - 1}")(x)
 
 
+def orthogonal_per_key(key, shape, dtype=jnp.float32):
+    """flax's default recurrent-kernel init (`jax.nn.initializers.orthogonal()`), which
+    under `vmap` over keys runs once per key (`lax.map`) instead of as one batched QR.
+
+    Why: on XLA:CPU, jaxlib's LAPACK QR splits a batch over XLA's intra-op thread pool
+    and blocks until its pieces finish. XLA runs independent ops concurrently on that
+    same pool, so two batched QRs (the LSTMs' gate kernels of a vmapped init) can take
+    every pool thread and wait on each other forever: `jit(vmap(init))` hung on the
+    2-core CPU at the presets' sizes (docs/ARCHITECTURE.md, "Seed sweeps"). Unbatched,
+    the values are the same as without vmap, bit for bit."""
+    init = jax.nn.initializers.orthogonal()
+
+    @jax.custom_batching.custom_vmap
+    def one(k):
+        return init(k, shape, dtype)
+
+    @one.def_vmap
+    def _per_key(axis_size, in_batched, k):
+        if not in_batched[0]:
+            return one(k), False
+        return jax.lax.map(one, k), True
+
+    return one(key)
+
+
+def lstm_cell(features: int, name: str | None = None) -> nn.OptimizedLSTMCell:
+    """flax's OptimizedLSTMCell with its own defaults, the recurrent kernels initialised
+    by `orthogonal_per_key` (same values)."""
+    return nn.OptimizedLSTMCell(features, recurrent_kernel_init=orthogonal_per_key, name=name)
+
+
 class LSTMEncoder(nn.Module):
     """Runs an LSTM over a short sequence [..., T, D] and returns the last hidden state."""
     hidden: int
 
     @nn.compact
     def __call__(self, seq):
-        cell = nn.OptimizedLSTMCell(self.hidden, name="cell")
+        cell = lstm_cell(self.hidden, name="cell")
         batch_shape = seq.shape[:-2]
         carry = cell.initialize_carry(jax.random.PRNGKey(0), batch_shape + (seq.shape[-1],))
         for t in range(seq.shape[-2]):          # K is 4 (or 10): unrolled, no scan overhead
