@@ -25,7 +25,8 @@ class EnvSpec:
     module: str
     attr: str
     kwargs: dict = field(default_factory=dict)
-    episode_length: int = 1000   # the data source's time limit (module constant; tested)
+    episode_length: int = 1000   # the data source's time limit
+    mjx: bool = True             # runs under MJX (False: plain MuJoCo only)
 
 
 ENVS: dict[str, EnvSpec] = {
@@ -40,7 +41,8 @@ ENVS: dict[str, EnvSpec] = {
     "peginsert": EnvSpec("dcsl_jax.envs.metaworld", "MetaWorld",
                          {"task": "peg-insert-side-v3"}, 200),
     # gymnasium-robotics FrankaKitchen-v1 (plain MuJoCo only); SPiRL / SkiMo: 280 steps
-    "kitchen": EnvSpec("dcsl_jax.envs.kitchen", "Kitchen", {}, 280),
+    # (mujoco-mjx 3.3.0 cannot load its model: plain MuJoCo only)
+    "kitchen": EnvSpec("dcsl_jax.envs.kitchen", "Kitchen", {}, 280, mjx=False),
 }
 
 
