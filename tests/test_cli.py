@@ -8,7 +8,7 @@ import pytest
 
 from dcsl_jax.config import PRESETS, get_config
 from dcsl_jax.data.d4rl import write_d4rl
-from tests.conftest import TINY, random_arrays
+from tests.helpers import TINY, random_arrays
 
 ROOT = Path(__file__).resolve().parents[1]
 

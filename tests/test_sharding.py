@@ -52,7 +52,7 @@ from dcsl_jax.agents.stage import make_stage
 from dcsl_jax.model import init_params
 from dcsl_jax.runner import run
 from dcsl_jax.skills import SkillSet
-from tests.conftest import tiny_config
+from tests.helpers import tiny_config
 
 cfg = tiny_config(delta_max=12)
 skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
@@ -120,7 +120,7 @@ out["ref_final"] = ref_states[1]
 # extraction: a 4-seed sweep on 4 devices (dataset replicated) vs the unsharded vmap
 from dcsl_jax.extract import make_extract, sweep_extract
 from dcsl_jax.data.dataset import from_arrays
-from tests.conftest import random_arrays
+from tests.helpers import random_arrays
 ecfg = tiny_config(steps=10)
 dataset = from_arrays(random_arrays())
 ekeys = jnp.stack([jax.random.PRNGKey(k) for k in range(4)])

@@ -39,7 +39,7 @@ def test_the_flag_is_found_as_a_registered_name_only(libs, tmp_path):
     assert library_has_flag(has)
     assert not library_has_flag(lacks)  # the name, but not as a flag: 0.11.2 would abort
     assert not library_has_flag(empty) and not library_has_flag(tmp_path / "missing.so")
-    # another flag's name (the suite's LLVM -O1, tests/conftest.py): C strings only, too
+    # another flag's name (the suite's LLVM -O1, tests/xla_cache.py): C strings only, too
     assert library_has_flag(has, "maximal_mesh[device_id=")
     assert not library_has_flag(has, "xla_backend_optimization_level")
     assert not library_has_flag(lacks, "xla_cpu_enable_mlir_lowering")

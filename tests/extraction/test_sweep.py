@@ -19,9 +19,10 @@ from dcsl_jax.relabel import length_stats
 from dcsl_jax.data.dataset import valid_starts
 from dcsl_jax.runner import RunDirError
 from dcsl_jax.skills import SkillSet
-from tests.conftest import CACHE_ENV, TINY, random_arrays, tiny_config
+from tests.helpers import TINY, random_arrays, tiny_config
+from tests.xla_cache import CACHE_ENV
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RUN_CFG = dict(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)   # relabels at 10, 20
 LOSSES = ("loss_total", "bc_nll", "nce", "loss_target", "grad_norm")
 H_COLUMNS = ("H_mean", "H_p5", "H_p50", "H_p95", "H_min", "H_max", "valid_starts")
@@ -218,7 +219,7 @@ import jax, numpy as np
 jax.config.update("jax_disable_most_optimizations", True)   # compile time: tiny programs
 from dcsl_jax.data.dataset import from_arrays
 from dcsl_jax.extract import extract
-from tests.conftest import random_arrays, tiny_config
+from tests.helpers import random_arrays, tiny_config
 cfg = tiny_config(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)
 dataset = from_arrays(random_arrays())
 seen = {}

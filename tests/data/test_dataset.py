@@ -73,7 +73,7 @@ def _batch(dataset, cfg, seed=0):
 
 
 def test_episode_negatives_lie_in_the_episode_past_the_window(dataset, arrays):
-    from tests.conftest import tiny_config
+    from tests.helpers import tiny_config
     cfg = tiny_config(episode_negatives=8, episode_negative_gap=40, batch_size=64)
     b = _batch(dataset, cfg)
     idx, h = np.asarray(b.index)[:, None], np.asarray(b.length)[:, None]
@@ -92,7 +92,7 @@ def test_episode_negatives_lie_in_the_episode_past_the_window(dataset, arrays):
 def test_episode_negatives_are_masked_without_room(dataset):
     """A window ending one step before its episode's end has room for k = 1 only."""
     from dcsl_jax.data.dataset import episode_negative_index
-    from tests.conftest import tiny_config
+    from tests.helpers import tiny_config
     cfg = tiny_config(episode_negatives=64, episode_negative_gap=5)
     end = int(np.asarray(dataset.episode_end)[0])
     index, length = jnp.array([end - 6, 0]), jnp.array([6, 6])
@@ -103,7 +103,7 @@ def test_episode_negatives_are_masked_without_room(dataset):
 
 
 def test_episode_negatives_off_adds_nothing_and_keep_the_windows(dataset, cfg):
-    from tests.conftest import tiny_config
+    from tests.helpers import tiny_config
     off, on = _batch(dataset, cfg), _batch(dataset, tiny_config(episode_negatives=4))
     assert off.negative_index is None and off.negative_states is None
     for name in ("index", "length", "key_offsets", "positive_state", "target_state"):

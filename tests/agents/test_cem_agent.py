@@ -14,7 +14,7 @@ from dcsl_jax.agents.skill_model import SkillModelConfig
 from dcsl_jax.envs.core import Env, EpisodeWrapper, State, SuccessTermination
 from dcsl_jax.model import init_params
 from dcsl_jax.skills import SkillSet
-from tests.conftest import tiny_config
+from tests.helpers import tiny_config
 
 GOAL = jnp.array([0.6, 0.6])
 

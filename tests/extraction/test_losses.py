@@ -8,7 +8,7 @@ from dcsl_jax import losses
 from dcsl_jax.data.dataset import initial_lengths, sample_batch, start_table, valid_starts
 from dcsl_jax.model import apply
 from dcsl_jax.nets import kl_tanh_gaussians
-from tests.conftest import tiny_config
+from tests.helpers import tiny_config
 
 
 @pytest.fixture(scope="module")

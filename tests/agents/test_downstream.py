@@ -16,7 +16,7 @@ from dcsl_jax.extract import extract
 from dcsl_jax.model import init_params
 from dcsl_jax.runner import RunDirError
 from dcsl_jax.skills import SkillSet
-from tests.conftest import tiny_config
+from tests.helpers import TINY_DOWNSTREAM, tiny_config
 from tests.test_cli import _cli, _tiny_sets
 
 
@@ -26,13 +26,10 @@ def _leaves_close(a, b, **tol):
 
 
 # ------------------------------------------------------------------ mechanics, tiny
-TINY_DS = dict(episodes=8, num_envs=4, eval_every=4, eval_episodes=4, episode_length=30,
-               updates_per_episode=2, buffer_capacity=512, sac=dict(batch_size=8,
-                                                                  critic_hidden=16))
 
 
 def _tiny(**overrides):
-    kw = {**TINY_DS, **overrides}
+    kw = {**TINY_DOWNSTREAM, **overrides}
     return ds.DownstreamConfig.for_task("pointmaze-medium", **kw)
 
 

@@ -11,12 +11,7 @@ from dcsl_jax.runner import RunDirError
 from dcsl_jax.extract import (extract, init_train_state, relabel_state,
                               train_chunk, train_step)
 from dcsl_jax.checkpoint import load_stage
-from tests.conftest import tiny_config
-
-
-def _leaves_equal(a, b):
-    return all(np.array_equal(np.asarray(x), np.asarray(y))
-               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+from tests.helpers import leaves_equal, tiny_config
 
 
 def test_train_chunk_compiles_once_and_masks_surplus_steps(dataset, cfg):
@@ -31,7 +26,7 @@ def test_train_chunk_compiles_once_and_masks_surplus_steps(dataset, cfg):
     ref = s1
     for _ in range(2):
         ref, _ = train_step(ref, dataset, cfg)
-    assert _leaves_equal(ref.params, s2.params) and _leaves_equal(ref.rng, s2.rng)
+    assert leaves_equal(ref.params, s2.params) and leaves_equal(ref.rng, s2.rng)
 
 
 def test_training_reduces_the_loss(dataset):
@@ -47,7 +42,7 @@ def test_training_reduces_the_loss(dataset):
 def test_relabel_state_changes_only_lengths(dataset, cfg):
     state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
     new = relabel_state(state, dataset, cfg)
-    assert _leaves_equal(new.params, state.params) and int(new.step) == int(state.step)
+    assert leaves_equal(new.params, state.params) and int(new.step) == int(state.step)
     assert not np.array_equal(np.asarray(new.lengths), np.asarray(state.lengths))
 
 
@@ -81,7 +76,7 @@ def test_extract_writes_the_run_directory(tmp_path, dataset):
     assert json.loads((run / "config.json").read_text())["steps"] == 20
     restored, saved_cfg = load_stage(run / "checkpoints",
                                      lambda: init_train_state(jax.random.PRNGKey(0), cfg, dataset))
-    assert _leaves_equal(restored.params, state.params) and saved_cfg["steps"] == 20
+    assert leaves_equal(restored.params, state.params) and saved_cfg["steps"] == 20
     assert summary["steps"] == 20 and summary["lengths"]["valid_starts"] > 0
 
 
@@ -104,11 +99,11 @@ def test_resume_after_a_kill_is_bit_identical(tmp_path, dataset, readings):
     assert steps_saved[-1] == 15                      # the interrupted state was kept
     resumed, _ = extract(cfg, tmp_path / "cut", dataset=dataset, progress=False, resume=True)
     assert int(resumed.step) == 20
-    assert _leaves_equal(full.params, resumed.params)
-    assert _leaves_equal(full.opt_state, resumed.opt_state)
+    assert leaves_equal(full.params, resumed.params)
+    assert leaves_equal(full.opt_state, resumed.opt_state)
     np.testing.assert_array_equal(full.lengths, resumed.lengths)
-    assert _leaves_equal(full.target_params, resumed.target_params)
-    assert _leaves_equal(full.obs_norm, resumed.obs_norm)
+    assert leaves_equal(full.target_params, resumed.target_params)
+    assert leaves_equal(full.obs_norm, resumed.obs_norm)
     assert (full.target_params is None) == (not readings)
     rows = (tmp_path / "cut" / "metrics.csv").read_text().splitlines()[1:]
     assert [int(float(r.split(",")[0])) for r in rows] == [5, 10, 15, 20]

@@ -15,9 +15,9 @@ from dcsl_jax import losses
 from dcsl_jax.data.dataset import initial_lengths, sample_batch, start_table, valid_starts
 from dcsl_jax.extract import init_train_state, train_chunk
 from dcsl_jax.model import _fast_apply, apply, init_params
-from tests.conftest import tiny_config
+from tests.helpers import tiny_config
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 from extract_profile import kernel_counts  # noqa: E402
 
 SAME_MATH = [dict(fused_lstm=True), dict(fused_heads=True),

@@ -29,7 +29,7 @@ def test_importing_registry_imports_no_simulator():
             "print([m for m in ('gymnasium', 'gymnasium_robotics', 'mujoco', 'metaworld') "
             "if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+                         check=True, cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
     assert out.stdout.strip() == "[]"
 
 

@@ -11,7 +11,7 @@ from dcsl_jax.data.dataset import from_arrays, initial_lengths, steps_left
 from dcsl_jax.model import init_params
 from dcsl_jax.reference import relabel_reference
 from dcsl_jax.relabel import relabel
-from tests.conftest import random_arrays, tiny_config
+from tests.helpers import random_arrays, tiny_config
 
 
 def _random_lengths(seed, dataset, cfg):

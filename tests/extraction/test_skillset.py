@@ -10,7 +10,7 @@ from dcsl_jax.data.normalize import model_view, obs_norm_stats
 from dcsl_jax.extract import extract, init_train_state, relabel_state, train_step
 from dcsl_jax.model import apply, predicted_target_state
 from dcsl_jax.skills import SkillSet
-from tests.conftest import random_arrays, tiny_config
+from tests.helpers import random_arrays, tiny_config
 
 NORM = dict(obs_norm=True, steps=5, scan_steps=5, relabel_every=5, checkpoint_every=5)
 

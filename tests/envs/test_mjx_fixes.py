@@ -101,7 +101,7 @@ def test_ant_mjx_matches_c_in_x64_through_ground_contacts():
     solver settings vs MJX in x64 with the MJX backend's iteration cap and contact-slot
     limit (antmaze.MJX_SOLVER, MJX_MAX_CONTACTS): with the patched contact frame, only
     rounding differences remain."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-c", ANT_PARITY], cwd=root, capture_output=True,
                          text=True, timeout=900,
                          env={"JAX_ENABLE_X64": "1", "JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin",

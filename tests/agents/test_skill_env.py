@@ -9,7 +9,7 @@ from dcsl_jax.envs.core import EpisodeWrapper
 from dcsl_jax.envs.pointmaze import PointMaze
 from dcsl_jax.model import init_params
 from dcsl_jax.skills import SkillSet
-from tests.conftest import tiny_config
+from tests.helpers import tiny_config
 
 
 class HandSkills:

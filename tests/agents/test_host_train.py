@@ -14,12 +14,10 @@ from dcsl_jax.agents.stage import downstream
 from dcsl_jax.config import get_config
 from dcsl_jax.model import init_params
 from dcsl_jax.skills import SkillSet
-from tests.conftest import TINY, tiny_config
+from tests.helpers import TINY, TINY_DOWNSTREAM, leaves_equal, tiny_config
 from tests.test_cli import _cli
 
-TINY_DS = dict(episodes=4, num_envs=4, eval_every=4, eval_episodes=4, episode_length=30,
-               updates_per_episode=2, buffer_capacity=512,
-               sac=dict(batch_size=8, critic_hidden=16))
+TINY_DS = {**TINY_DOWNSTREAM, "episodes": 4}
 KITCHEN_DS = dict(episodes=2, num_envs=2, eval_every=2, eval_episodes=2, episode_length=20,
                   updates_per_episode=1, buffer_capacity=256,
                   sac=dict(batch_size=4, critic_hidden=16))
@@ -37,11 +35,6 @@ def kitchen_skills():
     tiny = {k: v for k, v in TINY.items() if k != "skill_dim"}
     cfg = get_config("kitchen", **tiny)
     return SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
-
-
-def _leaves_equal(a, b):
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_host_loop_gives_the_mjx_make_train_transitions(point_skills):
@@ -95,7 +88,7 @@ def test_env_workers_change_nothing_and_subtasks_are_counted(kitchen_skills):
         results.append(roll((), keys, jax.random.PRNGKey(2)))
         envs.close()
     (c0, s0, o0), (c1, s1, o1) = results
-    _leaves_equal((c0, s0, o0), (c1, s1, o1))
+    assert leaves_equal((c0, s0, o0), (c1, s1, o1))
     assert int(o0.valid.sum()) >= 3 * 2            # skills of <= 8 steps in 20
     np.testing.assert_array_equal(s0["subtasks"], 0.25)
 
@@ -129,7 +122,7 @@ def test_host_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, point
         downstream(dcfg, tmp_path / "cut", skills=point_skills, progress=False, on_chunk=kill)
     resumed, resumed_summary = downstream(dcfg, tmp_path / "cut", skills=point_skills,
                                           progress=False, resume=True)
-    _leaves_equal(full, resumed)
+    assert leaves_equal(full, resumed)
     assert int(full.updates[1]) > 0
     assert full_summary["final"] == resumed_summary["final"]
     rows = _rows(tmp_path / "cut")
