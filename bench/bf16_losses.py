@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from common import write_results
 from dcsl_jax.config import get_config
 from dcsl_jax.data import load_dataset
-from dcsl_jax.extract import init_train_state, train_chunk
+from dcsl_jax.extraction.dcsl.train import init_train_state, train_chunk
 
 TERMS = ("loss_total", "bc_nll", "nce", "reconstruction", "target_prediction")
 

@@ -24,8 +24,8 @@ def decision_rows(task: str, num_envs: int, need_frac: float, chunk: int | None)
     from dcsl_jax.agents import cem_agent
     from dcsl_jax.agents.downstream import DownstreamConfig
     from dcsl_jax.config import get_config
-    from dcsl_jax.model import init_params
-    from dcsl_jax.skills import SkillSet
+    from dcsl_jax.extraction.dcsl.model import init_params
+    from dcsl_jax.extraction.skillset import SkillSet
     cfg = get_config(task)
     skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
     base = DownstreamConfig(task=task, agent="cem")

@@ -41,8 +41,8 @@ def loop_rate(task: str, num_envs: int, seeds: int, updates_per_episode: int,
               episode_length: int | None, eval_episodes: int, repeats: int) -> dict:
     from dcsl_jax.agents.downstream import DownstreamConfig, make_train
     from dcsl_jax.config import get_config
-    from dcsl_jax.model import init_params
-    from dcsl_jax.skills import SkillSet
+    from dcsl_jax.extraction.dcsl.model import init_params
+    from dcsl_jax.extraction.skillset import SkillSet
     cfg = get_config(task)
     skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
     dcfg = DownstreamConfig.for_task(task, num_envs=num_envs, eval_every=num_envs,

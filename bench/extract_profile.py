@@ -45,11 +45,12 @@ import optax
 
 from common import timed, write_results
 from extract_speed import synthetic, variant_overrides
-from dcsl_jax import losses, nets
+from dcsl_jax import nets
+from dcsl_jax.extraction.dcsl import losses
 from dcsl_jax.config import get_config
 from dcsl_jax.data.dataset import sample_batch, start_table, valid_starts
-from dcsl_jax.extract import init_train_state, make_optimizer, train_chunk
-from dcsl_jax.model import DCSLModel, uses_fast_path
+from dcsl_jax.extraction.dcsl.train import init_train_state, make_optimizer, train_chunk
+from dcsl_jax.extraction.dcsl.model import DCSLModel, uses_fast_path
 
 COMPONENTS = ("update", "sample", "start_table", "embedding", "contrastive", "target",
               "skill_encoder", "lstm", "sgd", "adam")

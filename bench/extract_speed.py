@@ -27,7 +27,7 @@ import numpy as np
 from common import timed, write_results
 from dcsl_jax.config import get_config
 from dcsl_jax.data.dataset import from_arrays
-from dcsl_jax.extract import init_train_state, train_chunk
+from dcsl_jax.extraction.dcsl.train import init_train_state, train_chunk
 
 
 def synthetic(cfg, n: int, episode: int = 1000, seed: int = 0):

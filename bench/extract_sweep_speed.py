@@ -42,7 +42,7 @@ import numpy as np
 from common import timed, write_results
 from extract_speed import synthetic
 from dcsl_jax.config import get_config
-from dcsl_jax.extract import make_stage, sweep_programs
+from dcsl_jax.extraction.stage import make_stage, sweep_programs
 from dcsl_jax.runner import run
 
 # --quick: the tests' network sizes, so the CPU smoke compiles in seconds

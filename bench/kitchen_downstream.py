@@ -29,8 +29,8 @@ def main():
     from dcsl_jax.agents.downstream import DownstreamConfig
     from dcsl_jax.agents.skill_env import make_task_env
     from dcsl_jax.config import get_config
-    from dcsl_jax.model import init_params
-    from dcsl_jax.skills import SkillSet
+    from dcsl_jax.extraction.dcsl.model import init_params
+    from dcsl_jax.extraction.skillset import SkillSet
     p = argparse.ArgumentParser()
     p.add_argument("--envs", type=int, default=4)
     p.add_argument("--workers", default="0,2")

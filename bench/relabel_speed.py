@@ -23,9 +23,9 @@ from common import timed, write_results
 from extract_speed import synthetic
 from dcsl_jax.config import get_config
 from dcsl_jax.data.dataset import initial_lengths
-from dcsl_jax.model import init_params
-from dcsl_jax.reference import relabel_reference
-from dcsl_jax.relabel import relabel
+from dcsl_jax.extraction.dcsl.model import init_params
+from dcsl_jax.extraction.dcsl.reference import relabel_reference
+from dcsl_jax.extraction.dcsl.relabel import relabel
 
 
 def main():

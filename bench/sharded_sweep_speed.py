@@ -46,7 +46,7 @@ def extract_rate(preset: str, seeds: int, mesh, steps: int, data_size: int, repe
                  nets: dict):
     from extract_speed import synthetic
     from dcsl_jax.config import get_config
-    from dcsl_jax.extract import make_extract
+    from dcsl_jax.extraction.dcsl.train import make_extract
     cfg = get_config(preset, steps=steps, checkpoint_every=steps, **nets)
     dataset = synthetic(cfg, data_size)
     keys = jnp.stack([jax.random.PRNGKey(k) for k in range(seeds)])
@@ -61,8 +61,8 @@ def downstream_rate(task: str, seeds: int, mesh, num_envs: int, eval_episodes: i
                     episode_length, repeats: int, nets: dict):
     from dcsl_jax.agents.downstream import DownstreamConfig, make_train
     from dcsl_jax.config import get_config
-    from dcsl_jax.model import init_params
-    from dcsl_jax.skills import SkillSet
+    from dcsl_jax.extraction.dcsl.model import init_params
+    from dcsl_jax.extraction.skillset import SkillSet
     cfg = get_config(task, **nets)
     skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
     dcfg = DownstreamConfig.for_task(task, num_envs=num_envs, eval_every=num_envs,

@@ -9,8 +9,9 @@ lazily so that the model side never imports a simulator.
 """
 from dcsl_jax.config import Config, PRESETS, get_config
 from dcsl_jax.data import Dataset, load_dataset
-from dcsl_jax.extract import TrainState, extract, init_train_state, train_chunk, train_step
-from dcsl_jax.relabel import relabel
+from dcsl_jax.extraction.stage import extract
+from dcsl_jax.extraction.dcsl.train import TrainState, init_train_state, train_chunk, train_step
+from dcsl_jax.extraction.dcsl.relabel import relabel
 
 __all__ = [
     "Config", "PRESETS", "Dataset", "TrainState", "get_config", "load_dataset",

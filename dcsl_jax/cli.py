@@ -130,7 +130,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _extract(args) -> int:
-    from dcsl_jax.extract import extract, format_summary
+    from dcsl_jax.extraction.artifacts import format_summary
+    from dcsl_jax.extraction.stage import extract
     overrides = dict(args.set)
     if args.steps is not None:
         overrides["steps"] = args.steps

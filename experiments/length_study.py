@@ -6,7 +6,7 @@
     python experiments/length_study.py --task antmaze-large --steps 100000 \
         --out runs/length_study/antmaze --no-progress                 # GPU, paper budget
 
-One extraction per variant (dcsl_jax.extract.extract, run dir <out>/<name>; a finished
+One extraction per variant (dcsl_jax.extraction.stage.extract, run dir <out>/<name>; a finished
 one is reused, an unfinished one resumed), all on the same dataset (loaded once). A
 variant is "name:key=value,key=value" (Config fields, values as Python literals; an empty
 list is the task's preset); --set applies to every variant. Writes <out>/study.json and
@@ -180,8 +180,8 @@ def eps_sweep(cfg, run_dir: Path, dataset, eps_values) -> dict:
     import jax
     from dcsl_jax.checkpoint import load_stage
     from dcsl_jax.data.dataset import valid_starts
-    from dcsl_jax.extract import init_train_state
-    from dcsl_jax.relabel import length_stats, relabel
+    from dcsl_jax.extraction.dcsl.train import init_train_state
+    from dcsl_jax.extraction.dcsl.relabel import length_stats, relabel
     state, _ = load_stage(run_dir / "checkpoints",
                           lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset))
     out = {}
@@ -197,7 +197,7 @@ def eps_sweep(cfg, run_dir: Path, dataset, eps_values) -> dict:
 def summarize_variant(name: str, overrides: dict, cfg, run_dir: Path, dataset,
                       eps_values=()) -> dict:
     from dcsl_jax.data.dataset import valid_starts
-    from dcsl_jax.relabel_log import read_relabel_log
+    from dcsl_jax.extraction.dcsl.relabel_log import read_relabel_log
     import jax.numpy as jnp
 
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -224,7 +224,7 @@ def summarize_variant(name: str, overrides: dict, cfg, run_dir: Path, dataset,
 
 def run_variant(name, overrides, args, common, dataset, log) -> dict:
     from dcsl_jax.config import get_config
-    from dcsl_jax.extract import extract
+    from dcsl_jax.extraction.stage import extract
     cfg = get_config(args.task, **{**common, **overrides})
     run_dir = args.out / name
     if not (run_dir / "summary.json").exists():

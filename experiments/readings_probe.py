@@ -29,9 +29,9 @@ from dcsl_jax.config import get_config
 from dcsl_jax.data import load_dataset
 from dcsl_jax.data.dataset import sample_batch, start_table, valid_starts
 from dcsl_jax.data.normalize import normalize
-from dcsl_jax.extract import lengths_summary, make_extract
-from dcsl_jax.model import apply
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.dcsl.train import lengths_summary, make_extract
+from dcsl_jax.extraction.dcsl.model import apply
+from dcsl_jax.extraction.skillset import SkillSet
 
 VARIANTS = {
     "online/sum (default)": {},

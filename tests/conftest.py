@@ -25,5 +25,5 @@ def dataset(arrays):
 
 @pytest.fixture(scope="session")
 def params(cfg):
-    from dcsl_jax.model import init_params
+    from dcsl_jax.extraction.dcsl.model import init_params
     return init_params(jax.random.PRNGKey(1), cfg)

@@ -49,9 +49,9 @@ import time
 from dcsl_jax import sharding
 from dcsl_jax.agents import downstream as ds
 from dcsl_jax.agents.stage import make_stage
-from dcsl_jax.model import init_params
+from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.runner import run
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import tiny_config
 
 cfg = tiny_config(delta_max=12)
@@ -118,7 +118,7 @@ out["resumed_1_devices"] = sorted({x.sharding.num_devices for x in jax.tree_util
 out["ref_final"] = ref_states[1]
 
 # extraction: a 4-seed sweep on 4 devices (dataset replicated) vs the unsharded vmap
-from dcsl_jax.extract import make_extract, sweep_extract
+from dcsl_jax.extraction.dcsl.train import make_extract, sweep_extract
 from dcsl_jax.data.dataset import from_arrays
 from tests.helpers import random_arrays
 ecfg = tiny_config(steps=10)

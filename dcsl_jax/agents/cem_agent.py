@@ -45,8 +45,8 @@ from dcsl_jax.agents import seq_replay, skill_model
 from dcsl_jax.agents.cem import min_std_schedule, plan, plan_where, planning_horizon
 from dcsl_jax.agents.downstream import Agent, DownstreamConfig
 from dcsl_jax.data.normalize import normalize
-from dcsl_jax.model import apply as extraction_apply
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.dcsl.model import apply as extraction_apply
+from dcsl_jax.extraction.skillset import SkillSet
 
 WARMUP_ENV_STEPS = 5000   # skimo.yaml warm_up_step
 

@@ -34,7 +34,7 @@ from dcsl_jax.agents import replay, skill_env
 from dcsl_jax.agents.cem import CEMConfig
 from dcsl_jax.agents.sac import SACConfig
 from dcsl_jax.agents.skill_model import SkillModelConfig
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.tasks import get_task
 
 

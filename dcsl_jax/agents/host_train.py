@@ -45,7 +45,7 @@ from dcsl_jax.agents import skill_env
 from dcsl_jax.agents.downstream import (AGENTS, DownstreamConfig, TrainState, make_learn,
                                         prior_policy, random_policy)
 from dcsl_jax.envs.core import _index, _stack, batched
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.tasks import ENVS, get_task
 
 

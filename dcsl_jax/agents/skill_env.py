@@ -33,7 +33,7 @@ from flax import struct
 
 from dcsl_jax.agents.replay import SkillTransition
 from dcsl_jax.envs.core import Env, EpisodeWrapper, SuccessTermination, batched
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.tasks import get_task
 
 # policy(obs [E, D], need [E] bool, rng, policy_state) -> (z [E, Z], policy_state):

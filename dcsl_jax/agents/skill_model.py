@@ -57,7 +57,7 @@ import optax
 from flax import struct
 
 from dcsl_jax.agents.cem import sequence_score
-from dcsl_jax.model import apply as extraction_apply
+from dcsl_jax.extraction.dcsl.model import apply as extraction_apply
 from dcsl_jax.nets import GaussianHead, kl_tanh_gaussians
 
 

@@ -19,7 +19,7 @@ import numpy as np
 from dcsl_jax.runner import seed_row as _row   # per-seed columns <key>/s<k>
 from dcsl_jax.agents.downstream import (DownstreamConfig, make_evaluate, make_train,
                                         prior_policy, random_policy)
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.skillset import SkillSet
 
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.json", "learning_curves.png")
 CURVE_KEYS = ("success", "timesteps", "return")
@@ -152,7 +152,7 @@ def _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress, data) -> 
     if extract_run is not None:
         return SkillSet.load(extract_run)
     from dcsl_jax.config import get_config
-    from dcsl_jax.extract import extract
+    from dcsl_jax.extraction.stage import extract
     cfg = extract_cfg or get_config(dcfg.task)
     target = run_dir / "extract" if run_dir is not None else None
     done = target is not None and (target / "summary.json").exists()

@@ -12,8 +12,8 @@ from dcsl_jax.agents.cem import CEMConfig
 from dcsl_jax.agents.downstream import DownstreamConfig, make_train
 from dcsl_jax.agents.skill_model import SkillModelConfig
 from dcsl_jax.envs.core import Env, EpisodeWrapper, State, SuccessTermination
-from dcsl_jax.model import init_params
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.dcsl.model import init_params
+from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import tiny_config
 
 GOAL = jnp.array([0.6, 0.6])

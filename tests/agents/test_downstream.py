@@ -12,10 +12,10 @@ from dcsl_jax.agents import downstream as ds
 from dcsl_jax.agents.skill_env import make_task_env
 from dcsl_jax.agents.stage import downstream, references
 from dcsl_jax.config import get_config
-from dcsl_jax.extract import extract
-from dcsl_jax.model import init_params
+from dcsl_jax.extraction.stage import extract
+from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.runner import RunDirError
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import TINY_DOWNSTREAM, tiny_config
 from tests.test_cli import _cli, _tiny_sets
 

@@ -12,8 +12,8 @@ from dcsl_jax.agents import downstream as ds
 from dcsl_jax.agents import host_train as ht
 from dcsl_jax.agents.stage import downstream
 from dcsl_jax.config import get_config
-from dcsl_jax.model import init_params
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.dcsl.model import init_params
+from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import TINY, TINY_DOWNSTREAM, leaves_equal, tiny_config
 from tests.test_cli import _cli
 

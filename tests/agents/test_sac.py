@@ -9,7 +9,7 @@ import pytest
 
 from dcsl_jax.agents import sac
 from dcsl_jax.agents.replay import SkillTransition
-from dcsl_jax.model import apply
+from dcsl_jax.extraction.dcsl.model import apply
 from dcsl_jax.nets import GaussianHead, kl_tanh_gaussians
 
 D, Z, B = 3, 2, 16

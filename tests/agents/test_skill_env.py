@@ -7,8 +7,8 @@ import numpy as np
 from dcsl_jax.agents import skill_env as se
 from dcsl_jax.envs.core import EpisodeWrapper
 from dcsl_jax.envs.pointmaze import PointMaze
-from dcsl_jax.model import init_params
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.dcsl.model import init_params
+from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import tiny_config
 
 

@@ -8,7 +8,7 @@ from dcsl_jax.agents import cem
 from dcsl_jax.agents.skill_model import (SkillModelConfig, ema_update,
                                          init_skill_model, model_loss, planning_fns, update)
 from dcsl_jax.config import Config
-from dcsl_jax.model import apply, init_params
+from dcsl_jax.extraction.dcsl.model import apply, init_params
 
 ECFG = Config(obs_dim=4, action_dim=2, skill_dim=2, hidden=16, mlp_layers=3, state_latent=8,
               rep_hidden=8, state_encoder="mlp", skill_encoder="mlp")

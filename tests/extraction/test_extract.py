@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from dcsl_jax.runner import RunDirError
-from dcsl_jax.extract import (extract, init_train_state, relabel_state,
-                              train_chunk, train_step)
+from dcsl_jax.extraction.stage import extract
+from dcsl_jax.extraction.dcsl.train import init_train_state, relabel_state, train_chunk, train_step
 from dcsl_jax.checkpoint import load_stage
 from tests.helpers import leaves_equal, tiny_config
 
@@ -58,7 +58,7 @@ def test_extract_writes_the_run_directory(tmp_path, dataset):
                  "lengths_along_trajectories.png"):
         assert (run / name).stat().st_size > 0, name
     # one relabels.jsonl line per relabel (steps 10 and 20), its histogram = the lengths
-    from dcsl_jax.relabel_log import read_relabel_log
+    from dcsl_jax.extraction.dcsl.relabel_log import read_relabel_log
     records = read_relabel_log(run / "relabels.jsonl")
     assert [r["step"] for r in records] == [10, 20]
     final = np.load(run / "skill_lengths.npy")
@@ -108,7 +108,7 @@ def test_resume_after_a_kill_is_bit_identical(tmp_path, dataset, readings):
     rows = (tmp_path / "cut" / "metrics.csv").read_text().splitlines()[1:]
     assert [int(float(r.split(",")[0])) for r in rows] == [5, 10, 15, 20]
     # the relabel log of the resumed run is the uninterrupted run's
-    from dcsl_jax.relabel_log import read_relabel_log
+    from dcsl_jax.extraction.dcsl.relabel_log import read_relabel_log
     assert read_relabel_log(tmp_path / "cut" / "relabels.jsonl") == \
         read_relabel_log(tmp_path / "full" / "relabels.jsonl")
 
@@ -156,7 +156,7 @@ def test_only_the_last_k_checkpoints_are_kept(tmp_path, dataset):
 
 
 def test_make_extract_is_the_run_as_one_pure_function_and_vmaps_over_seeds(dataset):
-    from dcsl_jax.extract import make_extract
+    from dcsl_jax.extraction.dcsl.train import make_extract
     cfg = tiny_config(**{**RUN_CFG, "steps": 20})   # relabels at 10 and 20
     train = make_extract(cfg, dataset)
     single, metrics = jax.jit(train)(jax.random.PRNGKey(cfg.seed))
@@ -182,7 +182,7 @@ def test_default_state_has_no_ema_encoder_and_no_normalisation(dataset, cfg):
 def test_ema_target_follows_its_schedule_and_arithmetic(dataset):
     """Four updates with tau 0.5 every 2: the target moves after updates 2 and 4 only,
     to tau * target + (1 - tau) * E of that update's params (NumPy reference)."""
-    from dcsl_jax.losses import state_encoder_params
+    from dcsl_jax.extraction.dcsl.losses import state_encoder_params
     cfg = tiny_config(target_encoder="ema", target_ema_tau=0.5, target_ema_every=2)
     state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
     leaves = lambda tree: [np.asarray(x, np.float64) for x in jax.tree_util.tree_leaves(tree)]
@@ -213,7 +213,7 @@ def test_ema_masked_chunk_equals_single_steps(dataset):
 
 
 def test_make_extract_equals_the_runner_with_the_readings_switches_on(dataset):
-    from dcsl_jax.extract import make_extract
+    from dcsl_jax.extraction.dcsl.train import make_extract
     cfg = tiny_config(**{**RUN_CFG, "steps": 20}, target_encoder="ema", obs_norm=True,
                       bc_loss="mse", target_reduction="mean")
     single, _ = jax.jit(make_extract(cfg, dataset))(jax.random.PRNGKey(cfg.seed))

@@ -4,9 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcsl_jax import losses
+from dcsl_jax.extraction.dcsl import losses
 from dcsl_jax.data.dataset import initial_lengths, sample_batch, start_table, valid_starts
-from dcsl_jax.model import apply
+from dcsl_jax.extraction.dcsl.model import apply
 from dcsl_jax.nets import kl_tanh_gaussians
 from tests.helpers import tiny_config
 
@@ -129,7 +129,7 @@ def test_key_state_bc_scope_uses_only_key_actions(params, batch):
 
 
 def test_predicted_target_state_has_the_observation_shape(params, batch, cfg):
-    from dcsl_jax.model import predicted_target_state
+    from dcsl_jax.extraction.dcsl.model import predicted_target_state
     z = jnp.zeros((batch.key_states.shape[0], cfg.skill_dim))
     pred = predicted_target_state(cfg, params, batch.key_states[:, 0], z)
     assert pred.shape == batch.key_states[:, 0].shape and bool(jnp.all(jnp.isfinite(pred)))

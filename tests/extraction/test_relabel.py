@@ -8,9 +8,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from dcsl_jax.data.dataset import from_arrays, initial_lengths, steps_left
-from dcsl_jax.model import init_params
-from dcsl_jax.reference import relabel_reference
-from dcsl_jax.relabel import relabel
+from dcsl_jax.extraction.dcsl.model import init_params
+from dcsl_jax.extraction.dcsl.reference import relabel_reference
+from dcsl_jax.extraction.dcsl.relabel import relabel
 from tests.helpers import random_arrays, tiny_config
 
 
@@ -30,7 +30,7 @@ def test_relabel_equals_numpy_reference(seed, eps_quantile, switches):
     base = tiny_config(**switches)
     params = init_params(jax.random.PRNGKey(seed), base)
     # choose eps inside the logit range so that runs have varied lengths
-    from dcsl_jax.losses import phi_logit_rep, psi_logit_rep
+    from dcsl_jax.extraction.dcsl.losses import phi_logit_rep, psi_logit_rep
     z = jnp.zeros((ds.size, base.skill_dim))
     sims = np.sum(np.asarray(phi_logit_rep(params, ds.observations, z, base))
                   * np.asarray(psi_logit_rep(params, ds.observations, base)), -1)
@@ -109,8 +109,8 @@ STATS_CFG = tiny_config(relabel_probe=96, relabel_probe_horizon=40, episode_nega
 
 @pytest.fixture(scope="module")
 def stats_case(dataset, params):
-    from dcsl_jax.relabel import make_probe, relabel_stats
-    from dcsl_jax.relabel import probe_logits
+    from dcsl_jax.extraction.dcsl.relabel import make_probe, relabel_stats
+    from dcsl_jax.extraction.dcsl.relabel import probe_logits
     cfg = STATS_CFG
     lengths = _random_lengths(3, dataset, cfg)
     probe = make_probe(dataset, cfg)
@@ -137,8 +137,8 @@ def test_relabel_stats_histogram_counts_the_valid_starts(dataset, stats_case):
 def test_relabel_stats_f_quantiles_match_numpy(dataset, params, stats_case):
     """f on the probe recomputed in NumPy from phi, psi and z of the model."""
     from dcsl_jax.data.dataset import even_key_offsets
-    from dcsl_jax.model import apply
-    from dcsl_jax.relabel import PROBE_RANDOM, QUANTILES
+    from dcsl_jax.extraction.dcsl.model import apply
+    from dcsl_jax.extraction.dcsl.relabel import PROBE_RANDOM, QUANTILES
     cfg, lengths, _, probe, stats = stats_case
     obs, n = np.asarray(dataset.observations), dataset.size
     left = np.asarray(steps_left(dataset))
@@ -177,7 +177,7 @@ def test_relabel_stats_f_quantiles_match_numpy(dataset, params, stats_case):
 def test_relabel_cuts_where_the_probe_first_fails(dataset, params, stats_case):
     """On the probe, relabel's H' is the first alpha whose f fails (or that leaves the
     episode), clipped to [delta_min, delta_max] and to the steps left."""
-    from dcsl_jax.relabel import probe_logits
+    from dcsl_jax.extraction.dcsl.relabel import probe_logits
     cfg, lengths, new, probe, _ = stats_case
     f, in_ep, _ = map(np.asarray, probe_logits(params, dataset, lengths, probe, cfg))
     t = np.asarray(probe.starts)

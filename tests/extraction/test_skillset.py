@@ -7,9 +7,10 @@ import pytest
 
 from dcsl_jax.data.dataset import from_arrays
 from dcsl_jax.data.normalize import model_view, obs_norm_stats
-from dcsl_jax.extract import extract, init_train_state, relabel_state, train_step
-from dcsl_jax.model import apply, predicted_target_state
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.stage import extract
+from dcsl_jax.extraction.dcsl.train import init_train_state, relabel_state, train_step
+from dcsl_jax.extraction.dcsl.model import apply, predicted_target_state
+from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import random_arrays, tiny_config
 
 NORM = dict(obs_norm=True, steps=5, scan_steps=5, relabel_every=5, checkpoint_every=5)

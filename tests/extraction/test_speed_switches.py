@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcsl_jax import losses
+from dcsl_jax.extraction.dcsl import losses
 from dcsl_jax.data.dataset import initial_lengths, sample_batch, start_table, valid_starts
-from dcsl_jax.extract import init_train_state, train_chunk
-from dcsl_jax.model import _fast_apply, apply, init_params
+from dcsl_jax.extraction.dcsl.train import init_train_state, train_chunk
+from dcsl_jax.extraction.dcsl.model import _fast_apply, apply, init_params
 from tests.helpers import tiny_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))

@@ -1,4 +1,4 @@
-"""Seed sweeps of the extraction under the runner (issue #14): `extract(..., seeds=n)`,
+"""Seed sweeps of the extraction under the runner: `extract(..., seeds=n)`,
 `python -m dcsl_jax extract --seeds n`, per-seed artifacts, SkillSet.load of one seed,
 and the cached length summary of the single-seed stage."""
 import csv
@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from dcsl_jax.data.d4rl import write_d4rl
-from dcsl_jax.extract import extract
-from dcsl_jax.relabel import length_stats
+from dcsl_jax.extraction.stage import extract
+from dcsl_jax.extraction.dcsl.relabel import length_stats
 from dcsl_jax.data.dataset import valid_starts
 from dcsl_jax.runner import RunDirError
-from dcsl_jax.skills import SkillSet
+from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import TINY, random_arrays, tiny_config
 from tests.xla_cache import CACHE_ENV
 
@@ -66,11 +66,25 @@ def runs(tmp_path_factory, dataset):
                 single_lengths=seen, cut_saved=saved, resumed=resumed)
 
 
-def test_seed_k_of_a_sweep_equals_the_single_seed_run(runs):
-    """Params to float tolerance: the sweep runs the vmapped program (batched matmuls,
-    another reduction order on XLA:CPU: ~1e-6 apart after 20 steps), the single run the
-    unbatched one. Lengths exactly: they are integers from thresholding similarities, so
-    those ~1e-7 differences would have to straddle eps to change one (they do not here)."""
+@pytest.fixture(scope="module")
+def obs_norm_runs(dataset):
+    """A 2-seed sweep and its two single runs with obs_norm on (no run directories)."""
+    cfg = tiny_config(**RUN_CFG, obs_norm=True)
+    sweep, _ = extract(cfg, None, seeds=2, dataset=dataset, progress=False)
+    single = [extract(dataclasses.replace(cfg, seed=k), None, dataset=dataset,
+                      progress=False)[0] for k in (0, 1)]
+    return dict(sweep=sweep, single=single)
+
+
+@pytest.mark.parametrize("which", ["runs", "obs_norm_runs"])
+def test_seed_k_of_a_sweep_equals_the_single_seed_run(which, request):
+    """With the default config and with obs_norm (the relabel must see the normalised
+    states in both). Params to float tolerance: the sweep runs the vmapped program
+    (batched matmuls, another reduction order on XLA:CPU: ~1e-6 apart after 20 steps),
+    the single run the unbatched one. Lengths exactly: they are integers from
+    thresholding similarities, so those ~1e-7 differences would have to straddle eps to
+    change one (they do not here)."""
+    runs = request.getfixturevalue(which)
     sweep, single = runs["sweep"], runs["single"]
     assert np.asarray(sweep.step).tolist() == [20, 20]
     for k in (0, 1):
@@ -172,9 +186,9 @@ def _env(**extra):
             **CACHE_ENV, **extra}
 
 
-def _cli(*args, **env):
+def _cli(*args, timeout=900, **env):
     return subprocess.run([sys.executable, "-m", "dcsl_jax", "extract", *args], cwd=ROOT,
-                          text=True, capture_output=True, env=_env(**env), timeout=900)
+                          text=True, capture_output=True, env=_env(**env), timeout=timeout)
 
 
 def _sets(**extra):
@@ -218,7 +232,7 @@ import json, sys
 import jax, numpy as np
 jax.config.update("jax_disable_most_optimizations", True)   # compile time: tiny programs
 from dcsl_jax.data.dataset import from_arrays
-from dcsl_jax.extract import extract
+from dcsl_jax.extraction.stage import extract
 from tests.helpers import random_arrays, tiny_config
 cfg = tiny_config(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)
 dataset = from_arrays(random_arrays())
@@ -251,3 +265,28 @@ def test_sweep_split_over_two_devices_resumes_on_one(runs, tmp_path):
     assert got["devices"] == [2]
     for a, b in zip(got["final"], _leaves(runs["sweep"])):
         np.testing.assert_allclose(np.asarray(a, np.float64), b, rtol=1e-4, atol=1e-4)
+
+
+# ------------------------------------------------------------------ preset sizes
+def test_vmapped_init_runs_every_qr_unbatched():
+    """The LSTMs' orthogonal inits under vmap (a sweep's init) lower to unbatched LAPACK
+    QRs in a loop: a batched one can deadlock XLA:CPU's intra-op pool (nets.py)."""
+    import jax.numpy as jnp
+    from dcsl_jax.config import get_config
+    from dcsl_jax.extraction.dcsl.model import init_params
+    cfg = get_config("pointmaze-medium")            # the preset's network sizes
+    keys = jnp.stack([jax.random.PRNGKey(k) for k in range(2)])
+    text = jax.jit(jax.vmap(lambda k: init_params(k, cfg))).lower(keys).as_text()
+    calls = [line for line in text.splitlines() if "lapack_sgeqrf" in line]
+    assert calls and all('num_batch_dims = "0"' in line for line in calls)
+
+
+def test_cli_sweep_at_the_preset_sizes_finishes(tmp_path):
+    """`extract --seeds 2` with the preset's networks (256 / 128 wide) for 2 steps, on
+    pointmaze-shaped random data; a hang fails at the timeout instead of hanging."""
+    data = write_d4rl(tmp_path / "mine.hdf5", random_arrays(n=2000, episode_lengths=[500] * 4),
+                      {})
+    out = _cli("--dataset", str(data), "--run", str(tmp_path / "run"), "--seeds", "2",
+               "--steps", "2", "--no-progress", timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "2 seeds 0..1" in out.stdout

@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 
 from dcsl_jax.data.dataset import SkillBatch
-from dcsl_jax.model import apply
+from dcsl_jax.extraction.dcsl.model import apply
 from dcsl_jax.nets import gaussian_log_prob, kl_tanh_gaussians
 
 

@@ -1,39 +1,33 @@
-"""Skill extraction's host side: the Stage that the shared runner (dcsl_jax/runner.py)
-drives for one seed or a seed sweep, its run-directory artifacts, and `extract`.
+"""DCSL extraction under the shared runner: the Stage for one seed or a seed sweep, and
+`extract`, the entry point behind `make extract` and the Python API.
 
-The device side (train state, jitted step / chunk / relabel, the pure whole run
-`make_extract`) is dcsl_jax/train.py; its names are re-exported here. The runner only
-moves metrics off the device once per chunk; relabels and checkpoints fall on chunk
-boundaries.
-
-Seed sweeps: `make_extract`'s train vmapped over keys (`sweep_extract`, one call), or under
-the runner with checkpoints and per-seed artifacts: `make_stage(cfg, dataset, seeds=n)` /
-`extract(cfg, run_dir, seeds=n)` (`python -m dcsl_jax extract --seeds n`).
+The Stage's programs are train.py's single-seed chunk, relabel and length summary, jitted
+as they are (one seed) or vmapped over a leading seed axis (`sweep_programs`); the run
+directory's per-seed artifacts are extraction/artifacts.py's.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dcsl_jax import sharding
 from dcsl_jax.config import Config, step_config
-from dcsl_jax.data.dataset import Dataset, valid_starts
+from dcsl_jax.data import load_dataset
+from dcsl_jax.data.dataset import Dataset
 from dcsl_jax.data.normalize import model_view
-from dcsl_jax.relabel import length_stats, make_probe, relabel, relabel_stats
-from dcsl_jax.train import (TrainState, _train_chunk, ema_update, init_train_state,  # noqa: F401
-                            lengths_summary, make_extract, make_optimizer, relabel_state,
-                            sweep_extract, train_chunk, train_step)
+from dcsl_jax.extraction.artifacts import finish_one, format_summary, sweep_summary
+from dcsl_jax.extraction.dcsl.relabel import make_probe, relabel_stats
+from dcsl_jax.extraction.dcsl.relabel_log import RelabelLog
+from dcsl_jax.extraction.dcsl.train import (TrainState, init_train_state, lengths_summary,
+                                            relabel_state, train_chunk)
+from dcsl_jax.runner import Stage, run, seed_row, seed_slice
 
-if TYPE_CHECKING:
-    from dcsl_jax.runner import Stage
-
-
-# ====================================================================== the stage
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "skill_lengths.png",
              "training_curves.png", "skill_lengths.npy", "summary.txt", "relabels.jsonl",
              "skill_lengths_history.png", "lengths_along_trajectories.png")
@@ -54,7 +48,7 @@ def sweep_json(cfg: Config, seeds: int, devices) -> str:
 
 
 def read_run_config(text: str) -> dict:
-    """A saved config.json as today's Config writes it, for the resume check: fields added
+    """A saved config.json as the current Config writes it, for the resume check: fields added
     since take their defaults (every switch's default is the behaviour before it existed),
     renamed ones are mapped (Config.from_json), a sweep's `seeds` / `devices` kept. So a
     run directory written before a new switch resumes instead of being refused."""
@@ -67,7 +61,6 @@ def sweep_mesh(seeds: int, devices=None):
     """The seed mesh of a sweep of `seeds` over `devices` (None: one device), or None when
     that is one device. Raises before anything runs when seeds < 1 or the seeds do not
     split evenly (sharding.check_even's message)."""
-    from dcsl_jax import sharding
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds must be an int >= 1, got {seeds!r}")
     if devices is None:
@@ -90,32 +83,29 @@ class SweepPrograms(NamedTuple):
 
 
 def sweep_programs(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None) -> SweepPrograms:
-    """seeds = 1: today's single-seed programs (`train_chunk`, `relabel_state`,
-    `lengths_summary`; no seed axis). seeds = n: the same maths vmapped over a leading
-    seed axis (sharding.seed_vmap: one `jit(vmap(...))`, on a mesh `shard_map`ped),
-    seed k keyed `PRNGKey(cfg.seed + k)`, the dataset shared (an argument, not a
-    program constant). Raises on an uneven split of the seeds over `devices`."""
-    from dcsl_jax import sharding
+    """The Stage's programs: train.py's `train_chunk`, `relabel_state` and
+    `lengths_summary` with the static `step_config(cfg)` -- as they are for one seed, and
+    for n seeds the same three functions vmapped over a leading seed axis
+    (sharding.seed_vmap: one `jit(vmap(...))`, on a mesh `shard_map`ped), seed k keyed
+    `PRNGKey(cfg.seed + k)`, the dataset shared (an argument, not a program constant).
+    Raises on an uneven split of the seeds over `devices`."""
     mesh = sweep_mesh(seeds, devices)
     step_cfg = step_config(cfg)   # the programs' static cfg: no host-only field (config.py)
+    chunk = lambda state, d, n: train_chunk(state, d, step_cfg, n)
+    relabel = lambda state, d: relabel_state(state, d, step_cfg)
+    stats = lambda lengths, d: lengths_summary(lengths, d, step_cfg)
     if seeds == 1:
-        return SweepPrograms(
-            1, None, dataset, lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset),
-            None, lambda state, d, n: train_chunk(state, d, step_cfg, n),
-            lambda state, d: relabel_state(state, d, step_cfg),
-            lambda lengths, d: lengths_summary(lengths, d, step_cfg))
+        init = lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset)
+        return SweepPrograms(1, None, dataset, init, None, chunk, relabel, stats)
     data = sharding.replicate(dataset, mesh) if mesh is not None else dataset
     keys = jnp.stack([jax.random.PRNGKey(cfg.seed + k) for k in range(seeds)])
     init, target = sharding.seed_init(lambda key, d: init_train_state(key, cfg, d),
                                       keys, mesh, data)
     return SweepPrograms(
         seeds, mesh, data, init, target,
-        sharding.seed_vmap(lambda state, d, n: _train_chunk(state, d, step_cfg, n), mesh,
-                           in_axes=(0, None, None)),
-        sharding.seed_vmap(lambda state, d: state.replace(
-            lengths=relabel(state.params, d, state.lengths, step_cfg)), mesh, in_axes=(0, None)),
-        sharding.seed_vmap(lambda lengths, d: length_stats(lengths, valid_starts(d, lengths),
-                                                           step_cfg), mesh, in_axes=(0, None)))
+        sharding.seed_vmap(chunk, mesh, in_axes=(0, None, None)),
+        sharding.seed_vmap(relabel, mesh, in_axes=(0, None)),
+        sharding.seed_vmap(stats, mesh, in_axes=(0, None)))
 
 
 def relabel_records(state, before, dataset: Dataset, probe, logs: list, cfg: Config) -> dict:
@@ -131,7 +121,6 @@ def relabel_records(state, before, dataset: Dataset, probe, logs: list, cfg: Con
         view = model_view(dataset, one.obs_norm)
         stats = relabel_stats(one.params, view, pick(before, k), one.lengths, probe, cfg)
         scalars.append(log.record(step, stats, cfg))
-    from dcsl_jax.runner import seed_row
     return seed_row({key: np.array([s[key] for s in scalars]) for key in scalars[0]})
 
 
@@ -142,7 +131,7 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
     (relabel.relabel_stats on a fixed probe of starts) in relabels.jsonl of every seed's
     run directory (`run_dir` or `run_dir/seed_<s>`; kept in memory without a run_dir).
 
-    seeds = 1: the state is one TrainState (today's run, files and numbers). seeds = n:
+    seeds = 1: the state is one TrainState (a single run's files and numbers). seeds = n:
     seed k (k = 0..n-1) is the single-seed run with `seed = cfg.seed + k`; the state is a
     TrainState with a leading seed axis, advanced by one `jit(vmap(chunk))` over the one
     dataset on the device (each seed its own params, Adam state, lengths, PRNG stream;
@@ -152,7 +141,7 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
     over a device mesh (sharding.seed_vmap / seed_init: dataset replicated, a checkpoint
     restores into the current mesh, so `devices` may change on resume).
 
-    Host work between chunks (the issue's single-seed lever): the lengths only change at
+    Host work between chunks: the lengths only change at
     a relabel, so their summary (mean, percentiles over valid starts: a sort of all N
     lengths) is computed after a relabel and at a run's first chunk (start or resume) and
     reused in between. The cache is keyed by the step of the lengths' last change
@@ -162,8 +151,6 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
     `programs`: `sweep_programs(cfg, dataset, seeds, devices)` built already (of these
     same arguments), so a caller that also runs them directly (bench/) compiles once.
     """
-    from dcsl_jax.relabel_log import RelabelLog
-    from dcsl_jax.runner import Stage, seed_row, seed_slice
     progs = programs or sweep_programs(cfg, dataset, seeds, devices)
     seeds, mesh, data = progs.seeds, progs.mesh, progs.data
     count = lambda state: int(np.asarray(state.step).reshape(-1)[0])
@@ -194,19 +181,19 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
 
     def finish(state, rows, run_dir, first_chunk_s):
         if seeds == 1:
-            return _finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s,
-                               relabels=logs[0].records)
+            return finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s,
+                              relabels=logs[0].records)
         host = jax.device_get(state)
         per_seed = []
         for k in range(seeds):
             seed_dir = run_dir / f"seed_{cfg.seed + k}" if run_dir else None
             if seed_dir:
                 seed_dir.mkdir(exist_ok=True)
-            per_seed.append(_finish_one(
+            per_seed.append(finish_one(
                 seed_config(cfg, k), jax.tree_util.tree_map(lambda x: x[k], host), dataset,
                 [seed_slice(r, k, SHARED_COLUMNS) for r in rows], seed_dir, first_chunk_s,
                 sweep=(run_dir, k), relabels=logs[k].records))
-        summary = _sweep_summary(cfg, per_seed, mesh.size if mesh else 1, run_dir)
+        summary = sweep_summary(cfg, per_seed, mesh.size if mesh else 1, run_dir)
         if run_dir:
             (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
         return summary
@@ -245,120 +232,8 @@ def extract(cfg: Config, run_dir=None, *, seeds: int = 1, devices=None,
     `devices` ("all" or N) splits the seeds over local devices; an uneven split is
     refused before the dataset is loaded.
     """
-    from dcsl_jax.data import load_dataset
-    from dcsl_jax.runner import run
-
     sweep_mesh(seeds, devices)     # fail before loading (or generating) the dataset
     if dataset is None:
         dataset = load_dataset(dataset_path, cfg, data_dir=data_dir, progress=progress)
     return run(make_stage(cfg, dataset, seeds, devices, run_dir=run_dir), run_dir,
                resume=resume, progress=progress, on_chunk=on_chunk)
-
-
-def _finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s, sweep=None,
-                relabels=()) -> dict:
-    """One seed's summary, and with run_dir its artifacts (and, for seed k of a sweep,
-    `sweep=(sweep run_dir, k)`: its config.json, metrics.csv and summary.json, which the
-    runner writes for a single run)."""
-    summary = _summarize(cfg, state, dataset, rows, first_chunk_s, run_dir)
-    if sweep is not None:
-        summary["sweep"] = {"run_dir": str(sweep[0]) if sweep[0] else None, "index": sweep[1]}
-    if run_dir:
-        from dcsl_jax.runner import write_atomic, write_csv
-        if sweep is not None:
-            write_atomic(run_dir / "config.json", cfg.to_json())
-            write_csv(run_dir / "metrics.csv", rows)
-            write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
-        _write_artifacts(run_dir, cfg, state, dataset, rows, summary, relabels)
-    return summary
-
-
-def _sweep_summary(cfg, per_seed: list, num_devices: int, run_dir) -> dict:
-    """The sweep's summary: every number of the per-seed summaries as mean / std /
-    per-seed list."""
-    spread = lambda values: {"mean": float(np.mean(values)), "std": float(np.std(values)),
-                             "per_seed": [float(v) for v in values]}
-    first = per_seed[0]
-    return {"env": cfg.env, "seeds": len(per_seed),
-            "seed_list": [cfg.seed + k for k in range(len(per_seed))],
-            "devices": num_devices, "steps": first["steps"],
-            "dataset_size": first["dataset_size"],
-            "final": {k: spread([s["final"][k] for s in per_seed]) for k in first["final"]},
-            "lengths": {k: spread([s["lengths"][k] for s in per_seed])
-                        for k in first["lengths"]},
-            "steps_per_s": first["steps_per_s"],
-            "seed_steps_per_s": len(per_seed) * first["steps_per_s"],
-            "first_chunk_s": first["first_chunk_s"], "device": first["device"],
-            "run_dir": str(run_dir) if run_dir else None,
-            "seed_dirs": [s["run_dir"] for s in per_seed] if run_dir else None}
-
-
-def _summarize(cfg, state, dataset, rows, compile_s, run_dir) -> dict:
-    stats = {k: float(v) for k, v in
-             jax.device_get(lengths_summary(state.lengths, dataset, cfg)).items()}
-    last = rows[-1] if rows else {}
-    timed = [float(r["steps_per_s"]) for r in rows[1:]] or [float(last.get("steps_per_s", 0))]
-    return {"env": cfg.env, "steps": int(state.step), "dataset_size": int(dataset.size),
-            "final": {k: float(last[k]) for k in ("loss_total", "loss_embedding",
-                      "loss_contrastive", "loss_target", "bc_nll", "nce",
-                      "contrastive_acc") if k in last},
-            "lengths": stats, "steps_per_s": float(np.median(timed)) if timed else 0.0,
-            "first_chunk_s": compile_s, "device": str(jax.devices()[0]),
-            "run_dir": str(run_dir) if run_dir else None}
-
-
-def _write_artifacts(run_dir: Path, cfg, state, dataset, rows, summary, relabels) -> None:
-    from dcsl_jax.plots import (plot_lengths_along_trajectories, plot_length_history,
-                                plot_skill_lengths, plot_training_curves)
-    lengths = np.asarray(state.lengths)
-    valid = np.asarray(valid_starts(dataset, state.lengths))
-    np.save(run_dir / "skill_lengths.npy", lengths)
-    plot_skill_lengths(lengths[valid], cfg, run_dir / "skill_lengths.png")
-    plot_training_curves(rows, cfg, run_dir / "training_curves.png")
-    plot_length_history(relabels, cfg, run_dir / "skill_lengths_history.png")
-    plot_lengths_along_trajectories(np.asarray(dataset.observations),
-                                    np.asarray(dataset.episode_end), lengths, valid, cfg,
-                                    run_dir / "lengths_along_trajectories.png")
-    (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
-
-
-def format_summary(summary: dict) -> str:
-    if "seeds" in summary:
-        return _format_sweep(summary)
-    L = summary["lengths"]
-    lines = [f"DCSL skill extraction — {summary['env']}  ({summary['device']})",
-             f"  steps {summary['steps']}, dataset {summary['dataset_size']} transitions, "
-             f"{summary['steps_per_s']:.0f} steps/s (first chunk incl. compile "
-             f"{(summary['first_chunk_s'] or 0):.1f} s)",
-             "  final losses: " + ", ".join(f"{k} {v:.4f}" for k, v in summary["final"].items()),
-             f"  skill length H over {int(L['valid_starts'])} valid starts: mean {L['H_mean']:.2f}, "
-             f"p5 {L['H_p5']:.0f}, median {L['H_p50']:.0f}, p95 {L['H_p95']:.0f}, "
-             f"range [{L['H_min']:.0f}, {L['H_max']:.0f}]"]
-    sweep = summary.get("sweep")
-    if summary.get("run_dir") and sweep:
-        lines.append(f"  run directory: {summary['run_dir']} (position {sweep['index']} in the "
-                     f"sweep {sweep['run_dir']}, whose checkpoints/ hold every seed)")
-    elif summary.get("run_dir"):
-        lines.append(f"  run directory: {summary['run_dir']} (config.json, metrics.csv, "
-                     "checkpoints/, skill_lengths.png, training_curves.png, summary.txt)")
-    return "\n".join(lines)
-
-
-def _format_sweep(summary: dict) -> str:
-    pm = lambda d, f=".4f": f"{d['mean']:{f}} ± {d['std']:{f}}"
-    L, seeds = summary["lengths"], summary["seed_list"]
-    lines = [f"DCSL skill extraction — {summary['env']}, {summary['seeds']} seeds "
-             f"{seeds[0]}..{seeds[-1]} on {summary['devices']} device(s)  ({summary['device']})",
-             f"  steps {summary['steps']} per seed, dataset {summary['dataset_size']} "
-             f"transitions, {summary['seed_steps_per_s']:.0f} seed-steps/s "
-             f"({summary['steps_per_s']:.0f} steps/s; first chunk incl. compile "
-             f"{(summary['first_chunk_s'] or 0):.1f} s)",
-             "  final losses (mean ± std over seeds): "
-             + ", ".join(f"{k} {pm(v)}" for k, v in summary["final"].items()),
-             f"  skill length H: mean {pm(L['H_mean'], '.2f')}, median "
-             f"{pm(L['H_p50'], '.1f')}, per seed {[round(v, 2) for v in L['H_mean']['per_seed']]}"]
-    if summary.get("run_dir"):
-        lines.append(f"  run directory: {summary['run_dir']} (config.json, metrics.csv with "
-                     "per-seed columns <key>/s<k>, checkpoints/ with the seed axis, summary.txt; "
-                     f"seed_<s>/ per seed: {', '.join(Path(d).name for d in summary['seed_dirs'])})")
-    return "\n".join(lines)

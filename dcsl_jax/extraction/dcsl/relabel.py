@@ -36,8 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcsl_jax.data.dataset import Dataset, even_key_offsets, steps_left
-from dcsl_jax.losses import phi_logit_rep, psi_logit_rep
-from dcsl_jax.model import apply
+from dcsl_jax.extraction.dcsl.losses import phi_logit_rep, psi_logit_rep
+from dcsl_jax.extraction.dcsl.model import apply
 
 
 def _chunked(fn, n: int, chunk: int):

@@ -26,7 +26,7 @@ from typing import Optional
 import jax
 import numpy as np
 
-from dcsl_jax.relabel import QUANTILES
+from dcsl_jax.extraction.dcsl.relabel import QUANTILES
 
 F_KEYS = ("pos_b", "pos_window", "neg_episode", "neg_random")
 ROW_KEYS = ("f_pos_b_p50", "f_pos_window_p50", "f_neg_episode_p50", "f_neg_random_p50",

@@ -1,15 +1,9 @@
-"""Skill extraction's device side (Algorithm 1): the train state, the jitted train step,
-lax.scan chunks, the relabel of a state, and the whole run as one pure function.
+"""DCSL extraction's device side (Algorithm 1): the train state, the jitted step, chunk,
+relabel and length summary, and the whole run as one pure function of a PRNG key.
 
-Everything here is pure: `train_step(state, dataset, cfg)` and
-`train_chunk(state, dataset, cfg, num_active)` are jitted once per Config (cfg static).
-Relabeling (every cfg.relabel_every steps, after that step's update, as in Algorithm 1)
-and checkpoints fall on chunk boundaries: cfg.chunk_steps divides both intervals. A final
-partial chunk runs the same compiled scan with the surplus steps masked out (no
-recompile). `make_extract(cfg, dataset) -> train(rng)` is the whole run; a seed sweep is
-`jax.jit(jax.vmap(train))(keys)` (`sweep_extract`). The host side -- the runner Stage,
-run directories, per-seed artifacts -- is dcsl_jax/extract.py, which re-exports these
-names (`from dcsl_jax.extract import train_chunk` keeps working).
+Every program takes cfg as a static argument. A seed sweep is `vmap` of exactly these
+functions (extraction/stage.py `sweep_programs`, `sweep_extract`): nothing here is
+re-implemented on the seed axis.
 """
 from __future__ import annotations
 
@@ -23,24 +17,26 @@ import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
+from dcsl_jax import sharding
 from dcsl_jax.config import Config
 from dcsl_jax.data.dataset import (Dataset, initial_lengths, sample_batch, start_table,
                                    valid_starts)
 from dcsl_jax.data.normalize import ObsNorm, dataset_obs_norm, model_view
-from dcsl_jax.losses import state_encoder_params, total_loss
-from dcsl_jax.model import init_params
-from dcsl_jax.relabel import length_stats, relabel
+from dcsl_jax.extraction.dcsl.losses import state_encoder_params, total_loss
+from dcsl_jax.extraction.dcsl.model import init_params
+from dcsl_jax.extraction.dcsl.relabel import length_stats, relabel
+from dcsl_jax.runner import chunk_plan
 
 
 class TrainState(struct.PyTreeNode):
     """Everything a run needs to continue bit-identically; what Orbax saves.
 
-    The two optional parts are None (absent from the pytree, so the state and its
-    checkpoints are exactly today's) unless their switch is on:
+    The two optional parts are None (absent from the pytree and from the checkpoint)
+    unless their switch is on:
       target_params  cfg.target_encoder="ema": the EMA copy of the state encoder E's
                      variables (`losses.state_encoder_params` shape), L_target's target
       obs_norm       cfg.obs_norm: the dataset's per-dim mean / std (data/normalize.py);
-                     saved as {"mean", "std"}, read by skills.SkillSet
+                     saved as {"mean", "std"}, read by SkillSet
     """
     params: dict
     opt_state: optax.OptState
@@ -112,9 +108,14 @@ def train_step(state: TrainState, dataset: Dataset, cfg: Config):
     return _update(state, data, *start_table(valid_starts(dataset, state.lengths)), cfg)
 
 
-def _train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
+@functools.partial(jax.jit, static_argnames="cfg")
+def train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
+    """cfg.chunk_steps updates in one lax.scan; steps >= num_active are masked out (state
+    unchanged), so a run's last partial chunk compiles nothing new. Returns (state,
+    metrics averaged over the active steps). The valid-start table and the model's view
+    of the dataset (normalised when cfg.obs_norm) are built once per chunk."""
     starts, num_starts = start_table(valid_starts(dataset, state.lengths))
-    dataset = model_view(dataset, state.obs_norm)     # once per chunk, not per step
+    dataset = model_view(dataset, state.obs_norm)
     # cfg.flat_params: the scan carries the parameters as the one vector flattened Adam
     # already works on (same order, same Adam state), so no per-leaf op is left in a step
     unravel = None
@@ -136,23 +137,17 @@ def _train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
     return state, jax.tree_util.tree_map(lambda m: jnp.sum(m, 0) / count, metrics)
 
 
-train_chunk = jax.jit(_train_chunk, static_argnames="cfg")
-train_chunk.__doc__ = """cfg.chunk_steps updates in one lax.scan; steps >= num_active are
-masked out (state unchanged). Returns (state, metrics averaged over the active steps)."""
-
-
-def _relabel(state: TrainState, dataset: Dataset, cfg: Config) -> TrainState:
-    data = model_view(dataset, state.obs_norm)        # f sees the states the losses see
+@functools.partial(jax.jit, static_argnames="cfg")
+def relabel_state(state: TrainState, dataset: Dataset, cfg: Config) -> TrainState:
+    """The state with its lengths relabeled by the current similarity function, on the
+    states the losses see (normalised when cfg.obs_norm)."""
+    data = model_view(dataset, state.obs_norm)
     return state.replace(lengths=relabel(state.params, data, state.lengths, cfg))
-
-
-relabel_state = jax.jit(_relabel, static_argnames="cfg")
-relabel_state.__doc__ = """The state with lengths relabeled by the current similarity
-function (on normalised states when cfg.obs_norm)."""
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
 def lengths_summary(lengths, dataset: Dataset, cfg: Config) -> dict:
+    """Mean, percentiles and range of the lengths over the valid starts."""
     return length_stats(lengths, valid_starts(dataset, lengths), cfg)
 
 
@@ -166,7 +161,6 @@ def make_extract(cfg: Config, dataset: Dataset):
     (unbatched) chunk schedule, not by the (batched) step counter: under vmap it stays a
     real branch. Equal to `extract(cfg, dataset=dataset)` with `cfg.seed` = the key's seed
     (tested)."""
-    from dcsl_jax.runner import chunk_plan
     plan = np.array(chunk_plan(0, cfg.steps, cfg.chunk_steps, cfg.checkpoint_every), np.int32)
     relabel_after = cfg.use_relabel & (np.cumsum(plan) % cfg.relabel_every == 0)
 
@@ -175,8 +169,8 @@ def make_extract(cfg: Config, dataset: Dataset):
 
         def body(state, xs):
             n, again = xs
-            state, metrics = _train_chunk(state, dataset, cfg, n)
-            state = jax.lax.cond(again, lambda s: _relabel(s, dataset, cfg),
+            state, metrics = train_chunk(state, dataset, cfg, n)
+            state = jax.lax.cond(again, lambda s: relabel_state(s, dataset, cfg),
                                  lambda s: s, state)
             return state, metrics
         return jax.lax.scan(body, state, (jnp.asarray(plan), jnp.asarray(relabel_after)))
@@ -189,8 +183,7 @@ def sweep_extract(cfg: Config, dataset: Dataset, keys: jax.Array, mesh=None):
     several devices (sharding.seed_mesh) the seeds are split over them (S must be a
     multiple of the device count) and the dataset is replicated: one copy per device,
     passed as an argument (not baked into the program as a constant). One call, no
-    checkpoints (the runner-driven `make extract SEEDS=n` is another issue)."""
-    from dcsl_jax import sharding
+    checkpoints (under the runner: extraction/stage.py)."""
     sweep = sharding.seed_vmap(lambda key, data: make_extract(cfg, data)(key), mesh,
                                in_axes=(0, None))
     if mesh is not None and mesh.size > 1:

@@ -41,7 +41,7 @@ from flax import struct
 
 from dcsl_jax.config import Config
 from dcsl_jax.data.normalize import ObsNorm, denormalize, normalize
-from dcsl_jax.model import apply
+from dcsl_jax.extraction.dcsl.model import apply
 
 
 class SkillSet(struct.PyTreeNode):
