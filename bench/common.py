@@ -10,6 +10,9 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
+
+from dcsl_jax.data.dataset import from_arrays
 
 
 def device_name() -> str:
@@ -52,3 +55,38 @@ def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     return "" if v is None else str(v)
+
+
+def synthetic(cfg, n: int, episode: int = 1000, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    timeouts = (np.arange(n) % episode) == episode - 1
+    obs = np.cumsum(rng.normal(scale=0.05, size=(n, cfg.obs_dim)), 0).astype(np.float32)
+    return from_arrays(dict(observations=obs, timeouts=timeouts,
+                            actions=rng.uniform(-1, 1, (n, cfg.action_dim)).astype(np.float32)))
+
+
+# variant tokens -> Config overrides (besides unrollN = scan_unroll N)
+TOKENS = {
+    "flat": {"flat_optimizer": True},                 # flattened Adam (the default)
+    "plain": {"flat_optimizer": False},               # per-leaf Adam
+    "mlpenc": {"skill_encoder": "mlp"},
+    "fusedlstm": {"fused_lstm": True},
+    "fusedheads": {"fused_heads": True},
+    "fused": {"fused_lstm": True, "fused_heads": True},
+    "flatparams": {"flat_params": True},
+    "bf16": {"matmul_dtype": "bfloat16"},
+}
+
+
+def variant_overrides(variant: str) -> dict:
+    """Config overrides of a '-'-joined variant name, e.g. 'flat-fused-unroll4'."""
+    out = {"flat_optimizer": True}
+    for token in variant.split("-"):
+        if token.startswith("unroll"):
+            out["scan_unroll"] = int(token[len("unroll"):])
+        elif token in TOKENS:
+            out.update(TOKENS[token])
+        else:
+            raise SystemExit(f"unknown variant token {token!r}; known: unrollN, "
+                             + ", ".join(TOKENS))
+    return out

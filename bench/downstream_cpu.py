@@ -25,7 +25,7 @@ from common import write_results  # noqa: E402
 
 
 def main():
-    from dcsl_jax.agents.downstream import DownstreamConfig
+    from dcsl_jax.agents.config import DownstreamConfig
     from dcsl_jax.agents.stage import downstream, format_summary
     from dcsl_jax.config import get_config
     p = argparse.ArgumentParser()

@@ -20,16 +20,15 @@ from common import timed, write_results
 
 
 def raw_env_rate(task: str, num_envs: int, steps: int) -> tuple[float, float]:
-    from dcsl_jax.agents.skill_env import make_task_env
-    from dcsl_jax.envs.core import VmapWrapper
-    env = VmapWrapper(make_task_env(task, "mjx"))
+    from dcsl_jax.agents.env_batch import MjxBatch, make_task_env
+    env = MjxBatch(make_task_env(task, "mjx"))
 
     @jax.jit
     def run(rng):
         state = env.reset(jax.random.split(rng, num_envs))
 
         def body(s, k):
-            a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1, maxval=1)
+            a = jax.random.uniform(k, (num_envs, env.env.action_size), minval=-1, maxval=1)
             return env.step(s, a), ()
         state, _ = jax.lax.scan(body, state, jax.random.split(rng, steps))
         return state.obs
@@ -39,7 +38,8 @@ def raw_env_rate(task: str, num_envs: int, steps: int) -> tuple[float, float]:
 
 def loop_rate(task: str, num_envs: int, seeds: int, updates_per_episode: int,
               episode_length: int | None, eval_episodes: int, repeats: int) -> dict:
-    from dcsl_jax.agents.downstream import DownstreamConfig, make_train
+    from dcsl_jax.agents.config import DownstreamConfig
+    from dcsl_jax.agents.train import make_train
     from dcsl_jax.config import get_config
     from dcsl_jax.extraction.dcsl.model import init_params
     from dcsl_jax.extraction.skillset import SkillSet

@@ -22,47 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from common import timed, write_results
+from common import synthetic, timed, variant_overrides, write_results
 from dcsl_jax.config import get_config
-from dcsl_jax.data.dataset import from_arrays
+from hlo import kernel_counts
 from dcsl_jax.extraction.dcsl.train import init_train_state, train_chunk
-
-
-def synthetic(cfg, n: int, episode: int = 1000, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    timeouts = (np.arange(n) % episode) == episode - 1
-    obs = np.cumsum(rng.normal(scale=0.05, size=(n, cfg.obs_dim)), 0).astype(np.float32)
-    return from_arrays(dict(observations=obs, timeouts=timeouts,
-                            actions=rng.uniform(-1, 1, (n, cfg.action_dim)).astype(np.float32)))
-
-
-# variant tokens -> Config overrides (besides unrollN = scan_unroll N)
-TOKENS = {
-    "flat": {"flat_optimizer": True},                 # flattened Adam (the default)
-    "plain": {"flat_optimizer": False},               # per-leaf Adam
-    "mlpenc": {"skill_encoder": "mlp"},
-    "fusedlstm": {"fused_lstm": True},
-    "fusedheads": {"fused_heads": True},
-    "fused": {"fused_lstm": True, "fused_heads": True},
-    "flatparams": {"flat_params": True},
-    "bf16": {"matmul_dtype": "bfloat16"},
-}
-
-
-def variant_overrides(variant: str) -> dict:
-    """Config overrides of a '-'-joined variant name, e.g. 'flat-fused-unroll4'."""
-    out = {"flat_optimizer": True}
-    for token in variant.split("-"):
-        if token.startswith("unroll"):
-            out["scan_unroll"] = int(token[len("unroll"):])
-        elif token in TOKENS:
-            out.update(TOKENS[token])
-        else:
-            raise SystemExit(f"unknown variant token {token!r}; known: unrollN, "
-                             + ", ".join(TOKENS))
-    return out
 
 
 def main():
@@ -80,7 +44,6 @@ def main():
     ap.add_argument("--tag", default="", help="suffix of the JSON file name")
     ap.add_argument("--quick", action="store_true", help="CPU smoke run: tiny chunk and data")
     args = ap.parse_args()
-    from extract_profile import kernel_counts     # (it imports this file's helpers)
     if args.quick:
         args.chunk, args.repeats, args.n = 20, 2, 20_000
     rows = []

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from common import timed, write_results
-from extract_speed import synthetic
+from common import synthetic
 from dcsl_jax.config import get_config
 from dcsl_jax.extraction.stage import make_stage, sweep_programs
 from dcsl_jax.runner import run

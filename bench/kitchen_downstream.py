@@ -1,4 +1,4 @@
-"""Kitchen downstream SAC on the host loop (agents/host_train.py): env steps per second of
+"""Kitchen downstream SAC on host envs (agents/env_batch.py HostBatch): env steps per second of
 training + evaluation, against the raw plain-MuJoCo kitchen step, in this process and
 with env worker processes. Random-init skills at the kitchen preset (default nets: the
 skill maths cost of a real run), the task's 280-step episodes.
@@ -25,9 +25,9 @@ def main():
     import jax
     import numpy as np
 
-    from dcsl_jax.agents import host_train as ht
-    from dcsl_jax.agents.downstream import DownstreamConfig
-    from dcsl_jax.agents.skill_env import make_task_env
+    from dcsl_jax.agents.config import DownstreamConfig
+    from dcsl_jax.agents.env_batch import make_task_env
+    from dcsl_jax.agents.train import dcfg_envs, make_train
     from dcsl_jax.config import get_config
     from dcsl_jax.extraction.dcsl.model import init_params
     from dcsl_jax.extraction.skillset import SkillSet
@@ -49,8 +49,9 @@ def main():
     for workers in (int(w) for w in args.workers.split(",")):
         dcfg = DownstreamConfig.for_task("kitchen", num_envs=args.envs, eval_every=args.envs,
                                          eval_episodes=args.envs, episodes=10**6)
-        init, chunk, envs = ht.make_host_train(dcfg, skills, workers=workers)
-        s = jax.jit(init)(jax.random.PRNGKey(0))
+        envs = dcfg_envs(dcfg, workers=workers)
+        init, chunk, _ = make_train(dcfg, skills, envs)
+        s = init(jax.random.PRNGKey(0))
         times = []
         for _ in range(args.chunks + 1):
             t0 = time.perf_counter()
@@ -63,7 +64,7 @@ def main():
                      "chunk_s": float(np.median(times[1:])),
                      "loop_env_steps_per_s": env_steps / float(np.median(times[1:])),
                      "updates_per_chunk": args.envs, "sac_batch": dcfg.sac.batch_size,
-                     "critic_loss": m["critic_loss"]})
+                     "critic_loss": float(m["critic_loss"])})
     write_results("kitchen_downstream", rows)
 
 

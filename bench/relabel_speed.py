@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 from common import timed, write_results
-from extract_speed import synthetic
+from common import synthetic
 from dcsl_jax.config import get_config
 from dcsl_jax.data.dataset import initial_lengths
 from dcsl_jax.extraction.dcsl.model import init_params

@@ -150,7 +150,7 @@ def downstream_config(task: str, overrides: dict):
     `model.<field>` for the SAC, CEM planner and skill-model settings)."""
     import dataclasses
 
-    from dcsl_jax.agents.downstream import SUB_CONFIGS, DownstreamConfig
+    from dcsl_jax.agents.config import SUB_CONFIGS, DownstreamConfig
     top = {f.name for f in dataclasses.fields(DownstreamConfig)} - set(SUB_CONFIGS)
     sub_fields = {name: {f.name for f in dataclasses.fields(c)} for name, c in SUB_CONFIGS.items()}
     flat, subs = {}, {name: {} for name in SUB_CONFIGS}

@@ -70,8 +70,8 @@ class Config:
                                           # use_relabel=False (checked below)
     num_key_states: int = 4               # 4 in the paper; 10 in its key-state ablation
 
-    # --- readings: L_target's target, BC loss, observation normalisation (issue #14) ---
-    # L_target's target E(s_{t+H}): "online" (today: the trained E, gradient flows, the
+    # --- readings: L_target's target, BC loss, observation normalisation -------------
+    # L_target's target E(s_{t+H}): "online" (the default: the trained E, gradient flows, the
     # paper writes no sg) | "stop_grad" (the online E, no gradient) | "ema" (SkiMo: an EMA
     # copy of E's params, no gradient; tau and every-k from clvrai/skimo
     # config/algo/skimo.yaml target_update_tau 0.99, target_update_freq 2).
@@ -84,7 +84,7 @@ class Config:
                                           # the decoder's mean, averaged over action dims
     obs_norm: bool = False                # normalise states by the dataset's mean / std
     obs_norm_min_std: float = 1e-2        # floor on that std (raw units)
-    # --- lengths (issue #14): contrastive negatives, NCE temperature, relabel stats -----
+    # --- lengths: contrastive negatives, NCE temperature, relabel stats ----------------
     # Same-episode negatives (losses.py, data/dataset.py): M states of the window's own
     # episode beyond it, s_{t+H_t-1+k} with k ~ U{1..episode_negative_gap}, masked where
     # that leaves the episode. 0 = off (only in-batch negatives: the paper's "states of
@@ -110,7 +110,7 @@ class Config:
     # vector gives the same update; unrolling only changes the loop structure).
     flat_optimizer: bool = True           # optax.flatten: Adam on one vector, fewer kernels
     scan_unroll: int = 1                  # lax.scan(unroll=...) of the train chunk
-    # --- single-seed speed (issue #14) ---
+    # --- single-seed speed ---
     # Same parameters and layout, fewer kernels (model.py / nets.py fast paths; tested
     # equal to the default path to float tolerance). Off until GPU numbers say they pay.
     fused_lstm: bool = False              # LSTM input projections in one matmul, no
@@ -144,7 +144,7 @@ class Config:
             problems.append("state_encoder must be 'lstm_cell' or 'mlp'")
         if self.bc_scope not in ("window", "key_states"):
             problems.append("bc_scope must be 'window' or 'key_states'")
-        # readings (issue #14)
+        # readings
         if self.target_encoder not in ("online", "stop_grad", "ema"):
             problems.append("target_encoder must be 'online', 'stop_grad' or 'ema'")
         if self.target_reduction not in ("sum", "mean"):
@@ -170,7 +170,7 @@ class Config:
             problems.append(f"generator_backend must be None or one of {BACKENDS}")
         if any(d < 0 or d >= self.obs_dim for d in self.termination_dims):
             problems.append("termination_dims must index the observation")
-        # --- lengths (issue #14)
+        # lengths
         if self.episode_negatives < 0:
             problems.append("episode_negatives must be >= 0 (0 = in-batch negatives only)")
         if self.episode_negative_gap < 1:

@@ -39,7 +39,7 @@ class Stage:
     the abstract state a checkpoint restores into (ShapeDtypeStructs with shardings, for
     a sharded sweep); default `jax.eval_shape(init)` (which carries no shardings).
     `read_config(text)` reads a config.json into the dict the resume check compares (a
-    stage maps an older file onto today's fields with it); default json.loads.
+    stage maps an older file onto the current fields with it); default json.loads.
     """
     name: str
     config_json: str

@@ -1,5 +1,5 @@
 """Seed sweeps over several devices: the same `jit(vmap(fn))` program with the seed axis
-on a 1-D device mesh (issue #15).
+on a 1-D device mesh.
 
 A seed sweep stacks one state per seed on a leading axis. `seed_mesh` builds a mesh of
 devices named "seeds"; `shard_seeds` (or `seed_shardings` for jit's `out_shardings`)

@@ -47,7 +47,7 @@ def _result(proc, timeout=900):
 DOWNSTREAM = """
 import time
 from dcsl_jax import sharding
-from dcsl_jax.agents import downstream as ds
+from dcsl_jax.agents.config import DownstreamConfig
 from dcsl_jax.agents.stage import make_stage
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.runner import run
@@ -58,7 +58,7 @@ cfg = tiny_config(delta_max=12)
 skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
 KW = dict(episodes=4, num_envs=2, eval_every=2, eval_episodes=2, episode_length=20,
           updates_per_episode=1, buffer_capacity=64, sac=dict(batch_size=4, critic_hidden=16))
-dcfg = lambda **kw: ds.DownstreamConfig.for_task("pointmaze-medium", **{**KW, **kw})
+dcfg = lambda **kw: DownstreamConfig.for_task("pointmaze-medium", **{**KW, **kw})
 flat = lambda tree: [np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(tree)]
 import dataclasses
 no_finish = lambda stage: dataclasses.replace(stage, finish=lambda *a: {})   # no references
@@ -72,7 +72,7 @@ try:
 except ValueError as err:
     out["uneven"] = str(err)
 
-# the reference: today's unsharded sweep (devices None), two chunks
+# the reference: the unsharded sweep (devices None), two chunks
 ref = make_stage(dcfg(seeds=4), skills)
 s = ref.init()
 ref_rows, ref_states = [], []

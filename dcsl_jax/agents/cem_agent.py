@@ -2,7 +2,7 @@
 
 Pieces: skill_model.py learns E, T (from the extraction), R, twin Q and pi(z|h) from
 windows of consecutive skills (seq_replay.py); cem.py plans skill sequences with them.
-This file wires them into downstream.make_train (`AGENTS["cem"]`).
+This file wires them into an Agent (`AGENTS["cem"]`, agents/config.py).
 
 Acting (`policy(state, explore)`), per low-level step of E envs:
   * h = E(s) with the model's (fine-tuned) encoder, on the model's input scale (the
@@ -29,7 +29,7 @@ Acting (`policy(state, explore)`), per low-level step of E envs:
     only drops the std[0] noise; we follow it (cem.plan explore=False). Evaluation always
     plans (also during warm-up): the planner is the agent being evaluated.
 
-The counters. make_train changes the agent state only through `update`, and the policy
+The counters. make_train (agents/train.py) changes the agent state only through `update`, and the policy
 sees only the agent state, so `update` copies the buffer's episode and env-step counts
 into it: a rollout's policy sees the counts of everything collected before it.
 """
@@ -43,7 +43,7 @@ from flax import struct
 
 from dcsl_jax.agents import seq_replay, skill_model
 from dcsl_jax.agents.cem import min_std_schedule, plan, plan_where, planning_horizon
-from dcsl_jax.agents.downstream import Agent, DownstreamConfig
+from dcsl_jax.agents.agent import Agent
 from dcsl_jax.data.normalize import normalize
 from dcsl_jax.extraction.dcsl.model import apply as extraction_apply
 from dcsl_jax.extraction.skillset import SkillSet
@@ -57,12 +57,12 @@ class CEMAgentState(struct.PyTreeNode):
     env_steps: jax.Array    # i32 env steps (stored skills' durations) likewise
 
 
-def warmup_episodes(dcfg: DownstreamConfig) -> int:
+def warmup_episodes(dcfg) -> int:
     w = dcfg.cem.warmup_episodes
     return math.ceil(WARMUP_ENV_STEPS / dcfg.steps_per_episode) if w is None else w
 
 
-def make_policy(dcfg: DownstreamConfig, skills: SkillSet):
+def make_policy(dcfg, skills: SkillSet):
     """policy(state, explore) -> skill_env Policy (module docstring)."""
     ccfg, mcfg = dcfg.cem, dcfg.model
     warmup = warmup_episodes(dcfg)
@@ -107,7 +107,7 @@ def model_input(skills: SkillSet, obs):
     return normalize(obs, skills.obs_norm)
 
 
-def make_cem_agent(dcfg: DownstreamConfig, skills: SkillSet) -> Agent:
+def make_cem_agent(dcfg, skills: SkillSet) -> Agent:
     """SkiMo-style CEM agent over `skills` (module docstring); registered as AGENTS["cem"]."""
     ccfg, mcfg = dcfg.cem, dcfg.model
     ecfg = skills.cfg
@@ -139,7 +139,7 @@ def make_cem_agent(dcfg: DownstreamConfig, skills: SkillSet) -> Agent:
         policy_state=lambda num_envs: jnp.zeros((num_envs, ccfg.horizon, skills.skill_dim)),
         init_buffer=lambda: seq_replay.init_buffer(capacity, max_skills, skills.obs_dim,
                                                    skills.skill_dim),
-        remember=lambda buffer, out: seq_replay.add(buffer, out.transition, out.valid),
+        remember=seq_replay.add,
         ready=seq_replay.has_data, update=update)
 
 

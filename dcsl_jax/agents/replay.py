@@ -5,9 +5,9 @@ its steps, where it ended, whether the MDP terminated there, and how many low-le
 ran (skills have variable length in DCSL, so `duration` varies per row).
 
 Decisions:
-  * `add` takes any number M of candidate rows with a `valid` mask (a rollout chunk of T*E
-    low-level steps, only some of which end a skill) and writes exactly the valid rows, in
-    their row order, at `ptr`, wrapping around the ring. Positions come from a cumsum of the
+  * `add` takes a rollout's output (skill_env.StepOut, leaves [T, E] or any [..]) and
+    writes exactly its valid rows (the steps where a skill ended), in time-major row
+    order, at `ptr`, wrapping around the ring. Positions come from a cumsum of the
     mask and the scatter uses `mode="drop"` with an out-of-range index for the rows that
     are not written, so shapes never depend on the data (jit/vmap/scan friendly).
   * If more than `capacity` valid rows arrive in one call, only the LAST `capacity` of them
@@ -30,14 +30,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-
-class SkillTransition(flax.struct.PyTreeNode):
-    obs: jax.Array        # [..., D] observation where the skill started (skill-obs space)
-    z: jax.Array          # [..., Z] the skill, in (-1, 1)
-    reward: jax.Array     # [...] summed low-level reward over the skill
-    next_obs: jax.Array   # [..., D] observation where the skill ended
-    terminal: jax.Array   # [...] 1.0 = true MDP termination (no bootstrap); truncation is 0
-    duration: jax.Array   # [...] low-level steps the skill ran (>= 1)
+from dcsl_jax.agents.skill_env import SkillTransition, StepOut
 
 
 class ReplayBuffer(flax.struct.PyTreeNode):
@@ -59,10 +52,13 @@ def init_buffer(capacity: int, obs_dim: int, skill_dim: int) -> ReplayBuffer:
     return ReplayBuffer(data=data, ptr=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
 
 
-def add(buffer: ReplayBuffer, transitions: SkillTransition, valid: jax.Array) -> ReplayBuffer:
-    """Write the rows of `transitions` (leaves [M, ...]) where `valid` [M] is true."""
+def add(buffer: ReplayBuffer, out: StepOut) -> ReplayBuffer:
+    """Write the rows of `out.transition` where `out.valid` is true (leaves [T, E, ...] or
+    [M, ...]; flattened time-major)."""
     capacity = buffer.data.reward.shape[0]
-    valid = valid.astype(bool)
+    lead = out.valid.ndim
+    transitions = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[lead:]), out.transition)
+    valid = out.valid.reshape(-1).astype(bool)
     rank = jnp.cumsum(valid.astype(jnp.int32)) - 1           # position among the valid rows
     count = rank[-1] + 1 if valid.shape[0] else jnp.zeros((), jnp.int32)
     keep = valid & (rank >= count - capacity)                  # the last `capacity` valid rows

@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from dcsl_jax.agents.replay import SkillTransition
+from dcsl_jax.agents.skill_env import SkillTransition
 from dcsl_jax.nets import GaussianHead, kl_tanh_gaussians
 
 

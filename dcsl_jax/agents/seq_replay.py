@@ -29,7 +29,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from dcsl_jax.agents.replay import SkillTransition
+from dcsl_jax.agents.skill_env import SkillTransition, StepOut
 
 
 class SeqBuffer(flax.struct.PyTreeNode):
@@ -72,10 +72,10 @@ def compact(transitions: SkillTransition, valid: jax.Array, max_skills: int):
     return jax.tree.map(scatter, transitions), count, jnp.sum(total - count)
 
 
-def add(buffer: SeqBuffer, transitions: SkillTransition, valid: jax.Array) -> SeqBuffer:
-    """Add one rollout: `transitions` leaves [T, E, ...], `valid` [T, E] (skill_env.StepOut)."""
+def add(buffer: SeqBuffer, out: StepOut) -> SeqBuffer:
+    """Add one rollout: its StepOut, leaves [T, E, ...], `valid` [T, E]."""
     capacity, max_skills = buffer.count.shape[0], buffer.data.reward.shape[1]
-    rows, count, dropped = compact(transitions, valid, max_skills)
+    rows, count, dropped = compact(out.transition, out.valid, max_skills)
     num_envs = count.shape[0]
     j = jnp.arange(num_envs)
     slot = jnp.where(j >= num_envs - capacity, (buffer.ptr + j) % capacity, capacity)

@@ -1,40 +1,25 @@
-"""Variable-length skill execution in batched envs (paper section 4.3, appendix B.2).
+"""Variable-length skill execution in a batch of envs (paper section 4.3, appendix B.2).
 
-The high-level action is a skill z in (-1, 1)^Z. A skill runs the frozen decoder
-pi(a | s, z) from the state s0 where it was chosen until the predicted target state
-s_hat = O(T(E(s0), z)) is reached on the preset's termination dims
-(||s_hat[dims] - s[dims]||_2 < threshold), or `max_skill_steps` low-level steps have passed
-(default delta_max = 30; the paper says only "a certain number of timesteps"), or the
-episode ends. The skill transition is (s0, z, summed reward, end observation, terminal,
-duration).
-
-Batched over E envs, the loop runs per LOW-level step: every env carries (z, s0, s_hat,
-steps in skill, summed reward). Where an env's skill ends, `jnp.where` writes that env's
-skill transition (valid mask) and the policy's fresh z is taken at its next step; no
-`lax.cond` on per-env predicates (under vmap it would run both branches anyway). Shapes
-are static, so a rollout is one `lax.scan` (MJX) -- or, for the plain-MuJoCo backend
-(the reference the MJX path is tested against), the same step function in a Python loop.
-
-Episodes are synchronous: a rollout resets all E envs and runs exactly the task's
-episode length; an env whose episode ended (terminated) stops producing transitions (its
-`alive` flag) while the others finish. Time-limit truncation is not termination: the
-last skill of a truncated episode is written with terminal = 0 (the critic bootstraps).
-Decision: synchronous episodes over auto-reset -- every rollout is one whole episode per
-env (what the evaluation needs anyway), and no per-step reset runs under vmap.
+The high-level action is a skill z; the frozen decoder pi(a | s, z) acts from the state s0
+where z was chosen until the predicted target s_hat = O(T(E(s0), z)) is reached on the
+preset's termination dims, `max_skill_steps` low-level steps have passed, or the episode
+ends. Per low-level step every env carries its skill's state and `jnp.where` writes the
+skill transition of the envs whose skill ended (never a per-env `lax.cond`). One rollout
+function serves both env batches (agents/env_batch.py): a `lax.scan` for MJX, the same
+two jitted half-steps around host env steps for plain MuJoCo.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+import functools
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dcsl_jax.agents.replay import SkillTransition
-from dcsl_jax.envs.core import Env, EpisodeWrapper, SuccessTermination, batched
+from dcsl_jax.agents.env_batch import EnvBatch
 from dcsl_jax.extraction.skillset import SkillSet
-from dcsl_jax.tasks import get_task
 
 # policy(obs [E, D], need [E] bool, rng, policy_state) -> (z [E, Z], policy_state):
 # `need` marks the envs whose skill ended (a planner plans only for those); the
@@ -47,20 +32,24 @@ def stateless(fn: Callable[[jax.Array, jax.Array], jax.Array]) -> Policy:
     return lambda obs, need, rng, pstate: (fn(obs, rng), pstate)
 
 
-def make_task_env(task_name: str, backend: str = "mjx", episode_length: int | None = None,
-                  **env_kwargs) -> Env:
-    """The task's env for downstream RL and evaluation (unbatched): the task's
-    downstream kwargs (e.g. PointMaze's fixed cells; `env_kwargs` override them), success
-    ends the episode, and the time limit (`episode_length`, default the task's)."""
-    from dcsl_jax.envs import make_env
-    task = get_task(task_name)
-    env = make_env(task.env, backend=backend, **{**task.downstream_env_kwargs, **env_kwargs})
-    return EpisodeWrapper(SuccessTermination(env), episode_length or task.max_steps)
+class SkillTransition(struct.PyTreeNode):
+    """One executed skill (a high-level transition); leaves [..., ...] of any batch."""
+    obs: jax.Array        # [..., D] observation where the skill started (skill-obs space)
+    z: jax.Array          # [..., Z] the skill, in (-1, 1)
+    reward: jax.Array     # [...] summed low-level reward over the skill
+    next_obs: jax.Array   # [..., D] observation where the skill ended
+    terminal: jax.Array   # [...] 1.0 = true MDP termination (no bootstrap); truncation is 0
+    duration: jax.Array   # [...] low-level steps the skill ran (>= 1)
+
+
+class StepOut(NamedTuple):
+    """A rollout's output: leaves [T, E] (time, env); `valid` where a skill ended."""
+    transition: SkillTransition
+    valid: jax.Array
 
 
 class SkillCarry(struct.PyTreeNode):
     """Per-env skill-execution state of a batch (leaves [E, ...])."""
-    env_state: object
     z: jax.Array          # [E, Z] current skill
     s0: jax.Array         # [E, D] observation where it started
     target: jax.Array     # [E, D] its predicted target state
@@ -73,28 +62,25 @@ class SkillCarry(struct.PyTreeNode):
     num_skills: jax.Array       # [E] i32 skills started this episode
     t: jax.Array                # [] i32 low-level step of the episode
     policy_state: Any = ()      # the policy's per-env acting state
+    # [E] fraction of the env's subtasks completed at its last live step (kitchen:
+    # info["completed"] over the info["task_*"] flags); None where the env has none
+    subtasks: Optional[jax.Array] = None
+    num_subtasks: int = struct.field(pytree_node=False, default=0)
 
 
-class StepOut(NamedTuple):
-    transition: SkillTransition   # [E]: the skill transition of envs whose skill ended
-    valid: jax.Array              # [E] bool
-
-
-def start(env: Env, skills: SkillSet, keys, policy_state=()) -> SkillCarry:
-    """Reset E envs (one key each); every env takes a new skill at its first step."""
-    state = batched(env).reset(keys)
-    return initial_carry(skills, state.obs.shape[0], policy_state).replace(env_state=state)
-
-
-def initial_carry(skills: SkillSet, e: int, policy_state=()) -> SkillCarry:
-    """The carry of E envs at an episode's start (env_state None: the caller's)."""
+def initial_carry(skills: SkillSet, e: int, policy_state=(), info=None) -> SkillCarry:
+    """The carry of E envs at an episode's start; `info` (the reset's) says whether the
+    env reports subtasks."""
     zeros = lambda *shape: jnp.zeros((e,) + shape, jnp.float32)
-    return SkillCarry(env_state=None, z=zeros(skills.skill_dim), s0=zeros(skills.obs_dim),
+    flags = sum(k.startswith("task_") for k in (info or {}))
+    track = info is not None and "completed" in info and flags > 0
+    return SkillCarry(z=zeros(skills.skill_dim), s0=zeros(skills.obs_dim),
                       target=zeros(skills.obs_dim), steps=jnp.zeros(e, jnp.int32),
                       ret=zeros(), need=jnp.ones(e, bool), alive=jnp.ones(e, bool),
                       episode_return=zeros(), success_step=jnp.full(e, -1, jnp.int32),
                       num_skills=jnp.zeros(e, jnp.int32), t=jnp.zeros((), jnp.int32),
-                      policy_state=policy_state)
+                      policy_state=policy_state, subtasks=zeros() if track else None,
+                      num_subtasks=flags if track else 0)
 
 
 def choose(skills: SkillSet, policy: Policy, carry: SkillCarry, env_obs, rng):
@@ -114,8 +100,19 @@ def choose(skills: SkillSet, policy: Policy, carry: SkillCarry, env_obs, rng):
     return carry, skills.act(obs, z, rng_act)
 
 
+def step_results(state) -> dict:
+    """What `advance` reads of an env batch's step: obs, reward, done, truncation,
+    success (and completed subtasks where the env reports them)."""
+    info = state.info
+    out = dict(env_obs=state.obs, reward=state.reward, done=state.done,
+               truncated=info["truncation"], success=info["success"])
+    if "completed" in info:
+        out["completed"] = info["completed"]
+    return out
+
+
 def advance(skills: SkillSet, max_skill_steps: int, carry: SkillCarry, env_obs, reward,
-            done, truncated, success) -> tuple[SkillCarry, StepOut]:
+            done, truncated, success, completed=None) -> tuple[SkillCarry, StepOut]:
     """The half of a step after the env (its [E] results): where each skill ended, its
     transition, and the episode bookkeeping."""
     reward = jnp.asarray(reward, jnp.float32)
@@ -129,64 +126,88 @@ def advance(skills: SkillSet, max_skill_steps: int, carry: SkillCarry, env_obs, 
                                  duration=carry.steps.astype(jnp.float32))
     out = StepOut(transition, ended & carry.alive)
     first = (jnp.asarray(success) > 0) & carry.alive & (carry.success_step < 0)
+    subtasks = carry.subtasks
+    if subtasks is not None:
+        done_now = jnp.asarray(completed, jnp.float32) / carry.num_subtasks
+        subtasks = jnp.where(carry.alive, done_now, subtasks)
     carry = carry.replace(
         ret=ret, need=ended, alive=carry.alive & ~done,
         episode_return=carry.episode_return + jnp.where(carry.alive, reward, 0.0),
         success_step=jnp.where(first, carry.t + 1, carry.success_step),
-        num_skills=carry.num_skills + (carry.need & carry.alive), t=carry.t + 1)
+        num_skills=carry.num_skills + (carry.need & carry.alive), t=carry.t + 1,
+        subtasks=subtasks)
     return carry, out
 
 
-def step(env: Env, skills: SkillSet, policy: Policy, carry: SkillCarry, rng,
-         max_skill_steps: int) -> tuple[SkillCarry, StepOut]:
-    """One low-level step of every env (choosing new skills where the last one ended)."""
-    carry, action = choose(skills, policy, carry, carry.env_state.obs, rng)
-    nxt = batched(env).step(carry.env_state, _host_if_needed(env, action))
-    carry, out = advance(skills, max_skill_steps, carry, nxt.obs, nxt.reward, nxt.done,
-                         nxt.info["truncation"], nxt.info["success"])
-    return carry.replace(env_state=nxt), out
+@functools.partial(jax.jit, static_argnums=(1,))
+def _advance_jit(skills, max_skill_steps, carry, results):
+    """`advance` compiled once for every host rollout of the same skills and shapes."""
+    return advance(skills, max_skill_steps, carry, **results)
 
 
-def _host_if_needed(env: Env, action):
-    return action if env.backend == "mjx" else np.asarray(action)
+def make_rollout(envs: EnvBatch, skills: SkillSet, make_policy: Callable[[Any], Policy],
+                 num_steps: int, max_skill_steps: int):
+    """rollout(params, keys, rng, policy_state=()) -> (final SkillCarry, StepOut [T, E]):
+    one synchronous episode of E = len(keys) envs, `num_steps` low-level steps, acting
+    with the Policy `make_policy(params)`; step keys `split(rng, num_steps)`.
+
+    MJX (`envs.host` False): a pure function (one `lax.scan`; jit it from outside).
+    Plain MuJoCo: a Python loop over the same two half-steps, each jitted (the policy's
+    half once per `make_policy`), with only the env step on the host."""
+    if not envs.host:
+        def rollout(params, keys, rng, policy_state=()):
+            state = envs.reset(keys)
+            carry = initial_carry(skills, len(keys), policy_state, state.info)
+            policy = make_policy(params)
+
+            def body(c, k):
+                env_state, carry = c
+                carry, action = choose(skills, policy, carry, env_state.obs, k)
+                nxt = envs.step(env_state, action)
+                carry, out = advance(skills, max_skill_steps, carry, **step_results(nxt))
+                return (nxt, carry), out
+            (_, carry), out = jax.lax.scan(body, (state, carry),
+                                           jax.random.split(rng, num_steps))
+            return carry, out
+        return rollout
+
+    choose_jit = jax.jit(lambda params, c, o, k: choose(skills, make_policy(params), c, o, k))
+
+    def host_rollout(params, keys, rng, policy_state=()):
+        state = envs.reset(keys)
+        carry = initial_carry(skills, len(keys), policy_state, state.info)
+        outs = []
+        for k in jax.random.split(rng, num_steps):
+            carry, action = choose_jit(params, carry, state.obs, k)
+            state = envs.step(state, np.asarray(action))
+            results = {key: np.asarray(v) for key, v in step_results(state).items()}
+            carry, out = _advance_jit(skills, max_skill_steps, carry, results)
+            outs.append(out)
+        return carry, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
+    return host_rollout
 
 
-def rollout(env: Env, skills: SkillSet, policy: Policy, keys, rng, num_steps: int,
+def rollout(envs: EnvBatch, skills: SkillSet, policy: Policy, keys, rng, num_steps: int,
             max_skill_steps: int, policy_state=()) -> tuple[SkillCarry, StepOut]:
-    """One synchronous episode of E = len(keys) envs, `num_steps` low-level steps.
-
-    Returns the final carry (episode statistics) and the per-step outputs stacked
-    [num_steps, E]. MJX: one lax.scan (jit it from outside). Plain MuJoCo: a Python loop
-    over the same step function.
-    """
-    carry = start(env, skills, keys, policy_state)
-    step_keys = jax.random.split(rng, num_steps)
-    body = lambda c, k: step(env, skills, policy, c, k, max_skill_steps)
-    if env.backend == "mjx":
-        return jax.lax.scan(body, carry, step_keys)
-    outs = []
-    for k in step_keys:
-        carry, out = body(carry, k)
-        outs.append(out)
-    return carry, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
+    """One episode of `policy` (no parameters): `make_rollout` run once."""
+    return make_rollout(envs, skills, lambda _: policy, num_steps, max_skill_steps)(
+        (), keys, rng, policy_state)
 
 
 def episode_stats(carry: SkillCarry, num_steps: int) -> dict:
     """Per-env episode results [E]: success (reached at any step), timesteps to complete
-    (failures count the episode cap, as the paper's tables), return, skills used."""
+    (failures count the episode cap, as the paper's tables), return, skills used, and
+    the subtask fraction where the env reports subtasks."""
     success = carry.success_step >= 0
-    return {"success": success.astype(jnp.float32),
-            "timesteps": jnp.where(success, carry.success_step, num_steps).astype(jnp.float32),
-            "return": carry.episode_return,
-            "skills": carry.num_skills.astype(jnp.float32)}
+    stats = {"success": success.astype(jnp.float32),
+             "timesteps": jnp.where(success, carry.success_step, num_steps).astype(jnp.float32),
+             "return": carry.episode_return,
+             "skills": carry.num_skills.astype(jnp.float32)}
+    if carry.subtasks is not None:
+        stats["subtasks"] = carry.subtasks
+    return stats
 
 
-def flatten(out: StepOut) -> tuple[SkillTransition, jax.Array]:
-    """[T, E] step outputs -> [T * E] rows in time-major order, and their valid mask."""
-    flat = lambda x: x.reshape((-1,) + x.shape[2:])
-    return jax.tree_util.tree_map(flat, out.transition), flat(out.valid)
-
-
-__all__ = ["Policy", "stateless", "SkillCarry", "StepOut", "make_task_env", "start",
-           "initial_carry", "choose", "advance", "step", "rollout",
-           "episode_stats", "flatten"]
+__all__ = ["Policy", "stateless", "SkillTransition", "StepOut", "SkillCarry",
+           "initial_carry", "choose", "step_results", "advance", "make_rollout", "rollout",
+           "episode_stats"]

@@ -1,14 +1,12 @@
-"""Downstream RL under the shared runner: a seed sweep as one vmapped program, per-seed
-metrics, references, the learning-curve plot and the summary.
-
-`downstream(dcfg, run_dir, ...)` is what `python -m dcsl_jax downstream` runs: it takes the
-skills of an extraction run (or runs the extraction first, into `<run_dir>/extract`),
-then trains dcfg.seeds seeds of the agent in one `jit(vmap(chunk))` program. Seed k of a
-sweep uses `PRNGKey(dcfg.seed + k)`, so it equals the single-seed run with
-`seed = dcfg.seed + k` (tested).
+"""Downstream RL under the shared runner: `downstream(dcfg, run_dir, ...)`, what
+`python -m dcsl_jax downstream` runs. It takes the skills of an extraction run (or runs
+the extraction first, into `<run_dir>/extract`), then trains dcfg.seeds seeds of the
+agent; seed k uses `PRNGKey(dcfg.seed + k)`, so it equals the single-seed run with
+`seed = dcfg.seed + k` (tested). One Stage serves MJX and host (plain-MuJoCo) envs.
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Optional
 
@@ -16,64 +14,78 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcsl_jax.runner import seed_row as _row   # per-seed columns <key>/s<k>
-from dcsl_jax.agents.downstream import (DownstreamConfig, make_evaluate, make_train,
-                                        prior_policy, random_policy)
+from dcsl_jax import sharding
+from dcsl_jax.agents.config import DownstreamConfig
+from dcsl_jax.agents.env_batch import task_backend
+from dcsl_jax.agents.train import dcfg_envs, make_train, references
+from dcsl_jax.config import get_config
 from dcsl_jax.extraction.skillset import SkillSet
+from dcsl_jax.extraction.stage import extract
+from dcsl_jax.plots import plot_learning_curves
+from dcsl_jax.runner import RunDirError, Stage, run, seed_row
 
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.json", "learning_curves.png")
-CURVE_KEYS = ("success", "timesteps", "return")
+CURVE_KEYS = ("success", "timesteps", "return", "subtasks")
 
 
 def seed_keys(dcfg: DownstreamConfig) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(dcfg.seed + k) for k in range(dcfg.seeds)])
 
 
-def references(dcfg: DownstreamConfig, skills: SkillSet, env=None) -> dict:
-    """Prior-drawn and random-skill results on the evaluation episodes (host floats)."""
-    evaluate = make_evaluate(dcfg, skills, env)
-    out = {}
-    for name, policy in (("prior", prior_policy(skills)), ("random", random_policy(skills))):
-        stats = jax.jit(lambda: evaluate(policy))()
-        out[name] = {k: float(v) for k, v in jax.device_get(stats).items()}
-    return out
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None):
-    """The downstream sweep as a runner Stage. With dcfg.devices asking for more than one
-    device, the seed axis of the state (and of the metrics) lives on a 1-D mesh
-    (sharding.py `seed_vmap`: each device runs the vmapped init / chunk on its own
-    seeds), and a checkpoint restores into the current mesh (Stage.target), so a sweep
-    saved on 4 devices resumes on 2 or on one. devices None: one device, as before."""
-    from dcsl_jax.runner import Stage
-    from dcsl_jax import sharding
-    init, chunk, _ = make_train(dcfg, skills, env)
-    mesh = sharding.seed_mesh(dcfg.devices) if dcfg.devices is not None else None
-    mesh = mesh if mesh is not None and mesh.size > 1 else None
-    init_committed, target = sharding.seed_init(init, seed_keys(dcfg), mesh)
-    chunk_all = sharding.seed_vmap(chunk, mesh, in_axes=(0, None))
-    num_devices = mesh.size if mesh is not None else 1
+def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None, workers: int = 0) -> Stage:
+    """The downstream sweep as a runner Stage, on the task's env batch (`env`: another
+    unbatched task env; `workers`: processes for plain-MuJoCo envs).
+
+    MJX envs: the seeds run as one `jit(vmap(chunk))`; with dcfg.devices asking for more
+    than one device the seed axis lives on a 1-D mesh (sharding.seed_vmap: each device
+    runs the vmapped init / chunk on its own seeds) and a checkpoint restores into the
+    current mesh (Stage.target), so a sweep saved on 4 devices resumes on 2 or on one.
+    Host envs: the seeds run one after another in each chunk, the state stacked the same
+    way, so metrics, checkpoints and resume are the same."""
+    dcfg = dataclasses.replace(dcfg, backend=task_backend(dcfg.task, dcfg.backend))
+    envs = dcfg_envs(dcfg, env, workers)
+    init, chunk, _ = make_train(dcfg, skills, envs)
+    keys = seed_keys(dcfg)
+    if envs.host:
+        init_all, target, num_devices = (lambda: _stack([init(k) for k in keys])), None, 1
+
+        def chunk_all(state, n):
+            outs = [chunk(jax.tree_util.tree_map(lambda x: x[k], state), n)
+                    for k in range(dcfg.seeds)]
+            return _stack([s for s, _ in outs]), _stack([m for _, m in outs])
+    else:
+        mesh = sharding.seed_mesh(dcfg.devices) if dcfg.devices is not None else None
+        mesh = mesh if mesh is not None and mesh.size > 1 else None
+        init_all, target = sharding.seed_init(init, keys, mesh)
+        vmapped = sharding.seed_vmap(chunk, mesh, in_axes=(0, None))
+        chunk_all = lambda state, n: vmapped(state, jnp.int32(n))
+        num_devices = mesh.size if mesh is not None else 1
 
     def advance(state, n):
-        state, metrics = chunk_all(state, jnp.int32(n))
-        return state, _row(metrics)
+        state, metrics = chunk_all(state, n)
+        return state, seed_row(metrics)
 
     def finish(state, rows, run_dir, first_chunk_s):
-        refs = references(dcfg, skills, env)
+        refs = references(dcfg, skills, envs)
         summary = summarize(dcfg, rows, refs, first_chunk_s, run_dir)
         summary["devices"] = num_devices
+        if envs.host:
+            summary["env_workers"] = workers
         if run_dir:
-            from dcsl_jax.plots import plot_learning_curves
             plot_learning_curves(rows, refs, dcfg, run_dir / "learning_curves.png")
+        envs.close()
         return summary
 
-    checkpoint_every = dcfg.checkpoint_every or dcfg.eval_every
-    return Stage(name=f"{dcfg.agent} {dcfg.task}", config_json=dcfg.to_json(),
-                 total=dcfg.episodes, chunk=dcfg.eval_every, init=init_committed,
-                 advance=advance, count=lambda s: int(np.asarray(s.episodes).reshape(-1)[0]),
-                 finish=finish, checkpoint_every=checkpoint_every, unit="episode",
-                 target=target,
-                 may_change=("episodes", "devices"), run_files=RUN_FILES,
+    return Stage(name=f"{dcfg.agent} {dcfg.task}" + (" (host)" if envs.host else ""),
+                 config_json=dcfg.to_json(), total=dcfg.episodes, chunk=dcfg.eval_every,
+                 init=init_all, advance=advance,
+                 count=lambda s: int(np.asarray(s.episodes).reshape(-1)[0]), finish=finish,
+                 checkpoint_every=dcfg.checkpoint_every or dcfg.eval_every, unit="episode",
+                 target=target, may_change=("episodes", "devices"), run_files=RUN_FILES,
                  postfix=lambda row: {"eval_success": f"{row['eval_success']:.2f}"})
 
 
@@ -83,6 +95,8 @@ def summarize(dcfg: DownstreamConfig, rows: list, refs: dict, first_chunk_s, run
                             if dcfg.seeds > 1 else [float(last.get(key, np.nan))])
     final = {}
     for key in CURVE_KEYS:
+        if key == "subtasks" and "eval_subtasks" not in last:
+            continue
         values = per_seed(f"eval_{key}")
         final[key] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
                       "per_seed": values}
@@ -120,28 +134,23 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills: Optional[SkillSe
                env_workers: int = 0):
     """Train dcfg.seeds seeds of the downstream agent; returns (state, summary).
 
-    Tasks whose env cannot run under MJX (kitchen) and `dcfg.backend == "mujoco"` run
-    the host loop (agents/host_train.py; `env_workers` > 0: env steps in that many
-    processes, same results); the others the jitted make_train.
+    Tasks whose env has no MJX model (kitchen) and `dcfg.backend == "mujoco"` step their
+    envs on the host (`env_workers` > 0: in that many processes, same results).
 
     Skills come from `skills`, else the extraction run `extract_run`, else an extraction
     with `extract_cfg` (default: the task's preset) run first into `<run_dir>/extract`
     (resumed if it is there and unfinished) on `dataset_path` (default: the preset's
     generated dataset, cached in `data_dir`)."""
-    from dcsl_jax.runner import RunDirError, run
     run_dir = Path(run_dir) if run_dir is not None else None
     if run_dir is not None and not resume and any((run_dir / f).exists() for f in RUN_FILES):
         raise RunDirError(f"{run_dir}: already holds a run; pass --resume to continue it "
                           "or choose another --run directory (nothing was overwritten)")
     if dcfg.devices is not None:   # a device count that cannot work fails before extraction
-        from dcsl_jax import sharding
         sharding.check_even(dcfg.seeds, sharding.seed_mesh(dcfg.devices))
     if skills is None:
         skills = _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress,
                          dict(dataset_path=dataset_path, data_dir=data_dir))
-    from dcsl_jax.agents.host_train import make_host_stage, needs_host
-    stage = (make_host_stage(dcfg, skills, env, env_workers) if needs_host(dcfg)
-             else make_stage(dcfg, skills, env))
+    stage = make_stage(dcfg, skills, env, env_workers)
     state, summary = run(stage, run_dir, resume=resume, progress=progress, on_chunk=on_chunk)
     if run_dir:
         (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
@@ -151,8 +160,6 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills: Optional[SkillSe
 def _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress, data) -> SkillSet:
     if extract_run is not None:
         return SkillSet.load(extract_run)
-    from dcsl_jax.config import get_config
-    from dcsl_jax.extraction.stage import extract
     cfg = extract_cfg or get_config(dcfg.task)
     target = run_dir / "extract" if run_dir is not None else None
     done = target is not None and (target / "summary.json").exists()
@@ -163,5 +170,4 @@ def _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress, data) -> 
     return SkillSet.from_state(cfg, state)
 
 
-__all__ = ["make_stage", "downstream", "references", "summarize", "format_summary",
-           "seed_keys"]
+__all__ = ["make_stage", "downstream", "summarize", "format_summary", "seed_keys"]

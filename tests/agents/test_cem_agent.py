@@ -7,9 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcsl_jax.agents import cem_agent, downstream
+from dcsl_jax.agents import cem_agent
 from dcsl_jax.agents.cem import CEMConfig
-from dcsl_jax.agents.downstream import DownstreamConfig, make_train
+from dcsl_jax.agents.config import AGENTS, DownstreamConfig
+from dcsl_jax.agents.train import dcfg_envs, make_train
 from dcsl_jax.agents.skill_model import SkillModelConfig
 from dcsl_jax.envs.core import Env, EpisodeWrapper, State, SuccessTermination
 from dcsl_jax.extraction.dcsl.model import init_params
@@ -76,7 +77,7 @@ def test_cem_agent_runs_in_make_train_on_pointmaze():
 def singles():
     """Single-seed runs (one compile of `train`) with keys 0 and 1 on the stand-in env."""
     dcfg = dcfg_for()
-    _, _, train = make_train(dcfg, SKILLS, toy_env())
+    _, _, train = make_train(dcfg, SKILLS, dcfg_envs(dcfg, toy_env()))
     run = jax.jit(train)
     return [run(jax.random.PRNGKey(k)) for k in (0, 1)]
 
@@ -123,7 +124,7 @@ def test_vmapped_sweep_killed_and_resumed_equals_single_seed_runs(tmp_path, sing
 
 def test_planning_only_the_needing_envs_equals_planning_all():
     dcfg = dcfg_for()
-    agent = downstream.AGENTS["cem"](dcfg, SKILLS)
+    agent = AGENTS["cem"](dcfg, SKILLS)
     state = agent.init(jax.random.PRNGKey(0))
     state = state.replace(episodes=jnp.int32(100), env_steps=jnp.int32(150))  # past warm-up
     e = 7

@@ -8,9 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcsl_jax.agents import downstream as ds
-from dcsl_jax.agents.skill_env import make_task_env
-from dcsl_jax.agents.stage import downstream, references
+from dcsl_jax.agents.config import DownstreamConfig
+from dcsl_jax.agents.env_batch import make_task_env
+from dcsl_jax.agents.stage import downstream
+from dcsl_jax.agents.train import dcfg_envs, make_train, references
 from dcsl_jax.config import get_config
 from dcsl_jax.extraction.stage import extract
 from dcsl_jax.extraction.dcsl.model import init_params
@@ -30,7 +31,7 @@ def _leaves_close(a, b, **tol):
 
 def _tiny(**overrides):
     kw = {**TINY_DOWNSTREAM, **overrides}
-    return ds.DownstreamConfig.for_task("pointmaze-medium", **kw)
+    return DownstreamConfig.for_task("pointmaze-medium", **kw)
 
 
 @pytest.fixture(scope="module")
@@ -40,20 +41,20 @@ def random_skills():
 
 
 def test_config_defaults_follow_the_task_table():
-    pick = ds.DownstreamConfig.for_task("pickplace-rp")
-    kitchen = ds.DownstreamConfig.for_task("kitchen")
+    pick = DownstreamConfig.for_task("pickplace-rp")
+    kitchen = DownstreamConfig.for_task("kitchen")
     assert pick.sac.batch_size == 128 and kitchen.sac.batch_size == 256   # table C.2
     assert kitchen.sac.target_kl == 5.0 and pick.sac.target_kl == 1.0      # SPiRL
     assert pick.episodes == 4000                                           # paper's budget
-    again = ds.DownstreamConfig.from_json(pick.to_json())
+    again = DownstreamConfig.from_json(pick.to_json())
     assert again == pick and hash(again) == hash(pick)
     with pytest.raises(ValueError, match="multiple of num_envs"):
-        ds.DownstreamConfig(eval_every=10, num_envs=4)
+        DownstreamConfig(eval_every=10, num_envs=4)
 
 
 def test_seed_k_of_a_vmapped_sweep_equals_the_single_seed_run(random_skills):
     dcfg = _tiny()
-    _, _, train = ds.make_train(dcfg, random_skills)
+    _, _, train = make_train(dcfg, random_skills)
     keys = jnp.stack([jax.random.PRNGKey(k) for k in (3, 4)])
     swept, swept_metrics = jax.jit(jax.vmap(train))(keys)
     single, single_metrics = jax.jit(train)(jax.random.PRNGKey(4))
@@ -68,8 +69,18 @@ def test_seed_k_of_a_vmapped_sweep_equals_the_single_seed_run(random_skills):
     assert not np.allclose(leaf[0], leaf[1])
 
 
-def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_skills):
-    dcfg = _tiny(episodes=12, seeds=2)
+def _rows(run):
+    import csv
+    with (run / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("backend", ["mjx", "mujoco"])
+def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_skills, backend):
+    """Both env batches (MJX: the seeds vmapped; plain MuJoCo on the host: one after
+    another): killed after the first chunk and resumed, a 2-seed run ends bit-equal to
+    the uninterrupted one, and its seed 1 is the single-seed run with seed + 1."""
+    dcfg = _tiny(episodes=8, seeds=2, backend=backend)
     full, full_summary = downstream(dcfg, tmp_path / "full", skills=random_skills,
                                     progress=False)
 
@@ -83,19 +94,29 @@ def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_ski
     resumed, resumed_summary = downstream(dcfg, tmp_path / "cut", skills=random_skills,
                                           progress=False, resume=True)
     _leaves_close(full, resumed, rtol=0, atol=0)
+    assert int(full.updates[1]) > 0
     assert full_summary["final"] == resumed_summary["final"]
-    rows = (tmp_path / "cut" / "metrics.csv").read_text().splitlines()
-    assert [int(float(r.split(",")[0])) for r in rows[1:]] == [4, 8, 12]
+    rows = _rows(tmp_path / "cut")
+    assert [int(float(r["episode"])) for r in rows] == [4, 8]
     assert "eval_success/s1" in rows[0]
     for name in ("learning_curves.png", "summary.json", "summary.txt", "config.json"):
         assert (tmp_path / "cut" / name).exists(), name
+    # seed 1 of the sweep is the single-seed run with seed + 1 (exactly on the host; the
+    # vmapped MJX sweep to float tolerance: batched matmuls reduce in another order)
+    downstream(dataclasses.replace(dcfg, seeds=1, seed=1, episodes=4), tmp_path / "one",
+               skills=random_skills, progress=False)
+    one, swept = _rows(tmp_path / "one")[0], _rows(tmp_path / "full")[0]
+    tol = 0.0 if backend == "mujoco" else 1e-4
+    for key in ("critic_loss", "eval_return", "eval_skills", "train_skills", "q"):
+        assert abs(float(swept[f"{key}/s1"]) - float(one[key])) <= tol * (1 + abs(float(one[key]))), key
+    assert float(swept["q/s0"]) != float(swept["q/s1"])
 
 
 def test_evaluation_episodes_are_fixed_and_shared_by_the_references(random_skills):
     dcfg = _tiny()
-    env = make_task_env("pointmaze-medium", "mjx", dcfg.steps_per_episode)
-    a = references(dcfg, random_skills, env)
-    b = references(dataclasses.replace(dcfg, seed=7, seeds=2), random_skills, env)
+    envs = dcfg_envs(dcfg)
+    a = references(dcfg, random_skills, envs)
+    b = references(dataclasses.replace(dcfg, seed=7, seeds=2), random_skills, envs)
     assert a == b                     # neither the training seed nor the sweep changes them
     assert set(a) == {"prior", "random"} and set(a["prior"]) >= {"success", "timesteps", "return"}
 
@@ -129,7 +150,7 @@ def test_sac_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_p
     Measured 2026-12-15 on the 2-core CPU: SAC 0.69 vs prior 0.06 / random 0.44."""
     cfg, state, _ = pointmaze_skills
     skills = SkillSet.from_state(cfg, state)
-    dcfg = ds.DownstreamConfig.for_task("pointmaze-medium", episodes=256, num_envs=16,
+    dcfg = DownstreamConfig.for_task("pointmaze-medium", episodes=256, num_envs=16,
                                         eval_every=64, updates_per_episode=4,
                                         episode_length=100)
     env = make_task_env("pointmaze-medium", "mjx", 100, goal_cell=(1, 2))
@@ -170,7 +191,7 @@ def test_cem_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_p
     on the same easy goal; 64 episodes (32 of them warm-up with pi). Measured 2026-12-15 on
     the 2-core CPU: 0.97 after 64 episodes (0.81 after 256) vs prior 0.06 / random 0.44."""
     cfg, state, _ = pointmaze_skills
-    dcfg = ds.DownstreamConfig.for_task(
+    dcfg = DownstreamConfig.for_task(
         "pointmaze-medium", agent="cem", episodes=64, num_envs=16, eval_every=64,
         updates_per_episode=4, episode_length=100,
         cem=dict(iterations=3, num_samples=64, num_policy=8, num_elites=8, horizon=3,

@@ -3,7 +3,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcsl_jax.agents.replay import SkillTransition, add, init_buffer, sample
+from dcsl_jax.agents.replay import add as add_rollout, init_buffer, sample
+from dcsl_jax.agents.skill_env import SkillTransition, StepOut
+
+
+def add(buffer, transitions, valid):
+    return add_rollout(buffer, StepOut(transitions, valid))
 
 D, Z = 3, 2
 
@@ -88,3 +93,14 @@ def test_jit_vmap_over_buffers():
     assert batch.obs.shape == (3, 7, D)
     assert set(np.asarray(batch.obs[0, :, 0]).astype(int).tolist()) <= {1, 3}
     assert set(np.asarray(batch.obs[1, :, 0]).astype(int).tolist()) == {0}   # empty: slot 0
+
+
+def test_a_rollouts_step_outputs_are_written_time_major():
+    """`add` takes a rollout's StepOut [T, E] directly: the same as its rows flattened in
+    time-major order."""
+    trans = jax.vmap(rows)(jnp.array([[1, 2, 3], [4, 5, 6]]))              # T=2, E=3
+    valid = jnp.array([[True, False, True], [True, True, False]])
+    buf = add_rollout(init_buffer(8, D, Z), StepOut(trans, valid))
+    flat = add(init_buffer(8, D, Z), jax.tree.map(lambda x: x.reshape((6,) + x.shape[2:]), trans),
+               valid.reshape(-1))
+    assert ids_in(buf) == ids_in(flat) and ids_in(buf)[:4] == [1, 3, 4, 5]

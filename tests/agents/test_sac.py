@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dcsl_jax.agents import sac
-from dcsl_jax.agents.replay import SkillTransition
+from dcsl_jax.agents.skill_env import SkillTransition
 from dcsl_jax.extraction.dcsl.model import apply
 from dcsl_jax.nets import GaussianHead, kl_tanh_gaussians
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcsl_jax.agents import seq_replay as sr
-from dcsl_jax.agents.replay import SkillTransition
+from dcsl_jax.agents.skill_env import SkillTransition, StepOut
 
 D, Z = 3, 2
 
@@ -21,7 +21,7 @@ def rollout(valid, tag=0, terminal_at=None):
     tr = SkillTransition(obs=jnp.stack([ids] * D, -1), z=jnp.stack([-ids] * Z, -1),
                          reward=jnp.asarray(ids + 0.5), next_obs=jnp.stack([ids + 0.25] * D, -1),
                          terminal=jnp.asarray(term), duration=jnp.asarray(t + 1.0, jnp.float32))
-    return tr, jnp.asarray(valid)
+    return StepOut(tr, jnp.asarray(valid))
 
 
 VALID = [[1, 0, 1], [0, 0, 1], [1, 1, 0], [1, 0, 1], [0, 1, 1]]     # T=5, E=3
@@ -29,8 +29,7 @@ VALID = [[1, 0, 1], [0, 0, 1], [1, 1, 0], [1, 0, 1], [0, 1, 1]]     # T=5, E=3
 
 def test_add_keeps_each_envs_consecutive_skills_and_counts_overflow():
     buf = sr.init_buffer(4, 2, D, Z)                   # cap S = 2 skills per episode
-    tr, valid = rollout(VALID)
-    buf = jax.jit(sr.add)(buf, tr, valid)
+    buf = jax.jit(sr.add)(buf, rollout(VALID))
     v = np.asarray(VALID, bool)
     for e in range(3):
         want = [100 * e + t + 1 for t in range(5) if v[t, e]][:2]
@@ -46,16 +45,16 @@ def test_add_keeps_each_envs_consecutive_skills_and_counts_overflow():
 
 def test_ring_wraps_and_replaces_whole_rows():
     buf = sr.init_buffer(4, 5, D, Z)
-    buf = sr.add(buf, *rollout(VALID, tag=1))               # slots 0, 1, 2
+    buf = sr.add(buf, rollout(VALID, tag=1))               # slots 0, 1, 2
     short = [[1, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]
-    buf = sr.add(buf, *rollout(short, tag=2))               # slots 3, 0, 1
+    buf = sr.add(buf, rollout(short, tag=2))               # slots 3, 0, 1
     assert int(buf.size) == 4 and int(buf.ptr) == 2 and int(buf.episodes) == 6
     assert np.asarray(buf.count).tolist() == [0, 0, 4, 1]
     # the overwritten rows hold nothing of the old episodes
     np.testing.assert_array_equal(np.asarray(buf.data.obs[0]), 0.0)
     assert int(buf.data.obs[3, 0, 0]) == 2001 and int(buf.data.obs[2, 3, 0]) == 1205
     # more episodes than slots at once: only the last `capacity` are written
-    small = sr.add(sr.init_buffer(2, 5, D, Z), *rollout(VALID, tag=3))
+    small = sr.add(sr.init_buffer(2, 5, D, Z), rollout(VALID, tag=3))
     assert [int(small.data.obs[s, 0, 0]) for s in (0, 1)] == [3201, 3103]
     assert int(small.size) == 2 and int(small.ptr) == 1
 
@@ -86,9 +85,8 @@ def test_sample_windows_stay_in_one_episode_and_mask_ends_and_terminals():
     buf = sr.init_buffer(6, 8, D, Z)
     valid = np.ones((8, 3), bool)
     valid[5:, 1] = False                                  # env 1: 5 skills
-    tr, v = rollout(valid, tag=1, terminal_at=[(2, 2)])   # env 2 terminates at skill 2
-    buf = sr.add(buf, tr, v)
-    buf = sr.add(buf, *rollout(VALID, tag=2))
+    buf = sr.add(buf, rollout(valid, tag=1, terminal_at=[(2, 2)]))   # env 2 terminates at skill 2
+    buf = sr.add(buf, rollout(VALID, tag=2))
     k = 4
     batch = jax.jit(sr.sample, static_argnums=(2, 3))(buf, jax.random.PRNGKey(0), 512, k)
     assert batch["obs"].shape == (512, k + 1, D) and batch["z"].shape == (512, k, Z)
@@ -107,7 +105,7 @@ def test_sample_windows_stay_in_one_episode_and_mask_ends_and_terminals():
 
 
 def test_sample_vmaps_over_seeds():
-    buf = sr.add(sr.init_buffer(4, 5, D, Z), *rollout(VALID))
+    buf = sr.add(sr.init_buffer(4, 5, D, Z), rollout(VALID))
     bufs = jax.tree.map(lambda x: jnp.stack([x, x]), buf)
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
     both = jax.vmap(lambda b, key: sr.sample(b, key, 16, 3))(bufs, keys)

@@ -3,22 +3,28 @@ MJX against plain MuJoCo (agents/skill_env.py)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from dcsl_jax.agents import skill_env as se
-from dcsl_jax.envs.core import EpisodeWrapper
+from dcsl_jax.agents.env_batch import HostBatch, task_envs
+from dcsl_jax.envs.core import EpisodeWrapper, SuccessTermination
 from dcsl_jax.envs.pointmaze import PointMaze
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import tiny_config
 
 
-class HandSkills:
-    """The SkillSet interface with hand-set pieces: the action is z itself, the target
-    is s0 + offset, reached on `dims` within `threshold`."""
+class HandSkills(struct.PyTreeNode):
+    """The SkillSet interface with hand-set pieces (a pytree, as SkillSet): the action is
+    z itself, the target is s0 + offset, reached on `dims` within `threshold`."""
+    offset: jax.Array
+    dims: tuple = struct.field(pytree_node=False, default=(0,))
+    threshold: float = struct.field(pytree_node=False, default=0.05)
     obs_dim, skill_dim, max_skill_steps = 4, 2, 30
 
-    def __init__(self, offset, dims=(0,), threshold=0.05):
-        self.offset, self.dims, self.threshold = np.asarray(offset, np.float32), dims, threshold
+    @classmethod
+    def make(cls, offset, dims=(0,), threshold=0.05):
+        return cls(np.asarray(offset, np.float32), tuple(dims), threshold)
 
     def observe(self, obs):
         return obs
@@ -37,17 +43,18 @@ class HandSkills:
 PUSH_X = se.stateless(lambda obs, rng: jnp.tile(jnp.array([[0.6, 0.0]]), (obs.shape[0], 1)))
 
 
-def _env(episode_length, backend="mujoco", terminate=True, goal_cell=(6, 6)):
-    maze = PointMaze("medium", backend=backend, start_cell=(1, 1), goal_cell=goal_cell)
+def _env(episode_length, terminate=True, goal_cell=(6, 6)):
+    """A batch of plain-MuJoCo PointMaze envs (the reference of the MJX path)."""
+    maze = PointMaze("medium", backend="mujoco", start_cell=(1, 1), goal_cell=goal_cell)
     if terminate:
-        from dcsl_jax.envs.core import SuccessTermination
         maze = SuccessTermination(maze)
-    return EpisodeWrapper(maze, episode_length)
+    return HostBatch(EpisodeWrapper(maze, episode_length))
 
 
 def _reference_durations(env, key, skills, steps, cap):
     """The rule written out for one env in a plain loop: (durations, summed rewards,
     per-step rewards)."""
+    env = env.env                     # the batch's one env object
     state = env.reset(key)
     durations, sums, rewards = [], [], []
     s0, n, total = np.asarray(state.obs), 0, 0.0
@@ -74,7 +81,7 @@ def _valid_rows(out, env_index):
 
 
 def test_skill_ends_when_the_target_threshold_is_crossed():
-    skills = HandSkills(offset=[0.15, 0, 0, 0], threshold=0.05)
+    skills = HandSkills.make(offset=[0.15, 0, 0, 0], threshold=0.05)
     env = _env(60)
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     _, out = se.rollout(env, skills, PUSH_X, keys, jax.random.PRNGKey(0), 60, 30)
@@ -89,7 +96,7 @@ def test_skill_ends_when_the_target_threshold_is_crossed():
 
 
 def test_skill_ends_at_the_step_cap_and_at_the_episode_end():
-    skills = HandSkills(offset=[100.0, 0, 0, 0])   # never reached
+    skills = HandSkills.make(offset=[100.0, 0, 0, 0])   # never reached
     env = _env(50, terminate=False)
     keys = jax.random.split(jax.random.PRNGKey(4), 3)
     carry, out = se.rollout(env, skills, PUSH_X, keys, jax.random.PRNGKey(0), 50, 12)
@@ -103,7 +110,7 @@ def test_skill_ends_at_the_step_cap_and_at_the_episode_end():
 
 def test_termination_at_success_is_terminal_and_stops_the_env():
     # the goal is the cell right of the start: pushing +x reaches it
-    skills = HandSkills(offset=[100.0, 0, 0, 0])
+    skills = HandSkills.make(offset=[100.0, 0, 0, 0])
     env = _env(200, goal_cell=(1, 2))
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
     carry, out = se.rollout(env, skills, PUSH_X, keys, jax.random.PRNGKey(0), 200, 30)
@@ -122,7 +129,7 @@ def test_termination_at_success_is_terminal_and_stops_the_env():
 def test_summed_reward_equals_the_low_level_rewards():
     # continuing task (no termination): the ball passes through the goal region, where
     # the sparse reward is 1 on several consecutive steps
-    skills = HandSkills(offset=[0.3, 0, 0, 0], threshold=0.05)
+    skills = HandSkills.make(offset=[0.3, 0, 0, 0], threshold=0.05)
     env = _env(120, terminate=False, goal_cell=(1, 2))
     keys = jax.random.split(jax.random.PRNGKey(6), 2)
     carry, out = se.rollout(env, skills, PUSH_X, keys, jax.random.PRNGKey(0), 120, 30)
@@ -142,8 +149,8 @@ def test_mjx_and_plain_mujoco_give_the_same_skill_transitions():
     keys = jax.random.split(jax.random.PRNGKey(1), 3)
     outs = {}
     for backend in ("mjx", "mujoco"):
-        env = se.make_task_env("pointmaze-medium", backend)
-        run = lambda k, r: se.rollout(env, skills, policy, k, r, 40, cfg.delta_max)
+        envs = task_envs("pointmaze-medium", backend, None)
+        run = lambda k, r: se.rollout(envs, skills, policy, k, r, 40, cfg.delta_max)
         outs[backend] = (jax.jit(run) if backend == "mjx" else run)(keys, jax.random.PRNGKey(2))
     (_, mjx_out), (_, c_out) = outs["mjx"], outs["mujoco"]
     np.testing.assert_array_equal(np.asarray(mjx_out.valid), np.asarray(c_out.valid))

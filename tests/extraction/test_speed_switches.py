@@ -18,7 +18,7 @@ from dcsl_jax.extraction.dcsl.model import _fast_apply, apply, init_params
 from tests.helpers import tiny_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from extract_profile import kernel_counts  # noqa: E402
+from hlo import kernel_counts  # noqa: E402
 
 SAME_MATH = [dict(fused_lstm=True), dict(fused_heads=True),
              dict(fused_lstm=True, fused_heads=True)]

@@ -17,7 +17,7 @@ The paper calls the skill encoder both "LSTM-based" (sec. 4.1) and "a 4-layer ML
 (appendix); the default is the LSTM followed by the appendix's MLP as the Gaussian head.
 Skills are tanh-squashed Gaussians; every head returns the pre-tanh (mean, log_std).
 
-Speed switches (Config, issue #14; the parameter layout never changes, so checkpoints,
+Speed switches (Config; the parameter layout never changes, so checkpoints,
 SkillSet and the downstream agents see the same tree): with `fused_lstm`, `fused_heads`
 or `matmul_dtype="bfloat16"` on, `apply` computes the same sub-networks as pure
 functions of the parameter dict (`_fast_apply`, built from dcsl_jax/nets.py's fast

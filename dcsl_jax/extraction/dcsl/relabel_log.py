@@ -1,4 +1,4 @@
-"""relabels.jsonl: one JSON object per relabel of an extraction run (issue #14).
+"""relabels.jsonl: one JSON object per relabel of an extraction run.
 
 The extraction stage (extract.make_stage) calls `RelabelLog.record` after every relabel
 with the device dict of `relabel.relabel_stats`; the log appends one line

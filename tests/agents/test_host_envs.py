@@ -1,6 +1,6 @@
-"""The host downstream loop (agents/host_train.py): plain-MuJoCo envs, kitchen included.
-Same transitions as the jitted MJX make_train, env worker processes change nothing,
-kitchen end to end with the subtask fraction, exact resume, the CLI."""
+"""Downstream on host envs (agents/env_batch.HostBatch): plain-MuJoCo envs, kitchen
+included. Same transitions as the jitted MJX make_train, env worker processes change
+nothing, kitchen end to end with the subtask fraction, the CLI."""
 import dataclasses
 import json
 
@@ -8,9 +8,11 @@ import jax
 import numpy as np
 import pytest
 
-from dcsl_jax.agents import downstream as ds
-from dcsl_jax.agents import host_train as ht
+from dcsl_jax.agents.config import DownstreamConfig
+from dcsl_jax.agents.env_batch import HostBatch
+from dcsl_jax.agents.skill_env import episode_stats, make_rollout
 from dcsl_jax.agents.stage import downstream
+from dcsl_jax.agents.train import dcfg_envs, make_train, random_policy
 from dcsl_jax.config import get_config
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.extraction.skillset import SkillSet
@@ -41,11 +43,11 @@ def test_host_loop_gives_the_mjx_make_train_transitions(point_skills):
     """One iteration on pointmaze-medium: plain MuJoCo on the host vs the jitted MJX
     program, same keys. MJX and C agree to ~1e-5, so durations / counts exactly, obs
     to a tolerance."""
-    dcfg = ds.DownstreamConfig.for_task("pointmaze-medium", **TINY_DS, backend="mujoco")
-    assert ht.needs_host(dcfg) and not ht.needs_host(dataclasses.replace(dcfg, backend="mjx"))
-    init, chunk, _ = ht.make_host_train(dcfg, point_skills)
-    host, host_m = chunk(jax.jit(init)(jax.random.PRNGKey(3)), 4)
-    m_init, m_chunk, _ = ds.make_train(dataclasses.replace(dcfg, backend="mjx"), point_skills)
+    dcfg = DownstreamConfig.for_task("pointmaze-medium", **TINY_DS, backend="mujoco")
+    assert dcfg_envs(dcfg).host and not dcfg_envs(dataclasses.replace(dcfg, backend="mjx")).host
+    init, chunk, _ = make_train(dcfg, point_skills)
+    host, host_m = chunk(init(jax.random.PRNGKey(3)), 4)
+    m_init, m_chunk, _ = make_train(dataclasses.replace(dcfg, backend="mjx"), point_skills)
     mjx, mjx_m = jax.jit(m_chunk)(jax.jit(m_init)(jax.random.PRNGKey(3)), 4)
     n = int(mjx.buffer.size)
     assert int(host.buffer.size) == n == int(mjx_m["skill_transitions"]) > 4
@@ -79,13 +81,14 @@ class _MicrowaveOpen:
 def test_env_workers_change_nothing_and_subtasks_are_counted(kitchen_skills):
     """Kitchen rollout with 2 worker processes == in-process, bit for bit; the subtask
     fraction reads info["completed"] / 4."""
-    policy = lambda _: ds.random_policy(kitchen_skills)
+    policy = lambda _: random_policy(kitchen_skills)
     keys = jax.random.split(jax.random.PRNGKey(1), 3)
     results = []
     for workers in (0, 2):
-        envs = ht.HostEnvs(_MicrowaveOpen()(), workers, _MicrowaveOpen())
-        roll = ht.make_host_rollout(envs, kitchen_skills, policy, 20, 8)
-        results.append(roll((), keys, jax.random.PRNGKey(2)))
+        envs = HostBatch(_MicrowaveOpen()(), workers, _MicrowaveOpen())
+        carry, out = make_rollout(envs, kitchen_skills, policy, 20, 8)((), keys,
+                                                                      jax.random.PRNGKey(2))
+        results.append((carry, episode_stats(carry, 20), out))
         envs.close()
     (c0, s0, o0), (c1, s1, o1) = results
     assert leaves_equal((c0, s0, o0), (c1, s1, o1))
@@ -94,7 +97,7 @@ def test_env_workers_change_nothing_and_subtasks_are_counted(kitchen_skills):
 
 
 def test_kitchen_downstream_end_to_end(tmp_path, kitchen_skills):
-    dcfg = ds.DownstreamConfig.for_task("kitchen", **KITCHEN_DS)   # backend "mjx" asked
+    dcfg = DownstreamConfig.for_task("kitchen", **KITCHEN_DS)   # backend "mjx" asked
     _, summary = downstream(dcfg, tmp_path / "k", skills=kitchen_skills, progress=False)
     rows = (tmp_path / "k" / "metrics.csv").read_text().splitlines()
     head = rows[0].split(",")
@@ -107,39 +110,6 @@ def test_kitchen_downstream_end_to_end(tmp_path, kitchen_skills):
     assert json.loads((tmp_path / "k" / "config.json").read_text())["backend"] == "mujoco"
     assert "subtasks" in (tmp_path / "k" / "summary.txt").read_text()
     assert (tmp_path / "k" / "learning_curves.png").exists()
-
-
-def test_host_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, point_skills):
-    dcfg = ds.DownstreamConfig.for_task("pointmaze-medium", **{**TINY_DS, "episodes": 8},
-                                        seeds=2, backend="mujoco")
-    full, full_summary = downstream(dcfg, tmp_path / "full", skills=point_skills,
-                                    progress=False)
-
-    def kill(count, state):
-        if count == 4:
-            raise KeyboardInterrupt
-    with pytest.raises(KeyboardInterrupt):
-        downstream(dcfg, tmp_path / "cut", skills=point_skills, progress=False, on_chunk=kill)
-    resumed, resumed_summary = downstream(dcfg, tmp_path / "cut", skills=point_skills,
-                                          progress=False, resume=True)
-    assert leaves_equal(full, resumed)
-    assert int(full.updates[1]) > 0
-    assert full_summary["final"] == resumed_summary["final"]
-    rows = _rows(tmp_path / "cut")
-    assert [int(float(r["episode"])) for r in rows] == [4, 8]
-    # seed 1 of the sweep is the single-seed run with seed + 1
-    downstream(dataclasses.replace(dcfg, seeds=1, seed=1, episodes=4), tmp_path / "one",
-               skills=point_skills, progress=False)
-    one, swept = _rows(tmp_path / "one")[0], _rows(tmp_path / "full")[0]
-    for key in ("critic_loss", "eval_return", "eval_skills", "train_skills", "q"):
-        assert float(swept[f"{key}/s1"]) == float(one[key]), key
-    assert float(swept["q/s0"]) != float(swept["q/s1"])
-
-
-def _rows(run):
-    import csv
-    with (run / "metrics.csv").open() as f:
-        return list(csv.DictReader(f))
 
 
 def test_kitchen_downstream_cli(tmp_path):

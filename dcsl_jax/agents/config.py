@@ -1,0 +1,113 @@
+"""Downstream RL settings: `DownstreamConfig` (budget, envs, evaluation, the agents'
+sub-configs) and the agent registry `AGENTS`.
+
+Budget (paper, table C.2: "Max Global Step (Downstream learning) 4,000"; figure caption:
+"A single training step was conducted after rolling out one episode"). Decision: one
+global step = one episode, so the budget is `episodes` = 4000 episodes per seed, and
+`updates_per_episode` gradient updates follow each episode (default 1, the caption read
+literally; SPiRL's one update per skill step is `updates_per_episode` ~ episode length /
+mean skill length). With E batched envs an iteration rolls out E episodes at once and
+then runs E * updates_per_episode updates, so the update-to-data ratio does not depend
+on E. Updates start once the buffer holds a batch.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional
+
+from dcsl_jax.agents.agent import Agent
+from dcsl_jax.agents.cem import CEMConfig
+from dcsl_jax.agents.cem_agent import make_cem_agent
+from dcsl_jax.agents.sac import SACConfig
+from dcsl_jax.agents.sac_agent import make_sac_agent
+from dcsl_jax.agents.skill_model import SkillModelConfig
+from dcsl_jax.sharding import check_devices
+from dcsl_jax.tasks import get_task
+
+# agent name -> make_agent(dcfg, skills) -> Agent
+AGENTS: dict[str, Callable[..., Agent]] = {"sac": make_sac_agent, "cem": make_cem_agent}
+
+
+
+@dataclass(frozen=True)
+class DownstreamConfig:
+    task: str = "pointmaze-medium"
+    agent: str = "sac"                    # "sac" (SPiRL's skill-prior SAC) | "cem" (SkiMo's CEM)
+    episodes: int = 4000                  # the paper's 4,000 global steps (module docstring)
+    num_envs: int = 16                    # episodes rolled out at once
+    updates_per_episode: int = 1          # gradient updates per collected episode
+    eval_every: int = 400                 # episodes between evaluations (a runner chunk)
+    eval_episodes: Optional[int] = None   # None: the task's
+    eval_seed: int = 2025                 # fixes the evaluation episodes (all seeds/refs)
+    max_skill_steps: Optional[int] = None  # None: delta_max of the extraction (30)
+    episode_length: Optional[int] = None  # None: the task's time limit
+    buffer_capacity: int = 1_000_000      # skill transitions (cem: // episode_skills episodes)
+    backend: str = "mjx"
+    seed: int = 0
+    seeds: int = 1                        # > 1: a vmapped sweep of seeds seed..seed+n-1
+    devices: Any = None                   # None: one device; "all" | int: seeds sharded
+                                          # over that many local devices (sharding.py)
+    checkpoint_every: Optional[int] = None  # episodes; None: every evaluation
+    sac: SACConfig = field(default_factory=SACConfig)
+    cem: CEMConfig = field(default_factory=CEMConfig)               # agent "cem": planning
+    model: SkillModelConfig = field(default_factory=SkillModelConfig)  # agent "cem": model
+
+    def __post_init__(self):
+        problems = []
+        if self.agent not in AGENTS:
+            problems.append(f"agent must be one of {tuple(AGENTS)}")
+        get_task(self.task)
+        for name in ("episodes", "num_envs", "eval_every", "buffer_capacity", "seeds"):
+            if getattr(self, name) <= 0:
+                problems.append(f"{name} must be > 0")
+        if self.updates_per_episode < 0:
+            problems.append("updates_per_episode must be >= 0")
+        if self.eval_every % self.num_envs:
+            problems.append("eval_every must be a multiple of num_envs")
+        if (self.checkpoint_every or self.eval_every) % self.eval_every:
+            problems.append("checkpoint_every must be a multiple of eval_every")
+        try:
+            check_devices(self.devices)
+        except ValueError as err:
+            problems.append(str(err))
+        if problems:
+            raise ValueError("invalid DownstreamConfig: " + "; ".join(problems))
+
+    @classmethod
+    def for_task(cls, task: str, sac: Optional[dict] = None, cem: Optional[dict] = None,
+                 model: Optional[dict] = None, **overrides) -> "DownstreamConfig":
+        """The task's downstream settings: SAC batch = the preset's downstream batch
+        (table C.2: 256 AntMaze/Kitchen, 128 pick-place), target divergence from the task
+        table (SPiRL: 1 mazes, 5 kitchen); `sac` / `cem` / `model` / `overrides` win.
+        CEM and the skill model keep SkiMo's defaults."""
+        t = get_task(task)
+        sac_fields = {"batch_size": t.batch_size, "target_kl": t.target_kl, **(sac or {})}
+        return cls(task=task, sac=SACConfig(**sac_fields), cem=CEMConfig(**(cem or {})),
+                   model=SkillModelConfig(**(model or {})), **overrides)
+
+    @property
+    def num_eval(self) -> int:
+        return self.eval_episodes or get_task(self.task).eval_episodes
+
+    @property
+    def steps_per_episode(self) -> int:
+        return self.episode_length or get_task(self.task).max_steps
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "DownstreamConfig":
+        raw = json.loads(text)
+        for name, sub in SUB_CONFIGS.items():
+            fields = {f.name for f in dataclasses.fields(sub)}
+            raw[name] = sub(**{k: v for k, v in raw.get(name, {}).items() if k in fields})
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in raw.items() if k in known})
+
+
+SUB_CONFIGS = {"sac": SACConfig, "cem": CEMConfig, "model": SkillModelConfig}
+
+__all__ = ["DownstreamConfig", "SUB_CONFIGS", "AGENTS"]

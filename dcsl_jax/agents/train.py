@@ -1,0 +1,195 @@
+"""Downstream RL with the extracted skills: one `make_train` for every skill-level agent
+and every env batch, evaluation on fixed seeded episodes, the prior-drawn and
+random-skill references.
+
+Evaluation: every `eval_every` episodes (a runner chunk) the greedy policy runs
+`eval_episodes` episodes whose resets come from a FIXED key (`eval_seed`), the same for
+every seed, every evaluation and the references; reported: success rate, timesteps to
+complete (failures count the episode cap, as the paper's tables), return. References on
+those same episodes: skills drawn from the learned prior p(z|s), and uniform random
+skills z ~ U(-1, 1)^Z.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dcsl_jax.agents.agent import Agent
+from dcsl_jax.agents.config import AGENTS, DownstreamConfig
+from dcsl_jax.agents.env_batch import EnvBatch, task_envs
+from dcsl_jax.agents.skill_env import Policy, episode_stats, make_rollout, stateless
+from dcsl_jax.extraction.skillset import SkillSet
+
+
+class DownstreamState(struct.PyTreeNode):
+    """One seed's downstream state: what Orbax saves."""
+    agent: Any
+    buffer: Any
+    rng: jax.Array
+    episodes: jax.Array      # i32 episodes rolled out
+    updates: jax.Array       # i32 gradient updates done
+
+
+def prior_policy(skills: SkillSet) -> Policy:
+    """Reference: z ~ p(z | s), the learned skill prior."""
+    def policy(obs, rng):
+        mean, log_std = skills.prior(obs)
+        return jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape))
+    return stateless(policy)
+
+
+def random_policy(skills: SkillSet) -> Policy:
+    """Reference: z ~ U(-1, 1)^Z, uniform random skills."""
+    return stateless(lambda obs, rng: jax.random.uniform(
+        rng, (obs.shape[0], skills.skill_dim), minval=-1.0, maxval=1.0))
+
+
+def dcfg_envs(dcfg: DownstreamConfig, env=None, workers: int = 0) -> EnvBatch:
+    """The env batch of dcfg's task, backend and episode length (`env`: another
+    unbatched task env; `workers`: processes stepping plain-MuJoCo envs)."""
+    return task_envs(dcfg.task, dcfg.backend, dcfg.steps_per_episode, env, workers)
+
+
+def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch, make_policy):
+    """evaluate(params, policy_state=()) -> {success, timesteps, return, skills[,
+    subtasks]} means over the fixed evaluation episodes of the Policy
+    `make_policy(params)` (resets and its sampling keys from dcfg.eval_seed)."""
+    max_skill = dcfg.max_skill_steps or skills.max_skill_steps
+    rollout = make_rollout(envs, skills, make_policy, dcfg.steps_per_episode, max_skill)
+    keys_reset, key_run = jax.random.split(jax.random.PRNGKey(dcfg.eval_seed))
+    keys = jax.random.split(keys_reset, dcfg.num_eval)
+
+    def evaluate(params, policy_state=()):
+        carry, _ = rollout(params, keys, key_run, policy_state)
+        return {k: jnp.mean(v) for k, v in
+                episode_stats(carry, dcfg.steps_per_episode).items()}
+    return evaluate
+
+
+def references(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch) -> dict:
+    """Prior-drawn and random-skill results on the evaluation episodes (host floats)."""
+    out = {}
+    for name, policy in (("prior", prior_policy(skills)), ("random", random_policy(skills))):
+        evaluate = make_evaluate(dcfg, skills, envs, lambda _, p=policy: p)
+        stats = evaluate(()) if envs.host else jax.jit(lambda: evaluate(()))()
+        out[name] = {k: float(v) for k, v in jax.device_get(stats).items()}
+    return out
+
+
+def make_learn(dcfg: DownstreamConfig, agent: Agent):
+    """(init(rng) -> DownstreamState, learn(state, out, rng, rng_upd) -> (state, metrics)):
+    what follows a rollout of num_envs episodes (`out`: its [T, E] StepOut): remember
+    them, then num_envs * updates_per_episode updates (kept only once the buffer is
+    `ready`)."""
+    num_updates = dcfg.num_envs * dcfg.updates_per_episode
+
+    def init(rng):
+        rng_agent, rng = jax.random.split(rng)
+        return DownstreamState(agent=agent.init(rng_agent), buffer=agent.init_buffer(),
+                               rng=rng, episodes=jnp.zeros((), jnp.int32),
+                               updates=jnp.zeros((), jnp.int32))
+
+    def learn(state: DownstreamState, out, rng, rng_upd):
+        buffer = agent.remember(state.buffer, out)
+        ready = agent.ready(buffer)
+
+        def one_update(agent_state, k):
+            new, metrics = agent.update(agent_state, buffer, k)
+            keep = jax.tree_util.tree_map(lambda a, b: jnp.where(ready, a, b), new, agent_state)
+            return keep, metrics
+        agent_state, metrics = jax.lax.scan(one_update, state.agent,
+                                            jax.random.split(rng_upd, num_updates))
+        new = DownstreamState(agent=agent_state, buffer=buffer, rng=rng,
+                              episodes=state.episodes + dcfg.num_envs,
+                              updates=state.updates + jnp.where(ready, num_updates, 0))
+        info = {k: jnp.mean(v) for k, v in metrics.items()}
+        info["skill_transitions"] = jnp.sum(out.valid).astype(jnp.float32)
+        return new, info
+    return init, learn
+
+
+def _iterate(host: bool, iteration, state, active):
+    """Run `iteration` where `active` [iters] is true: a masked `lax.scan` (a masked
+    iteration leaves the state, rng included, as it was) or, on host envs, a Python loop
+    over the active ones. Returns (state, infos stacked [iters'], weights [iters'])."""
+    if not host:
+        def body(s, a):
+            new, info = iteration(s)
+            return jax.tree_util.tree_map(lambda x, y: jnp.where(a, x, y), new, s), info
+        state, infos = jax.lax.scan(body, state, active)
+        return state, infos, active.astype(jnp.float32)
+    infos = []
+    for _ in range(int(np.sum(active))):       # the active iterations come first
+        state, info = iteration(state)
+        infos.append(info)
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *infos)
+    return state, stacked, jnp.ones(len(infos), jnp.float32)
+
+
+def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None = None):
+    """(init(rng) -> DownstreamState, chunk(state, n_active) -> (state, metrics),
+    train(rng) -> (state, metrics [chunks])).
+
+    A chunk = dcfg.eval_every episodes (eval_every / num_envs iterations of: roll out
+    num_envs episodes, add their skill transitions, num_envs * updates_per_episode
+    updates), then one evaluation of the greedy policy. Iterations past `n_active`
+    episodes are masked out (a last partial chunk compiles nothing new). Per iteration
+    the state's key splits into (rng, reset, rollout, updates); the envs reset with
+    `split(reset, num_envs)`.
+
+    With MJX envs (the default batch of the task) all three are pure and jittable, and
+    `train` is what a seed sweep vmaps: `jax.jit(jax.vmap(train))(keys)`. With host envs
+    (plain MuJoCo) they are Python functions over the same maths, jitted piecewise
+    (the two half-steps of skill execution, `learn`), with the same results.
+    """
+    envs = envs if envs is not None else dcfg_envs(dcfg)
+    agent = AGENTS[dcfg.agent](dcfg, skills)
+    max_skill = dcfg.max_skill_steps or skills.max_skill_steps
+    steps = dcfg.steps_per_episode
+    iters = dcfg.eval_every // dcfg.num_envs
+    explore = make_rollout(envs, skills, lambda a: agent.policy(a, True), steps, max_skill)
+    evaluate = make_evaluate(dcfg, skills, envs, lambda a: agent.policy(a, False))
+    init, learn = make_learn(dcfg, agent)
+    if envs.host:
+        init, learn = jax.jit(init), jax.jit(learn)
+
+    def iteration(state: DownstreamState):
+        rng, rng_reset, rng_roll, rng_upd = jax.random.split(state.rng, 4)
+        keys = jax.random.split(rng_reset, dcfg.num_envs)
+        carry, out = explore(state.agent, keys, rng_roll, agent.policy_state(dcfg.num_envs))
+        new, info = learn(state, out, rng, rng_upd)
+        info.update({f"train_{k}": jnp.mean(v) for k, v in episode_stats(carry, steps).items()})
+        return new, info
+
+    def chunk(state: DownstreamState, n_active):
+        xp = np if envs.host else jnp
+        active = xp.arange(iters) * dcfg.num_envs < n_active
+        state, infos, w = _iterate(envs.host, iteration, state, active)
+        metrics = {k: jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0) for k, v in infos.items()}
+        stats = evaluate(state.agent, agent.policy_state(dcfg.num_eval))
+        metrics.update({f"eval_{k}": v for k, v in stats.items()})
+        return state, metrics
+
+    num_chunks = -(-dcfg.episodes // dcfg.eval_every)
+
+    def train(rng):
+        state = init(rng)
+        ends = np.minimum((np.arange(num_chunks) + 1) * dcfg.eval_every, dcfg.episodes)
+        n_active = ends - np.concatenate([np.zeros(1, ends.dtype), ends[:-1]])
+        if envs.host:
+            metrics = []
+            for n in n_active:
+                state, m = chunk(state, int(n))
+                metrics.append(m)
+            return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *metrics)
+        return jax.lax.scan(chunk, state, jnp.asarray(n_active))
+
+    return init, chunk, train
+
+
+__all__ = ["DownstreamState", "make_learn", "make_train", "make_evaluate", "references",
+           "prior_policy", "random_policy", "dcfg_envs"]

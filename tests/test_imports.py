@@ -1,0 +1,95 @@
+"""The import graph: no circle in the package, bench/ or experiments/, counting imports
+placed inside functions too, and no private name imported across modules."""
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _modules(folder: str, package: bool) -> dict[str, Path]:
+    """module name -> file: `dcsl_jax.agents.train` in the package, the file stem in a
+    script folder (its scripts import each other by stem)."""
+    out = {}
+    for path in sorted((ROOT / folder).rglob("*.py")):
+        if package:
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+        else:
+            out[path.stem] = path
+    return out
+
+
+def _imports(path: Path, known: dict) -> list[tuple[str, list[str]]]:
+    """(imported module, names) for every import statement anywhere in the file; `from
+    a import b` counts as importing a.b where that is a module."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found += [(alias.name, []) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            for alias in node.names:
+                sub = f"{node.module}.{alias.name}"
+                found.append((sub, []) if sub in known else (node.module, [alias.name]))
+    return [(name, names) for name, names in found if name in known]
+
+
+def _graph(modules: dict) -> dict[str, set[str]]:
+    return {name: {dep for dep, _ in _imports(path, modules) if dep != name}
+            for name, path in modules.items()}
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on, out, counter = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_cycle_finder_finds_a_circle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+@pytest.mark.parametrize("folder,package", [("dcsl_jax", True), ("bench", False),
+                                            ("experiments", False)])
+def test_no_import_circle(folder, package):
+    """Scripts are walked together with the package they import."""
+    modules = {**_modules("dcsl_jax", True), **_modules(folder, package)}
+    graph = _graph(modules)
+    assert len(modules) > 3 and any(graph.values())      # the walk saw real imports
+    assert _cycles(graph) == []
+
+
+def test_no_private_name_is_imported_from_another_module():
+    modules = _modules("dcsl_jax", True)
+    crossings = [f"{path.relative_to(ROOT)}: {dep}.{name}"
+                 for path in modules.values() for dep, names in _imports(path, modules)
+                 for name in names if name.startswith("_")]
+    assert crossings == []
