@@ -21,7 +21,7 @@ from common import timed, write_results
 
 def raw_env_rate(task: str, num_envs: int, steps: int) -> tuple[float, float]:
     from dcsl_jax.agents.skill_env import make_task_env
-    from dcsl_jax.envs.core import VmapWrapper
+    from dcsl_jax.envs.wrappers import VmapWrapper
     env = VmapWrapper(make_task_env(task, "mjx"))
 
     @jax.jit

@@ -85,7 +85,7 @@ class _MakeGym:
 
     def __call__(self):
         from dcsl_jax.envs import make_env
-        from dcsl_jax.envs.core import GymnasiumEnv
+        from dcsl_jax.envs.gym import GymnasiumEnv
         return GymnasiumEnv(lambda: make_env(self.name, backend="mujoco", **self.kwargs))
 
 

@@ -20,7 +20,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def _make():
     from dcsl_jax.envs import make_env
-    from dcsl_jax.envs.core import EpisodeWrapper, GymnasiumEnv
+    from dcsl_jax.envs.gym import GymnasiumEnv
+    from dcsl_jax.envs.wrappers import EpisodeWrapper
     return GymnasiumEnv(lambda: EpisodeWrapper(make_env("kitchen", "mujoco"), 280))
 
 

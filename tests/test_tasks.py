@@ -32,8 +32,8 @@ def test_episode_lengths_equal_the_env_modules(env):
 
 def test_one_spelling_of_the_backends():
     from dcsl_jax.data import generate
-    from dcsl_jax.envs import core
-    assert core.BACKENDS is generate.BACKENDS is tasks.BACKENDS == ("mujoco", "mjx")
+    from dcsl_jax.envs import backends
+    assert backends.BACKENDS is generate.BACKENDS is tasks.BACKENDS == ("mujoco", "mjx")
     with pytest.raises(ValueError, match="generator_backend"):
         get_config("antmaze-large", generator_backend="gpu")
     with pytest.raises(ValueError, match="unknown task"):

@@ -44,7 +44,7 @@ import numpy as np
 from dcsl_jax.agents import skill_env
 from dcsl_jax.agents.downstream import (AGENTS, DownstreamConfig, TrainState, make_learn,
                                         prior_policy, random_policy)
-from dcsl_jax.envs.core import _index, _stack, batched
+from dcsl_jax.envs.wrappers import batched, index_state as _index, stack_states as _stack
 from dcsl_jax.skills import SkillSet
 from dcsl_jax.tasks import ENVS, get_task
 

@@ -32,7 +32,8 @@ import numpy as np
 from flax import struct
 
 from dcsl_jax.agents.replay import SkillTransition
-from dcsl_jax.envs.core import Env, EpisodeWrapper, SuccessTermination, batched
+from dcsl_jax.envs.core import Env
+from dcsl_jax.envs.wrappers import EpisodeWrapper, SuccessTermination, batched
 from dcsl_jax.skills import SkillSet
 from dcsl_jax.tasks import get_task
 

@@ -13,15 +13,13 @@ import importlib
 
 from dcsl_jax.tasks import ENVS as _ENVS
 
-from dcsl_jax.envs.core import (  # noqa: F401  (re-exported API)
+from dcsl_jax.envs.core import Env, MjEnv, State, Wrapper  # noqa: F401  (the front door)
+from dcsl_jax.envs.gym import GymnasiumEnv  # noqa: F401
+from dcsl_jax.envs.wrappers import (  # noqa: F401
     AutoResetWrapper,
-    Env,
     EpisodeWrapper,
-    GymnasiumEnv,
-    MjEnv,
-    State,
+    SuccessTermination,
     VmapWrapper,
-    Wrapper,
     wrap_for_training,
 )
 
@@ -43,7 +41,7 @@ def make_env(name: str, backend: str = "mjx", **kwargs) -> Env:
     Keyword arguments override the registry's defaults and are passed to the env class
     (e.g. ``make_env("antmaze-large", walls="full")``; antmaze's modes are
     :data:`dcsl_jax.envs.antmaze.WALL_MODES`). Wrap the result with
-    :func:`dcsl_jax.envs.core.wrap_for_training` for time limit, auto-reset and vmap.
+    :func:`dcsl_jax.envs.wrappers.wrap_for_training` for time limit, auto-reset and vmap.
     """
     if name not in ENVS:
         raise ValueError(f"unknown env {name!r}; known: {', '.join(ENVS)}")
@@ -53,5 +51,6 @@ def make_env(name: str, backend: str = "mjx", **kwargs) -> Env:
 
 
 __all__ = ["ENVS", "EPISODE_LENGTHS", "env_names", "make_env", "State", "Env", "Wrapper",
-           "MjEnv", "VmapWrapper", "EpisodeWrapper", "AutoResetWrapper", "GymnasiumEnv",
+           "MjEnv", "VmapWrapper", "EpisodeWrapper", "AutoResetWrapper", "SuccessTermination",
+           "GymnasiumEnv",
            "wrap_for_training"]

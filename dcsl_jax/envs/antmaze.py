@@ -124,7 +124,8 @@ import jax
 import mujoco
 import numpy as np
 
-from dcsl_jax.envs.core import MjEnv, State, solver_iterations_for, with_mjx_numerics
+from dcsl_jax.envs.backends import solver_iterations_for, with_mjx_numerics
+from dcsl_jax.envs.core import MjEnv, State
 
 R, G = "r", "g"
 

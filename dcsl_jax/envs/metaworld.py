@@ -95,7 +95,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from dcsl_jax.envs.core import MjEnv, MjxBackend, MujocoBackend, State, solver_iterations_for
+from dcsl_jax.envs.backends import MjxBackend, MujocoBackend, solver_iterations_for
+from dcsl_jax.envs.core import MjEnv, State
 from dcsl_jax.envs.mjx_box_box import box_box_collider, c_box_box_installed, install_c_box_box
 
 __all__ = ["MetaWorld", "scripted_policy", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH",

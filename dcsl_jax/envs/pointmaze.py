@@ -48,7 +48,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from dcsl_jax.envs.core import MjEnv, State, solver_iterations_for, with_mjx_numerics
+from dcsl_jax.envs.backends import solver_iterations_for, with_mjx_numerics
+from dcsl_jax.envs.core import MjEnv, State
 
 __all__ = ["PointMaze", "maze_xml", "SUCCESS_DISTANCE", "EPISODE_LENGTHS"]
 

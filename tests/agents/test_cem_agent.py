@@ -11,7 +11,7 @@ from dcsl_jax.agents import cem_agent, downstream
 from dcsl_jax.agents.cem import CEMConfig
 from dcsl_jax.agents.downstream import DownstreamConfig, make_train
 from dcsl_jax.agents.skill_model import SkillModelConfig
-from dcsl_jax.envs.core import Env, EpisodeWrapper, State, SuccessTermination
+from dcsl_jax.envs import Env, EpisodeWrapper, State, SuccessTermination
 from dcsl_jax.model import init_params
 from dcsl_jax.skills import SkillSet
 from tests.helpers import tiny_config

@@ -65,7 +65,7 @@ class _MicrowaveOpen:
     the four subtasks done from the start, so the subtask fraction is 1/4 or more)."""
 
     def __call__(self):
-        from dcsl_jax.envs.core import EpisodeWrapper, SuccessTermination, Wrapper
+        from dcsl_jax.envs import EpisodeWrapper, SuccessTermination, Wrapper
         from dcsl_jax.envs.kitchen import INIT_QPOS, Kitchen
 
         class Opened(Wrapper):

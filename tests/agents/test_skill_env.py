@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcsl_jax.agents import skill_env as se
-from dcsl_jax.envs.core import EpisodeWrapper
+from dcsl_jax.envs.wrappers import EpisodeWrapper
 from dcsl_jax.envs.pointmaze import PointMaze
 from dcsl_jax.model import init_params
 from dcsl_jax.skills import SkillSet
@@ -40,7 +40,7 @@ PUSH_X = se.stateless(lambda obs, rng: jnp.tile(jnp.array([[0.6, 0.0]]), (obs.sh
 def _env(episode_length, backend="mujoco", terminate=True, goal_cell=(6, 6)):
     maze = PointMaze("medium", backend=backend, start_cell=(1, 1), goal_cell=goal_cell)
     if terminate:
-        from dcsl_jax.envs.core import SuccessTermination
+        from dcsl_jax.envs.wrappers import SuccessTermination
         maze = SuccessTermination(maze)
     return EpisodeWrapper(maze, episode_length)
 

@@ -6,8 +6,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from dcsl_jax.envs.core import (AutoResetWrapper, EpisodeWrapper, GymnasiumEnv, MjEnv,
-                                State, VmapWrapper, wrap_for_training)
+from dcsl_jax.envs.core import MjEnv, State
+from dcsl_jax.envs.gym import GymnasiumEnv
+from dcsl_jax.envs.wrappers import (AutoResetWrapper, EpisodeWrapper, VmapWrapper,
+                                    wrap_for_training)
 
 XML = """
 <mujoco>
@@ -116,7 +118,7 @@ def test_gymnasium_adapter():
 def test_with_mjx_numerics_adds_once_and_refuses_existing_numerics():
     import mujoco
 
-    from dcsl_jax.envs.core import with_mjx_numerics
+    from dcsl_jax.envs.backends import with_mjx_numerics
     xml = "<mujoco><worldbody><geom type='plane' size='1 1 1'/></worldbody></mujoco>"
     assert with_mjx_numerics(xml, max_contact_points=None) == xml
     m = mujoco.MjModel.from_xml_string(with_mjx_numerics(xml, max_contact_points=7, max_geom_pairs=3))

@@ -89,7 +89,8 @@ def test_mjx_backend_refused_with_reason():
 
 def test_gymnasium_adapter_vector_env():
     import gymnasium
-    from dcsl_jax.envs.core import EpisodeWrapper, GymnasiumEnv
+    from dcsl_jax.envs.gym import GymnasiumEnv
+    from dcsl_jax.envs.wrappers import EpisodeWrapper
     fn = lambda: GymnasiumEnv(lambda: EpisodeWrapper(make_env("kitchen", "mujoco"), 280))
     venv = gymnasium.vector.SyncVectorEnv([fn, fn])
     obs, info = venv.reset(seed=0)
