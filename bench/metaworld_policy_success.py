@@ -2,7 +2,7 @@
 
 For each task (pick-place-v3, peg-insert-side-v3): the seeded MT1 tasks (50 per seed;
 ``--tasks`` > 50 adds MT1 seeds 1, 2, ...) are reset together in one ``vmap``ed MJX env,
-the scripted policy (a pure jnp port of metaworld's, ``dcsl_jax.envs.metaworld.
+the scripted policy (a pure jnp port of metaworld's, ``dcsl_jax.data.generate.metaworld.
 scripted_policy``) acts for 200 steps inside one jitted ``lax.scan``, and an episode counts
 as a success if any step succeeds. The same tasks run in metaworld's own CPU env with its
 numpy policy. Also records compile time, batched env steps/s, and (``--sweep``) the
@@ -49,7 +49,8 @@ def run_mjx(task: str, rand_vecs: np.ndarray, steps: int, run_lock=None, **env_k
     import jax
     import jax.numpy as jnp
 
-    from dcsl_jax.envs.metaworld import MetaWorld, scripted_policy
+    from dcsl_jax.data.generate.metaworld import scripted_policy
+    from dcsl_jax.envs.metaworld import MetaWorld
 
     t0 = time.perf_counter()
     env = MetaWorld(task, backend="mjx", rand_vecs=rand_vecs, **env_kwargs)

@@ -88,7 +88,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import pickle
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -99,9 +98,8 @@ from dcsl_jax.envs.backends import MjxBackend, MujocoBackend, solver_iterations_
 from dcsl_jax.envs.core import MjEnv, State
 from dcsl_jax.envs.mjx_box_box import box_box_collider, c_box_box_installed, install_c_box_box
 
-__all__ = ["MetaWorld", "scripted_policy", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH",
-           "MJX_SOLVER",
-           "OBS_SIZE", "contact_census", "install_c_box_box", "box_box_collider"]
+__all__ = ["MetaWorld", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH", "MJX_SOLVER",
+           "OBS_SIZE", "install_c_box_box", "box_box_collider"]
 
 EPISODE_LENGTH = 200
 MJX_SOLVER = (10, 20)  # MJX caps (Newton, line-search iterations); module docstring "Solver"
@@ -591,68 +589,3 @@ class MetaWorld(MjEnv):
         reward = xp.where(obj_to_target <= 0.07, 10.0, reward)
         return reward, {"obj_to_target": obj_to_target, "near_object": tcp_to_obj <= 0.03,
                         "grasp_reward": grasped, "in_place_reward": in_place}
-
-
-# --------------------------------------------------------------------------- policies
-def scripted_policy(task: str, xp=jnp):
-    """A pure ``obs -> action`` port of metaworld's scripted policy for ``task``.
-
-    ``SawyerPickPlaceV3Policy`` / ``SawyerPegInsertionSideV3Policy`` line by line (same
-    branches, gains 10 / 25, no clipping -- the env clips), in ``xp`` (jnp: jit/vmap-able
-    for batched MJX evaluation; numpy also works). Tested against the originals.
-    """
-    def pick_place(obs):
-        hand, gap, puck, goal = obs[:3], obs[3], obs[4:7], obs[-3:]
-        target_puck = puck + xp.asarray([-0.005, 0.0, 0.0])
-        far_xy = xp.linalg.norm(hand[:2] - target_puck[:2]) > 0.02
-        above = (xp.abs(hand[2] - target_puck[2]) > 0.05) & (target_puck[-1] < 0.04)
-        desired = xp.where(far_xy, target_puck + xp.asarray([0.0, 0.0, 0.1]),
-                           xp.where(above, target_puck + xp.asarray([0.0, 0.0, 0.03]),
-                                    xp.where(gap > 0.73, hand, goal)))
-        grab = xp.where(xp.linalg.norm(hand - puck) < 0.07, 1.0, 0.0)
-        return xp.concatenate([10.0 * (desired - hand), xp.reshape(grab, (1,))])
-
-    def peg_insert(obs):
-        hand, peg, goal = obs[:3], obs[4:7], obs[-3:]
-        hole = xp.stack([xp.asarray(-0.35, obs.dtype), goal[1], xp.asarray(0.16, obs.dtype)])
-        far_xy = xp.linalg.norm(hand[:2] - peg[:2]) > 0.04
-        far_z = xp.abs(hand[2] - peg[2]) > 0.025
-        unaligned = xp.linalg.norm(peg[1:] - hole[1:]) > 0.03
-        desired = xp.where(far_xy, peg + xp.asarray([0.0, 0.0, 0.3]),
-                           xp.where(far_z, peg,
-                                    xp.where(unaligned, hole + xp.asarray([0.4, 0.0, 0.0]),
-                                             hole)))
-        release = far_xy | (xp.abs(hand[2] - peg[2]) > 0.15)
-        grab = xp.where(release, -1.0, 0.6)
-        return xp.concatenate([25.0 * (desired - hand), xp.reshape(grab, (1,))])
-
-    return {"pick-place-v3": pick_place, "peg-insert-side-v3": peg_insert}[task]
-
-
-def contact_census(task: str, policy=None, n_tasks: int = 10, steps: int = EPISODE_LENGTH,
-                   seed: int = 0) -> dict[tuple[str, str], int]:
-    """Which geom pairs touch (dist < 0) in *metaworld's own* env under its scripted
-    policy: the evidence behind :data:`PARTNERS`. Returns {(geom, geom): steps}."""
-    import collections
-    import warnings
-
-    import metaworld
-    from metaworld import policies
-
-    warnings.filterwarnings("ignore", message=".*Constant.*")
-    policy = policy or {"pick-place-v3": policies.SawyerPickPlaceV3Policy,
-                        "peg-insert-side-v3": policies.SawyerPegInsertionSideV3Policy}[task]()
-    mt = metaworld.MT1(task, seed=seed)
-    env = mt.train_classes[task]()
-    counts: Any = collections.Counter()
-    name = lambda g: env.model.geom(g).name or f"g{g}:{env.model.body(env.model.geom_bodyid[g]).name}"
-    for t in mt.train_tasks[:n_tasks]:
-        env.set_task(t)
-        obs, _ = env.reset()
-        for _ in range(steps):
-            obs, *_ = env.step(policy.get_action(obs))
-            for c in env.data.contact[: env.data.ncon]:
-                if c.dist < 0:
-                    counts[(name(c.geom1), name(c.geom2))] += 1
-    env.close()
-    return dict(counts)

@@ -21,6 +21,7 @@ pytest.importorskip("metaworld")
 jax = pytest.importorskip("jax")
 import jax.numpy as jnp  # noqa: E402
 
+from dcsl_jax.data.generate.metaworld import scripted_policy  # noqa: E402
 from dcsl_jax.envs import metaworld as mw  # noqa: E402
 from dcsl_jax.envs.mjx_box_box import _box_box_slots  # noqa: E402
 
@@ -124,7 +125,7 @@ def test_scripted_policy_success_close_to_metaworld(cpu):
 
 
 def _noisy_scripted_obs(env, rand_vec, noise, seed, steps=200):
-    policy, rng = mw.scripted_policy(env.task, xp=np), np.random.default_rng(seed)
+    policy, rng = scripted_policy(env.task, xp=np), np.random.default_rng(seed)
     s, obs = env.reset_to_task(rand_vec), []
     for _ in range(steps):
         a = np.clip(policy(np.asarray(s.obs, np.float64)) + noise * rng.normal(size=4), -1, 1)
@@ -194,8 +195,8 @@ def test_scripted_policy_port_matches_metaworld(task):
     """The jnp port used by the GPU benchmark = metaworld's numpy policy (random obs
     around the task's workspace and real episode obs)."""
     pol = _policy(task)
-    port = jax.jit(mw.scripted_policy(task))
-    port_np = mw.scripted_policy(task, xp=np)
+    port = jax.jit(scripted_policy(task))
+    port_np = scripted_policy(task, xp=np)
     mt, ref = _reference(task)
     ref.set_task(mt.train_tasks[2])
     o, _ = ref.reset()
@@ -318,7 +319,7 @@ def test_mjx_peg_insert_scripted_succeeds():
     within 200 steps as in metaworld (step 94 there; 92 measured here). Failed before the
     mocap-children fix (hole left at the default pose) -- one CPU compile (~2-3 min)."""
     env = mw.MetaWorld("peg-insert-side-v3", backend="mjx")
-    pol = mw.scripted_policy(env.task)
+    pol = scripted_policy(env.task)
     step = jax.jit(lambda s: env.step(s, pol(s.obs)))
     s = jax.jit(env.reset_to_task)(jnp.asarray(env.rand_vecs[0], jnp.float32))
     won = 0.0

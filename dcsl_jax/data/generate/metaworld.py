@@ -46,6 +46,7 @@ import pickle
 import time
 import warnings
 
+import jax.numpy as jnp
 import numpy as np
 
 VERSION = 1
@@ -162,6 +163,43 @@ BEHAVIOURS = {"me": lambda: ExpertNoise(ME_NOISE), "mr": MediumReplay,
               "rp": RandomToExpertPlay}
 
 
+# --------------------------------------------------------------------------- jnp port
+def scripted_policy(task: str, xp=jnp):
+    """A pure ``obs -> action`` port of metaworld's scripted policy for ``task``.
+
+    ``SawyerPickPlaceV3Policy`` / ``SawyerPegInsertionSideV3Policy`` line by line (same
+    branches, gains 10 / 25, no clipping -- the env clips), in ``xp`` (jnp: jit/vmap-able,
+    for batched MJX episodes of our env, bench/metaworld_policy_success.py; numpy also
+    works). The datasets above use metaworld's own policy objects. Tested against them.
+    """
+    def pick_place(obs):
+        hand, gap, puck, goal = obs[:3], obs[3], obs[4:7], obs[-3:]
+        target_puck = puck + xp.asarray([-0.005, 0.0, 0.0])
+        far_xy = xp.linalg.norm(hand[:2] - target_puck[:2]) > 0.02
+        above = (xp.abs(hand[2] - target_puck[2]) > 0.05) & (target_puck[-1] < 0.04)
+        desired = xp.where(far_xy, target_puck + xp.asarray([0.0, 0.0, 0.1]),
+                           xp.where(above, target_puck + xp.asarray([0.0, 0.0, 0.03]),
+                                    xp.where(gap > 0.73, hand, goal)))
+        grab = xp.where(xp.linalg.norm(hand - puck) < 0.07, 1.0, 0.0)
+        return xp.concatenate([10.0 * (desired - hand), xp.reshape(grab, (1,))])
+
+    def peg_insert(obs):
+        hand, peg, goal = obs[:3], obs[4:7], obs[-3:]
+        hole = xp.stack([xp.asarray(-0.35, obs.dtype), goal[1], xp.asarray(0.16, obs.dtype)])
+        far_xy = xp.linalg.norm(hand[:2] - peg[:2]) > 0.04
+        far_z = xp.abs(hand[2] - peg[2]) > 0.025
+        unaligned = xp.linalg.norm(peg[1:] - hole[1:]) > 0.03
+        desired = xp.where(far_xy, peg + xp.asarray([0.0, 0.0, 0.3]),
+                           xp.where(far_z, peg,
+                                    xp.where(unaligned, hole + xp.asarray([0.4, 0.0, 0.0]),
+                                             hole)))
+        release = far_xy | (xp.abs(hand[2] - peg[2]) > 0.15)
+        grab = xp.where(release, -1.0, 0.6)
+        return xp.concatenate([25.0 * (desired - hand), xp.reshape(grab, (1,))])
+
+    return {"pick-place-v3": pick_place, "peg-insert-side-v3": peg_insert}[task]
+
+
 # --------------------------------------------------------------------------- rollout
 def run_episode(env, policy, behaviour, task, rng, episode_index, episodes,
                 length=EPISODE_LENGTH):
@@ -262,4 +300,5 @@ def _behaviour_params(quality: str) -> dict:
 
 
 __all__ = ["generate", "run_episode", "sample_rand_vec", "set_task", "episode_stats",
+           "scripted_policy",
            "DEFAULT_EPISODES", "EPISODE_LENGTH", "VERSION"]
