@@ -40,13 +40,14 @@ process per CPU core, ``processes=`` overrides).
 
 from __future__ import annotations
 
+import functools
 import math
-import multiprocessing as mp
-import os
 import time
 from collections import deque
 
 import numpy as np
+
+from dcsl_jax.data.generate.pool import run_episodes, worker_count
 
 VERSION = 2  # recorded as generator_version by the registry (data/generate/__init__.py)
 ACTION_NOISE = 0.2
@@ -321,20 +322,18 @@ def _mocap_key(maze: str, xy) -> tuple:
     return row, col, bool(xy[0] >= np.float32(col * s)), bool(xy[1] >= np.float32(row * s))
 
 
-_WORKER = {}
-
-
-def _worker_init(maze, walls):
+def _make_worker(maze, walls):
+    """A worker's plain-MuJoCo env and next-cell table, built once per process."""
     from dcsl_jax.envs.antmaze import AntMaze, maze_walls
 
-    _WORKER["env"] = AntMaze(maze, "mujoco", walls=walls, terminate_on_success=False)
-    _WORKER["table"] = next_cell_table(maze_walls(maze))
+    return (AntMaze(maze, "mujoco", walls=walls, terminate_on_success=False),
+            next_cell_table(maze_walls(maze)))
 
 
-def _worker_run(args):
-    seed, episode, steps, noise, goal_cells = args
-    return episode, run_episode(_WORKER["env"], _WORKER["table"], seed, episode, steps, noise,
-                                goal_cells)
+def _run_job(worker, job):
+    env, table = worker
+    seed, episode, steps, noise, goal_cells = job
+    return run_episode(env, table, seed, episode, steps, noise, goal_cells)
 
 
 def mjx_rollout(env, table, noise: float = ACTION_NOISE):
@@ -429,7 +428,7 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     if backend not in ("mujoco", "mjx"):
         raise ValueError(f"backend must be 'mujoco' or 'mjx', got {backend!r}")
     episodes = 1000 if episodes is None else int(episodes)
-    processes = processes or min(os.cpu_count() or 1, max(episodes, 1))
+    processes = worker_count(processes, episodes)
     jobs = [(seed, e, steps, noise, goal_cells) for e in range(episodes)]
     results: list = [None] * episodes
     t0 = time.time()
@@ -448,18 +447,10 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
             plans += plans[-1:] * (batch - n_real)  # pad the last batch: one compile
             results[lo:lo + n_real] = mjx_episodes(
                 rollout, plans, chunk, lambda k: bar.update(n_real * k))[:n_real]
-    elif processes <= 1:
-        _worker_init(maze, walls)
-        for job in jobs:
-            e, r = _worker_run(job)
-            results[e] = r
-            bar.update(steps)
     else:
-        ctx = mp.get_context("spawn")  # fork after jax init is unsafe
-        with ctx.Pool(processes, initializer=_worker_init, initargs=(maze, walls)) as pool:
-            for e, r in pool.imap_unordered(_worker_run, jobs):
-                results[e] = r
-                bar.update(steps)
+        results = run_episodes(_run_job, jobs, processes=processes,
+                               make_worker=functools.partial(_make_worker, maze, walls),
+                               on_result=lambda _: bar.update(steps))
     bar.close()
     seconds = time.time() - t0
     cat = lambda k: np.concatenate([r[k] for r in results])

@@ -64,11 +64,11 @@ number of worker processes.
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
 import time
 
 import numpy as np
+
+from dcsl_jax.data.generate.pool import run_episodes, worker_count
 
 VERSION = 2
 DEFAULT_EPISODES = 600
@@ -409,7 +409,7 @@ def run_episode(seed: int, episode: int, noise: float = ACTION_NOISE,
     """One seeded episode (rng = default_rng([seed, episode])) -> per-step arrays + stats."""
     from dcsl_jax.envs.kitchen import EPISODE_LENGTH, INFO_KEYS, SUBTASKS
 
-    env = env if env is not None else _worker_env()
+    env = env if env is not None else _env()
     length = EPISODE_LENGTH if length is None else int(length)
     rng = np.random.default_rng([seed, episode])
     plan = episode_plan(rng) if plan is None else tuple(plan)
@@ -442,7 +442,8 @@ def run_episode(seed: int, episode: int, noise: float = ACTION_NOISE,
 _ENV = None
 
 
-def _worker_env():
+def _env():
+    """This process's kitchen env, built once (each worker process builds its own)."""
     global _ENV
     if _ENV is None:
         from dcsl_jax.envs.kitchen import Kitchen
@@ -450,9 +451,9 @@ def _worker_env():
     return _ENV
 
 
-def _worker_run(job):
+def _run_job(env, job):
     seed, episode, noise, length = job
-    return episode, run_episode(seed, episode, noise, length)
+    return run_episode(seed, episode, noise, length, env=env)
 
 
 def completion_stats(results) -> dict:
@@ -485,21 +486,12 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     length = EPISODE_LENGTH if episode_length is None else int(episode_length)
     if episodes < 1 or length < 2:
         raise ValueError("need episodes >= 1 and episode_length >= 2")
-    processes = processes or min(os.cpu_count() or 1, episodes)
+    processes = worker_count(processes, episodes)
     jobs = [(seed, e, float(noise), length) for e in range(episodes)]
-    results: list = [None] * episodes
     t0 = time.perf_counter()
     bar = tqdm(total=episodes, disable=not progress, unit="ep", desc="kitchen")
-    if processes <= 1:
-        for job in jobs:
-            e, r = _worker_run(job)
-            results[e] = r
-            bar.update(1)
-    else:
-        with mp.get_context("spawn").Pool(processes) as pool:
-            for e, r in pool.imap_unordered(_worker_run, jobs):
-                results[e] = r
-                bar.update(1)
+    results = run_episodes(_run_job, jobs, processes=processes, make_worker=_env,
+                           on_result=lambda _: bar.update(1))
     bar.close()
     seconds = time.perf_counter() - t0
     keys = ("observations", "actions", "rewards", "infos/qpos", "infos/qvel", "infos/completed")
