@@ -139,7 +139,8 @@ def main():
                     help="skip remaining MJX measurements once this much time has passed")
     args = ap.parse_args()
     import jax
-    from dcsl_jax.envs import ENVS, make_env
+    from dcsl_jax.envs import make_env
+    from dcsl_jax.tasks import ENVS
     if args.stock_rk4:
         from dcsl_jax.envs import mjx_fixes
         mjx_fixes._INSTALLED["rolled_rk4"] = True  # pretend installed: MJX stays stock
@@ -161,7 +162,7 @@ def main():
     def save():  # after every measurement: a run cut off by a time limit keeps its rows
         path.write_text(json.dumps(results, indent=2))
     for name in args.envs.split(","):
-        module = ENVS[name][0]
+        module = ENVS[name].module
         try:
             importlib.import_module(module)
         except ImportError as e:

@@ -22,7 +22,9 @@ def _make():
     from dcsl_jax.envs import make_env
     from dcsl_jax.envs.gym import GymnasiumEnv
     from dcsl_jax.envs.wrappers import EpisodeWrapper
-    return GymnasiumEnv(lambda: EpisodeWrapper(make_env("kitchen", "mujoco"), 280))
+    from dcsl_jax.tasks import ENVS
+    return GymnasiumEnv(lambda: EpisodeWrapper(make_env("kitchen", "mujoco"),
+                                               ENVS["kitchen"].episode_length))
 
 
 def single(steps: int) -> float:

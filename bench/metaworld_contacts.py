@@ -19,13 +19,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def episode_length(task: str) -> int:
-    """The episode length of the task table's env for metaworld ``task`` (200)."""
-    from dcsl_jax.tasks import ENVS
-
-    return next(e.episode_length for e in ENVS.values() if e.kwargs.get("task") == task)
-
-
 def contact_census(task: str, policy=None, n_tasks: int = 10, steps: int | None = None,
                    seed: int = 0) -> dict[tuple[str, str], int]:
     """{(geom, geom): steps in contact} over the first ``n_tasks`` MT1 tasks of ``seed``,
@@ -36,7 +29,9 @@ def contact_census(task: str, policy=None, n_tasks: int = 10, steps: int | None 
     import metaworld
     from metaworld import policies
 
-    steps = episode_length(task) if steps is None else steps
+    from dcsl_jax.data.generate.metaworld import env_episode_length
+
+    steps = env_episode_length(task) if steps is None else steps
     warnings.filterwarnings("ignore", message=".*Constant.*")
     policy = policy or {"pick-place-v3": policies.SawyerPickPlaceV3Policy,
                         "peg-insert-side-v3": policies.SawyerPegInsertionSideV3Policy}[task]()
@@ -65,7 +60,9 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=None, help="steps per episode (env's: 200)")
     p.add_argument("--seed", type=int, default=0, help="MT1 seed")
     args = p.parse_args(argv)
-    steps = episode_length(args.task) if args.steps is None else args.steps
+    from dcsl_jax.data.generate.metaworld import env_episode_length
+
+    steps = env_episode_length(args.task) if args.steps is None else args.steps
     counts = contact_census(args.task, n_tasks=args.n_tasks, steps=steps, seed=args.seed)
     rows = sorted(counts.items(), key=lambda kv: -kv[1])
     for (a, b), n in rows:

@@ -35,7 +35,6 @@ import functools
 import multiprocessing as mp
 import os
 import weakref
-from importlib import import_module
 
 import jax
 import jax.numpy as jnp
@@ -53,7 +52,7 @@ def needs_host(dcfg: DownstreamConfig) -> bool:
     """The task's env cannot run under MJX (its module says MJX_UNSUPPORTED) or the config
     asks for plain MuJoCo."""
     spec = ENVS[get_task(dcfg.task).env]
-    return dcfg.backend == "mujoco" or hasattr(import_module(spec.module), "MJX_UNSUPPORTED")
+    return dcfg.backend == "mujoco" or not spec.mjx
 
 
 def host_config(dcfg: DownstreamConfig) -> DownstreamConfig:

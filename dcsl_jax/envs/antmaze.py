@@ -33,7 +33,7 @@ our own code, nothing copied):
   goal is appended to the observation.
 * ``__init__.py``: ``antmaze-{medium,large}-diverse-v2``: those maps, ``reward_type
   sparse``, ``eval True``, ``maze_size_scaling 4``, ``v2_resets True``,
-  ``max_episode_steps 1000`` (our :data:`EPISODE_LENGTH`; apply with EpisodeWrapper).
+  ``max_episode_steps 1000`` (the task table's episode length; apply with EpisodeWrapper).
 
 Walls (the MJX bottleneck) -- ``walls=`` switch
 -----------------------------------------------
@@ -160,7 +160,6 @@ DATASET_GOAL_CELLS: dict[str, tuple[tuple[int, int], ...]] = {
 MAZE_SIZE_SCALING = 4.0
 MAZE_HEIGHT = 0.5
 FRAME_SKIP = 5
-EPISODE_LENGTH = 1000
 ACTION_SCALE = 30.0          # NormalizedBoxEnv: a in [-1, 1] -> 30 a
 GOAL_RADIUS = 0.5
 ANT_REACH = 1.22             # see module docstring

@@ -52,7 +52,7 @@ completed by this step (gymnasium's ``compute_reward`` over the remaining tasks)
 ``info``: ``success`` (1.0 when all four are done), ``completed`` (count, float32) and one
 flag per subtask (:data:`INFO_KEYS`, e.g. ``"task_bottom_burner"``), all created at reset.
 ``done`` = all four done (``terminate_on_tasks_completed``; ``terminate_on_success=False``
-keeps it 0). Episodes: :data:`EPISODE_LENGTH` = 280 steps (SPiRL / SkiMo; also
+keeps it 0). Episodes: 280 steps (the task table's) (SPiRL / SkiMo; also
 gymnasium's ``max_episode_steps``) through ``EpisodeWrapper``.
 """
 
@@ -66,11 +66,10 @@ import numpy as np
 
 from dcsl_jax.envs.core import MjEnv, State
 
-__all__ = ["Kitchen", "EPISODE_LENGTH", "SUBTASKS", "INFO_KEYS", "ROBOT_JOINTS",
+__all__ = ["Kitchen", "SUBTASKS", "INFO_KEYS", "ROBOT_JOINTS",
            "OBJECT_JOINTS", "INIT_QPOS", "OBS_SIZE", "GYM_TO_OURS", "MINARI_OBS_KEYS",
-           "model_path", "subtask_spec", "MJX_UNSUPPORTED"]
+           "model_path", "subtask_spec"]
 
-EPISODE_LENGTH = 280
 FRAME_SKIP = 40          # franka_env.py FrankaRobot.__init__(frame_skip=40)
 ACT_RNG = 2.0            # franka_env.py: act_mid 0, act_rng 2 (action -> rad/s or m/s)
 OBS_SIZE = 59
@@ -97,9 +96,6 @@ GYM_TO_OURS = np.concatenate([np.arange(0, 9), np.arange(18, 39), np.arange(9, 1
 # column slices, see data/minari.py) give our layout, so obs_slice=30 keeps D4RL's 30.
 MINARI_OBS_KEYS = ("observation[0:9]", "observation[18:39]", "observation[9:18]",
                    "observation[39:59]")
-MJX_UNSUPPORTED = ("kitchen: backend='mjx' is not supported: mujoco-mjx 3.3.0 cannot load "
-                   "the Franka kitchen model (mjx.put_model raises NotImplementedError: "
-                   "cylinder-mesh collisions not implemented); use backend='mujoco'")
 
 
 def _assets_dir() -> str:
@@ -151,8 +147,6 @@ class Kitchen(MjEnv):
     """Functional FrankaKitchen-v1 with kitchen-mixed's four subtasks (module docstring)."""
 
     def __init__(self, backend: str = "mujoco", terminate_on_success: bool = True):
-        if backend == "mjx":
-            raise ValueError(MJX_UNSUPPORTED)
         model = mujoco.MjModel.from_xml_path(model_path())
         super().__init__(model, backend=backend, frame_skip=FRAME_SKIP)
         self.terminate_on_success = bool(terminate_on_success)
@@ -164,7 +158,6 @@ class Kitchen(MjEnv):
         idx, goals, self.threshold = subtask_spec()
         self.task_indices = [idx[t] for t in SUBTASKS]
         self.task_goals = [goals[t] for t in SUBTASKS]
-        self.episode_length = EPISODE_LENGTH
 
     @property
     def observation_size(self) -> int:

@@ -26,7 +26,7 @@ What is identical to metaworld
 * Tasks: the 50 seeded tasks of ``metaworld.MT1(task, seed=task_seed)`` (object and goal
   positions, i.e. each task's ``rand_vec``); ``reset(rng)`` picks one uniformly.
   ``reset_to_task(rand_vec)`` starts a given one. Episodes are 200 steps (the paper's data
-  source); wrap with ``EpisodeWrapper(env, 200)`` (``EPISODE_LENGTH``).
+  source); wrap with ``EpisodeWrapper(env, 200)`` (the task table's episode length).
 * Reset state: metaworld's reset runs 50 "hand reset" env steps with the object at its
   default pose, then teleports the object (qpos[9:12]) to the task position. The hand
   reset does not depend on the task (the peg-insert box is far from the hand), so it is
@@ -98,10 +98,9 @@ from dcsl_jax.envs.backends import MjxBackend, MujocoBackend, solver_iterations_
 from dcsl_jax.envs.core import MjEnv, State
 from dcsl_jax.envs.mjx_box_box import box_box_collider, c_box_box_installed, install_c_box_box
 
-__all__ = ["MetaWorld", "build_model", "mt1_rand_vecs", "TASKS", "EPISODE_LENGTH", "MJX_SOLVER",
+__all__ = ["MetaWorld", "build_model", "mt1_rand_vecs", "TASKS", "MJX_SOLVER",
            "OBS_SIZE", "install_c_box_box", "box_box_collider"]
 
-EPISODE_LENGTH = 200
 MJX_SOLVER = (10, 20)  # MJX caps (Newton, line-search iterations); module docstring "Solver"
 OBS_SIZE = 39
 FRAME_SKIP = 5

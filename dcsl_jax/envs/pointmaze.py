@@ -51,12 +51,11 @@ import numpy as np
 from dcsl_jax.envs.backends import solver_iterations_for, with_mjx_numerics
 from dcsl_jax.envs.core import MjEnv, State
 
-__all__ = ["PointMaze", "maze_xml", "SUCCESS_DISTANCE", "EPISODE_LENGTHS"]
+__all__ = ["PointMaze", "maze_xml", "SUCCESS_DISTANCE"]
 
 SUCCESS_DISTANCE = 0.45
 POSITION_NOISE = 0.25
 MAX_SPEED = 5.0
-EPISODE_LENGTHS = {"medium": 600, "large": 800}
 MJX_MAX_GEOM_PAIRS = 8   # sphere-box pairs MJX collides (nearest first); module docstring
 MJX_SOLVER = (4, 10)     # MJX Newton / line-search iteration caps; module docstring
 
@@ -109,7 +108,6 @@ class PointMaze(MjEnv):
         self.maze = maze
         self.maze_map = maze_map
         self.cells = cells
-        self.episode_length = EPISODE_LENGTHS[maze]
         self.start_cell, self.goal_cell = start_cell, goal_cell
         self._fixed = {k: self.cell_xy(c) for k, c in (("start", start_cell), ("goal", goal_cell))
                        if c is not None}

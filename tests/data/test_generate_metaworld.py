@@ -16,7 +16,7 @@ def test_layout_and_determinism(task):
     assert set(a1) == set(a2)
     for k in a1:
         np.testing.assert_array_equal(a1[k], a2[k], err_msg=k)
-    n = 2 * gen.EPISODE_LENGTH
+    n = 2 * gen.env_episode_length(task)
     assert a1["observations"].shape == (n, 39) and a1["observations"].dtype == np.float32
     assert a1["actions"].shape == (n, 4) and np.abs(a1["actions"]).max() <= 1.0
     assert a1["rewards"].shape == (n,) and a1["infos/goal"].shape == (n, 3)

@@ -6,7 +6,8 @@ import pytest
 
 pytest.importorskip("gymnasium_robotics")
 
-from dcsl_jax.envs import EPISODE_LENGTHS, make_env  # noqa: E402
+from dcsl_jax import tasks  # noqa: E402
+from dcsl_jax.envs import make_env  # noqa: E402
 from dcsl_jax.envs import kitchen as K  # noqa: E402
 
 
@@ -16,7 +17,7 @@ def env():
 
 
 def test_registry_and_sizes(env):
-    assert EPISODE_LENGTHS["kitchen"] == K.EPISODE_LENGTH == 280
+    assert tasks.ENVS["kitchen"].episode_length == 280
     assert (env.observation_size, env.action_size) == (59, 9)
 
 
@@ -80,7 +81,8 @@ def test_subtask_flags_and_reward_on_hand_set_states(env):
 
 
 def test_mjx_backend_refused_with_reason():
-    with pytest.raises(ValueError, match="cylinder-mesh"):
+    assert not tasks.ENVS["kitchen"].mjx
+    with pytest.raises(ValueError, match="'kitchen' does not run under MJX.*backend='mujoco'"):
         make_env("kitchen", backend="mjx")
     from mujoco import mjx
     with pytest.raises(NotImplementedError, match="CYLINDER.*MESH"):
@@ -91,7 +93,8 @@ def test_gymnasium_adapter_vector_env():
     import gymnasium
     from dcsl_jax.envs.gym import GymnasiumEnv
     from dcsl_jax.envs.wrappers import EpisodeWrapper
-    fn = lambda: GymnasiumEnv(lambda: EpisodeWrapper(make_env("kitchen", "mujoco"), 280))
+    length = tasks.ENVS["kitchen"].episode_length
+    fn = lambda: GymnasiumEnv(lambda: EpisodeWrapper(make_env("kitchen", "mujoco"), length))
     venv = gymnasium.vector.SyncVectorEnv([fn, fn])
     obs, info = venv.reset(seed=0)
     obs, r, term, trunc, info = venv.step(np.zeros((2, 9), np.float32))
@@ -100,7 +103,6 @@ def test_gymnasium_adapter_vector_env():
 
 
 def test_task_table_names_the_kitchen_env_and_minari_layout():
-    from dcsl_jax import tasks
-    from dcsl_jax.envs import kitchen
-    assert tasks.TASKS["kitchen"].minari_obs_keys == kitchen.MINARI_OBS_KEYS
-    assert tasks.ENVS["kitchen"].episode_length == kitchen.EPISODE_LENGTH
+    spec = tasks.ENVS["kitchen"]
+    assert tasks.TASKS["kitchen"].minari_obs_keys == K.MINARI_OBS_KEYS
+    assert spec.module == K.__name__ and getattr(K, spec.attr) is K.Kitchen

@@ -21,11 +21,13 @@ pytest.importorskip("metaworld")
 jax = pytest.importorskip("jax")
 import jax.numpy as jnp  # noqa: E402
 
+from dcsl_jax import tasks  # noqa: E402
 from dcsl_jax.data.generate.metaworld import scripted_policy  # noqa: E402
 from dcsl_jax.envs import metaworld as mw  # noqa: E402
 from dcsl_jax.envs.mjx_box_box import _box_box_slots  # noqa: E402
 
 warnings.filterwarnings("ignore", message=".*Constant.*")
+EPISODE_LENGTH = tasks.ENVS["pickplace"].episode_length   # both tasks: 200, the paper's data
 
 
 def _policy(task):
@@ -94,7 +96,7 @@ def _success_rate_ours(env, policy, rand_vecs):
     wins = []
     for rv in rand_vecs:
         s, won = env.reset_to_task(rv), 0.0
-        for _ in range(mw.EPISODE_LENGTH):
+        for _ in range(EPISODE_LENGTH):
             s = env.step(s, policy.get_action(np.asarray(s.obs, np.float64)))
             won = max(won, float(s.info["success"]))
         wins.append(won)
@@ -108,7 +110,7 @@ def _success_rate_metaworld(task, n):
         ref.set_task(t)
         o, _ = ref.reset()
         won = 0.0
-        for _ in range(mw.EPISODE_LENGTH):
+        for _ in range(EPISODE_LENGTH):
             o, _, _, _, info = ref.step(pol.get_action(o))
             won = max(won, info["success"])
         wins.append(won)
@@ -177,7 +179,7 @@ def test_mjx_short_check():
     s_m = jax.jit(mj.reset_to_task)(jnp.asarray(mj.rand_vecs[1]))
     s_c = cpu.reset_to_task(cpu.rand_vecs[1])
     won = 0.0
-    for t in range(mw.EPISODE_LENGTH):
+    for t in range(EPISODE_LENGTH):
         a = pol.get_action(np.asarray(s_m.obs, np.float64))
         s_m = step(s_m, jnp.asarray(a, jnp.float32))
         if t < 10:
@@ -213,14 +215,14 @@ def test_scripted_policy_port_matches_metaworld(task):
 
 
 def test_registry_make_and_episode_wrapper():
-    from dcsl_jax.envs import EPISODE_LENGTHS, EpisodeWrapper, make_env
+    from dcsl_jax.envs import EpisodeWrapper, make_env
 
     env = make_env("peginsert", backend="mujoco")
     assert env.task == "peg-insert-side-v3" and env.observation_size == 39
-    assert EPISODE_LENGTHS["peginsert"] == mw.EPISODE_LENGTH == 200
-    wrapped = EpisodeWrapper(env, mw.EPISODE_LENGTH)
+    assert tasks.ENVS["peginsert"].episode_length == EPISODE_LENGTH == 200
+    wrapped = EpisodeWrapper(env, EPISODE_LENGTH)
     s = wrapped.reset(jax.random.PRNGKey(0))
-    for _ in range(mw.EPISODE_LENGTH):
+    for _ in range(EPISODE_LENGTH):
         s = wrapped.step(s, np.zeros(4, np.float32))
     assert float(s.done) == 1.0 and float(s.info["truncation"]) == 1.0
 
@@ -323,7 +325,7 @@ def test_mjx_peg_insert_scripted_succeeds():
     step = jax.jit(lambda s: env.step(s, pol(s.obs)))
     s = jax.jit(env.reset_to_task)(jnp.asarray(env.rand_vecs[0], jnp.float32))
     won = 0.0
-    for _ in range(mw.EPISODE_LENGTH):
+    for _ in range(EPISODE_LENGTH):
         s = step(s)
         won = max(won, float(s.info["success"]))
         if won:

@@ -48,10 +48,10 @@ from collections import deque
 import numpy as np
 
 from dcsl_jax.data.generate.pool import run_episodes, worker_count
+from dcsl_jax.tasks import ENVS
 
 VERSION = 2  # recorded as generator_version by the registry (data/generate/__init__.py)
 ACTION_NOISE = 0.2
-EPISODE_STEPS = 1000
 
 
 # ----------------------------------------------------------------------------- maze
@@ -255,7 +255,12 @@ def episode_plan(env, seed: int, episode: int, steps: int, goal_cells: str) -> d
                 noise=rng.standard_normal((steps, 8)))
 
 
-def run_episode(env, table, seed: int, episode: int, steps: int = EPISODE_STEPS,
+def env_episode_length(maze: str) -> int:
+    """D4RL's time limit of antmaze-``maze``: the task table's episode length (1000)."""
+    return ENVS[f"antmaze-{maze}"].episode_length
+
+
+def run_episode(env, table, seed: int, episode: int, steps: int | None = None,
                 noise: float = ACTION_NOISE, goal_cells: str = "d4rl") -> dict:
     """One plain-MuJoCo episode; returns per-step arrays and whether the goal was reached.
 
@@ -270,6 +275,7 @@ def run_episode(env, table, seed: int, episode: int, steps: int = EPISODE_STEPS,
 
     from dcsl_jax.envs import antmaze as am
 
+    steps = env_episode_length(env.maze) if steps is None else int(steps)
     plan = episode_plan(env, seed, episode, steps, goal_cells)
     gait, wp_offset, noise_all = plan["gait"], plan["wp_offset"], plan["noise"]
     state = env.reset_to(plan["qpos"], plan["qvel"], plan["goal"])
@@ -409,7 +415,7 @@ def mjx_episodes(rollout, plans: list, chunk: int = 100, on_chunk=None):
 
 
 def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = True,
-             maze: str = "large", steps: int = EPISODE_STEPS, noise: float = ACTION_NOISE,
+             maze: str = "large", steps: int | None = None, noise: float = ACTION_NOISE,
              goal_cells: str = "d4rl", walls: str = "quadrant", processes: int | None = None,
              backend: str = "mujoco", batch: int = 1000, chunk: int = 100):
     """Generate an antmaze-``maze``-diverse-like dataset (contract generator signature).
@@ -428,6 +434,7 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     if backend not in ("mujoco", "mjx"):
         raise ValueError(f"backend must be 'mujoco' or 'mjx', got {backend!r}")
     episodes = 1000 if episodes is None else int(episodes)
+    steps = env_episode_length(maze) if steps is None else int(steps)
     processes = worker_count(processes, episodes)
     jobs = [(seed, e, steps, noise, goal_cells) for e in range(episodes)]
     results: list = [None] * episodes

@@ -69,6 +69,7 @@ import time
 import numpy as np
 
 from dcsl_jax.data.generate.pool import run_episodes, worker_count
+from dcsl_jax.tasks import ENVS
 
 VERSION = 2
 DEFAULT_EPISODES = 600
@@ -407,10 +408,10 @@ class ScriptedKitchen:
 def run_episode(seed: int, episode: int, noise: float = ACTION_NOISE,
                 length: int | None = None, plan=None, jitter: float = JITTER, env=None) -> dict:
     """One seeded episode (rng = default_rng([seed, episode])) -> per-step arrays + stats."""
-    from dcsl_jax.envs.kitchen import EPISODE_LENGTH, INFO_KEYS, SUBTASKS
+    from dcsl_jax.envs.kitchen import INFO_KEYS, SUBTASKS
 
     env = env if env is not None else _env()
-    length = EPISODE_LENGTH if length is None else int(length)
+    length = ENVS["kitchen"].episode_length if length is None else int(length)
     rng = np.random.default_rng([seed, episode])
     plan = episode_plan(rng) if plan is None else tuple(plan)
     ctrl = ScriptedKitchen(env, rng, jitter=jitter)
@@ -480,10 +481,10 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     processes (spawn), identical for any ``processes``."""
     from tqdm.auto import tqdm
 
-    from dcsl_jax.envs.kitchen import EPISODE_LENGTH, SUBTASKS
+    from dcsl_jax.envs.kitchen import SUBTASKS
 
     episodes = DEFAULT_EPISODES if episodes is None else int(episodes)
-    length = EPISODE_LENGTH if episode_length is None else int(episode_length)
+    length = ENVS["kitchen"].episode_length if episode_length is None else int(episode_length)
     if episodes < 1 or length < 2:
         raise ValueError("need episodes >= 1 and episode_length >= 2")
     processes = worker_count(processes, episodes)

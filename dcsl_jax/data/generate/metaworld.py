@@ -49,8 +49,9 @@ import warnings
 import jax.numpy as jnp
 import numpy as np
 
+from dcsl_jax.tasks import ENVS
+
 VERSION = 1
-EPISODE_LENGTH = 200
 DEFAULT_EPISODES = {"me": 50, "mr": 150, "rp": 100}
 QUALITIES = tuple(DEFAULT_EPISODES)
 TASKS = ("pick-place-v3", "peg-insert-side-v3")
@@ -62,6 +63,12 @@ RP_SEGMENT = (10, 30)
 RP_TARGET_PROB, RP_TOGGLE_PROB, RP_GAIN = 0.6, 0.1, 10.0
 RP_TARGET_LOW = np.array([-0.3, 0.4, 0.05])
 RP_TARGET_HIGH = np.array([0.3, 0.9, 0.3])
+
+
+def env_episode_length(task: str) -> int:
+    """The paper's 200-step horizon: the task table's episode length of ``task``'s env
+    (metaworld's own limit is 500)."""
+    return next(e.episode_length for e in ENVS.values() if e.kwargs.get("task") == task)
 
 
 def _policy(task: str):
@@ -201,9 +208,9 @@ def scripted_policy(task: str, xp=jnp):
 
 
 # --------------------------------------------------------------------------- rollout
-def run_episode(env, policy, behaviour, task, rng, episode_index, episodes,
-                length=EPISODE_LENGTH):
+def run_episode(env, policy, behaviour, task, rng, episode_index, episodes, length=None):
     """One episode -> dict of per-step arrays (obs of s_t, a_t, r_t, success, goal)."""
+    length = env_episode_length(task) if length is None else int(length)
     set_task(env, task, sample_rand_vec(env, task, rng))
     behaviour.reset(rng, episode_index, episodes)
     obs, _ = env.reset()
@@ -239,7 +246,7 @@ def episode_stats(success_rows: np.ndarray, returns: np.ndarray) -> dict:
 
 def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = True,
              task: str = "pick-place-v3", quality: str = "me",
-             episode_length: int = EPISODE_LENGTH) -> tuple[dict[str, np.ndarray], dict]:
+             episode_length: int | None = None) -> tuple[dict[str, np.ndarray], dict]:
     """A seeded Meta-World dataset of ``quality`` for ``task``: (D4RL arrays, metadata).
 
     ``episodes`` None means the quality's default (ME 50, MR 150, RP 100).
@@ -251,6 +258,7 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     if quality not in QUALITIES:
         raise ValueError(f"quality must be one of {QUALITIES}, got {quality!r}")
     episodes = DEFAULT_EPISODES[quality] if episodes is None else int(episodes)
+    episode_length = env_episode_length(task) if episode_length is None else int(episode_length)
     if episodes < 1 or episode_length < 2:
         raise ValueError("need episodes >= 1 and episode_length >= 2")
     rng = np.random.default_rng(seed)
@@ -301,4 +309,4 @@ def _behaviour_params(quality: str) -> dict:
 
 __all__ = ["generate", "run_episode", "sample_rand_vec", "set_task", "episode_stats",
            "scripted_policy",
-           "DEFAULT_EPISODES", "EPISODE_LENGTH", "VERSION"]
+           "env_episode_length", "DEFAULT_EPISODES", "VERSION"]

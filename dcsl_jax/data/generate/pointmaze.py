@@ -37,7 +37,7 @@ import numpy as np
 VERSION = 1
 ENV_IDS = {"medium": "PointMaze_Medium-v3", "large": "PointMaze_Large-v3"}
 DEFAULT_EPISODES = 200          # 200 x 500 = 100k steps: see docs/data.md for timings
-DEFAULT_EPISODE_LENGTH = 500
+DEFAULT_EPISODE_LENGTH = 500    # this generator's episodes, not the env's 600 / 800 time limit
 
 Cell = tuple[int, int]
 
