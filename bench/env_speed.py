@@ -6,8 +6,8 @@ CPU smoke run:           python bench/env_speed.py --quick
 AntMaze wall designs:    --antmaze-variants "none;quadrant,all;quadrant,torso_ankles;full,all;quadrant,all,100,50"
   (walls,wall_colliders[,solver_iterations,ls_iterations[,max_contacts]]; empty = the MJX
   defaults of dcsl_jax.envs.antmaze: MJX_SOLVER, MJX_MAX_CONTACTS; "quadrant,all,100,50,0" =
-  D4RL's solver settings and every contact slot, the 2026-12-13 design); "none" is the
-  open-floor ant, the wall-free reference of the issue's 80 % goal.
+  D4RL's solver settings and every contact slot, the design before the MJX caps); "none" is
+  the open-floor ant, the wall-free reference of the speed goal (docs/envs_antmaze.md).
 Compile time is split into trace+lower and XLA compile (``jit(f).lower(...).compile()``).
 Envs whose module is missing are skipped (reported). Prints a table; writes JSON to
 $OUT/env_speed[_<tag>].json if $OUT is set, else bench/results/.

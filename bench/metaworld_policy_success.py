@@ -34,7 +34,7 @@ import numpy as np
 
 
 def mt1_tasks(task: str, n: int) -> np.ndarray:
-    from dcsl_jax.envs.metaworld import mt1_rand_vecs
+    from dcsl_jax.envs.metaworld_model import mt1_rand_vecs
 
     vecs, seed = [], 0
     while sum(len(v) for v in vecs) < n:

@@ -1,119 +1,11 @@
-"""AntMaze medium / large with D4RL's dynamics, in MJX and plain MuJoCo.
+"""AntMaze medium / large: D4RL's ``antmaze-*-diverse-v2`` ant and maps, MJX or plain MuJoCo.
 
-Facts taken from D4RL's source (Farama-Foundation/D4RL, checked by reading the files;
-our own code, nothing copied):
-
-* ``d4rl/locomotion/assets/ant.xml``: ``timestep 0.02``, ``integrator RK4``; joint
-  defaults ``limited armature=1 damping=1``; geom defaults ``condim 3 conaffinity 0
-  margin 0.01 friction "1 0.5 0.5" solref ".02 1" solimp ".8 .8 .01" density 5``; torso a
-  0.25 sphere at z 0.75 with a free joint (armature 0, damping 0); four legs of capsules of
-  radius 0.08 (aux 0.2,0.2 / leg 0.2,0.2 / ankle 0.4,0.4), hip ranges +-30 deg, ankle
-  ranges 30..70 (legs 1, 4) and -70..-30 (legs 2, 3); 8 motors, ``ctrlrange -30 30``, gear
-  1 (default), in the order hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3.
-  The floor is a plane with ``conaffinity 1``. The XML's ``init_qpos`` numeric is *not*
-  used by gym's MujocoEnv (it takes ``init_qpos = qpos0``, torso at z 0.75 and all leg
-  angles 0) -- and in MJX it is the "numeric read by position" trap (MJX 3.3.0 indexes
-  ``numeric_data`` by the numeric's *id*, so a 15-value numeric placed first makes
-  ``max_contact_points`` read 0). We write no ``init_qpos`` numeric; the model's only
-  numeric is MJX's ``max_contact_points`` (section "Contact slots" below).
-* ``ant.py``: ``frame_skip 5``; obs with ``expose_all_qpos=True`` (AntMazeEnv's default)
-  is ``qpos[:15] ++ qvel[:14]`` = 29 dims; reset: ``qpos = qpos0 + U(-0.1, 0.1)``,
-  ``qvel = 0.1 N(0, 1)`` (``non_zero_reset=False`` for the registered envs: the ant
-  starts at the R cell = the origin). ``make_ant_maze_env`` wraps in
-  ``NormalizedBoxEnv``, whose ``lb + (a + 1) (ub - lb) / 2`` is ``30 a``, then clipped.
-* ``maze_env.py``: ``BIG_MAZE_TEST`` (medium), ``HARDEST_MAZE_TEST`` (large); each wall
-  cell (i, j) is a box at ``(j s - x_R, i s - y_R, h s / 2)`` with half-size
-  ``(s/2, s/2, h s/2)``, ``s = maze_size_scaling = 4``, ``h = maze_height = 0.5``,
-  ``contype 1 conaffinity 1`` (so walls collide with every ant geom and the floor).
-  Goal (v2, ``v2_resets=True``: resampled at every reset): the G cell's position plus
-  ``U(0, s/4)`` (``add_random_noise``) plus ``U(0, 0.5) * s/4`` per coordinate, then
-  ``max(., 0)``.
-* ``goal_reaching_env.py``: sparse reward ``1`` iff ``|xy - goal| <= 0.5``; with
-  ``eval=True`` (registered envs) the episode *terminates* there (``done=True``) and no
-  goal is appended to the observation.
-* ``__init__.py``: ``antmaze-{medium,large}-diverse-v2``: those maps, ``reward_type
-  sparse``, ``eval True``, ``maze_size_scaling 4``, ``v2_resets True``,
-  ``max_episode_steps 1000`` (the task table's episode length; apply with EpisodeWrapper).
-
-Walls (the MJX bottleneck) -- ``walls=`` switch
------------------------------------------------
-MJX evaluates every candidate geom pair every substep (no broad phase), so D4RL's
-62 (large) wall boxes x 13 ant geoms make the maze several times slower than the open
-floor. Options, all selectable:
-
-``"full"``      D4RL exactly: every wall cell is a static box colliding with all ant geoms.
-``"neighbors"`` 8 mocap *proxy* boxes; before each env step they are moved onto the wall
-                cells among the 8 neighbours of the ant's cell (the others are parked far
-                below the floor). Exact: every ant geom lies within ``ANT_REACH`` = 1.22 m
-                (horizontal) of the torso centre (0.2828 + 0.2828 + 0.5657 m of hip, leg,
-                ankle fully stretched, + 0.08 capsule radius, + 0.01 margin) and a cell
-                is 4 m, so only those 8 cells can be touched.
-``"quadrant"``  3 proxy boxes (default): the torso lies in one quadrant of its cell, and
-                walls on the far sides are then >= 2 m > ``ANT_REACH`` away, so only the
-                3 neighbours toward that quadrant (side, side, diagonal) can be touched.
-                Still exact; when the torso crosses a quadrant line the boxes that move
-                are >= 2 - 1.22 m away from every ant geom.
-
-``"halfspace"`` 2 mocap proxy *planes* + 1 proxy box, from the same 3 quadrant neighbours
-                X (side in x), Y (side in y), D (diagonal): where the wall within reach is
-                straight, a plane (a half-space: MJX's cheap plane collider, as for the
-                floor) is the same surface as the boxes; only a free-standing convex
-                corner needs a box. Per case: X and (Y or D) -> plane at the X face;
-                Y and (X or D) -> plane at the Y face; exactly one of X, Y, D -> a box on
-                that cell. Exact: (X, D) covers the X face for y in [cy-2, cy+6] and the
-                ant reaches [cy-1.22, cy+3.22]; with X and Y both walls (D open) D is
-                unreachable (a body would have to pass through the shared edge), so the
-                two planes bound the same free region. Parked planes lie 50 m below the
-                floor facing up. Measured slower than "quadrant" on the H100 once the
-                contact slots are limited (docs/benchmarks.md), so it is not the default.
-``"none"``      the open floor: no wall collides (the static walls stay visual-only). Not
-                a maze; the wall-free reference of the benchmarks (bench/env_speed.py)
-                and the arena of controller tuning.
-
-Static wall geoms stay in the model as visual-only geoms (contype = conaffinity = 0)
-in the proxy and "none" modes, for rendering.
-
-``wall_colliders=`` picks which ant geoms collide with the walls: ``"all"`` (D4RL: all
-13) or ``"torso_ankles"`` (the torso sphere and the 4 ankle capsules -- the outermost
-parts: a capsule's deepest point against a wall face is an endpoint; the knee end of
-each upper leg is covered by the ankle capsule that starts there; only the hip end of
-the aux/leg capsules, 0.28-0.36 m from the torso centre, can touch a wall before the
-torso does, so a penetration of at most ~0.1 m is possible in that rare posture).
-Contacts with the floor are D4RL's for every option (all 13 ant geoms).
-
-Solver -- ``solver_iterations`` / ``ls_iterations``
---------------------------------------------------
-D4RL uses MuJoCo's defaults: Newton, up to 100 iterations with up to 50 line-search
-iterations each, tolerance 1e-8. Plain MuJoCo (double) stops as soon as the tolerance is
-met; measured on this model (30k substeps of generator episodes in the large maze and
-25k of random actions) it needs at most 6 Newton iterations (mean 2.3) and at most 13
-cost evaluations per line search. MJX in float32 cannot reach a 1e-8 tolerance, and under
-``vmap`` its ``while_loop`` runs until the slowest env stops -- so with D4RL's caps a
-batch pays ~100 iterations per substep. Decision: with ``None`` (default) the plain-MuJoCo
-backend keeps D4RL's settings and the MJX backend is capped at :data:`MJX_SOLVER`
-= 6 Newton / 10 line-search iterations. Evidence that the cap changes nothing: plain
-MuJoCo capped at (6, 10) differs from D4RL's settings by <= 9e-16 in qvel after every
-one of 2000 random env steps, while (4, 8) differs by up to 0.57 and (1, 4) by up to
-3.2 (so fewer iterations are *not* exact); MJX capped at (6, 10) in x64 equals plain
-MuJoCo with D4RL's settings to 1e-15 over 30 env steps (tests/test_envs_mjx_fixes.py).
-Explicit values apply to both backends (e.g. for speed/fidelity sweeps).
-
-Contact slots in MJX -- ``max_contacts``
-----------------------------------------
-MJX gives every geom pair that *could* touch a fixed number of contact slots (2 per
-capsule pair, 1 per sphere pair) and every slot 4 rows of the pyramidal constraint
-problem, active or not: the floor alone is 25 slots (100 rows), with the 3 proxy boxes
-100 slots (400 rows), so the walls quadrupled the solver's work although at most a few
-contacts are ever active. MJX's ``max_contact_points`` numeric keeps only the k deepest
-contacts (smallest distance) after collision. It is exact whenever at most k contacts
-are within their margin, i.e. whenever plain MuJoCo's ``ncon`` <= k: measured on this
-model, ``ncon`` never exceeded 5 (100k substeps of random actions with D4RL's full walls
-in both mazes, 30k of generator episodes). Decision: the MJX backend keeps
-:data:`MJX_MAX_CONTACTS` = 16 (an ant on its back with all legs on the floor could reach
-~17; beyond 16 the deepest 16 are kept). ``None`` (default) = that in MJX, unlimited in
-plain MuJoCo (which only ever builds active contacts); ``0`` = unlimited in MJX too.
-The numeric is the model's only one: MJX 3.3.0 reads it by numeric id (the trap
-described above), which is right only when every numeric before it has one value.
+Our own code, with the dynamics read from D4RL's source (model, reset, v2 goal noise, sparse
+reward, termination at the goal). The MJX-side design is switchable and exact by default:
+``walls`` (how the maze walls collide: D4RL's static boxes, or mocap proxies on the wall cells
+the ant can reach, default "quadrant"), ``wall_colliders``, and MJX's solver iteration cap
+(:data:`MJX_SOLVER`) and contact slots (:data:`MJX_MAX_CONTACTS`). The D4RL facts, the
+exactness arguments and the measurements behind each default: docs/envs_antmaze.md.
 """
 
 from __future__ import annotations
@@ -162,13 +54,13 @@ MAZE_HEIGHT = 0.5
 FRAME_SKIP = 5
 ACTION_SCALE = 30.0          # NormalizedBoxEnv: a in [-1, 1] -> 30 a
 GOAL_RADIUS = 0.5
-ANT_REACH = 1.22             # see module docstring
+ANT_REACH = 1.22             # m: the farthest an ant geom reaches from the torso centre
 OBS_SIZE = 29
 PARK_Z = -50.0               # parked proxy boxes: far below the floor, out of reach
 WALL_MODES = ("full", "neighbors", "quadrant", "halfspace", "none")
 N_PROXY = {"full": 0, "neighbors": 8, "quadrant": 3, "halfspace": 3, "none": 0}
-MJX_SOLVER = (6, 10)           # MJX caps (Newton, line-search iterations); see docstring
-MJX_MAX_CONTACTS = 16          # MJX contact slots kept (deepest first); see docstring
+MJX_SOLVER = (6, 10)           # MJX caps (Newton, line search); exact: C capped = D4RL's
+MJX_MAX_CONTACTS = 16          # MJX contact slots kept (deepest first); C never had > 5
 COLLIDER_MODES = ("all", "torso_ankles")
 
 # Joint order in qpos[7:15]: hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3, hip_4, ankle_4.
@@ -234,7 +126,7 @@ def _fmt(v) -> str:
 def ant_maze_xml(maze: str, walls: str = "quadrant", wall_colliders: str = "all",
                  solver_iterations: int | None = None, ls_iterations: int | None = None,
                  max_contacts: int | None = None) -> str:
-    """MJCF of D4RL's ant in ``maze`` with the chosen wall design (see module docstring).
+    """MJCF of D4RL's ant in ``maze`` with the chosen wall design (docs/envs_antmaze.md).
 
     Collision bits: floor contype 1 / conaffinity 1 (D4RL); ant geoms contype 1,
     conaffinity 0 (D4RL: no self-collision) plus bit 2 in contype for wall colliders;
@@ -403,7 +295,7 @@ class AntMaze(MjEnv):
       maze: "medium" | "large".
       backend: "mjx" | "mujoco".
       walls, wall_colliders, solver_iterations, ls_iterations, max_contacts: physics
-        design switches (module docstring); ``None`` = D4RL's settings in plain MuJoCo,
+        design switches (docs/envs_antmaze.md); ``None`` = D4RL's settings in plain MuJoCo,
         :data:`MJX_SOLVER` and :data:`MJX_MAX_CONTACTS` in MJX.
       terminate_on_success: D4RL's eval envs end the episode when the goal is reached
         (``done``); False keeps going (data generation, D4RL's ``eval=False``).
@@ -419,7 +311,7 @@ class AntMaze(MjEnv):
                  terminate_on_success: bool = True, goal_noise: bool = True):
         if maze not in MAZES:
             raise ValueError(f"maze must be one of {tuple(MAZES)}, got {maze!r}")
-        # None = the MJX caps (module docstring, "Solver" and "Contact slots")
+        # None = the MJX caps, exact on this model (docs/envs_antmaze.md)
         solver_iterations, ls_iterations = solver_iterations_for(
             backend, MJX_SOLVER, solver_iterations, ls_iterations)
         if backend == "mjx" and max_contacts is None:

@@ -1,59 +1,11 @@
 """Franka Kitchen (gymnasium-robotics 1.4.2 ``FrankaKitchen-v1``) as a functional env.
 
-Plain MuJoCo only (``backend="mujoco"``). ``backend="mjx"`` raises ValueError: MJX 3.3.0
-cannot load the kitchen model -- ``mjx.put_model`` fails with ``NotImplementedError:
-(mjGEOM_CYLINDER, mjGEOM_MESH) collisions not implemented`` (checked on this model with
-mujoco-mjx 3.3.0: the knobs/kettle spout are cylinders, the kettle and microwave meshes).
-
-Model and dynamics (reproducing ``gymnasium_robotics/envs/franka_kitchen/franka_env.py``
-and ``kitchen_env.py`` of 1.4.2, with its observation noise off)
-----------------------------------------------------------------------------------
-* The MJCF is gymnasium-robotics' ``assets/kitchen_franka/kitchen_assets/
-  kitchen_env_model.xml``, unchanged: nq 30, nv 29, 9 position actuators (kp 870 / 120 /
-  500), timestep 0.002, frame_skip 40 (``FrankaRobot.__init__``), so one env step is
-  0.08 s (gymnasium's ``render_fps`` 12 asserts the same ``dt``).
-* Reset: ``KitchenEnv.__init__``'s ``init_qpos`` (30 values, copied in :data:`INIT_QPOS`),
-  qvel 0, ctrl 0. Deterministic (the env has no reset noise; ``rng`` is unused).
-* Action: 9 joint velocities in [-1, 1] (7 arm joints, 2 finger slides).
-  ``FrankaRobot.step``: ``a`` clipped to [-1, 1], scaled by ``act_rng`` = 2, clipped to
-  the config's ``vel_bound``; the position target ``ctrl = qpos_robot + v * dt`` is
-  clipped to the config's ``pos_bound`` (``franka_config.xml``, read at construction).
-  Decision: gymnasium adds uniform observation noise (``robot_noise_ratio`` 0.01,
-  ``object_noise_ratio`` 0.0005) and uses the *noisy* last robot qpos in that target; we
-  use the true qpos (noise off), so ``step`` is a pure function of the State -- identical
-  to ``gym.make("FrankaKitchen-v1", robot_noise_ratio=0, object_noise_ratio=0)`` (tested).
-
-Observation (59, float32): D4RL's kitchen layout first
------------------------------------------------------
-D4RL's ``KitchenV0._get_obs`` (``d4rl/kitchen/adept_envs/franka/kitchen_multitask_v0.py``)
-returns 60 dims ``[qp (9 robot joint positions), obj_qp (21 object qpos), goal (30)]``;
-the preset keeps obs[:30]. gymnasium-robotics' 59-dim ``observation`` is ordered
-``[robot qpos 9 | robot qvel 9 | object qpos 21 | object qvel 20]``. Ours re-orders it so
-obs[:30] is D4RL's first 30 dims::
-
-    ours[0:9]   = robot qpos  (robot:panda0_joint1..7, robot:panda0_finger_joint1..2) = gym[0:9]
-    ours[9:30]  = object qpos (knob_Joint_1 .. microwave, kettle free joint xyz+quat)  = gym[18:39]
-    ours[30:39] = robot qvel                                                            = gym[9:18]
-    ours[39:59] = object qvel                                                           = gym[39:59]
-
-The addresses are looked up by joint name (:data:`ROBOT_JOINTS`, :data:`OBJECT_JOINTS`),
-not assumed; the test checks them on the model. D4RL's 30-dim ``goal`` (a constant per
-task) is not part of ours. :data:`GYM_TO_OURS` is the column permutation (Minari files:
-``MINARI_OBS_KEYS``).
-
-Task: kitchen-mixed's four subtasks
------------------------------------
-:data:`SUBTASKS` = microwave, kettle, bottom burner, light switch (D4RL ``KitchenMicrowave
-KettleBottomBurnerLightV0``, the kitchen-mixed evaluation task). A subtask is complete
-when ``|qpos[OBS_ELEMENT_INDICES[t]] - OBS_ELEMENT_GOALS[t]| < BONUS_THRESH`` (0.3),
-constants imported from gymnasium-robotics' ``kitchen_env.py``; once complete it stays
-complete (``remove_task_when_completed=True``). ``reward`` = number of subtasks newly
-completed by this step (gymnasium's ``compute_reward`` over the remaining tasks).
-``info``: ``success`` (1.0 when all four are done), ``completed`` (count, float32) and one
-flag per subtask (:data:`INFO_KEYS`, e.g. ``"task_bottom_burner"``), all created at reset.
-``done`` = all four done (``terminate_on_tasks_completed``; ``terminate_on_success=False``
-keeps it 0). Episodes: 280 steps (the task table's) (SPiRL / SkiMo; also
-gymnasium's ``max_episode_steps``) through ``EpisodeWrapper``.
+Plain MuJoCo only (MJX 3.3.0 cannot load the model; the task table's ``mjx`` column says so).
+gymnasium-robotics' model and dynamics with its observation noise off, so ``step`` is pure; a
+59-dim observation re-ordered so obs[:30] is D4RL's kitchen state (robot qpos, object qpos);
+kitchen-mixed's four subtasks (microwave, kettle, bottom burner, light switch) with sticky
+completion flags, reward = subtasks newly completed, done when all four are. Facts and
+decisions: docs/envs_kitchen.md.
 """
 
 from __future__ import annotations
@@ -89,7 +41,7 @@ INIT_QPOS = np.array([
     6.28065475e-05, 4.04984708e-05, 4.62730939e-04, -2.26906415e-04, -4.65501369e-04,
     -6.44129196e-03, -1.77048263e-03, 1.08009684e-03, -2.69397440e-01, 3.50383255e-01,
     1.61944683e00, 1.00618764e00, 4.06395120e-03, -6.62095997e-03, -2.68278933e-04])
-# gym 59-dim observation column for each of our 59 columns (module docstring)
+# gym 59-dim observation column for each of our 59 columns (docs/envs_kitchen.md)
 GYM_TO_OURS = np.concatenate([np.arange(0, 9), np.arange(18, 39), np.arange(9, 18),
                               np.arange(39, 59)])
 # Minari kitchen datasets: observations/observation is gym's 59 dims; these keys (with
@@ -144,7 +96,7 @@ def joint_addresses(m: mujoco.MjModel, names) -> tuple[np.ndarray, np.ndarray]:
 
 
 class Kitchen(MjEnv):
-    """Functional FrankaKitchen-v1 with kitchen-mixed's four subtasks (module docstring)."""
+    """Functional FrankaKitchen-v1 with kitchen-mixed's four subtasks (docs/envs_kitchen.md)."""
 
     def __init__(self, backend: str = "mujoco", terminate_on_success: bool = True):
         model = mujoco.MjModel.from_xml_path(model_path())

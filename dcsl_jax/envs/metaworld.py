@@ -1,93 +1,15 @@
-"""Meta-World pick-place-v3 and peg-insert-side-v3 as functional (MJX / plain-MuJoCo) envs.
+"""Meta-World pick-place-v3 and peg-insert-side-v3 as functional envs, MJX or plain MuJoCo.
 
-Everything here reproduces metaworld 3.1.1 (``metaworld/sawyer_xyz_env.py``,
-``envs/sawyer_pick_place_v3.py``, ``envs/sawyer_peg_insertion_side_v3.py``) on metaworld's
-own MJCF, with the collision changes below. docs/envs_metaworld.md records the evidence.
-
-What is identical to metaworld
-------------------------------
-* Action: ``a`` in [-1, 1]^4 (clipped). The mocap ("mocap" body, welded to "hand") moves by
-  ``a[:3] * 0.01`` and is clipped to the task's ``hand_low``/``hand_high``; its quat is
-  metaworld's ``[1, 0, 1, 0]`` (normalised here; MuJoCo and MJX normalise mocap quats
-  internally, so the physics is the same). Gripper ``ctrl = [a3, -a3]`` on the two
-  position actuators, frame_skip 5 at timestep 0.0025 (one env step = 12.5 ms).
-  The weld's ``eq_data`` is reset as metaworld's ``reset_mocap_welds`` does.
-* Observation (39): ``[hand xyz, gripper opening/0.1 clipped to [0,1], obj xyz, obj quat
-  (x,y,z,w; scipy's sign convention), 7 zeros | the same 18 of the previous step | goal]``,
-  clipped to metaworld's observation space. Obs is computed after a kinematics pass on the
-  new state, as metaworld's ``mj_forward`` after ``mj_step``. The goal is visible (MT1
-  tasks set ``partially_observable=False``; ML1 would zero it; the scripted policies read
-  it). At reset the previous-frame block equals the current one (metaworld's ``reset``).
-* Reward: metaworld's "v2" reward of each task, ported term by term (``_tolerance``,
-  ``_hamacher``, ``_rect_prism_tolerance`` mirror ``metaworld.utils.reward_utils``).
-* Success: ``obj_to_target <= 0.07`` per step (pick-place: ``|obj - goal|``; peg:
-  ``|(pegHead - goal) * [1, 2, 2]|``). Episode success (what the benchmarks count) is
-  "success at any step", as metaworld's evaluation with ``terminate_on_success``.
-* Tasks: the 50 seeded tasks of ``metaworld.MT1(task, seed=task_seed)`` (object and goal
-  positions, i.e. each task's ``rand_vec``); ``reset(rng)`` picks one uniformly.
-  ``reset_to_task(rand_vec)`` starts a given one. Episodes are 200 steps (the paper's data
-  source); wrap with ``EpisodeWrapper(env, 200)`` (the task table's episode length).
-* Reset state: metaworld's reset runs 50 "hand reset" env steps with the object at its
-  default pose, then teleports the object (qpos[9:12]) to the task position. The hand
-  reset does not depend on the task (the peg-insert box is far from the hand), so it is
-  simulated once with plain MuJoCo on *our* model at construction and reused, including
-  ``qacc_warmstart``. Metaworld quirks kept on purpose: peg-insert's ``peg_head_pos_init``
-  is the peg head at the *default* peg pose (not the task's), and the object quaternion
-  is not reset (it stays as settled during the hand reset).
-
-What is changed (and why)
--------------------------
-1. pick-place: the puck ``objGeom`` is a cylinder (r = 0.02, half-height 0.02). MJX 3.3.0
-   has no cylinder-box collision (``NotImplementedError`` at ``put_model``), and the puck
-   touches only boxes (pads, claws, table, walls). It becomes a *box* with half-sizes
-   0.02 x 0.02 x 0.02: same width along the grasp (y) axis, same height, same contact
-   parameters (condim 4, solref, solimp, friction) and the same explicit inertial (mass
-   0.75, unchanged: the body has an ``<inertial>``). The visual shape is a box too.
-   Differences: corners reach 0.028 from the axis in the xy diagonal (vs 0.02) and the
-   puck cannot roll. Measured effect: docs/envs_metaworld.md.
-2. Contacts are restricted by ``contype``/``conaffinity`` bit masks to the pairs that a
-   census of metaworld's own env under its scripted policy showed (plus a few that
-   noisy/random data can reach): object-gripper, object-table, object-walls,
-   gripper-table, and for peg-insert peg-box, gripper-box, hand(mesh)-box. Dropped: the
-   floor (z = -0.91, unreachable), hand mesh vs table/object/walls (never in contact: the
-   mocap's z floor 0.05 keeps the palm above the puck), gripper vs walls (outside the
-   mocap range). MJX has no broadphase: every listed pair is computed every substep, so
-   the unpruned peg model has 348 contact slots / 1299 constraint rows; pruned: see docs.
-   ``contacts="original"`` keeps metaworld's masks (peg-insert only; pick-place needs the
-   stand-in anyway, and then keeps all its original pairs).
-3. peg-insert: the hole block ("box") is a static body whose position metaworld writes
-   into the *model* per task (``model.body("box").pos``). A per-env model does not batch,
-   so the box is made a *mocap* body (same pose, no dofs), positioned through
-   ``data.mocap_pos`` at reset. Physics is identical (a mocap body is immovable). Its
-   geoms and sites live in an unnamed static child body, which is flattened into the box
-   body: MJX 3.3.0 does not move the children of a mocap body (C does), so without this
-   the MJX hole stayed at the default box position in every task.
-
-4. MJX only: boxes collide with MuJoCo C's box-box algorithm, not MJX's
-   (:func:`install_c_box_box`, process-wide, mujoco-mjx 3.3.x). MJX 3.3.0's own box-box
-   gives other contacts than C on the pad/claw-peg grasp (full vs C's halved face depth,
-   other points), which made the scripted peg insertion fail in MJX where C succeeds.
-   ``box_box="mjx"`` keeps MJX's collider (in a process where the C one was never
-   installed). The plain-MuJoCo backend is unchanged.
-
-Solver: metaworld's options (Newton, 50 iterations, 50 line-search iterations, tolerance
-1e-10, elliptic cones). The plain-MuJoCo backend keeps them. MJX only (decision,
-2026-12-14): with ``None`` the iterations are capped at :data:`MJX_SOLVER` = 10 Newton /
-20 line-search. Why: float32 MJX never meets tolerance 1e-10, so without a cap every
-substep runs all 50 x 50, and under ``vmap`` the batch pays the slowest env's count.
-Evidence that the cap changes nothing: plain MuJoCo capped at (10, 20) gives observations
-identical (max |diff| 0.0) to metaworld's settings on all 50 MT1 tasks of each env x 200
-steps under the scripted policy with action noise 0, 0.3 and 1.0 (N(0, sigma^2), clipped);
-(8, 20) differs by 7.5e-9 and (6, 20) by up to 0.12 (pick-place, noise 1.0), so fewer is not
-exact (test ``test_mjx_solver_cap_is_exact_in_plain_mujoco``). ``tolerance`` is kept.
-Explicit ``solver_iterations`` / ``ls_iterations`` / ``tolerance`` apply to both backends.
+A port of metaworld 3.1.1's envs (action, 39-dim observation, v2 reward, success, the 50 MT1
+tasks, reset) on metaworld's own MJCF, with what MJX needs: pick-place's cylinder puck becomes
+a box, contacts are pruned to the pairs that can touch, peg-insert's hole block becomes a mocap
+body, and under MJX boxes collide with MuJoCo C's box-box algorithm (``mjx_box_box``). Plain
+MuJoCo keeps metaworld's solver settings; MJX caps the iterations at :data:`MJX_SOLVER`
+(exact on metaworld's physics). What is reproduced, what is changed, and the evidence:
+docs/envs_metaworld.md.
 """
 
 from __future__ import annotations
-
-import dataclasses
-import os
-import pickle
 
 import jax
 import jax.numpy as jnp
@@ -96,12 +18,12 @@ import numpy as np
 
 from dcsl_jax.envs.backends import MjxBackend, MujocoBackend, solver_iterations_for
 from dcsl_jax.envs.core import MjEnv, State
-from dcsl_jax.envs.mjx_box_box import box_box_collider, c_box_box_installed, install_c_box_box
+from dcsl_jax.envs.metaworld_model import TASKS, build_model, mt1_rand_vecs
+from dcsl_jax.envs.mjx_box_box import c_box_box_installed, install_c_box_box
 
-__all__ = ["MetaWorld", "build_model", "mt1_rand_vecs", "TASKS", "MJX_SOLVER",
-           "OBS_SIZE", "install_c_box_box", "box_box_collider"]
+__all__ = ["MetaWorld", "MJX_SOLVER", "OBS_SIZE"]
 
-MJX_SOLVER = (10, 20)  # MJX caps (Newton, line-search iterations); module docstring "Solver"
+MJX_SOLVER = (10, 20)  # MJX caps (Newton, line search); exact: C capped = metaworld's 50 / 50
 OBS_SIZE = 39
 FRAME_SKIP = 5
 ACTION_SCALE = 1.0 / 100
@@ -111,150 +33,7 @@ MOCAP_QUAT = np.array([1.0, 0.0, 1.0, 0.0]) / np.sqrt(2.0)
 # metaworld SawyerXYZEnv._HAND_SPACE: the bounds the observation's hand xyz is clipped to.
 HAND_SPACE_LOW = np.array([-0.525, 0.348, -0.0525])
 HAND_SPACE_HIGH = np.array([0.525, 1.025, 0.7])
-# reset_mocap_welds: metaworld overwrites every weld's eq_data with this.
-WELD_EQ_DATA = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0])
-
-# contact groups (bits) and which groups collide (symmetric)
-OBJECT, GRIPPER, TABLE, WALLS, HAND, BOX = 1, 2, 4, 8, 16, 32
-PARTNERS = {
-    OBJECT: GRIPPER | TABLE | WALLS | BOX,
-    GRIPPER: OBJECT | TABLE | BOX,
-    TABLE: OBJECT | GRIPPER,
-    WALLS: OBJECT,
-    HAND: BOX,
-    BOX: OBJECT | GRIPPER | HAND,
-}
-HAND_COLLISION_MESH = "eGripperBase"  # the hand's colliding mesh (build_model's hand_hull)
-GRIPPER_GEOMS = ("rightclaw_it", "rightpad_geom", "leftclaw_it", "leftpad_geom")
-
-
-@dataclasses.dataclass(frozen=True)
-class TaskSpec:
-    """Per-task constants copied from the metaworld env class."""
-
-    name: str
-    xml: str  # relative to metaworld/assets/sawyer_xyz
-    obj_body: str
-    hand_low: tuple
-    hand_high: tuple
-    min_obj_goal_dist: float  # reset_model's rejection distance between obj and goal xy
-
-
-TASKS = {
-    "pick-place-v3": TaskSpec("pick-place-v3", "sawyer_pick_place_v3.xml", "obj",
-                              (-0.5, 0.40, 0.05), (0.5, 1.0, 0.5), 0.15),
-    "peg-insert-side-v3": TaskSpec("peg-insert-side-v3", "sawyer_peg_insertion_side.xml",
-                                   "peg", (-0.5, 0.40, 0.05), (0.5, 1.0, 0.5), 0.1),
-}
 PEG_GOAL_OFFSET = np.array([0.03, 0.0, 0.13])
-
-
-# --------------------------------------------------------------------------- model
-def _xml_path(spec: TaskSpec) -> str:
-    import metaworld
-
-    return os.path.join(os.path.dirname(metaworld.__file__), "assets", "sawyer_xyz", spec.xml)
-
-
-def _geom_group(m: mujoco.MjModel, g: int) -> int:
-    """Contact group of geom ``g`` of metaworld's compiled model (0: no contacts)."""
-    if not (m.geom_contype[g] or m.geom_conaffinity[g]):
-        return 0
-    name = m.geom(g).name
-    body = m.body(m.geom_bodyid[g]).name
-    if name in GRIPPER_GEOMS:
-        return GRIPPER
-    if name in ("objGeom", "peg"):
-        return OBJECT
-    if body == "tablelink":
-        return TABLE
-    if body == "RetainingWall":
-        return WALLS
-    if body == "right_hand" and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
-        return HAND
-    b = m.geom_bodyid[g]
-    while b != 0:
-        if m.body(b).name == "box":
-            return BOX
-        b = m.body_parentid[b]
-    return 0  # floor, right_l6 (its masks match nothing) -> off
-
-
-def build_model(task: str, *, contacts: str = "pruned", solver_iterations: int | None = None,
-                ls_iterations: int | None = None, tolerance: float | None = None,
-                peg_vs_box: str = "box", hand_hull: int | None = None) -> mujoco.MjModel:
-    """Metaworld's MJCF for ``task`` with the MJX changes of the module docstring.
-
-    contacts: "pruned" (default, masks from the contact census) or "original"
-    (metaworld's masks; pick-place still gets the box stand-in).
-    hand_hull: EXPERIMENT, off by default (None = metaworld's mesh): limit the collision
-    hull of the hand mesh ("eGripperBase", 883 hull vertices) to this many vertices
-    (MuJoCo's ``maxhullvert``; both backends). Its 7 pairs with the peg-insert hole block
-    are ~80 % of that env's MJX collision time on the CPU. Not exact: plain MuJoCo with 64
-    or 128 vertices changed no episode's success on 50 tasks x noise 0 / 0.3 / 1.0, but
-    moved observations by up to 1.8e-3 in 10-40 of 50 episodes (docs/envs_metaworld.md).
-    """
-    spec_t = TASKS[task]
-    spec = mujoco.MjSpec.from_file(_xml_path(spec_t))
-    if hand_hull is not None:
-        spec.mesh(HAND_COLLISION_MESH).maxhullvert = int(hand_hull)
-    if task == "pick-place-v3":
-        g = spec.geom("objGeom")
-        g.type = mujoco.mjtGeom.mjGEOM_BOX
-        g.size = [0.02, 0.02, 0.02]
-    if task == "peg-insert-side-v3":
-        box = spec.body("box")
-        box.mocap = True
-        # The hole block's geoms and sites sit in an unnamed child body (pos 0, quat 1, no
-        # joints). MJX 3.3.0's kinematics moves a mocap body but not its children, so they
-        # would stay at the default box pose in every task; C moves them. Flatten the child
-        # into the mocap body (MjsBody.to_frame): same poses in C, and MJX then moves them.
-        while (child := box.first_body()) is not None:
-            assert not child.first_joint(), "static hole-block body expected"
-            child.to_frame()
-        if peg_vs_box == "capsule":
-            # EXPERIMENT (not default): the peg meets the hole block through a capsule of
-            # the peg's length and half-width; the box peg keeps gripper/table contacts.
-            # The body's explicit <inertial> keeps mass and inertia unchanged.
-            spec.body("peg").add_geom(name="peg_hole_proxy", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-                                      size=[0.015, 0.105, 0], quat=[0.70738827, 0, 0.70682518, 0],
-                                      rgba=[0, 0, 0, 0], contype=1, conaffinity=1)
-    if solver_iterations is not None:
-        spec.option.iterations = int(solver_iterations)
-    if ls_iterations is not None:
-        spec.option.ls_iterations = int(ls_iterations)
-    if tolerance is not None:
-        spec.option.tolerance = float(tolerance)
-    m = spec.compile()
-    for i in range(m.neq):
-        if m.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-            m.eq_data[i] = WELD_EQ_DATA
-    if contacts == "pruned":
-        for g in range(m.ngeom):
-            grp = _geom_group(m, g)
-            m.geom_contype[g] = grp
-            m.geom_conaffinity[g] = PARTNERS.get(grp, 0)
-        if peg_vs_box == "capsule":
-            peg = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "peg")
-            proxy = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "peg_hole_proxy")
-            m.geom_conaffinity[peg] = PARTNERS[OBJECT] & ~BOX
-            m.geom_contype[proxy], m.geom_conaffinity[proxy] = OBJECT, BOX
-    elif contacts != "original":
-        raise ValueError(f"contacts must be 'pruned' or 'original', got {contacts!r}")
-    return m
-
-
-def mt1_rand_vecs(task: str, seed: int = 0) -> np.ndarray:
-    """The ``rand_vec`` (obj xyz, goal-or-box xyz) of metaworld's 50 MT1 tasks, [50, 6].
-
-    ``metaworld.MT1`` seeds and restores numpy's *global* RNG: not thread-safe (two
-    threads building MT1 at once get wrong tasks or its "48 unique goals" assertion).
-    Build envs in threads with ``MetaWorld(..., rand_vecs=...)`` computed beforehand.
-    """
-    import metaworld
-
-    mt = metaworld.MT1(task, seed=seed)
-    return np.stack([pickle.loads(t.data)["rand_vec"] for t in mt.train_tasks]).astype(np.float64)
 
 
 # --------------------------------------------------------------------------- maths
@@ -341,7 +120,7 @@ class _KinematicMujoco(MujocoBackend):
 
 # --------------------------------------------------------------------------- env
 class MetaWorld(MjEnv):
-    """pick-place-v3 / peg-insert-side-v3 (see module docstring).
+    """pick-place-v3 / peg-insert-side-v3 (docs/envs_metaworld.md).
 
     ``State.info``: ``success``, ``goal`` [3], ``obj_init_pos`` [3], ``prev_obs`` [18]
     (metaworld's frame stack), ``obj_to_target``, ``near_object``, ``grasp_reward``,
@@ -357,7 +136,7 @@ class MetaWorld(MjEnv):
             raise ValueError(f"unknown metaworld task {task!r}; known: {', '.join(TASKS)}")
         self.task = task
         self.spec = TASKS[task]
-        solver_iterations, ls_iterations = solver_iterations_for(  # module docstring, "Solver"
+        solver_iterations, ls_iterations = solver_iterations_for(  # None: the exact MJX cap
             backend, MJX_SOLVER, solver_iterations, ls_iterations)
         m = build_model(task, contacts=contacts, solver_iterations=solver_iterations,
                         ls_iterations=ls_iterations, tolerance=tolerance, peg_vs_box=peg_vs_box,

@@ -1,20 +1,13 @@
-"""MuJoCo C's box-box collider (mjc_BoxBox, engine_collision_box.c, as shipped in 3.3.0)
-re-implemented in JAX for MJX. Why (docs/envs_metaworld.md, "peg-insert in MJX"): MJX 3.3.0's
-box-box is a different algorithm (SAT + face clipping) and differs from C in exactly what the
-Meta-World grasp depends on -- C reports a *face* contact's dist as half the penetration
-(a C quirk, fixed upstream after 3.3.0), puts the point midway between the surfaces, and
-picks other points; MJX reports the full depth at the incident vertex. Same geometry, a
-different contact problem (other grasp forces from the first pad contact on; alone it
-turned one late scripted success into a failure in 5 tasks measured).
-This port follows C's algorithm step by step (separating axis choice incl. its 1e-12
-tie-break, face path, edge-edge path incl. a reused variable) plus the driver's removal
-of box-box contacts at identical positions, and C's contact frame (mju_makeFrame).
-Measured: equal to C to 2e-15 on every box pair of a scripted peg episode (x64). Known
-residual on random poses: in ~1.6% of shallow configurations C 3.3.0 omits the incident
-face's deepest corner, which this port keeps; deep (pass-through) overlaps differ more.
+"""MuJoCo C's box-box collider (``mjc_BoxBox``, engine_collision_box.c, as shipped in 3.3.0)
+re-implemented in JAX for MJX, for Meta-World (``MetaWorld(box_box="c")``, its default).
 
-Used by ``envs/metaworld.py`` (``MetaWorld(box_box="c")``, its default); any MJX model
-traced after :func:`install_c_box_box` uses it for every box pair.
+Why: MJX 3.3.0's box-box is another algorithm (SAT + face clipping) and differs from C in
+exactly what the Meta-World grasp depends on (C reports a face contact's dist as half the
+penetration, puts the point midway between the surfaces, and picks other points). This port
+follows C step by step, including the driver's removal of box-box contacts at identical
+positions and C's contact frame; any MJX model traced after :func:`install_c_box_box` uses it
+for every box pair. Measurements and the known residual: docs/envs_metaworld.md,
+"peg-insert in MJX".
 """
 from __future__ import annotations
 

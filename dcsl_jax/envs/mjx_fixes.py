@@ -1,26 +1,13 @@
-"""A fix of mujoco-mjx 3.3.0 so that MJX contacts match MuJoCo C (used by MjxBackend).
+"""Patches of mujoco-mjx 3.3.0 that MjxBackend installs before its first model (3.3.x only,
+idempotent; other versions are left alone with a warning).
 
-Plane-capsule contact frame. C (`mjc_PlaneCapsule` + `mju_makeFrame`) takes the capsule
-axis as the frame's tangent hint and only falls back to a fixed (0,1,0)/(0,0,1) tangent
-when the *unprojected* axis is shorter than 0.5 -- never, for a unit axis -- then projects
-it onto the plane and normalises. MJX 3.3.0 applies that fallback *after* projecting, so
-whenever a capsule is within 30 degrees of the plane normal it uses a fixed tangent
-instead of the capsule's direction. With a pyramidal friction cone (D4RL's ant, MuJoCo's
-default) a different tangent frame is a different friction pyramid: this alone made MJX
-and C AntMaze rollouts diverge from the ant's first ground contact (max |dqpos| 5e-3 one
-env step later); with it fixed and jax_enable_x64, MJX matches C to ~1e-15 over 12 env
-steps (docs/envs_antmaze.md; tests/test_envs_mjx_fixes.py).
-
-The fix replaces one entry of MJX's private collision table, so it is applied only to
-mujoco-mjx 3.3.x (the pinned version) and is idempotent; other versions are left alone
-with a warning, since their collider may already be fixed or laid out differently.
-
-RK4 compile time (:func:`install_rolled_rk4`). MJX 3.3.0's ``rungekutta4`` runs the
-three later stages in ``lax.scan(..., unroll=3)``, i.e. it inlines three copies of
-``mjx.forward`` (collision, constraints, solver) after the step's first one: four
-copies in every compiled env step. Rolled (``unroll=1``) the graph holds two, with the
-same arithmetic. The patch hands MJX's ``forward`` module a view of ``jax`` whose
-``lax.scan`` ignores ``unroll``; nothing of MJX is copied. Same version guard.
+:func:`install_c_contact_frames`: MJX's plane-capsule contact frame becomes MuJoCo C's (C
+projects the capsule axis onto the plane as the tangent; MJX 3.3.0 falls back to a fixed
+tangent when a capsule is within 30 degrees of the normal, which rotates a pyramidal friction
+cone): without it MJX and C AntMaze rollouts diverge from the first ground contact.
+:func:`install_rolled_rk4`: MJX's RK4 stages run as a rolled scan (two copies of
+``mjx.forward`` per compiled step instead of four; same arithmetic). Evidence:
+docs/envs_antmaze.md.
 """
 from __future__ import annotations
 
@@ -101,7 +88,7 @@ class _JaxWithRolledScan:
 
 
 def install_rolled_rk4() -> bool:
-    """Make MJX's RK4 stages a rolled scan (compile time; module docstring)."""
+    """Make MJX's RK4 stages a rolled scan (compile time; docs/envs_antmaze.md)."""
     if _INSTALLED["rolled_rk4"]:
         return True
     if not _pinned_mjx("rolled-RK4 patch"):

@@ -1,42 +1,11 @@
-"""PointMaze medium / large (gymnasium-robotics 1.4.2) as functional MJX / plain-MuJoCo envs.
+"""PointMaze medium / large (gymnasium-robotics 1.4.2) as a functional env, MJX or plain MuJoCo.
 
-The model is gymnasium-robotics' own: ``Maze.make_maze`` (``envs/maze/maze_v4.py``) writes
-the maze walls (one box per wall cell, size 1 x 1 x 0.4, contype/conaffinity 1) into
-``assets/point/point.xml`` (a 0.1 m sphere on two slide joints, timestep 0.01, Euler,
-no gravity, joint damping 1, motors with gear 100, condim 1 contacts); we call it and
-load the XML it writes, unchanged. MJX loads it as is (sphere-plane and sphere-box
-collisions exist), so no contact change is needed.
-
-Dynamics as ``PointEnv.step``: the velocity is clipped to [-5, 5] *before* the step
-(``_clip_velocity``), the action is clipped to [-1, 1], frame_skip 1 (10 ms per step is
-``dt``; gymnasium's docstring "10 Hz" is wrong for this XML, we follow the code).
-
-Observation: the env's ``observation`` = ``[qpos x, qpos y, qvel x, qvel y]`` (4) after the
-step. The goal (``desired_goal``) lives in ``info["goal"]``.
-
-Task: ``PointMaze_Medium-v3`` / ``PointMaze_Large-v3`` defaults: maps MEDIUM_MAZE /
-LARGE_MAZE (no "g"/"r" cells, so every free cell can be goal or start); reset draws a goal
-cell uniformly, adds U(-0.25, 0.25) noise per axis, then a start cell uniformly among the
-cells whose centre is more than 0.5 from the noisy goal (gymnasium's rejection loop draws
-uniformly from exactly that set), plus its own noise; qvel = 0. ``continuing_task=True``,
-``reset_target=False``: reaching the goal ends nothing (``done`` stays 0). Sparse reward
-and ``info["success"]``: ``|xy - goal| <= 0.45``. Episode lengths (registry): 600 / 800.
-
-MJX backend settings (plain MuJoCo keeps the model exactly as gymnasium-robotics writes it)
---------------------------------------------------------------------------------------
-MJX has no broad phase: the ball is collided with every wall box (38 medium / 62 large)
-every step, and each pair is a constraint row. Decision, both exact on this model:
-
-* ``max_geom_pairs`` = :data:`MJX_MAX_GEOM_PAIRS` = 8: MJX keeps the 8 sphere-box pairs
-  with the smallest centre distance minus bounding radii. All walls are equal 1 x 1
-  boxes, so that ranks boxes by centre distance, and a box the 0.1 m ball can touch has
-  its centre within 0.5 sqrt(2) + 0.1 = 0.81 m of the ball's -- at most 4 centres of a
-  unit grid fit in such a disk. (The floor plane is never culled.)
-* solver capped at :data:`MJX_SOLVER` = 4 Newton / 10 line-search iterations (the model
-  says 20 / 50, tolerance 1e-8, which float32 MJX cannot reach, so a vmapped batch would
-  run all 20): plain MuJoCo capped at (4, 10) -- and at (3, 6) -- gives the same qvel as
-  (20, 50) to 0.0 over 10k random-action steps in the large maze (max ``ncon`` 3,
-  Newton iterations <= 2), while (2, 4) differs by 0.28.
+The model is gymnasium-robotics' own (``Maze.make_maze``'s XML, unchanged; MJX loads it as is),
+the dynamics, observation, reset distribution and sparse success are ``PointEnv``'s /
+``PointMaze_*-v3``'s; the task is continuing (reaching the goal ends nothing). MJX only: the
+ball is collided with its :data:`MJX_MAX_GEOM_PAIRS` nearest wall boxes and the solver is
+capped at :data:`MJX_SOLVER`, both exact on this model. Facts and evidence:
+docs/envs_metaworld.md, "PointMaze".
 """
 
 from __future__ import annotations
@@ -56,8 +25,8 @@ __all__ = ["PointMaze", "maze_xml", "SUCCESS_DISTANCE"]
 SUCCESS_DISTANCE = 0.45
 POSITION_NOISE = 0.25
 MAX_SPEED = 5.0
-MJX_MAX_GEOM_PAIRS = 8   # sphere-box pairs MJX collides (nearest first); module docstring
-MJX_SOLVER = (4, 10)     # MJX Newton / line-search iteration caps; module docstring
+MJX_MAX_GEOM_PAIRS = 8   # sphere-box pairs MJX collides (nearest first); <= 4 can touch
+MJX_SOLVER = (4, 10)     # MJX Newton / line-search caps; exact: C capped = its 20 / 50
 
 
 def _maze_map(maze: str):
@@ -92,13 +61,13 @@ def maze_xml(maze: str) -> tuple[str, np.ndarray, list]:
 
 
 class PointMaze(MjEnv):
-    """Functional PointMaze (see module docstring). ``info``: ``success``, ``goal`` [2]."""
+    """Functional PointMaze (docs/envs_metaworld.md). ``info``: ``success``, ``goal`` [2]."""
 
     def __init__(self, maze: str = "medium", backend: str = "mjx", *,
                  start_cell: tuple[int, int] | None = None,
                  goal_cell: tuple[int, int] | None = None):
         xml, cells, maze_map = maze_xml(maze)
-        if backend == "mjx":  # MJX-only settings, exact on this model (module docstring)
+        if backend == "mjx":  # MJX-only settings, exact on this model
             xml = with_mjx_numerics(xml, max_geom_pairs=MJX_MAX_GEOM_PAIRS)
         model = mujoco.MjModel.from_xml_string(xml)
         iterations, ls_iterations = solver_iterations_for(backend, MJX_SOLVER)

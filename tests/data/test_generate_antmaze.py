@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 
-from dcsl_jax.data.generate.antmaze import (DEFAULT_GAIT, controller_action, generate,
-                                            next_cell_table)
+from dcsl_jax.data.generate import antmaze_controller as ctrl
+from dcsl_jax.data.generate.antmaze import generate
+from dcsl_jax.data.generate.antmaze_controller import (DEFAULT_GAIT, controller_action,
+                                                       next_cell_table)
 from dcsl_jax.envs.antmaze import AntMaze, maze_walls
 
 
@@ -62,7 +64,7 @@ def test_fast_loop_matches_env_step():
     r = gen.run_episode(env, table, 0, 1, steps=60)
     rng = gen._episode_rng(0, 1)
     start, goal, _ = gen.sample_task("medium", rng)
-    gen.sample_gait(rng)
+    ctrl.sample_gait(rng)
     qpos = env.init_qpos + rng.uniform(-0.1, 0.1, 15).astype(np.float32)
     qpos[:2] = start
     qvel = (0.1 * rng.standard_normal(14)).astype(np.float32)
@@ -76,18 +78,16 @@ def test_fast_loop_matches_env_step():
 def test_controller_regression_two_cells_with_corner():
     """Bad-regression guard: with 0.2 action noise the ant follows the BFS path around a
     corner in the medium maze, (1,1) -> (2,1) -> (2,2), i.e. 4 m south then 4 m east
-    (world: +y then +x), and reaches the goal within 250 steps (it takes ~100 now)."""
-    from dcsl_jax.data.generate import antmaze as gen
-
+    (world: +y then +x), and reaches the goal within 250 steps (it takes ~100)."""
     env = AntMaze("medium", "mujoco", terminate_on_success=False)
     table = next_cell_table(maze_walls("medium"))
     goal = np.array([4.0, 4.0], np.float32)
-    points = gen.path_points("medium", table, goal, np.zeros(2, np.float32))
+    points = ctrl.path_points("medium", table, goal, np.zeros(2, np.float32))
     rng = np.random.default_rng(0)
     s = env.reset_to(np.r_[0.0, 0.0, 0.75, 1, 0, 0, 0, np.zeros(8)], np.zeros(14), goal)
     k = None
     for t in range(250):
-        target = gen.waypoint("medium", points, s.data.qpos[:2])
+        target = ctrl.waypoint("medium", points, s.data.qpos[:2])
         a, k = controller_action(DEFAULT_GAIT, s.data.qpos, s.data.qvel, t, target, k)
         a = np.clip(a + 0.2 * rng.standard_normal(8), -1, 1).astype(np.float32)
         s = env.step(s, a)
@@ -99,16 +99,14 @@ def test_controller_regression_two_cells_with_corner():
 def test_controller_and_waypoint_run_in_jnp():
     import jax.numpy as jnp
 
-    from dcsl_jax.data.generate import antmaze as gen
-
     table = next_cell_table(maze_walls("medium"))
     goal = np.array([4.0, 4.0], np.float32)
     off = np.zeros(2, np.float32)
     qpos = np.r_[0.3, 0.2, 0.75, 1, 0, 0, 0, np.zeros(8)].astype(np.float32)
     qvel = np.zeros(14, np.float32)
     for xp in (np, jnp):
-        pts = gen.path_points("medium", table, xp.asarray(goal), xp.asarray(off), xp)
-        tgt = gen.waypoint("medium", pts, xp.asarray(qpos[:2]), xp)
+        pts = ctrl.path_points("medium", table, xp.asarray(goal), xp.asarray(off), xp)
+        tgt = ctrl.waypoint("medium", pts, xp.asarray(qpos[:2]), xp)
         a, k = controller_action(DEFAULT_GAIT, xp.asarray(qpos), xp.asarray(qvel), 3, tgt, 0, xp)
         if xp is np:
             ref = (np.asarray(tgt), np.asarray(a))

@@ -281,7 +281,7 @@ def test_short_episodes_dropped_with_one_counted_warning(tmp_path):
 
 
 def test_timeouts_without_episode_ends_split_on_terminals(tmp_path):
-    # decision (issue #13, D4RL kitchen): timeouts never set -> terminals end episodes
+    # decision (D4RL kitchen files): timeouts never set -> terminals end episodes
     arrays = d4rl_arrays((20,))
     arrays["timeouts"][:] = False
     path = write_h5(tmp_path / "d.hdf5", arrays)

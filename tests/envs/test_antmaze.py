@@ -57,7 +57,7 @@ def test_proxy_walls_match_full_walls_plain_mujoco():
 
 def _drive_into_wall(env, steps, step_fn=None):
     """Push the ant toward the wall south of the R cell (wall face at y = -2)."""
-    from dcsl_jax.data.generate.antmaze import DEFAULT_GAIT, controller_action
+    from dcsl_jax.data.generate.antmaze_controller import DEFAULT_GAIT, controller_action
     step_fn = step_fn or env.step
     s = env.reset_to(np.r_[0.0, -0.5, 0.6, 1, 0, 0, 0, np.zeros(8)], np.zeros(14), np.zeros(2))
     ymin, k = 0.0, None
@@ -156,7 +156,7 @@ def test_long_random_rollout_physical_plain_mujoco():
 @pytest.mark.slow
 def test_long_random_rollout_physical_mjx():
     """float32 MJX with the solver cap, 4 envs x 1000 random-action steps in one scan:
-    no NaN, the torso never sinks through the floor (the issue's pair-only-contacts probe
+    no NaN, the torso never sinks through the floor (a probe with pair-only contacts
     fell below it by step 50) nor flies off."""
     env = AntMaze("large", "mjx")
     batch = 4

@@ -24,6 +24,7 @@ import jax.numpy as jnp  # noqa: E402
 from dcsl_jax import tasks  # noqa: E402
 from dcsl_jax.data.generate.metaworld import scripted_policy  # noqa: E402
 from dcsl_jax.envs import metaworld as mw  # noqa: E402
+from dcsl_jax.envs.metaworld_model import TASKS, build_model  # noqa: E402
 from dcsl_jax.envs.mjx_box_box import _box_box_slots  # noqa: E402
 
 warnings.filterwarnings("ignore", message=".*Constant.*")
@@ -44,7 +45,7 @@ def _reference(task, seed=0):
     return mt, mt.train_classes[task]()
 
 
-@pytest.fixture(scope="module", params=list(mw.TASKS))
+@pytest.fixture(scope="module", params=list(TASKS))
 def cpu(request):
     return mw.MetaWorld(request.param, backend="mujoco")
 
@@ -53,9 +54,9 @@ def test_model_changes():
     import mujoco
     from mujoco import mjx
 
-    pp = mw.build_model("pick-place-v3")
+    pp = build_model("pick-place-v3")
     assert pp.geom("objGeom").type == mujoco.mjtGeom.mjGEOM_BOX
-    peg = mw.build_model("peg-insert-side-v3")
+    peg = build_model("peg-insert-side-v3")
     assert peg.body("box").mocapid[0] >= 0
     for m in (pp, peg):
         mjx.put_model(m)  # loads (the original pick-place raises NotImplementedError)
@@ -192,7 +193,7 @@ def test_mjx_short_check():
     assert won == 1.0
 
 
-@pytest.mark.parametrize("task", list(mw.TASKS))
+@pytest.mark.parametrize("task", list(TASKS))
 def test_scripted_policy_port_matches_metaworld(task):
     """The jnp port used by the GPU benchmark = metaworld's numpy policy (random obs
     around the task's workspace and real episode obs)."""
@@ -341,7 +342,7 @@ def test_hand_hull_switch_limits_the_collision_hull():
         g = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and (m.geom_contype[g] | m.geom_conaffinity[g])]
         assert len(g) == 1
         return int(m.mesh_graph[m.mesh_graphadr[m.geom_dataid[g[0]]]])
-    default = mw.build_model("peg-insert-side-v3")
-    small = mw.build_model("peg-insert-side-v3", hand_hull=64)
+    default = build_model("peg-insert-side-v3")
+    small = build_model("peg-insert-side-v3", hand_hull=64)
     assert hull_vertices(default) == 883 and hull_vertices(small) == 64
     assert default.nmeshvert == small.nmeshvert        # the mesh itself is unchanged

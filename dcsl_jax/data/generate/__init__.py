@@ -1,17 +1,11 @@
 """Offline dataset generators: a name -> a seeded function that writes a D4RL-layout file.
 
-The registry is lazy on purpose: `GENERATORS` names a module and a function as strings,
-so importing this package (as every `load_dataset` call does) imports no simulator;
-gymnasium / mujoco / metaworld load only when a dataset is actually generated.
-
-A generator function has the signature
-
-    generate(*, episodes: int | None, seed: int, progress: bool, **kwargs)
-        -> (arrays in the write_d4rl layout incl. `timeouts`, metadata incl. success stats)
-
-and must be deterministic given `seed` and show a tqdm bar when `progress` is True.
-`generate(name, path, ...)` adds the generic metadata and writes the file atomically;
-`ensure_dataset(name, ...)` is the cache in front of it.
+The registry is lazy on purpose: `GENERATORS` names a module and a function as strings, so
+importing this package (as every `load_dataset` call does) imports no simulator.
+`generate(name, path, ...)` runs one and writes its file atomically with the generic
+metadata; `ensure_dataset(name, ...)` is the cache in front of it. The generator contract
+(`generate(*, episodes, seed, progress, **kwargs) -> (arrays, metadata)`, deterministic in
+`seed`): docs/data.md, "Generators".
 """
 from __future__ import annotations
 

@@ -1,43 +1,12 @@
 """Meta-World pick-place-v3 / peg-insert-side-v3 datasets of three qualities (ME, MR, RP).
 
-The paper (DCSL, "Datasets") uses Meta-World data of three qualities but publishes no
-generator; we mimic the described qualities with metaworld's own scripted policies
-(``metaworld.policies.SawyerPickPlaceV3Policy`` / ``SawyerPegInsertionSideV3Policy``) in
-metaworld's own CPU env (plain MuJoCo, the reference physics -- not our MJX stand-in):
-
-* ``me`` -- *medium-expert*, 50 episodes by default: the scripted action plus small
-  Gaussian noise N(0, 0.1²) per dimension.
-* ``mr`` -- *medium-replay*-like, 150 episodes: scripted action plus temporally
-  correlated Ornstein-Uhlenbeck noise (theta 0.15, sigma 0.15 -> stationary std ~0.28)
-  and Gaussian noise N(0, 0.1²); with probability epsilon = 0.1 per step a uniform
-  random action replaces it. Tuned on 12 episodes per task (seed 1): OU sigma 0.25 /
-  Gaussian 0.2 / epsilon 0.15 gave 6 % success on pick-place (too close to random);
-  0.1/0.1/0.1 gave 67 % on both; 0.15/0.1/0.05 gave 42 % / 67 %. The chosen middle
-  aims at "medium" (~40-60 %); measured rates are in the metadata and docs.
-* ``rp`` -- *random-to-expert with play*, 100 episodes: episode i has expertise
-  lambda_i = i / (episodes - 1) sweeping 0 -> 1 (so the dataset spans random to expert).
-  The episode is cut into segments of U{10..30} steps; each segment is "expert" (ME
-  noise) with probability lambda_i, otherwise irrelevant behaviour: with probability 0.6
-  the hand is driven (P-controller, gain 10, metaworld's ``move``) to a random target in
-  the reachable box [-0.3, 0.3] x [0.4, 0.9] x [0.05, 0.3] while the gripper toggles
-  open/closed with probability 0.1 per step; otherwise uniform random actions.
-
-Common to all: 200-step episodes (the paper's horizon; metaworld's own limit is 500),
-actions clipped to [-1, 1]; every episode gets a *fresh* task drawn from the same
-distribution metaworld's MT1 uses (object and goal/box uniform in the task's
-``_random_reset_space``, with the env's own rejection rule: pick-place needs the
-object-goal xy distance >= 0.15, peg-insert the peg-box distance >= 0.1), with the goal
-visible in the observation as in MT1 (``partially_observable=False``).
-
-Rows (D4RL layout): ``observations`` = all 39 metaworld obs dims of s_t (float32; the
-preset slices obs[:18]), ``actions`` a_t, ``rewards`` metaworld's v2 reward of that
-step, ``terminals`` all False (metaworld never terminates), ``timeouts`` True at each
-episode's last step, ``infos/goal`` (3) the goal, ``infos/success`` metaworld's per-step
-success flag after the step, ``infos/qpos`` / ``infos/qvel`` the MuJoCo state of s_t.
-
-Randomness: everything (tasks, noise, segments) comes from ``numpy.random.default_rng
-(seed)``; metaworld's env is deterministic given the task, so one seed gives identical
-arrays. Success of an episode = success at any step (metaworld's evaluation semantics).
+The paper publishes no generator; we mimic its qualities with metaworld's own scripted policies
+in metaworld's own CPU env (plain MuJoCo): ``me`` scripted + small Gaussian noise, ``mr``
+scripted + OU and Gaussian noise with epsilon-random actions, ``rp`` segments of expert or
+irrelevant behaviour with an expertise level sweeping 0 -> 1 over the episodes. 200-step
+episodes (the task table's), a fresh MT1-distributed task per episode, all randomness from
+``default_rng(seed)``. Also :func:`scripted_policy`, a jnp port of metaworld's policies for
+batched MJX episodes. Procedure and measured qualities: docs/envs_metaworld.md, "Datasets".
 """
 
 from __future__ import annotations

@@ -1,30 +1,10 @@
 """PointMaze datasets in the style of D4RL's maze2d, from gymnasium-robotics (plain MuJoCo).
 
-Procedure (D4RL `scripts/generation/generate_maze2d_datasets.py`, re-done on
-`PointMaze_Medium-v3` / `PointMaze_Large-v3`):
-
-* every episode starts in a random free cell with a goal in another random free cell
-  (the env adds its usual ±0.25-cell uniform noise to both);
-* a waypoint controller follows the BFS shortest path over the maze grid
-  (`env.unwrapped.maze.maze_map`): the waypoints are the centres of the path's cells,
-  the last one the goal itself; it moves on to the next waypoint once within
-  `waypoint_radius` of the current one (D4RL's `solve_thresh`, 0.1), and re-plans
-  from the current cell whenever the ball leaves the cells of its current path leg;
-* action = clip(kp * (waypoint - pos) - kd * vel + N(0, action_noise^2), -1, 1), with
-  D4RL's gains kp = 10, kd = 1 and noise std 0.5;
-* when the env reports success (ball within 0.45 of the goal) a new goal cell is drawn
-  (not the ball's current cell) and the episode continues, as maze2d does;
-* episodes have a fixed length, `timeouts` True at the last step, `terminals` all False
-  (the task is continuing: reaching a goal ends nothing).
-
-Rows: observations = the env's 4-dim `observation` (qpos xy + qvel xy) of s_t,
-actions = a_t, rewards = the env's own sparse reward for that step (1 within 0.45 of
-the goal in effect), infos/goal = that goal's xy, infos/qpos / infos/qvel = the MuJoCo
-state of s_t (float64, enough to reset the simulator exactly).
-
-Randomness: cells and action noise come from numpy's default_rng(seed), the env's goal
-and start noise from the env's own generator seeded with the same seed on the first
-reset; MuJoCo is deterministic, so one seed gives identical arrays.
+D4RL's `generate_maze2d_datasets.py` re-done on `PointMaze_Medium-v3` / `PointMaze_Large-v3`:
+a BFS waypoint controller with D4RL's PD gains and action noise drives the ball between random
+free cells, drawing a new goal at each success; fixed-length episodes (the generator's own 500
+steps by default), `timeouts` at the last step, `terminals` False. Seeded: one seed gives
+identical arrays. Procedure and measurements: docs/data.md, "pointmaze".
 """
 from __future__ import annotations
 
@@ -236,7 +216,7 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     """A seeded maze2d-style PointMaze dataset: (arrays in D4RL layout, metadata).
 
     `episodes` None means DEFAULT_EPISODES (200 x 500 steps = 100k transitions, which
-    generates in a few seconds on one CPU core). See the module docstring.
+    generates in a few seconds on one CPU core). Procedure: docs/data.md.
     """
     from tqdm.auto import tqdm
     episodes = DEFAULT_EPISODES if episodes is None else int(episodes)
