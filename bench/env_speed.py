@@ -6,8 +6,8 @@ CPU smoke run:           python bench/env_speed.py --quick
 AntMaze wall designs:    --antmaze-variants "none;quadrant,all;quadrant,torso_ankles;full,all;quadrant,all,100,50"
   (walls,wall_colliders[,solver_iterations,ls_iterations[,max_contacts]]; empty = the MJX
   defaults of dcsl_jax.envs.antmaze: MJX_SOLVER, MJX_MAX_CONTACTS; "quadrant,all,100,50,0" =
-  D4RL's solver settings and every contact slot, the 2026-12-13 design); "none" is the
-  open-floor ant, the wall-free reference of the issue's 80 % goal.
+  D4RL's solver settings and every contact slot, the design before the MJX caps); "none" is
+  the open-floor ant, the wall-free reference of the speed goal (docs/envs_antmaze.md).
 Compile time is split into trace+lower and XLA compile (``jit(f).lower(...).compile()``).
 Envs whose module is missing are skipped (reported). Prints a table; writes JSON to
 $OUT/env_speed[_<tag>].json if $OUT is set, else bench/results/.
@@ -85,7 +85,7 @@ class _MakeGym:
 
     def __call__(self):
         from dcsl_jax.envs import make_env
-        from dcsl_jax.envs.core import GymnasiumEnv
+        from dcsl_jax.envs.gym import GymnasiumEnv
         return GymnasiumEnv(lambda: make_env(self.name, backend="mujoco", **self.kwargs))
 
 
@@ -139,7 +139,8 @@ def main():
                     help="skip remaining MJX measurements once this much time has passed")
     args = ap.parse_args()
     import jax
-    from dcsl_jax.envs import ENVS, make_env
+    from dcsl_jax.envs import make_env
+    from dcsl_jax.tasks import ENVS
     if args.stock_rk4:
         from dcsl_jax.envs import mjx_fixes
         mjx_fixes._INSTALLED["rolled_rk4"] = True  # pretend installed: MJX stays stock
@@ -161,7 +162,7 @@ def main():
     def save():  # after every measurement: a run cut off by a time limit keeps its rows
         path.write_text(json.dumps(results, indent=2))
     for name in args.envs.split(","):
-        module = ENVS[name][0]
+        module = ENVS[name].module
         try:
             importlib.import_module(module)
         except ImportError as e:

@@ -20,8 +20,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def _make():
     from dcsl_jax.envs import make_env
-    from dcsl_jax.envs.core import EpisodeWrapper, GymnasiumEnv
-    return GymnasiumEnv(lambda: EpisodeWrapper(make_env("kitchen", "mujoco"), 280))
+    from dcsl_jax.envs.gym import GymnasiumEnv
+    from dcsl_jax.envs.wrappers import EpisodeWrapper
+    from dcsl_jax.tasks import ENVS
+    return GymnasiumEnv(lambda: EpisodeWrapper(make_env("kitchen", "mujoco"),
+                                               ENVS["kitchen"].episode_length))
 
 
 def single(steps: int) -> float:

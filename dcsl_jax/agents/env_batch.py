@@ -17,8 +17,9 @@ import jax
 import numpy as np
 
 from dcsl_jax.envs import make_env
-from dcsl_jax.envs.core import (Env, EpisodeWrapper, LoopWrapper, SuccessTermination,
-                                VmapWrapper, _index as index_state, _stack as stack_states)
+from dcsl_jax.envs.core import Env
+from dcsl_jax.envs.wrappers import (EpisodeWrapper, LoopWrapper, SuccessTermination,
+                                    VmapWrapper, index_state, stack_states)
 from dcsl_jax.tasks import ENVS, get_task
 
 

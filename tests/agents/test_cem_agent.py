@@ -12,7 +12,7 @@ from dcsl_jax.agents.cem import CEMConfig
 from dcsl_jax.agents.config import AGENTS, DownstreamConfig
 from dcsl_jax.agents.train import dcfg_envs, make_train
 from dcsl_jax.agents.skill_model import SkillModelConfig
-from dcsl_jax.envs.core import Env, EpisodeWrapper, State, SuccessTermination
+from dcsl_jax.envs import Env, EpisodeWrapper, State, SuccessTermination
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import tiny_config

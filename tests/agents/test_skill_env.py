@@ -7,7 +7,7 @@ from flax import struct
 
 from dcsl_jax.agents import skill_env as se
 from dcsl_jax.agents.env_batch import HostBatch, task_envs
-from dcsl_jax.envs.core import EpisodeWrapper, SuccessTermination
+from dcsl_jax.envs.wrappers import EpisodeWrapper, SuccessTermination
 from dcsl_jax.envs.pointmaze import PointMaze
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.extraction.skillset import SkillSet

@@ -21,10 +21,14 @@ pytest.importorskip("metaworld")
 jax = pytest.importorskip("jax")
 import jax.numpy as jnp  # noqa: E402
 
+from dcsl_jax import tasks  # noqa: E402
+from dcsl_jax.data.generate.metaworld import scripted_policy  # noqa: E402
 from dcsl_jax.envs import metaworld as mw  # noqa: E402
+from dcsl_jax.envs.metaworld_model import TASKS, build_model  # noqa: E402
 from dcsl_jax.envs.mjx_box_box import _box_box_slots  # noqa: E402
 
 warnings.filterwarnings("ignore", message=".*Constant.*")
+EPISODE_LENGTH = tasks.ENVS["pickplace"].episode_length   # both tasks: 200, the paper's data
 
 
 def _policy(task):
@@ -41,7 +45,7 @@ def _reference(task, seed=0):
     return mt, mt.train_classes[task]()
 
 
-@pytest.fixture(scope="module", params=list(mw.TASKS))
+@pytest.fixture(scope="module", params=list(TASKS))
 def cpu(request):
     return mw.MetaWorld(request.param, backend="mujoco")
 
@@ -50,9 +54,9 @@ def test_model_changes():
     import mujoco
     from mujoco import mjx
 
-    pp = mw.build_model("pick-place-v3")
+    pp = build_model("pick-place-v3")
     assert pp.geom("objGeom").type == mujoco.mjtGeom.mjGEOM_BOX
-    peg = mw.build_model("peg-insert-side-v3")
+    peg = build_model("peg-insert-side-v3")
     assert peg.body("box").mocapid[0] >= 0
     for m in (pp, peg):
         mjx.put_model(m)  # loads (the original pick-place raises NotImplementedError)
@@ -93,7 +97,7 @@ def _success_rate_ours(env, policy, rand_vecs):
     wins = []
     for rv in rand_vecs:
         s, won = env.reset_to_task(rv), 0.0
-        for _ in range(mw.EPISODE_LENGTH):
+        for _ in range(EPISODE_LENGTH):
             s = env.step(s, policy.get_action(np.asarray(s.obs, np.float64)))
             won = max(won, float(s.info["success"]))
         wins.append(won)
@@ -107,7 +111,7 @@ def _success_rate_metaworld(task, n):
         ref.set_task(t)
         o, _ = ref.reset()
         won = 0.0
-        for _ in range(mw.EPISODE_LENGTH):
+        for _ in range(EPISODE_LENGTH):
             o, _, _, _, info = ref.step(pol.get_action(o))
             won = max(won, info["success"])
         wins.append(won)
@@ -124,7 +128,7 @@ def test_scripted_policy_success_close_to_metaworld(cpu):
 
 
 def _noisy_scripted_obs(env, rand_vec, noise, seed, steps=200):
-    policy, rng = mw.scripted_policy(env.task, xp=np), np.random.default_rng(seed)
+    policy, rng = scripted_policy(env.task, xp=np), np.random.default_rng(seed)
     s, obs = env.reset_to_task(rand_vec), []
     for _ in range(steps):
         a = np.clip(policy(np.asarray(s.obs, np.float64)) + noise * rng.normal(size=4), -1, 1)
@@ -176,7 +180,7 @@ def test_mjx_short_check():
     s_m = jax.jit(mj.reset_to_task)(jnp.asarray(mj.rand_vecs[1]))
     s_c = cpu.reset_to_task(cpu.rand_vecs[1])
     won = 0.0
-    for t in range(mw.EPISODE_LENGTH):
+    for t in range(EPISODE_LENGTH):
         a = pol.get_action(np.asarray(s_m.obs, np.float64))
         s_m = step(s_m, jnp.asarray(a, jnp.float32))
         if t < 10:
@@ -189,13 +193,13 @@ def test_mjx_short_check():
     assert won == 1.0
 
 
-@pytest.mark.parametrize("task", list(mw.TASKS))
+@pytest.mark.parametrize("task", list(TASKS))
 def test_scripted_policy_port_matches_metaworld(task):
     """The jnp port used by the GPU benchmark = metaworld's numpy policy (random obs
     around the task's workspace and real episode obs)."""
     pol = _policy(task)
-    port = jax.jit(mw.scripted_policy(task))
-    port_np = mw.scripted_policy(task, xp=np)
+    port = jax.jit(scripted_policy(task))
+    port_np = scripted_policy(task, xp=np)
     mt, ref = _reference(task)
     ref.set_task(mt.train_tasks[2])
     o, _ = ref.reset()
@@ -212,14 +216,14 @@ def test_scripted_policy_port_matches_metaworld(task):
 
 
 def test_registry_make_and_episode_wrapper():
-    from dcsl_jax.envs import EPISODE_LENGTHS, EpisodeWrapper, make_env
+    from dcsl_jax.envs import EpisodeWrapper, make_env
 
     env = make_env("peginsert", backend="mujoco")
     assert env.task == "peg-insert-side-v3" and env.observation_size == 39
-    assert EPISODE_LENGTHS["peginsert"] == mw.EPISODE_LENGTH == 200
-    wrapped = EpisodeWrapper(env, mw.EPISODE_LENGTH)
+    assert tasks.ENVS["peginsert"].episode_length == EPISODE_LENGTH == 200
+    wrapped = EpisodeWrapper(env, EPISODE_LENGTH)
     s = wrapped.reset(jax.random.PRNGKey(0))
-    for _ in range(mw.EPISODE_LENGTH):
+    for _ in range(EPISODE_LENGTH):
         s = wrapped.step(s, np.zeros(4, np.float32))
     assert float(s.done) == 1.0 and float(s.info["truncation"]) == 1.0
 
@@ -318,11 +322,11 @@ def test_mjx_peg_insert_scripted_succeeds():
     within 200 steps as in metaworld (step 94 there; 92 measured here). Failed before the
     mocap-children fix (hole left at the default pose) -- one CPU compile (~2-3 min)."""
     env = mw.MetaWorld("peg-insert-side-v3", backend="mjx")
-    pol = mw.scripted_policy(env.task)
+    pol = scripted_policy(env.task)
     step = jax.jit(lambda s: env.step(s, pol(s.obs)))
     s = jax.jit(env.reset_to_task)(jnp.asarray(env.rand_vecs[0], jnp.float32))
     won = 0.0
-    for _ in range(mw.EPISODE_LENGTH):
+    for _ in range(EPISODE_LENGTH):
         s = step(s)
         won = max(won, float(s.info["success"]))
         if won:
@@ -338,7 +342,7 @@ def test_hand_hull_switch_limits_the_collision_hull():
         g = [g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH and (m.geom_contype[g] | m.geom_conaffinity[g])]
         assert len(g) == 1
         return int(m.mesh_graph[m.mesh_graphadr[m.geom_dataid[g[0]]]])
-    default = mw.build_model("peg-insert-side-v3")
-    small = mw.build_model("peg-insert-side-v3", hand_hull=64)
+    default = build_model("peg-insert-side-v3")
+    small = build_model("peg-insert-side-v3", hand_hull=64)
     assert hull_vertices(default) == 883 and hull_vertices(small) == 64
     assert default.nmeshvert == small.nmeshvert        # the mesh itself is unchanged

@@ -1,43 +1,12 @@
 """Meta-World pick-place-v3 / peg-insert-side-v3 datasets of three qualities (ME, MR, RP).
 
-The paper (DCSL, "Datasets") uses Meta-World data of three qualities but publishes no
-generator; we mimic the described qualities with metaworld's own scripted policies
-(``metaworld.policies.SawyerPickPlaceV3Policy`` / ``SawyerPegInsertionSideV3Policy``) in
-metaworld's own CPU env (plain MuJoCo, the reference physics -- not our MJX stand-in):
-
-* ``me`` -- *medium-expert*, 50 episodes by default: the scripted action plus small
-  Gaussian noise N(0, 0.1²) per dimension.
-* ``mr`` -- *medium-replay*-like, 150 episodes: scripted action plus temporally
-  correlated Ornstein-Uhlenbeck noise (theta 0.15, sigma 0.15 -> stationary std ~0.28)
-  and Gaussian noise N(0, 0.1²); with probability epsilon = 0.1 per step a uniform
-  random action replaces it. Tuned on 12 episodes per task (seed 1): OU sigma 0.25 /
-  Gaussian 0.2 / epsilon 0.15 gave 6 % success on pick-place (too close to random);
-  0.1/0.1/0.1 gave 67 % on both; 0.15/0.1/0.05 gave 42 % / 67 %. The chosen middle
-  aims at "medium" (~40-60 %); measured rates are in the metadata and docs.
-* ``rp`` -- *random-to-expert with play*, 100 episodes: episode i has expertise
-  lambda_i = i / (episodes - 1) sweeping 0 -> 1 (so the dataset spans random to expert).
-  The episode is cut into segments of U{10..30} steps; each segment is "expert" (ME
-  noise) with probability lambda_i, otherwise irrelevant behaviour: with probability 0.6
-  the hand is driven (P-controller, gain 10, metaworld's ``move``) to a random target in
-  the reachable box [-0.3, 0.3] x [0.4, 0.9] x [0.05, 0.3] while the gripper toggles
-  open/closed with probability 0.1 per step; otherwise uniform random actions.
-
-Common to all: 200-step episodes (the paper's horizon; metaworld's own limit is 500),
-actions clipped to [-1, 1]; every episode gets a *fresh* task drawn from the same
-distribution metaworld's MT1 uses (object and goal/box uniform in the task's
-``_random_reset_space``, with the env's own rejection rule: pick-place needs the
-object-goal xy distance >= 0.15, peg-insert the peg-box distance >= 0.1), with the goal
-visible in the observation as in MT1 (``partially_observable=False``).
-
-Rows (D4RL layout): ``observations`` = all 39 metaworld obs dims of s_t (float32; the
-preset slices obs[:18]), ``actions`` a_t, ``rewards`` metaworld's v2 reward of that
-step, ``terminals`` all False (metaworld never terminates), ``timeouts`` True at each
-episode's last step, ``infos/goal`` (3) the goal, ``infos/success`` metaworld's per-step
-success flag after the step, ``infos/qpos`` / ``infos/qvel`` the MuJoCo state of s_t.
-
-Randomness: everything (tasks, noise, segments) comes from ``numpy.random.default_rng
-(seed)``; metaworld's env is deterministic given the task, so one seed gives identical
-arrays. Success of an episode = success at any step (metaworld's evaluation semantics).
+The paper publishes no generator; we mimic its qualities with metaworld's own scripted policies
+in metaworld's own CPU env (plain MuJoCo): ``me`` scripted + small Gaussian noise, ``mr``
+scripted + OU and Gaussian noise with epsilon-random actions, ``rp`` segments of expert or
+irrelevant behaviour with an expertise level sweeping 0 -> 1 over the episodes. 200-step
+episodes (the task table's), a fresh MT1-distributed task per episode, all randomness from
+``default_rng(seed)``. Also :func:`scripted_policy`, a jnp port of metaworld's policies for
+batched MJX episodes. Procedure and measured qualities: docs/envs_metaworld.md, "Datasets".
 """
 
 from __future__ import annotations
@@ -46,10 +15,12 @@ import pickle
 import time
 import warnings
 
+import jax.numpy as jnp
 import numpy as np
 
+from dcsl_jax.tasks import ENVS
+
 VERSION = 1
-EPISODE_LENGTH = 200
 DEFAULT_EPISODES = {"me": 50, "mr": 150, "rp": 100}
 QUALITIES = tuple(DEFAULT_EPISODES)
 TASKS = ("pick-place-v3", "peg-insert-side-v3")
@@ -61,6 +32,12 @@ RP_SEGMENT = (10, 30)
 RP_TARGET_PROB, RP_TOGGLE_PROB, RP_GAIN = 0.6, 0.1, 10.0
 RP_TARGET_LOW = np.array([-0.3, 0.4, 0.05])
 RP_TARGET_HIGH = np.array([0.3, 0.9, 0.3])
+
+
+def env_episode_length(task: str) -> int:
+    """The paper's 200-step horizon: the task table's episode length of ``task``'s env
+    (metaworld's own limit is 500)."""
+    return next(e.episode_length for e in ENVS.values() if e.kwargs.get("task") == task)
 
 
 def _policy(task: str):
@@ -162,10 +139,47 @@ BEHAVIOURS = {"me": lambda: ExpertNoise(ME_NOISE), "mr": MediumReplay,
               "rp": RandomToExpertPlay}
 
 
+# --------------------------------------------------------------------------- jnp port
+def scripted_policy(task: str, xp=jnp):
+    """A pure ``obs -> action`` port of metaworld's scripted policy for ``task``.
+
+    ``SawyerPickPlaceV3Policy`` / ``SawyerPegInsertionSideV3Policy`` line by line (same
+    branches, gains 10 / 25, no clipping -- the env clips), in ``xp`` (jnp: jit/vmap-able,
+    for batched MJX episodes of our env, bench/metaworld_policy_success.py; numpy also
+    works). The datasets above use metaworld's own policy objects. Tested against them.
+    """
+    def pick_place(obs):
+        hand, gap, puck, goal = obs[:3], obs[3], obs[4:7], obs[-3:]
+        target_puck = puck + xp.asarray([-0.005, 0.0, 0.0])
+        far_xy = xp.linalg.norm(hand[:2] - target_puck[:2]) > 0.02
+        above = (xp.abs(hand[2] - target_puck[2]) > 0.05) & (target_puck[-1] < 0.04)
+        desired = xp.where(far_xy, target_puck + xp.asarray([0.0, 0.0, 0.1]),
+                           xp.where(above, target_puck + xp.asarray([0.0, 0.0, 0.03]),
+                                    xp.where(gap > 0.73, hand, goal)))
+        grab = xp.where(xp.linalg.norm(hand - puck) < 0.07, 1.0, 0.0)
+        return xp.concatenate([10.0 * (desired - hand), xp.reshape(grab, (1,))])
+
+    def peg_insert(obs):
+        hand, peg, goal = obs[:3], obs[4:7], obs[-3:]
+        hole = xp.stack([xp.asarray(-0.35, obs.dtype), goal[1], xp.asarray(0.16, obs.dtype)])
+        far_xy = xp.linalg.norm(hand[:2] - peg[:2]) > 0.04
+        far_z = xp.abs(hand[2] - peg[2]) > 0.025
+        unaligned = xp.linalg.norm(peg[1:] - hole[1:]) > 0.03
+        desired = xp.where(far_xy, peg + xp.asarray([0.0, 0.0, 0.3]),
+                           xp.where(far_z, peg,
+                                    xp.where(unaligned, hole + xp.asarray([0.4, 0.0, 0.0]),
+                                             hole)))
+        release = far_xy | (xp.abs(hand[2] - peg[2]) > 0.15)
+        grab = xp.where(release, -1.0, 0.6)
+        return xp.concatenate([25.0 * (desired - hand), xp.reshape(grab, (1,))])
+
+    return {"pick-place-v3": pick_place, "peg-insert-side-v3": peg_insert}[task]
+
+
 # --------------------------------------------------------------------------- rollout
-def run_episode(env, policy, behaviour, task, rng, episode_index, episodes,
-                length=EPISODE_LENGTH):
+def run_episode(env, policy, behaviour, task, rng, episode_index, episodes, length=None):
     """One episode -> dict of per-step arrays (obs of s_t, a_t, r_t, success, goal)."""
+    length = env_episode_length(task) if length is None else int(length)
     set_task(env, task, sample_rand_vec(env, task, rng))
     behaviour.reset(rng, episode_index, episodes)
     obs, _ = env.reset()
@@ -201,7 +215,7 @@ def episode_stats(success_rows: np.ndarray, returns: np.ndarray) -> dict:
 
 def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = True,
              task: str = "pick-place-v3", quality: str = "me",
-             episode_length: int = EPISODE_LENGTH) -> tuple[dict[str, np.ndarray], dict]:
+             episode_length: int | None = None) -> tuple[dict[str, np.ndarray], dict]:
     """A seeded Meta-World dataset of ``quality`` for ``task``: (D4RL arrays, metadata).
 
     ``episodes`` None means the quality's default (ME 50, MR 150, RP 100).
@@ -213,6 +227,7 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     if quality not in QUALITIES:
         raise ValueError(f"quality must be one of {QUALITIES}, got {quality!r}")
     episodes = DEFAULT_EPISODES[quality] if episodes is None else int(episodes)
+    episode_length = env_episode_length(task) if episode_length is None else int(episode_length)
     if episodes < 1 or episode_length < 2:
         raise ValueError("need episodes >= 1 and episode_length >= 2")
     rng = np.random.default_rng(seed)
@@ -262,4 +277,5 @@ def _behaviour_params(quality: str) -> dict:
 
 
 __all__ = ["generate", "run_episode", "sample_rand_vec", "set_task", "episode_stats",
-           "DEFAULT_EPISODES", "EPISODE_LENGTH", "VERSION"]
+           "scripted_policy",
+           "env_episode_length", "DEFAULT_EPISODES", "VERSION"]
