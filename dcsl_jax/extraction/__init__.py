@@ -1,0 +1,1 @@
+"""Offline skill extraction: one folder per method (dcsl/), the runner Stage, SkillSet."""
