@@ -1,33 +1,10 @@
 """The frozen skills of a finished extraction, as one pytree the downstream agents use.
 
-`SkillSet` holds the extraction's parameters and answers what skill execution needs
-(paper section 4.3, appendix B.2):
-
-  prior(s)        p(z | s): the learned skill prior, pre-tanh (mean, log_std)
-  act(s, z)       pi(a | s, z): the closed-loop skill decoder's action
-  target(s0, z)   s_hat = O(T(E(s0), z)): the state where the skill is predicted to end
-  reached(s_hat, s)  ||s_hat[dims] - s[dims]||_2 < threshold on the preset's termination
-                  dims (appendix C.1: antmaze 11 named dims / 0.5, kitchen obs[:18] / 0.1,
-                  pick-place hand xyz + gripper / 0.02)
-
-Decisions the paper leaves open:
-  * The decoder acts with its MEAN action (deterministic closed-loop execution, as SPiRL's
-    and SkiMo's executed skills); `decoder="sample"` draws from the Gaussian instead.
-    Actions are clipped to the env's [-1, 1] box.
-  * The skills see `observe(env_obs)` = env_obs[:obs_dim] (the preset's obs_slice: pick-place
-    keeps 18 of metaworld's 39 dims, kitchen 30), the layout they were trained on.
-  * Observation normalisation: `obs_shift` / `obs_scale` (None = identity) map raw states
-    to the model's inputs, and `target` maps O's output back to raw units, so the
-    termination threshold stays in the units the paper states. They are the extraction's
-    dataset mean / floored std when it ran with cfg.obs_norm (data/normalize.py; the
-    TrainState's `obs_norm`, saved in the checkpoint as {"mean", "std"}), else None.
-  * With cfg.bc_loss="mse" the decoder's log-std was never trained (only its mean), so
-    `decoder="sample"` is refused for such skills.
-
-Built from an extraction run directory (`SkillSet.load(run_dir)`, Orbax, no dataset
-needed; one seed of a sweep: `SkillSet.load(run_dir, seed=s)` or
-`SkillSet.load(run_dir / "seed_<s>")`) or from a TrainState in memory
-(`SkillSet.from_state(cfg, state)`).
+`SkillSet` holds the extraction's parameters and answers what skill execution needs (paper
+section 4.3, appendix B.2): the prior p(z | s), the closed-loop decoder's action, the
+predicted target state O(T(E(s0), z)) and whether it is reached. Built from an extraction
+run directory (`SkillSet.load`, Orbax, no dataset needed) or from a TrainState in memory
+(`SkillSet.from_state`). Each reading the paper leaves open is in the method that makes it.
 """
 from __future__ import annotations
 
@@ -45,6 +22,10 @@ from dcsl_jax.extraction.dcsl.model import apply
 
 
 class SkillSet(struct.PyTreeNode):
+    """The extraction's params, its Config (static) and the decoder mode. `obs_shift` /
+    `obs_scale` (None = identity) map raw states to the model's inputs: the extraction's
+    dataset mean / floored std when it ran with cfg.obs_norm (data/normalize.py; the
+    TrainState's `obs_norm`, saved in the checkpoint as {"mean", "std"}), else None."""
     params: dict
     obs_shift: Optional[jax.Array] = None
     obs_scale: Optional[jax.Array] = None
@@ -120,7 +101,9 @@ class SkillSet(struct.PyTreeNode):
 
     # ---- observation layout
     def observe(self, env_obs: jax.Array) -> jax.Array:
-        """The skills' view of an env observation: its first obs_dim dims."""
+        """The skills' view of an env observation: its first obs_dim dims (the preset's
+        obs_slice: pick-place keeps 18 of metaworld's 39 dims, kitchen 30), the layout
+        they were trained on."""
         return env_obs[..., : self.cfg.obs_dim]
 
     @property
@@ -142,6 +125,9 @@ class SkillSet(struct.PyTreeNode):
         return apply(self.cfg, self.params, "skill_prior", self._in(obs))
 
     def act(self, obs, z, rng: Optional[jax.Array] = None):
+        """pi(a | s, z): the decoder's MEAN action (deterministic closed-loop execution, as
+        SPiRL's and SkiMo's executed skills); `decoder="sample"` draws from its Gaussian
+        (with `rng`). Actions are clipped to the env's [-1, 1] box."""
         mean, log_std = apply(self.cfg, self.params, "skill_decoder",
                               self._in(obs), z)
         if self.decoder == "sample":
@@ -149,7 +135,9 @@ class SkillSet(struct.PyTreeNode):
         return jnp.clip(mean, -1.0, 1.0)
 
     def target(self, obs, z):
-        """s_hat = O(T(E(s0), z)) in raw observation units."""
+        """s_hat = O(T(E(s0), z)) in raw observation units: O's output is mapped back
+        through the extraction's normalisation, so the termination threshold stays in the
+        units the paper states."""
         h = apply(self.cfg, self.params, "state_encoder", self._in(obs))
         h_next = apply(self.cfg, self.params, "target_predictor", h, z)
         return self._out(apply(self.cfg, self.params, "obs_decoder", h_next))
@@ -159,11 +147,16 @@ class SkillSet(struct.PyTreeNode):
         return jnp.linalg.norm(s_hat[..., dims] - obs[..., dims], axis=-1)
 
     def reached(self, s_hat, obs):
-        """Whether the skill's predicted target state is reached (appendix C.1)."""
+        """Whether the skill's predicted target state is reached (appendix C.1):
+        ||s_hat[dims] - s[dims]||_2 < threshold on the preset's termination dims
+        (antmaze 11 named dims / 0.5, kitchen obs[:18] / 0.1, pick-place hand xyz +
+        gripper / 0.02; tasks.py)."""
         return self.distance(s_hat, obs) < self.cfg.termination_threshold
 
 
 def _check_decoder(decoder: str, cfg: Config) -> str:
+    """With cfg.bc_loss="mse" the decoder's log-std gets no gradient (only its mean is
+    trained), so `decoder="sample"` is refused for such skills."""
     if decoder not in ("mean", "sample"):
         raise ValueError(f"decoder must be 'mean' or 'sample', got {decoder!r}")
     if decoder == "sample" and cfg.bc_loss == "mse":

@@ -48,10 +48,10 @@ def sweep_json(cfg: Config, seeds: int, devices) -> str:
 
 
 def read_run_config(text: str) -> dict:
-    """A saved config.json as the current Config writes it, for the resume check: fields added
-    since take their defaults (every switch's default is the behaviour before it existed),
+    """A saved config.json as the current Config writes it, for the resume check: fields the
+    file lacks take their defaults (every switch's default is the behaviour without it),
     renamed ones are mapped (Config.from_json), a sweep's `seeds` / `devices` kept. So a
-    run directory written before a new switch resumes instead of being refused."""
+    run directory whose config.json lacks a switch resumes instead of being refused."""
     raw = json.loads(text)
     return {**{k: raw[k] for k in ("seeds", "devices") if k in raw},
             **json.loads(Config.from_json(text).to_json())}

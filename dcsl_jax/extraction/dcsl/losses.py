@@ -1,46 +1,11 @@
 """DCSL's losses as pure functions `(params, batch, rng, cfg) -> (loss, metrics)`.
 
-  L_embedding   = lambda_BC * (-log pi(a | s, z))  over the window (masked by H_t)
-                + beta      * KL(q(z|key states) || tanh N(0, I))
-                + lambda_SP * KL(sg(q) || p(z | s_t))                      (eq. 2)
-  L_contrastive = lambda_CL * [ -log sigma(f(s_t, z, s_{t+b}))
-                                - mean_{j != i} log(1 - sigma(f(s_t, z, s^-_j))) ]  (eq. 4)
-  L_target      = lambda_RE * ||s_t - O(E(s_t))||^2
-                + lambda_ST * ||T(E(s_t), z) - E(s_{t+H_t})||^2              (eq. 5)
-  L_total       = L_embedding + L_contrastive + L_target                    (eq. 6)
+  L_total = L_embedding (eq. 2) + L_contrastive (eq. 4) + L_target (eq. 5)     (eq. 6)
 
-Decisions the paper leaves open:
-  * z is one reparameterised sample z = tanh(mu + sigma * eps) per window, shared by all
-    three losses (the paper's E_q[...]); gradients of every term reach q through it.
-  * BC covers every step t..t+H_t-1 of the window (cfg.bc_scope="window"), averaged per
-    window then over the batch; "key_states" uses only the K key states' actions.
-  * KL terms of tanh-Gaussians are the closed-form KL of the pre-tanh Gaussians (tanh is a
-    bijection, KL is invariant under it). The skill prior is fitted to sg(q) (eq. 2).
-  * Negatives (eq. 3) are in-batch: for window i, the positive states s_{t_j+b_j} of the
-    other windows j != i, i.e. states of other skills' trajectories. With
-    cfg.episode_negatives = M > 0, also M states of window i's own episode past its end
-    (data.dataset.episode_negative_index); the negative term is the mean over all valid
-    negatives of the row (B - 1 in-batch + the unmasked episode ones).
-  * The logit is f / cfg.nce_temperature (1 = the paper's f); cfg.similarity = "cosine"
-    uses unit-length phi and psi (f in [-1, 1], the logit in [-1/tau, 1/tau]). Relabel
-    compares the same logit with eps (relabel.py), so eps is a log-odds threshold.
-  * ||.||^2 is the squared L2 norm summed over dimensions, averaged over the batch.
-  * BC is the decoder's Gaussian NLL (cfg.bc_loss="nll", the paper's log pi), with a learned
-    state-dependent sigma: the mean's gradient scales with 1/sigma^2 (up to e^10 at
-    log sigma = -5). cfg.bc_loss="mse" is SkiMo's behaviour cloning instead: the squared
-    error of the decoder's MEAN action, averaged over action dims (clvrai/skimo
-    skimo_agent.py `_pretrain`: nn.MSELoss(...).mean() of actor.act(deterministic=True),
-    weighted by scalars.ll_actor = 2 in config/skimo_maze.yaml -- our lambda_BC = 2),
-    masked over the window exactly as the NLL. The decoder's log-std then gets no gradient.
-  * L_target's target E(s_{t+H}) (cfg.target_encoder): "online" (default) is the trained E
-    with its gradient, as the paper writes it (no sg); "stop_grad" the same values without
-    gradient; "ema" an exponential moving average of E's parameters without gradient, as
-    SkiMo's consistency loss (skimo_agent.py `_pretrain`: `model_target.encoder` under
-    no_grad, soft-copied with tau 0.99 every 2 updates, config/algo/skimo.yaml). The
-    latent error is summed over the state_latent dims (cfg.target_reduction="sum", the
-    paper's ||.||^2) or averaged ("mean", SkiMo's `mse(...).mean(dim=1)`). With a summed,
-    gradient-carrying target E can lower the loss by shrinking its outputs; the metric
-    `latent_norm` (mean ||E(s_t)||_2) shows it in metrics.csv.
+with one skill sample z ~ q per window shared by the three (`total_loss`). Each term's
+formula and the readings the paper leaves open (BC scope and loss, negatives, the NCE
+logit, L_target's target encoder and reduction) are in its `*_terms` docstring; the
+derivations and SkiMo's code behind the switches: docs/extraction.md.
 """
 from __future__ import annotations
 
@@ -62,6 +27,8 @@ class Skill(NamedTuple):
 
 
 def encode_skill(params, batch: SkillBatch, rng: jax.Array, cfg) -> Skill:
+    """One reparameterised sample z = tanh(mu + sigma * eps) per window: the paper's E_q[...],
+    shared by all three losses, so the gradients of every term reach q through it."""
     mean, log_std = apply(cfg, params, "skill_encoder", batch.key_states)
     eps = jax.random.normal(rng, mean.shape)
     return Skill(mean, log_std, jnp.tanh(mean + jnp.exp(log_std) * eps))
@@ -75,6 +42,20 @@ def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
 
 # ---------------------------------------------------------------- L_embedding
 def embedding_terms(params, batch: SkillBatch, skill: Skill, cfg):
+    """L_embedding = lambda_BC * (-log pi(a | s, z))  over the window (masked by H_t)
+                   + beta      * KL(q(z|key states) || tanh N(0, I))
+                   + lambda_SP * KL(sg(q) || p(z | s_t))                          (eq. 2)
+
+    BC covers every step t..t+H_t-1 of the window (cfg.bc_scope="window"), averaged per
+    window then over the batch; "key_states" uses only the K key states' actions. BC is
+    the decoder's Gaussian NLL with a learned state-dependent sigma (cfg.bc_loss="nll", the
+    paper's log pi), or SkiMo's behaviour cloning ("mse": the squared error of the
+    decoder's MEAN action, averaged over action dims, masked over the window as the NLL;
+    clvrai/skimo skimo_agent.py `_pretrain`, weight scalars.ll_actor = 2 in
+    config/skimo_maze.yaml = our lambda_BC); the decoder's log-std then gets no gradient.
+    The KL terms of tanh-Gaussians are the closed-form KL of the pre-tanh Gaussians (tanh
+    is a bijection, KL is invariant under it); the skill prior is fitted to sg(q).
+    """
     if cfg.bc_scope == "window":
         obs, act, mask = batch.window_obs, batch.window_actions, batch.window_mask
     else:
@@ -151,6 +132,18 @@ def nce_binary_loss(logits: jax.Array, extra: jax.Array | None = None,
 
 
 def contrastive_terms(params, batch: SkillBatch, skill: Skill, cfg):
+    """L_contrastive = lambda_CL * [ -log sigma(f(s_t, z, s_{t+b}))
+                                     - mean_{j != i} log(1 - sigma(f(s_t, z, s^-_j))) ]  (eq. 4)
+
+    Negatives (eq. 3) are in-batch: for window i, the positive states s_{t_j+b_j} of the
+    other windows j != i, i.e. states of other skills' trajectories. With
+    cfg.episode_negatives = M > 0, also M states of window i's own episode past its end
+    (data.dataset.episode_negative_index); the negative term is the mean over all valid
+    negatives of the row (B - 1 in-batch + the unmasked episode ones). The logit is
+    f / cfg.nce_temperature (1 = the paper's f); cfg.similarity = "cosine" uses unit-length
+    phi and psi (f in [-1, 1], the logit in [-1/tau, 1/tau]). Relabel compares the same
+    logit with eps (relabel.py), so eps is a log-odds threshold.
+    """
     logits = contrastive_logits(params, batch, skill, cfg)
     eye = jnp.eye(logits.shape[0], dtype=bool)
     metrics = {"sim_positive": jnp.mean(jnp.diagonal(logits)),
@@ -182,9 +175,19 @@ def state_encoder_params(params) -> dict:
 
 
 def target_terms(params, batch: SkillBatch, skill: Skill, cfg, target_params=None):
-    """lambda_RE ||s_t - O(E(s_t))||^2 + lambda_ST ||T(E(s_t), z) - E'(s_{t+H})||^2, where
-    E' is cfg.target_encoder's reading of E (module docstring); `target_params` are the
-    EMA encoder's variables (`state_encoder_params` shape), needed for "ema" only."""
+    """L_target = lambda_RE ||s_t - O(E(s_t))||^2 + lambda_ST ||T(E(s_t), z) - E'(s_{t+H})||^2
+    (eq. 5); ||.||^2 is the squared L2 norm summed over dimensions, averaged over the batch.
+
+    E' is cfg.target_encoder's reading of E: "online" (default) the trained E with its
+    gradient, as the paper writes it (no sg); "stop_grad" the same values without gradient;
+    "ema" an exponential moving average of E's parameters without gradient, as SkiMo's
+    consistency loss (skimo_agent.py `_pretrain`: `model_target.encoder` under no_grad,
+    soft-copied with tau 0.99 every 2 updates, config/algo/skimo.yaml); `target_params`
+    are the EMA encoder's variables (`state_encoder_params` shape), needed for "ema" only.
+    The latent error is summed over the state_latent dims (cfg.target_reduction="sum", the
+    paper's ||.||^2) or averaged ("mean", SkiMo's `mse(...).mean(dim=1)`). The metric
+    `latent_norm` (mean ||E(s_t)||_2) shows whether E shrinks its outputs (docs/extraction.md).
+    """
     s_t = batch.key_states[:, 0]
     if cfg.target_encoder == "ema":
         if target_params is None:

@@ -1,35 +1,9 @@
 """The DCSL skill model: q, pi, p, phi, psi, E, O, T as one Flax module tree.
 
-Names follow the paper (section 4.1, appendix C.1):
-  skill_encoder    q(z | key states)          LSTM over the K key states, then a 4-layer
-                                              MLP Gaussian head (or a 4-layer MLP on the
-                                              concatenated key states: cfg.skill_encoder)
-  skill_decoder    pi(a | s, z)               4-layer MLP, hidden 256, ELU; Gaussian
-  skill_prior      p(z | s_t)                 4-layer MLP Gaussian head (pre-tanh)
-  skill_state_rep  phi(s, z) -> R^16          2-layer MLP, hidden 128, ReLU
-  state_rep        psi(s') -> R^16            2-layer MLP, hidden 128, ReLU
-  state_encoder    E(s) -> R^128              "an LSTM with hidden 128" on ONE state: one
-                                              LSTM cell step from a zero carry (or an MLP)
-  obs_decoder      O(h) -> s                  4-layer MLP
-  target_predictor T(h, z) -> h'              4-layer MLP
-
-The paper calls the skill encoder both "LSTM-based" (sec. 4.1) and "a 4-layer MLP"
-(appendix); the default is the LSTM followed by the appendix's MLP as the Gaussian head.
-Skills are tanh-squashed Gaussians; every head returns the pre-tanh (mean, log_std).
-
-Speed switches (Config; the parameter layout never changes, so checkpoints,
-SkillSet and the downstream agents see the same tree): with `fused_lstm`, `fused_heads`
-or `matmul_dtype="bfloat16"` on, `apply` computes the same sub-networks as pure
-functions of the parameter dict (`_fast_apply`, built from dcsl_jax/nets.py's fast
-paths) instead of through the Flax modules:
-  fused_lstm    both LSTMs do their input projections in one matmul and skip the
-                recurrent matmul of the zero carry (E becomes one matmul)
-  fused_heads   the sub-networks one step applies to inputs of the same batch run as one
-                batched (stacked) MLP: O(h_t) with T(h_t, z) (`target_heads`), phi(s_t, z)
-                with psi(s_{t+b}) (`contrastive_reps`)
-  matmul_dtype  "bfloat16": every matmul's operands in bf16, float32 accumulation (opt-in:
-                this one changes the numbers)
-The first two are the same math (tested equal to the modules to float tolerance).
+Names follow the paper (section 4.1, appendix C.1); skills are tanh-squashed Gaussians and
+every head returns the pre-tanh (mean, log_std). `apply(cfg, params, method, ...)` runs one
+sub-network, through the Flax modules or, with a speed switch on (`uses_fast_path`), as pure
+functions of the same parameter tree. The architecture readings: docs/extraction.md.
 """
 from __future__ import annotations
 
@@ -42,6 +16,18 @@ from dcsl_jax.nets import MLP, GaussianHead, LSTMEncoder, lstm_cell
 
 
 class DCSLModel(nn.Module):
+    """The sub-networks, in the paper's words (appendix C.1's sizes from cfg):
+
+      skill_encoder    q(z | key states)    LSTM over the K key states, then a 4-layer MLP
+                                            Gaussian head (cfg.skill_encoder)
+      skill_decoder    pi(a | s, z)         4-layer MLP, hidden 256, ELU; Gaussian
+      skill_prior      p(z | s_t)           4-layer MLP Gaussian head (pre-tanh)
+      skill_state_rep  phi(s, z) -> R^16    2-layer MLP, hidden 128, ReLU
+      state_rep        psi(s') -> R^16      2-layer MLP, hidden 128, ReLU
+      state_encoder    E(s) -> R^128        one LSTM cell step (cfg.state_encoder)
+      obs_decoder      O(h) -> s            4-layer MLP
+      target_predictor T(h, z) -> h'        4-layer MLP
+    """
     cfg: object  # dcsl_jax.config.Config (static, hashable)
 
     def setup(self):
@@ -64,6 +50,9 @@ class DCSLModel(nn.Module):
 
     # q(z | s_t, s_{t+a}, s_{t+b}, s_{t+H-1}): key_states [..., K, D]
     def skill_encoder(self, key_states):
+        """The paper calls q both "LSTM-based" (sec. 4.1) and "a 4-layer MLP" (appendix).
+        Default ("lstm"): an LSTM over the key states, then the appendix's MLP as the
+        Gaussian head; "mlp": the MLP head on the concatenated key states."""
         if self.cfg.skill_encoder == "lstm":
             features = self.key_state_lstm(key_states)
         else:
@@ -83,6 +72,8 @@ class DCSLModel(nn.Module):
         return self.state_rep_mlp(obs)
 
     def state_encoder(self, obs):
+        """E is "an LSTM with hidden 128" applied to ONE state: read as one LSTM cell step
+        from a zero carry ("lstm_cell"), or an MLP ("mlp")."""
         if self.cfg.state_encoder == "lstm_cell":
             zeros = jnp.zeros(obs.shape[:-1] + (self.cfg.state_latent,), obs.dtype)
             (_, h), _ = self.state_encoder_cell((zeros, zeros), obs)
@@ -126,7 +117,19 @@ def init_params(rng: jax.Array, cfg) -> dict:
 
 
 def uses_fast_path(cfg) -> bool:
-    """Whether `apply` runs `_fast_apply` (any speed switch on) rather than the modules."""
+    """Whether `apply` runs `_fast_apply` (any speed switch on) rather than the modules.
+
+    The switches (Config) keep the parameter layout, so checkpoints, SkillSet and the
+    downstream agents see the same tree:
+      fused_lstm    both LSTMs do their input projections in one matmul and skip the
+                    recurrent matmul of the zero carry (E becomes one matmul)
+      fused_heads   the sub-networks one step applies to inputs of the same batch run as
+                    one batched (stacked) MLP: O(h_t) with T(h_t, z) (`target_heads`),
+                    phi(s_t, z) with psi(s_{t+b}) (`contrastive_reps`)
+      matmul_dtype  "bfloat16": every matmul's operands in bf16, float32 accumulation
+                    (opt-in: this one changes the numbers)
+    The first two are the same math (tested equal to the modules to float tolerance).
+    """
     return cfg.fused_lstm or cfg.fused_heads or cfg.matmul_dtype != "float32"
 
 
@@ -138,8 +141,8 @@ def apply(cfg, params, method: str, *args):
 
 
 def _fast_apply(cfg, p: dict, method: str, *args):
-    """DCSLModel's methods as pure functions of its parameter dict `p` (see the module
-    docstring): the same functions, computed with dcsl_jax/nets.py's fast paths."""
+    """DCSLModel's methods as pure functions of its parameter dict `p` (the switches:
+    `uses_fast_path`): the same functions, computed with dcsl_jax/nets.py's fast paths."""
     dtype = cfg.matmul_dtype
     cat = lambda *xs: jnp.concatenate(xs, -1)
     layers = lambda name: nets.mlp_layers(p[name])

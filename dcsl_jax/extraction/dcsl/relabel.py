@@ -3,28 +3,9 @@
     H'_t = 1 + (number of CONSECUTIVE alpha = 1, 2, ... with f(s_t, z_t, s_{t+alpha}) > eps)
 
 clipped to [delta_min, delta_max] and to what t's episode has left (s_{t+H'} must exist).
-
-"f" is the NCE logit the loss trains (losses.phi_logit_rep / psi_logit_rep): the paper's
-<phi, psi> by default, with cfg.similarity / cfg.nce_temperature the normalised / scaled
-one; eps is compared with that logit, i.e. it is a threshold on the log-odds the binary
-NCE classifier assigns to "s' is a positive of (s_t, z_t)".
-
-Decisions:
-  * The paper's equation says "1 + max{alpha | f > eps}" and its text says "the maximum
-    number of consecutive time steps where the similarity remains above eps"; its
-    Algorithm 2 breaks at the first alpha with f <= eps and then sets H' = alpha + 1, one
-    more than the equation gives. We follow the equation with the consecutive reading
-    (count the run of alpha >= 1 before the first failure), as Algorithm 2's break does.
-  * z_t is the mean of q (tanh of the pre-tanh mean) on key states at evenly spaced
-    offsets of the current H_t: relabel is deterministic (no sampled z).
-  * Only alpha <= delta_max - 1 can matter (H' <= delta_max), and alpha never leaves the
-    episode. Starts with fewer than delta_min states left cannot hold a skill; they are
-    set to delta_min and stay invalid (see data.dataset.valid_starts).
-  * Every start is relabeled (Algorithm 2 samples N_sample states; all is the limit).
-
-Cost: psi(s) is computed once per state ([N, 16]); each start then gathers the
-delta_max - 1 following psi rows. Chunks of cfg.relabel_chunk starts run under lax.map,
-so memory is O(chunk * delta_max * 16) beyond the dataset.
+`relabel` is the program; `relabel_stats` describes one relabel on a fixed probe of starts
+(relabels.jsonl). The readings (Algorithm 2's count, z_t, what eps is compared with) are in
+the docstrings below; the argument for each: docs/extraction.md.
 """
 from __future__ import annotations
 
@@ -59,7 +40,9 @@ def relabel_skill(params, dataset: Dataset, lengths: jax.Array, left: jax.Array,
                   index: jax.Array, cfg):
     """z_t (the mean skill) for starts `index` from their current lengths: [C, Z].
 
-    `left` is steps_left(dataset) ([N], computed once by the caller).
+    z_t is the mean of q (tanh of the pre-tanh mean) on key states at evenly spaced offsets
+    of the current H_t, so relabel is deterministic (no sampled z). `left` is
+    steps_left(dataset) ([N], computed once by the caller).
     """
     n = dataset.size
     h = jnp.minimum(lengths[index], left[index] + 1)   # keep the window inside the episode
@@ -71,7 +54,15 @@ def relabel_skill(params, dataset: Dataset, lengths: jax.Array, left: jax.Array,
 
 def similarity_run_lengths(params, dataset: Dataset, lengths: jax.Array, left: jax.Array,
                            psi: jax.Array, index: jax.Array, cfg) -> jax.Array:
-    """[C] number of consecutive alpha >= 1 with f(s_t, z_t, s_{t+alpha}) > eps."""
+    """[C] number of consecutive alpha >= 1 with f(s_t, z_t, s_{t+alpha}) > eps.
+
+    The count stops at the first alpha with f <= eps: the paper's equation ("1 + max{alpha
+    | f > eps}") with its text's consecutive reading, as Algorithm 2's break does; not
+    Algorithm 2's "H' = alpha + 1" after the break, one more than the equation gives.
+    "f" is the NCE logit the loss trains (losses.phi_logit_rep / psi_logit_rep), so eps is
+    a threshold on its log-odds. Only alpha <= delta_max - 1 can matter (H' <= delta_max),
+    and alpha never leaves the episode.
+    """
     n = dataset.size
     z = relabel_skill(params, dataset, lengths, left, index, cfg)
     phi = phi_logit_rep(params, dataset.observations[index], z, cfg)              # [C, R]
@@ -84,7 +75,9 @@ def similarity_run_lengths(params, dataset: Dataset, lengths: jax.Array, left: j
 
 
 def clip_lengths(run: jax.Array, left: jax.Array, cfg) -> jax.Array:
-    """H' = 1 + run, clipped to [delta_min, delta_max] and to the steps left in the episode."""
+    """H' = 1 + run, clipped to [delta_min, delta_max] and to the steps left in the episode.
+    Starts with fewer than delta_min states left cannot hold a skill: they are set to
+    delta_min and stay invalid (data.dataset.valid_starts)."""
     h = jnp.clip(1 + run, cfg.delta_min, cfg.delta_max)
     return jnp.where(left >= cfg.delta_min, jnp.minimum(h, left), cfg.delta_min).astype(jnp.int32)
 
@@ -93,7 +86,11 @@ def clip_lengths(run: jax.Array, left: jax.Array, cfg) -> jax.Array:
 def relabel(params, dataset: Dataset, lengths: jax.Array, cfg) -> jax.Array:
     """New skill lengths [N] i32 from the learned similarity f (section 4.2).
 
-    Pure and jit-compiled with `cfg` static. To relabel many seeds at once:
+    Every start is relabeled (Algorithm 2 samples N_sample states; all is the limit).
+    psi(s) is computed once per state ([N, 16]); each start then gathers the delta_max - 1
+    following psi rows. Chunks of cfg.relabel_chunk starts run under lax.map, so memory is
+    O(chunk * delta_max * 16) beyond the dataset. Pure and jit-compiled with `cfg` static.
+    To relabel many seeds at once:
     `jax.vmap(lambda p: relabel(p, dataset, lengths, cfg))(stacked_params)`.
     """
     psi = state_reps(params, dataset.observations, cfg)

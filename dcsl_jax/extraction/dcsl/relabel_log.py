@@ -1,19 +1,11 @@
 """relabels.jsonl: one JSON object per relabel of an extraction run.
 
-The extraction stage (extract.make_stage) calls `RelabelLog.record` after every relabel
-with the device dict of `relabel.relabel_stats`; the log appends one line
-
-    {"step": 20000, "lengths": {"H_mean": .., "H_p5": .., ..., "frac_at_max": ..},
-     "hist": {"H": [4, .., 30], "count": [..]},
-     "f": {"quantiles": [0.05, ..], "pos_b": [..], "pos_window": [..],
-           "neg_episode": [..], "neg_random": [..]},
-     "first_fail": {"quantiles": [..], "alpha": [..], "frac": ..},
-     "f_profile": {"alpha": [1, ..], "q25": [..], "q50": [..], "q75": [..]},
-     "eps": 0.0}
-
-and returns a few scalars for the metrics.csv row of that chunk (`ROW_KEYS`). On a
-resumed run the lines past the restored step are dropped first, as metrics.csv's rows
-are, so the file always describes the run that ends in its directory.
+The extraction stage (extraction/stage.py `make_stage`) calls `RelabelLog.record` after
+every relabel with the device dict of `relabel.relabel_stats`; the log appends one line
+(`to_record`'s docstring shows its layout) and returns a few scalars for the
+metrics.csv row of that chunk (`ROW_KEYS`). On a resumed run the lines past the restored
+step are dropped first, as metrics.csv's rows are, so the file always describes the run
+that ends in its directory.
 """
 from __future__ import annotations
 
@@ -38,7 +30,16 @@ def _floats(x) -> list:
 
 
 def to_record(step: int, stats: dict, cfg) -> dict:
-    """The JSON object of one relabel from relabel_stats' (device or host) dict."""
+    """The JSON object of one relabel from relabel_stats' (device or host) dict:
+
+        {"step": 20000, "lengths": {"H_mean": .., "H_p5": .., ..., "frac_at_max": ..},
+         "hist": {"H": [4, .., 30], "count": [..]},
+         "f": {"quantiles": [0.05, ..], "pos_b": [..], "pos_window": [..],
+               "neg_episode": [..], "neg_random": [..]},
+         "first_fail": {"quantiles": [..], "alpha": [..], "frac": ..},
+         "f_profile": {"alpha": [1, ..], "q25": [..], "q50": [..], "q75": [..]},
+         "eps": 0.0}
+    """
     s = jax.device_get(stats)
     lengths = {k: float(s[k]) for k in ("H_mean", "H_p5", "H_p50", "H_p95", "H_min", "H_max",
                                         "valid_starts", "frac_at_max", "frac_at_min")}

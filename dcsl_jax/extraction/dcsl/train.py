@@ -2,7 +2,7 @@
 relabel and length summary, and the whole run as one pure function of a PRNG key.
 
 Every program takes cfg as a static argument. A seed sweep is `vmap` of exactly these
-functions (extraction/stage.py `sweep_programs`, `sweep_extract`): nothing here is
+functions (extraction/stage.py's `sweep_programs`; `sweep_extract` below): nothing here is
 re-implemented on the seed axis.
 """
 from __future__ import annotations
