@@ -1,44 +1,11 @@
 """CEM over skill sequences: SkiMo's TD-MPC planner, pure and with static shapes.
 
 The paper (appendix "Downstream RL", model-based part) plans with TD-MPC's CEM over
-sequences of K skills in the latent space of the state encoder E, using the skill
-dynamics T, a reward head R and a Q head, and executes the first skill. It gives no CEM
-settings; every value below is SkiMo's (`clvrai/skimo`, file named next to each field).
-
-What one call of `plan` does (SkiMo's `SkiMoMetaAgent.plan`, skimo_agent.py):
-  1. `num_policy` sequences proposed by the policy (`policy_fn`, drawn once, reused by
-     every iteration), and a mean warm-started from the previous plan shifted by one skill
-     (`shift_mean`: mean[1:], then a ZERO last step -- SkiMo's `mean[:-1] = prev_mean[1:]`
-     on a zero mean; zero is the centre of the tanh-squashed skill box); std = `init_std`.
-  2. `iterations` times: `num_samples` Gaussian sequences around (mean, std), clipped to
-     +-`clip`; score all samples + policy sequences; the `num_elites` best (lax.top_k)
-     get softmax weights exp(temperature * (score - max)); the new mean and std are the
-     weighted mean / std of the elites; mean <- momentum * mean + (1 - momentum) * new;
-     std <- clip(new_std, min_std, max_std).
-  3. The executed skill is the first step of ONE elite, drawn with the last iteration's
-     weights (not the mean), plus std[0]-scaled Gaussian noise when exploring, clipped.
-
-Static shapes and the horizon ramp. SkiMo ramps the planning horizon from 1 to K
-(`LinearDecay(1, n_skill, horizon_step)`), which changes array shapes. Here every array
-has the maximum K and the current `horizon` is a traced int: the score function receives
-it and must ignore steps >= horizon (`sequence_score` does, by masking), so those steps do
-not change which sequences are elites and the plan's steps < horizon are what a
-horizon-long CEM would compute. The returned mean is zeroed at steps >= horizon, so its
-shift is SkiMo's warm start for an unchanged horizon. (SkiMo drops the warm start when the
-horizon just grew; we keep the shifted steps -- the horizon grows a handful of times per
-run.) A caller starting a new episode passes a zero `prev_mean`.
-
-The score: `sequence_score` builds both the paper's score sum_k Q(h_k, z_k) and TD-MPC's
-sum_k gamma^k R(h_k, z_k) + gamma^H Q(h_H, pi(h_H)) from callables. SkiMo's code
-(`estimate_value`) uses the TD-MPC form; the paper's equation writes only Q terms. We
-default to "tdmpc" because that is what the paper says it runs (TD-MPC, via SkiMo) and
-what produced SkiMo's numbers; "paper" is the switch.
-
-`plan` is not jitted itself (its score and policy functions are closures over the
-current model parameters): call it inside the jitted train function, or
-`jax.jit(functools.partial(plan, ccfg, score_fn, policy_fn))`. It is vmappable over envs
-(h [E, H], rng [E], prev_mean [E, K, Z]); `plan_where` plans only the envs whose skill
-just ended.
+sequences of K skills in the latent space of the state encoder E, using the skill dynamics
+T, a reward head R and a Q head, and executes the first skill. It gives no CEM settings;
+every value is SkiMo's (`clvrai/skimo`, file named next to each CEMConfig field). `plan`
+is one env's CEM (its steps and the static-shape horizon ramp in its docstring),
+`plan_where` plans only the envs whose skill just ended, `sequence_score` is the score.
 """
 from __future__ import annotations
 
@@ -66,7 +33,7 @@ class CEMConfig:
     min_std_end: float = 0.05      # skimo.yaml: min_std (skimo_maze/kitchen.yaml: 0.01)
     min_std_steps: int = 25_000    # skimo.yaml: std_step (skimo_maze.yaml: 1e6)
     # --- the CEM agent's acting (agents/cem_agent.py) -------------------------------------
-    score: str = "tdmpc"           # sequence_score's form ("tdmpc" | "paper")
+    score: str = "tdmpc"           # sequence_score's form ("tdmpc" | "paper"; its docstring)
     warmup_episodes: int | None = None  # act with pi first; None: ceil(5000 / episode
     #                                     length) (skimo.yaml warm_up_step 5000 env steps)
     plan_all: bool = False         # True: plan every env at every low-level step
@@ -88,7 +55,8 @@ def linear_schedule(start: float, end: float, steps: int, step) -> jax.Array:
 
 
 def planning_horizon(ccfg: CEMConfig, step) -> jax.Array:
-    """SkiMo's int(LinearDecay(1, n_skill, horizon_step)(step)): 1 ramped to K, floored."""
+    """SkiMo's int(LinearDecay(1, n_skill, horizon_step)(step)): 1 ramped to K, floored.
+    A traced int: every array keeps the maximum K (`plan`)."""
     h = linear_schedule(1.0, float(ccfg.horizon), ccfg.horizon_steps, step)
     return jnp.floor(h).astype(jnp.int32)
 
@@ -110,6 +78,10 @@ def sequence_score(h, zs, horizon, *, reward_fn: Callable, q_fn: Callable,
                (TD-MPC / SkiMo's estimate_value; pi is the policy's deterministic skill)
     reward_fn(h [N, H], z [N, Z]) -> [N]; q_fn likewise (the caller takes the twin min);
     policy_fn(h [N, H]) -> z [N, Z]. Steps >= horizon do not enter the score.
+
+    The default is "tdmpc": SkiMo's code (`estimate_value`) uses it, the paper says it runs
+    TD-MPC (via SkiMo), and it produced SkiMo's numbers; the paper's equation writes only
+    the Q terms ("paper").
     """
     if score not in ("paper", "tdmpc"):
         raise ValueError("score must be 'paper' or 'tdmpc'")
@@ -158,9 +130,40 @@ def plan(ccfg: CEMConfig, score_fn: Callable, policy_fn: Callable, h, rng, prev_
          horizon, min_std, explore=True):
     """CEM plan for one env. Returns (z_first [Z], mean [K, Z]).
 
+    SkiMo's `SkiMoMetaAgent.plan` (skimo_agent.py):
+      1. `num_policy` sequences proposed by the policy (`policy_fn`, drawn once, reused by
+         every iteration), and a mean warm-started from the previous plan shifted by one
+         skill (`shift_mean`: mean[1:], then a ZERO last step -- SkiMo's
+         `mean[:-1] = prev_mean[1:]` on a zero mean; zero is the centre of the
+         tanh-squashed skill box); std = `init_std`.
+      2. `iterations` times `cem_iteration`: `num_samples` Gaussian sequences around
+         (mean, std), clipped to +-`clip`; score all samples + policy sequences; the
+         `num_elites` best (lax.top_k) get softmax weights exp(temperature * (score -
+         max)); the new mean and std are the weighted mean / std of the elites;
+         mean <- momentum * mean + (1 - momentum) * new; std <- clip(new_std, min_std,
+         max_std).
+      3. The executed skill is the first step of ONE elite, drawn with the last
+         iteration's weights (not the mean), plus std[0]-scaled Gaussian noise when
+         exploring, clipped.
+
+    Static shapes: SkiMo ramps the horizon from 1 to K (`planning_horizon`), which changes
+    array shapes. Here every array has the maximum K and `horizon` is a traced int; the
+    score ignores steps >= horizon (`sequence_score` masks them), so they do not change
+    which sequences are elites and the plan's steps < horizon are what a horizon-long CEM
+    would compute. The returned mean is zeroed at steps >= horizon, so its shift is
+    SkiMo's warm start for an unchanged horizon. When the horizon has just grown SkiMo
+    drops the warm start; we keep the shifted steps (the horizon grows a handful of times
+    per run).
+
+    Not jitted itself (score_fn and policy_fn are closures over the current model
+    parameters): call it inside the jitted train function, or
+    `jax.jit(functools.partial(plan, ccfg, score_fn, policy_fn))`; vmappable over envs
+    (h [E, H], rng [E], prev_mean [E, K, Z]).
+
     score_fn(h [H], zs [N, K, Z], horizon) -> [N]  (must ignore steps >= horizon);
     policy_fn(h [H], rng) -> [K, Z]  one policy-proposed sequence (vmapped over keys);
-    prev_mean [K, Z] the previous call's mean (zeros at an episode start);
+    prev_mean [K, Z] the previous call's mean (a caller starting a new episode passes
+    zeros);
     horizon: int (traced ok) <= K; min_std: the std floor (`min_std_schedule`);
     explore: add std[0] noise to the executed skill (SkiMo's is_train).
     """

@@ -2,36 +2,8 @@
 
 Pieces: skill_model.py learns E, T (from the extraction), R, twin Q and pi(z|h) from
 windows of consecutive skills (seq_replay.py); cem.py plans skill sequences with them.
-This file wires them into an Agent (`AGENTS["cem"]`, agents/config.py).
-
-Acting (`policy(state, explore)`), per low-level step of E envs:
-  * h = E(s) with the model's (fine-tuned) encoder, on the model's input scale (the
-    extraction's observation normalisation, as SkillSet applies it).
-  * Only envs whose skill just ended (`need`) get a skill. Default: the needing envs are
-    gathered M at a time (`cem.plan_where`, jnp.nonzero(size=M)), planned with vmap and
-    scattered back, in a `lax.while_loop` that runs ceil(#need / M) times (zero when no
-    env needs a skill) -- so a step costs what its requests cost, not E plans.
-    `CEMConfig.plan_all` plans all E envs every step and keeps the needing ones (the
-    naive form; bench/cem_speed.py measures both). Env e always plans with key e, so
-    both give the same skills (tested).
-  * The per-env acting state is each env's last plan mean [E, K, Z] (CEM's warm start);
-    `policy_state(E)` is zeros, which is what a rollout starts every episode with.
-  * Horizon ramp 1 -> K and the std floor (cem.planning_horizon / min_std_schedule) run
-    on the env-step counter (SkiMo's schedules use its global env step).
-  * Warm-up (SkiMo: `warm_up_step` 5000 env steps act with the policy, not the planner):
-    while fewer than `warmup_episodes` episodes were collected, exploring acts with pi
-    sampled; the gate is a jnp.where on the scalar counter, and the warm-up also empties
-    the planning loop's request set, so no planning runs then. pi starts random and is
-    distilled from p(z|s) during the first `distill_steps` updates (skill_model.py), which
-    run from the first collected episode on.
-  * explore=False (evaluation): the plan without exploration noise. SkiMo's evaluation
-    (`plan(is_train=False)`) still draws the executed elite from the softmax weights and
-    only drops the std[0] noise; we follow it (cem.plan explore=False). Evaluation always
-    plans (also during warm-up): the planner is the agent being evaluated.
-
-The counters. make_train (agents/train.py) changes the agent state only through `update`, and the policy
-sees only the agent state, so `update` copies the buffer's episode and env-step counts
-into it: a rollout's policy sees the counts of everything collected before it.
+This file wires them into an Agent (`AGENTS["cem"]`, agents/config.py): how it acts is
+`make_policy`'s docstring, how the buffer's counters reach the policy `make_cem_agent`'s.
 """
 from __future__ import annotations
 
@@ -58,12 +30,42 @@ class CEMAgentState(struct.PyTreeNode):
 
 
 def warmup_episodes(dcfg) -> int:
+    """Episodes acted with pi before planning: CEMConfig.warmup_episodes, or SkiMo's
+    `warm_up_step` 5000 env steps in whole episodes (ceil(5000 / episode length))."""
     w = dcfg.cem.warmup_episodes
     return math.ceil(WARMUP_ENV_STEPS / dcfg.steps_per_episode) if w is None else w
 
 
 def make_policy(dcfg, skills: SkillSet):
-    """policy(state, explore) -> skill_env Policy (module docstring)."""
+    """policy(state, explore) -> skill_env Policy; per low-level step of E envs:
+
+      * h = E(s) with the model's (fine-tuned) encoder, on the model's input scale (the
+        extraction's observation normalisation, as SkillSet applies it).
+      * Only envs whose skill just ended (`need`) get a skill. Default: the needing envs
+        are gathered M at a time (`cem.plan_where`, jnp.nonzero(size=M), M =
+        CEMConfig.plan_chunk or max(1, E // 8)), planned with vmap and scattered back, in a
+        `lax.while_loop` that runs ceil(#need / M) times (zero when no env needs a skill)
+        -- so a step costs what its requests cost, not E plans. `CEMConfig.plan_all`
+        plans all E envs every step and keeps the needing ones (the naive form;
+        bench/cem_speed.py measures both). Env e always plans with key e, so both give
+        the same skills (tested).
+      * The per-env acting state is each env's last plan mean [E, K, Z] (CEM's warm
+        start); `policy_state(E)` is zeros, which is what a rollout starts every episode
+        with.
+      * Horizon ramp 1 -> K and the std floor (cem.planning_horizon / min_std_schedule)
+        run on the env-step counter (SkiMo's schedules use its global env step).
+      * Warm-up (SkiMo: `warm_up_step` 5000 env steps act with the policy, not the
+        planner): while fewer than `warmup_episodes` episodes were collected, exploring
+        acts with pi sampled; the gate is a jnp.where on the scalar counter, and the
+        warm-up also empties the planning loop's request set, so no planning runs then.
+        pi starts random and is distilled from p(z|s) during the first `distill_steps`
+        updates (skill_model.py), which run from the first collected episode on.
+      * explore=False (evaluation): the plan without exploration noise. SkiMo's
+        evaluation (`plan(is_train=False)`) still draws the executed elite from the
+        softmax weights and only drops the std[0] noise; we follow it (cem.plan
+        explore=False). Evaluation always plans (also during warm-up): the planner is
+        the agent being evaluated.
+    """
     ccfg, mcfg = dcfg.cem, dcfg.model
     warmup = warmup_episodes(dcfg)
 
@@ -108,7 +110,12 @@ def model_input(skills: SkillSet, obs):
 
 
 def make_cem_agent(dcfg, skills: SkillSet) -> Agent:
-    """SkiMo-style CEM agent over `skills` (module docstring); registered as AGENTS["cem"]."""
+    """SkiMo-style CEM agent over `skills`; registered as AGENTS["cem"].
+
+    make_train (agents/train.py) changes the agent state only through `update`, and the
+    policy sees only the agent state, so `update` copies the buffer's episode and env-step
+    counts into it: a rollout's policy sees the counts of everything collected before it.
+    """
     ccfg, mcfg = dcfg.cem, dcfg.model
     ecfg = skills.cfg
     max_skills = mcfg.episode_skills or max(1, dcfg.steps_per_episode // 2)

@@ -1,14 +1,5 @@
 """Downstream RL settings: `DownstreamConfig` (budget, envs, evaluation, the agents'
 sub-configs) and the agent registry `AGENTS`.
-
-Budget (paper, table C.2: "Max Global Step (Downstream learning) 4,000"; figure caption:
-"A single training step was conducted after rolling out one episode"). Decision: one
-global step = one episode, so the budget is `episodes` = 4000 episodes per seed, and
-`updates_per_episode` gradient updates follow each episode (default 1, the caption read
-literally; SPiRL's one update per skill step is `updates_per_episode` ~ episode length /
-mean skill length). With E batched envs an iteration rolls out E episodes at once and
-then runs E * updates_per_episode updates, so the update-to-data ratio does not depend
-on E. Updates start once the buffer holds a batch.
 """
 from __future__ import annotations
 
@@ -33,9 +24,18 @@ AGENTS: dict[str, Callable[..., Agent]] = {"sac": make_sac_agent, "cem": make_ce
 
 @dataclass(frozen=True)
 class DownstreamConfig:
+    """The budget (paper, table C.2: "Max Global Step (Downstream learning) 4,000"; figure
+    caption: "A single training step was conducted after rolling out one episode"): one
+    global step = one episode, so the budget is `episodes` = 4000 episodes per seed, and
+    `updates_per_episode` gradient updates follow each episode (default 1, the caption
+    read literally; SPiRL's one update per skill step is `updates_per_episode` ~ episode
+    length / mean skill length). With E batched envs an iteration rolls out E episodes at
+    once and then runs E * updates_per_episode updates, so the update-to-data ratio does
+    not depend on E. Updates count once the agent's buffer is `ready` (SAC: it holds a
+    batch; CEM: it holds a skill)."""
     task: str = "pointmaze-medium"
     agent: str = "sac"                    # "sac" (SPiRL's skill-prior SAC) | "cem" (SkiMo's CEM)
-    episodes: int = 4000                  # the paper's 4,000 global steps (module docstring)
+    episodes: int = 4000                  # the paper's 4,000 global steps (class docstring)
     num_envs: int = 16                    # episodes rolled out at once
     updates_per_episode: int = 1          # gradient updates per collected episode
     eval_every: int = 400                 # episodes between evaluations (a runner chunk)

@@ -2,27 +2,8 @@
 
 One row is one executed skill: where it started, which z, the low-level reward summed over
 its steps, where it ended, whether the MDP terminated there, and how many low-level steps it
-ran (skills have variable length in DCSL, so `duration` varies per row).
-
-Decisions:
-  * `add` takes a rollout's output (skill_env.StepOut, leaves [T, E] or any [..]) and
-    writes exactly its valid rows (the steps where a skill ended), in time-major row
-    order, at `ptr`, wrapping around the ring. Positions come from a cumsum of the
-    mask and the scatter uses `mode="drop"` with an out-of-range index for the rows that
-    are not written, so shapes never depend on the data (jit/vmap/scan friendly).
-  * If more than `capacity` valid rows arrive in one call, only the LAST `capacity` of them
-    are written (the earlier ones would be overwritten by the ring anyway); ptr and size
-    advance as if all were written one by one. Written slots are then distinct, so the
-    scatter has no duplicate indices and its result is well defined.
-  * The ring fills from slot 0, so the filled rows are always slots [0, size): `sample`
-    draws indices uniformly (with replacement) from that range. On an empty buffer it
-    returns copies of slot 0 (all zeros); callers should only sample after warm-up.
-  * Same ring semantics as SPiRL's UniformReplayBuffer (clvrai/spirl,
-    spirl/rl/components/replay_buffer.py: fill from 0, uniform over [0, size)). Its
-    capacity is 1e6 by default there and 1e5 in spirl/configs/hrl/maze/spirl_cl/conf.py;
-    those configs also collect 5e3 warm-up steps (`n_warmup_steps`) before updating.
-  * Leaves are stored as f32 (terminal and duration too), so a batch can go straight into
-    the loss arithmetic.
+ran (skills have variable length in DCSL, so `duration` varies per row). The ring is
+SPiRL's (`ReplayBuffer`); `add` writes a rollout's valid rows without data-dependent shapes.
 """
 from __future__ import annotations
 
@@ -34,6 +15,11 @@ from dcsl_jax.agents.skill_env import SkillTransition, StepOut
 
 
 class ReplayBuffer(flax.struct.PyTreeNode):
+    """A ring of `capacity` rows that fills from slot 0, so the filled rows are always
+    slots [0, size): SPiRL's UniformReplayBuffer (clvrai/spirl,
+    spirl/rl/components/replay_buffer.py: fill from 0, uniform over [0, size)). Its
+    capacity is 1e6 by default there and 1e5 in spirl/configs/hrl/maze/spirl_cl/conf.py;
+    those configs also collect 5e3 warm-up steps (`n_warmup_steps`) before updating."""
     data: SkillTransition   # leaves [capacity, ...]
     ptr: jax.Array          # i32 next write slot
     size: jax.Array         # i32 filled rows (<= capacity)
@@ -44,6 +30,8 @@ class ReplayBuffer(flax.struct.PyTreeNode):
 
 
 def init_buffer(capacity: int, obs_dim: int, skill_dim: int) -> ReplayBuffer:
+    """An empty ring. Leaves are stored as f32 (terminal and duration too), so a batch can
+    go straight into the loss arithmetic."""
     f32 = jnp.float32
     data = SkillTransition(
         obs=jnp.zeros((capacity, obs_dim), f32), z=jnp.zeros((capacity, skill_dim), f32),
@@ -53,8 +41,16 @@ def init_buffer(capacity: int, obs_dim: int, skill_dim: int) -> ReplayBuffer:
 
 
 def add(buffer: ReplayBuffer, out: StepOut) -> ReplayBuffer:
-    """Write the rows of `out.transition` where `out.valid` is true (leaves [T, E, ...] or
-    [M, ...]; flattened time-major)."""
+    """Write the rows of `out.transition` where `out.valid` is true (skill_env.StepOut,
+    leaves [T, E, ...] or [M, ...]; flattened time-major) at `ptr`, wrapping around.
+
+    Positions come from a cumsum of the mask and the scatter uses `mode="drop"` with an
+    out-of-range index for the rows that are not written, so shapes never depend on the
+    data (jit / vmap / scan friendly). If more than `capacity` valid rows arrive in one
+    call, only the LAST `capacity` of them are written (the earlier ones would be
+    overwritten by the ring anyway); ptr and size advance as if all were written one by
+    one. Written slots are then distinct, so the scatter has no duplicate indices and its
+    result is well defined."""
     capacity = buffer.data.reward.shape[0]
     lead = out.valid.ndim
     transitions = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[lead:]), out.transition)
@@ -74,6 +70,8 @@ def add(buffer: ReplayBuffer, out: StepOut) -> ReplayBuffer:
 
 
 def sample(buffer: ReplayBuffer, rng: jax.Array, batch_size: int) -> SkillTransition:
-    """`batch_size` rows drawn uniformly, with replacement, from the filled rows."""
+    """`batch_size` rows drawn uniformly, with replacement, from the filled rows [0, size).
+    On an empty buffer it returns copies of slot 0 (all zeros): updates count only once
+    the buffer is `ready` (agents/train.py make_learn keeps the others' state unchanged)."""
     idx = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(buffer.size, 1))
     return jax.tree.map(lambda column: column[idx], buffer.data)

@@ -1,47 +1,13 @@
 """SPiRL's skill-prior SAC over DCSL skills (paper sec. 4.3 and appendix "Downstream RL").
 
-The high-level policy pi(z|s) is a tanh-Gaussian over skills, regularised toward the frozen
-skill prior p(z|s) of the extraction model instead of toward maximum entropy:
-
-    y      = r + g * (1 - terminal) * (min_i Q'_i(s', z') - alpha * KL(pi(.|s') || p(.|s'))),
-             z' ~ pi(.|s'),  g = gamma ("per_skill", the paper's equation) or gamma**duration
-    L_Q    = sum_i 0.5 * mean((Q_i(s, z) - y)^2)
-    L_pi   = mean(alpha * KL(pi(.|s) || p(.|s)) - min_i Q_i(s, z~pi))   (z reparameterised)
-    L_alpha = alpha * (target_kl - sg(KL))   (SPiRL's form; "log_alpha": log_alpha * (...))
-
-Decisions, each taken from clvrai/spirl where the DCSL paper is silent (files named below are
-that repository's; the values are read there, no code is copied):
-  * pi is initialised as a copy of the prior head (SPiRL's "PI" = prior-initialised policies,
-    spirl/rl/policies/prior_policies.py PriorInitializedPolicy, used by the HL agent in
-    spirl/configs/hrl/{maze,kitchen}/spirl*/conf.py). So it has the prior's architecture.
-  * KL is analytic (prior_policies.py `analytic_KL: True`). The KL of two tanh-Gaussians is
-    the KL of the pre-tanh Gaussians (tanh is a bijection), nets.kl_tanh_gaussians.
-  * KL is AVERAGED over the skill dimensions (prior_policies.py `_analytic_divergence`:
-    per-dimension KL `.mean(dim=-1)`), and SPiRL's target divergences (1 maze, 5 kitchen)
-    refer to that per-dimension mean; `kl_reduction="sum"` gives the full KL instead.
-    It is clamped at `max_divergence_range` = 100 (prior_policies.py PriorAugmentedPolicy).
-  * Twin critics, min over both in the target AND in the actor loss
-    (spirl/rl/agents/prior_sac_agent.py `_compute_policy_loss`, `_compute_next_value`).
-  * Order inside one update (spirl/rl/agents/ac_agent.py SACAgent.update): alpha is stepped
-    first, from the KL of the current policy on the batch; the NEW alpha then enters both
-    the actor loss and the critic target; actor and critics are stepped from the same
-    (pre-update) parameters; then the targets move by Polyak averaging.
-  * Critic loss 0.5 * MSE per critic (ac_agent.py); the twins share one optax state here,
-    which equals two separate Adams because Adam is elementwise.
-  * Critic: MLP on concat(s, z), hidden 256, LeakyReLU(0.2), Xavier-normal weights, zero
-    biases, no normalisation (spirl/rl/components/critic.py MLPCritic -> Predictor ->
-    spirl/modules/layers.py BaseProcessingNet/Block). SPiRL's `n_layers` counts the middle
-    layers only (input + n_layers + head Linear layers); here `critic_layers` counts all
-    Dense layers like nets.MLP: maze n_layers=2 -> 4 (the default), kitchen n_layers=5 -> 7.
-  * No gradient clipping (agent.py `gradient_clip: None`), Adam betas (0.9, 0.999)
-    (agent.py `adam_beta`), no Q-target clipping (`clip_q_target=False` in the configs),
-    reward scale 1 (ac_agent.py), no alpha floor (prior_sac_agent.py `alpha_min: None`).
-  * SPiRL's policy outputs 2 * tanh(.) (`max_action_range=2.`); DCSL's skills are tanh(.)
-    in (-1, 1) (losses.py), so z = tanh(u) here. The KL does not depend on that scale.
-
-Nothing here is jitted: call `update` inside your own jit / lax.scan with `scfg` and
-`prior_fn` as Python-level constants. Everything is pure (keys passed explicitly, no host
-callbacks), so it vmaps over a leading seed axis of (state, rng) and of the batch.
+The high-level policy pi(z|s) is a tanh-Gaussian over skills, initialised as a copy of the
+frozen skill prior p(z|s) and regularised toward it (alpha * KL(pi || p), alpha tuned toward
+a target divergence) instead of toward maximum entropy. Every setting the DCSL paper leaves
+open is read from clvrai/spirl and named where it is used (SACConfig, the functions below);
+the equations and readings in one place: docs/agents.md. Nothing here is jitted: call
+`update` inside your own jit / lax.scan with `scfg` and `prior_fn` as Python-level
+constants. Everything is pure (keys passed explicitly, no host callbacks), so it vmaps
+over a leading seed axis of (state, rng) and of the batch.
 """
 from __future__ import annotations
 
@@ -59,6 +25,10 @@ from dcsl_jax.nets import GaussianHead, kl_tanh_gaussians
 
 @dataclass(frozen=True)
 class SACConfig:
+    """SPiRL's values (read there, no code copied). Files are clvrai/spirl's: agent.py =
+    spirl/rl/components/agent.py, ac_agent.py and prior_sac_agent.py under spirl/rl/agents/,
+    prior_policies.py under spirl/rl/policies/, the configs under spirl/configs/. As there:
+    no gradient clipping, no Q-target clipping, no alpha floor, reward scale 1."""
     batch_size: int = 256          # spirl/configs/hrl/{maze,kitchen}/base_conf.py base_agent_params
     lr: float = 3e-4               # actor and critics: ac_agent.py policy_lr / critic_lr
     tau: float = 5e-3              # agent.py target_network_update_factor
@@ -94,7 +64,12 @@ class SACConfig:
 
 
 class QNetwork(nn.Module):
-    """Q(s, z): SPiRL's MLPCritic (see the module docstring)."""
+    """Q(s, z): SPiRL's MLPCritic (spirl/rl/components/critic.py MLPCritic -> Predictor ->
+    spirl/modules/layers.py BaseProcessingNet/Block): an MLP on concat(s, z), hidden 256,
+    LeakyReLU(0.2), Xavier-normal weights, zero biases, no normalisation. SPiRL's
+    `n_layers` counts the middle layers only (input + n_layers + head Linear layers);
+    `layers` counts all Dense layers like nets.MLP: maze n_layers=2 -> 4 (the default),
+    kitchen n_layers=5 -> 7."""
     hidden: int
     layers: int
     activation: str = "leaky_relu"
@@ -144,6 +119,10 @@ def _skill_dim(scfg: SACConfig, policy_params) -> int:
 def init_sac(rng, scfg: SACConfig, prior_head_params, obs_dim: int, skill_dim: int) -> SACState:
     """pi = a copy of the prior head's params (so pi == p at init); twin critics; targets = critics.
 
+    SPiRL's "PI" = prior-initialised policies (spirl/rl/policies/prior_policies.py
+    PriorInitializedPolicy, used by the HL agent in spirl/configs/hrl/{maze,kitchen}/
+    spirl*/conf.py), so pi has the prior's architecture. The twins share one optax state,
+    which equals two separate Adams because Adam is elementwise.
     `prior_head_params` is `extraction_params["params"]["skill_prior_head"]`."""
     k_pi, k_q = jax.random.split(rng)
     obs, z = jnp.zeros((1, obs_dim)), jnp.zeros((1, skill_dim))
@@ -181,6 +160,8 @@ def policy_dist(scfg: SACConfig, policy_params, obs):
 
 
 def _sample(mean, log_std, rng):
+    """z = tanh(u): DCSL's skills are tanh(.) in (-1, 1) (losses.py), where SPiRL's policy
+    outputs 2 * tanh(.) (`max_action_range=2.`); the KL does not depend on that scale."""
     return jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape, mean.dtype))
 
 
@@ -193,7 +174,14 @@ def deterministic_skill(scfg: SACConfig, policy_params, obs):
 
 
 def prior_divergence(scfg: SACConfig, mean, log_std, p_mean, p_log_std):
-    """KL(pi || p) per row as SPiRL measures it: analytic, reduced over z, clamped."""
+    """KL(pi || p) per row as SPiRL measures it: analytic, reduced over z, clamped.
+
+    Analytic (prior_policies.py `analytic_KL: True`): the KL of two tanh-Gaussians is the
+    KL of the pre-tanh Gaussians (tanh is a bijection), nets.kl_tanh_gaussians. AVERAGED
+    over the skill dimensions (prior_policies.py `_analytic_divergence`: per-dimension KL
+    `.mean(dim=-1)`), the quantity SPiRL's target divergences (1 maze, 5 kitchen) refer to;
+    `kl_reduction="sum"` gives the full KL. Clamped at `max_divergence` = 100
+    (prior_policies.py PriorAugmentedPolicy `max_divergence_range`)."""
     kl = kl_tanh_gaussians(mean, log_std, p_mean, p_log_std)        # summed over z
     if scfg.kl_reduction == "mean":
         kl = kl / mean.shape[-1]
@@ -215,7 +203,11 @@ def _prior(prior_fn, obs):
 
 
 def critic_target(scfg: SACConfig, state: SACState, batch: SkillTransition, prior_fn, rng):
-    """y [B] of the module docstring, with the state's alpha; no gradient flows through it."""
+    """y = r + g (1 - terminal) (min_i Q'_i(s', z') - alpha KL(pi(.|s') || p(.|s'))),
+    z' ~ pi(.|s'), with the state's alpha; g = gamma once per skill ("per_skill", the
+    paper's equation) or gamma**duration. Min over both target critics
+    (spirl/rl/agents/prior_sac_agent.py `_compute_next_value`). [B]; no gradient flows
+    through it."""
     mean, log_std = policy_dist(scfg, state.policy_params, batch.next_obs)
     z_next = _sample(mean, log_std, rng)
     kl_next = prior_divergence(scfg, mean, log_std, *_prior(prior_fn, batch.next_obs))
@@ -230,7 +222,19 @@ def critic_target(scfg: SACConfig, state: SACState, batch: SkillTransition, prio
 
 
 def update(scfg: SACConfig, state: SACState, batch: SkillTransition, prior_fn, rng):
-    """One SPiRL update (order in the module docstring) -> (new state, scalar metrics)."""
+    """One SPiRL update -> (new state, scalar metrics).
+
+        L_alpha = alpha * (target_kl - sg(KL))  (SPiRL's form; "log_alpha": log_alpha * (...))
+        L_Q     = sum_i 0.5 * mean((Q_i(s, z) - y)^2)            (critic_target's y)
+        L_pi    = mean(alpha * KL(pi(.|s) || p(.|s)) - min_i Q_i(s, z~pi))  (z reparameterised)
+
+    Order (spirl/rl/agents/ac_agent.py SACAgent.update): alpha is stepped first, from the
+    KL of the current policy on the batch; the NEW alpha then enters both the actor loss
+    and the critic target; actor and critics are stepped from the same (pre-update)
+    parameters; then the targets move by Polyak averaging. The actor loss takes the min
+    over both critics, as the target does (prior_sac_agent.py `_compute_policy_loss`);
+    the critic loss is 0.5 * MSE per critic (ac_agent.py).
+    """
     k_pi, k_next = jax.random.split(rng)
     p_mean, p_log_std = _prior(prior_fn, batch.obs)
 

@@ -1,27 +1,10 @@
 """Device replay of whole episodes of consecutive skills, for the model-based agent.
 
 SkiMo's model learns from rows of K CONSECUTIVE skill transitions (skill_model.py), so the
-buffer keeps episodes, not loose transitions (SkiMo / rolf's ReplayBufferEpisode).
-
-Layout and decisions (static shapes throughout, jit / vmap / scan friendly):
-  * A rollout's StepOut [T, E] holds, per env, its skills in time order where `valid`.
-    `add` compacts each env's valid transitions into one episode row of at most S skills
-    (cumsum rank along time, scatter with `mode="drop"`): row e = env e's k-th valid
-    skill at position k. S is a static cap (`max_skills`); skills past it are DROPPED
-    and counted in `dropped` (with DCSL's skills of >= delta_min steps, S = episode
-    length // 2 never overflows unless skills end after 1 step).
-  * Episodes go into a ring of `capacity` episode slots [C, S, ...] with per-slot skill
-    counts `count` [C]; a new episode overwrites the whole row (no stale skills remain).
-    If more than C episodes arrive at once only the last C are written (as replay.add).
-  * `episodes` and `env_steps` count everything added (env steps = summed durations of
-    the stored skills); the CEM agent's warm-up and schedules read them.
-  * `sample` draws B windows of K consecutive skills, each from ONE episode: the episode
-    uniformly among the filled slots holding >= 1 skill (rolf samples an episode, then a
-    start in it), the start uniformly among that episode's skills. Window step k is
-    masked (mask 0, all fields zeroed) where it runs past the episode's last skill or
-    follows a terminal skill in the window. The result is skill_model.update's batch:
-    obs [B, K+1, D] (obs_0 = the first skill's start, obs_{k+1} = skill k's end),
-    z [B, K, Z], reward / terminal / duration / mask [B, K].
+buffer keeps episodes, not loose transitions (SkiMo / rolf's ReplayBufferEpisode): a ring
+of episode rows [C, S, ...] (`SeqBuffer`), filled by `add` from a rollout's StepOut and
+sampled as windows of K skills (`sample`), with static shapes throughout (jit / vmap /
+scan friendly).
 """
 from __future__ import annotations
 
@@ -33,6 +16,10 @@ from dcsl_jax.agents.skill_env import SkillTransition, StepOut
 
 
 class SeqBuffer(flax.struct.PyTreeNode):
+    """A ring of `capacity` episode slots [C, S, ...] with per-slot skill counts `count`
+    [C]; a new episode overwrites the whole row (no stale skills remain). `episodes` and
+    `env_steps` count everything added (env steps = summed durations of the stored
+    skills); the CEM agent's warm-up and schedules read them."""
     data: SkillTransition   # leaves [C, S, ...]: episode slot, skill index
     count: jax.Array        # [C] i32 skills stored in each slot
     ptr: jax.Array          # i32 next slot to write
@@ -55,7 +42,13 @@ def init_buffer(capacity: int, max_skills: int, obs_dim: int, skill_dim: int) ->
 
 
 def compact(transitions: SkillTransition, valid: jax.Array, max_skills: int):
-    """[T, E] step outputs -> (episode rows [E, S, ...], counts [E], dropped skills)."""
+    """[T, E] step outputs -> (episode rows [E, S, ...], counts [E], dropped skills).
+
+    Each env's valid transitions, in time order, become one episode row of at most S
+    skills (cumsum rank along time, scatter with `mode="drop"`): row e = env e's k-th
+    valid skill at position k. S is a static cap (`max_skills`); skills past it are
+    DROPPED and counted (S = episode length // 2 never overflows unless skills end after
+    1 step: docs/agents.md)."""
     valid = valid.astype(bool)
     num_envs = valid.shape[1]
     rank = jnp.cumsum(valid.astype(jnp.int32), 0) - 1                # [T, E]
@@ -73,7 +66,9 @@ def compact(transitions: SkillTransition, valid: jax.Array, max_skills: int):
 
 
 def add(buffer: SeqBuffer, out: StepOut) -> SeqBuffer:
-    """Add one rollout: its StepOut, leaves [T, E, ...], `valid` [T, E]."""
+    """Add one rollout: its StepOut, leaves [T, E, ...], `valid` [T, E]; one episode per
+    env. If more than C episodes arrive at once only the last C are written (as
+    replay.add)."""
     capacity, max_skills = buffer.count.shape[0], buffer.data.reward.shape[1]
     rows, count, dropped = compact(out.transition, out.valid, max_skills)
     num_envs = count.shape[0]
@@ -96,7 +91,15 @@ def has_data(buffer: SeqBuffer) -> jax.Array:
 
 
 def sample(buffer: SeqBuffer, rng: jax.Array, batch_size: int, num_skills: int) -> dict:
-    """`batch_size` windows of `num_skills` consecutive skills (module docstring)."""
+    """`batch_size` windows of `num_skills` = K consecutive skills, each from ONE episode.
+
+    The episode is drawn uniformly among the filled slots holding >= 1 skill (rolf samples
+    an episode, then a start in it), the start uniformly among that episode's skills.
+    Window step k is masked (mask 0, all fields zeroed) where it runs past the episode's
+    last skill or follows a terminal skill in the window. The result is
+    skill_model.update's batch: obs [B, K+1, D] (obs_0 = the first skill's start,
+    obs_{k+1} = skill k's end), z [B, K, Z], reward / terminal / duration / mask [B, K].
+    """
     capacity, max_skills = buffer.count.shape[0], buffer.data.reward.shape[1]
     k_ep, k_start = jax.random.split(rng)
     usable = (jnp.arange(capacity) < buffer.size) & (buffer.count > 0)

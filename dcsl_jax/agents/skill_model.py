@@ -5,45 +5,8 @@ skills, lambda_L ||T(h_t, z_t) - h_{t+H}||^2 + lambda_R ||r_t - R(h_t, z_t)||^2 
 lambda_V ||Q(h_t, z_t) - Q_target||^2 with h = E(s), and points to SkiMo for the rest.
 Every value it leaves out is SkiMo's (`clvrai/skimo`; the file is named next to each
 field; the model and heads are rolf's `TDMPCModel`, rolf/networks/tdmpc_model.py, as
-SkiMo imports it). Where we part from SkiMo's code, the docstring says so.
-
-Model loss (`model_loss`), per row of K consecutive skill transitions s_0 .. s_K:
-  h_0 = E(s_0); h_{k+1} = T(h_k, z_k)          latent rollout (SkiMo / TD-MPC)
-  consistency_k = mean_d (T(h_k, z_k) - sg(E_bar(s_{k+1})))^2       (mean over dims)
-  y_k = r_k + gamma_k (1 - terminal_k) min_i Q_bar_i(h^q_{k+1}, z'),  z' ~ pi(.|h^q_{k+1})
-  loss = 1/K sum_k m_k { 2 rho^k consistency_k
-                         + 0.5 * 0.5 [rho^k (R(h_k, z_k) - r_k)^2 + (R(E(s_k), z_k) - r_k)^2]
-                         + 0.1 [rho^k sum_i (Q_i(h_k, z_k) - y_k)^2 + sum_i (Q_i(E(s_k), z_k) - y_k)^2] }
-  averaged over the batch. As in SkiMo's `_update_network` (skimo_agent.py):
-  - the extra, un-rho-weighted reward and value terms on the ENCODED real state E(s_k)
-    (SkiMo's "Additional reward/value prediction loss"; `real_state_losses` switch);
-  - the reward term carries a further 0.5 (SkiMo: `scalars.hl_reward * reward_loss * 0.5`);
-  - squared errors summed over the twin Q heads, consistency averaged over latent dims;
-  - per-row clamps at 1e5 and the 1/K gradient scale (SkiMo's `register_hook(1/n_skill)`);
-  - the Q target's latent h^q_{k+1} is the ONLINE encoder's sg(E(s_{k+1})) fed to the EMA
-    model's Q heads (SkiMo: `z_next_q = hl_feat[t + 1]` into `model_target.critic`);
-    `q_target_latent="target"` uses E_bar(s_{k+1}) instead;
-  - the target model is an EMA copy of the whole model (E, T, R, Q), blended every
-    `target_update_every` updates with target <- tau target + (1 - tau) online.
-  m_k is an optional mask (rows running past an episode end); SkiMo's sampler has none.
-  gamma_k = gamma per skill (SkiMo; `discount="skill"`) or gamma ** duration_k
-  (`discount="duration"`, for DCSL's variable-length skills).
-
-Actor loss (`actor_loss`), on the encoded real states h_k = sg(E(s_k)), k < K:
-  1/K sum_k m_k rho^k [ -min_i Q_i(h_k, z_k) + alpha KL(pi(.|h_k) || p(.|s_k)) ],
-  z_k ~ pi(.|h_k) reparametrised, KL clamped to +-max_divergence (SkiMo, 100), and alpha
-  tuned as SkiMo / SPiRL: loss_alpha = alpha (target_divergence - sg(mean KL)). SkiMo's
-  code writes the Q term at h_0 for every k (its rollout variable is never advanced in
-  the actor loop); we use every h_k. The KL is DCSL's closed form for tanh-Gaussians.
-
-pi starting from the prior. SkiMo copies the pretrained high-level policy, which
-already lives on h, into both pi and the frozen prior. DCSL's prior p(z|s) reads s, not
-h, so it cannot be copied into pi(z|h). We (a) keep the KL(pi(.|h) || p(.|s)) regulariser
-(the prior evaluated on the real state s_k of the same row), and (b) for the first
-`distill_steps` updates replace the actor loss by the distillation KL(p(.|s_k) ||
-pi(.|sg E(s_k))) -- SkiMo's own pretraining loss for its policy, KL(q || pi) -- with
-alpha frozen meanwhile. The integration may also run these steps on offline dataset
-states before the first episode (batch with the same keys; rewards unused by the actor).
+SkiMo imports it). `model_loss` and `actor_loss` give the losses and where we part from
+SkiMo's code; why pi is distilled from the prior first: docs/agents.md.
 """
 from __future__ import annotations
 
@@ -88,11 +51,11 @@ class SkillModelConfig:
     log_std_min: float = -5.0         # the DCSL heads' range (config.py), so pi can match p
     log_std_max: float = 2.0
     loss_clamp: float = 1e5           # skimo_agent.py: consistency/reward/value .clamp(max=1e5)
-    # --- our decisions (module docstring) -------------------------------------------------
+    # --- our decisions (model_loss / actor_loss docstrings) -----------------------------
     real_state_losses: bool = True    # SkiMo's extra R/Q terms on E(s_k)
     q_target_latent: str = "online"   # "online": sg E(s') (SkiMo) | "target": E_bar(s')
     discount: str = "skill"           # "skill": gamma per skill | "duration": gamma^duration
-    distill_steps: int = 1000         # updates distilling p(z|s) into pi(z|h) first
+    distill_steps: int = 1000         # updates distilling p(z|s) into pi(z|h) first (actor_loss)
     batch_size: int = 64              # skimo.yaml: batch_size (rows of `horizon` skills)
     episode_skills: int | None = None  # seq_replay cap S per episode; None: episode length // 2
 
@@ -224,7 +187,30 @@ def _mask(batch):
 
 
 def model_loss(mcfg: SkillModelConfig, ecfg, model, target, actor, batch, rng):
-    """SkiMo's model loss (module docstring) on rows of K consecutive skills.
+    """SkiMo's model loss on rows of K consecutive skill transitions s_0 .. s_K.
+
+      h_0 = E(s_0); h_{k+1} = T(h_k, z_k)          latent rollout (SkiMo / TD-MPC)
+      consistency_k = mean_d (T(h_k, z_k) - sg(E_bar(s_{k+1})))^2    (mean over dims)
+      y_k = r_k + gamma_k (1 - terminal_k) min_i Q_bar_i(h^q_{k+1}, z'),  z' ~ pi(.|h^q_{k+1})
+      loss = 1/K sum_k m_k { 2 rho^k consistency_k
+                             + 0.5 * 0.5 [rho^k (R(h_k, z_k) - r_k)^2 + (R(E(s_k), z_k) - r_k)^2]
+                             + 0.1 [rho^k sum_i (Q_i(h_k, z_k) - y_k)^2
+                                    + sum_i (Q_i(E(s_k), z_k) - y_k)^2] }
+
+    averaged over the batch. As in SkiMo's `_update_network` (skimo_agent.py):
+      - the extra, un-rho-weighted reward and value terms on the ENCODED real state E(s_k)
+        (SkiMo's "Additional reward/value prediction loss"; `real_state_losses` switch);
+      - the reward term carries a further 0.5 (SkiMo: `scalars.hl_reward * reward_loss * 0.5`);
+      - squared errors summed over the twin Q heads, consistency averaged over latent dims;
+      - per-row clamps at 1e5 and the 1/K gradient scale (SkiMo's `register_hook(1/n_skill)`);
+      - the Q target's latent h^q_{k+1} is the ONLINE encoder's sg(E(s_{k+1})) fed to the
+        EMA model's Q heads (SkiMo: `z_next_q = hl_feat[t + 1]` into `model_target.critic`);
+        `q_target_latent="target"` uses E_bar(s_{k+1}) instead;
+      - the target model is an EMA copy of the whole model (E, T, R, Q), blended every
+        `target_update_every` updates with target <- tau target + (1 - tau) online (`update`).
+    m_k is an optional mask (rows running past an episode end); SkiMo's sampler has none.
+    gamma_k = gamma per skill (SkiMo; `discount="skill"`) or gamma ** duration_k
+    (`discount="duration"`, for DCSL's variable-length skills).
 
     batch: obs [B, K+1, D] (s_k = where skill k-1 ended), z [B, K, Z], reward [B, K],
     terminal [B, K], duration [B, K], optional mask [B, K]. Returns (loss, metrics).
@@ -271,7 +257,18 @@ def model_loss(mcfg: SkillModelConfig, ecfg, model, target, actor, batch, rng):
 
 def actor_loss(mcfg: SkillModelConfig, ecfg, model, actor, log_alpha, batch,
                prior_fn: Callable, rng, distill):
-    """pi's loss (module docstring); `distill` (bool, traced ok) picks the prior distillation.
+    """pi's loss; `distill` (bool, traced ok) picks the prior distillation.
+
+    On the encoded real states h_k = sg(E(s_k)), k < K:
+      1/K sum_k m_k rho^k [ -min_i Q_i(h_k, z_k) + alpha KL(pi(.|h_k) || p(.|s_k)) ],
+    z_k ~ pi(.|h_k) reparametrised, KL clamped to +-max_divergence (SkiMo, 100), and alpha
+    tuned as SkiMo / SPiRL (`update`). SkiMo's code writes the Q term at h_0 for every k
+    (its rollout variable is never advanced in the actor loop); we use every h_k. The KL
+    is DCSL's closed form for tanh-Gaussians, with the prior evaluated on the real state
+    s_k of the same row: DCSL's p(z|s) reads s, not h, so unlike SkiMo's it cannot be
+    copied into pi(z|h). Instead, for the first `distill_steps` updates (`distill`) the
+    loss is the distillation KL(p(.|s_k) || pi(.|sg E(s_k))) -- SkiMo's own pretraining
+    loss for its policy, KL(q || pi) -- with alpha frozen meanwhile.
 
     prior_fn(obs [..., D]) -> pre-tanh (mean, log_std) of DCSL's p(z|s). Returns
     (loss, (kl_mean, metrics)); kl_mean = masked mean KL(pi || p) for the alpha loss.
@@ -305,6 +302,9 @@ def ema_update(target, online, tau: float):
 
 def update(mcfg: SkillModelConfig, state: SkillModelState, batch, prior_fn: Callable, rng):
     """One SkiMo update: model step, then actor step (on the new model), alpha, EMA target.
+
+    alpha (unless `fixed_alpha`) follows SkiMo / SPiRL: loss_alpha = alpha (target_divergence
+    - sg(mean KL)), not stepped during the distillation updates.
 
     Pure; jit with mcfg and prior_fn closed over (`jax.jit(lambda s, b, k: update(mcfg, s,
     b, prior_fn, k))`), vmappable over seeds. Returns (state, metrics).
