@@ -112,12 +112,13 @@ class Config:
     scan_unroll: int = 1                  # lax.scan(unroll=...) of the train chunk
     # --- single-seed speed ---
     # Same parameters and layout, fewer kernels (model.py / nets.py fast paths; tested
-    # equal to the default path to float tolerance). Off until GPU numbers say they pay.
+    # equal to the default path to float tolerance). Off by default: what they gain is
+    # measured per device (docs/benchmarks.md, "Speed levers").
     fused_lstm: bool = False              # LSTM input projections in one matmul, no
                                           # recurrent matmul of the zero carry
     fused_heads: bool = False             # O(h)+T(h,z), phi(s,z)+psi(s') as stacked MLPs
     flat_params: bool = False             # the train chunk carries the params as one flat
-                                          # vector (needs flat_optimizer; extract.py)
+                                          # vector (needs flat_optimizer; dcsl/train.py)
     # Opt-in, changes the numbers: matmul operands in bf16, float32 accumulation and
     # everything else float32; applies wherever the model is applied with this Config.
     matmul_dtype: str = "float32"         # "float32" | "bfloat16"
@@ -200,7 +201,7 @@ class Config:
         raw = json.loads(text)
         known = {f.name: f for f in dataclasses.fields(cls)}
         if raw.pop("target_stop_grad", False) and "target_encoder" not in raw:
-            raw["target_encoder"] = "stop_grad"     # the bool that target_encoder replaced
+            raw["target_encoder"] = "stop_grad"     # the bool of older config.json files
         kwargs = {}
         for key, value in raw.items():
             if key not in known:

@@ -108,7 +108,7 @@ def gaussian_log_prob(x, mean, log_std) -> jax.Array:
 # Pure functions over the parameter dicts that the modules above create (the layout of
 # checkpoints never changes). They compute the same functions with fewer, larger kernels
 # (Config.fused_heads) and/or bf16 matmul operands (Config.matmul_dtype); model.apply
-# routes to them. Each is tested equal to its module (tests/test_speed_switches.py).
+# routes to them. Each is tested equal to its module (tests/extraction/test_speed_switches.py).
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 

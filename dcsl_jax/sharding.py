@@ -3,20 +3,9 @@ on a 1-D device mesh.
 
 A seed sweep stacks one state per seed on a leading axis. `seed_mesh` builds a mesh of
 devices named "seeds"; `shard_seeds` (or `seed_shardings` for jit's `out_shardings`)
-puts every leaf's leading axis on it with `NamedSharding(mesh, P("seeds"))`, scalars and
-things without a seed axis (a dataset: `replicate`) get `P()`. `seed_vmap(fn, mesh)` is
-the sweep itself: the vmapped program run on every device over its own seeds, with no
-collectives (see its docstring for why shard_map; tests/test_sharding.py checks the
-compiled program).
-
-Uneven splits are refused (decision): 3 seeds on 4 devices raises a ValueError naming
-both numbers and the device counts that would work. Padding with dummy seeds would
-spend devices on work nobody asked for and put fake seeds into every metric.
-
-Several hosts: `initialize_distributed()` starts `jax.distributed` from the cluster's
-own environment (SLURM, Open MPI, or JAX_COORDINATOR_ADDRESS with an explicit process
-count / id) and returns the mesh over the global `jax.devices()`; docs/ARCHITECTURE.md
-("Sharding") says how to launch it.
+puts every leaf's leading axis on it, `replicate` copies what has no seed axis (a
+dataset); `seed_vmap(fn, mesh)` is the sweep itself, with no collectives. Uneven splits
+are refused (`check_even`); several hosts: `initialize_distributed()`.
 """
 from __future__ import annotations
 
@@ -74,6 +63,10 @@ def _leading(tree) -> Optional[int]:
 
 
 def check_even(seeds: int, mesh: Mesh) -> None:
+    """Raise a ValueError naming both numbers and the device counts that would work unless
+    `seeds` splits evenly over the mesh (3 seeds on 4 devices is refused). Padding with
+    dummy seeds would spend devices on work nobody asked for and put fake seeds into
+    every metric."""
     n = mesh.size
     if seeds % n:
         fits = [d for d in range(1, n + 1) if seeds % d == 0]
@@ -179,7 +172,8 @@ def initialize_distributed(num_processes: Optional[int] = None,
     from the environment. Elsewhere set JAX_COORDINATOR_ADDRESS=host:port (process 0's
     host) and pass `num_processes` and `process_id` (jax reads no environment variable
     for those two). With none of that (or arguments), nothing is started and the mesh is
-    over this process's devices. Call it before anything touches a device."""
+    over this process's devices. Call it before anything touches a device; how to launch
+    it: docs/ARCHITECTURE.md ("Several hosts")."""
     kind = distributed_env()
     explicit = coordinator_address or num_processes is not None or process_id is not None
     if (kind or explicit) and not jax.distributed.is_initialized():

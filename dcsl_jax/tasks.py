@@ -1,22 +1,20 @@
 """The task table: what every preset is, in one place.
 
 `ENVS` says what each simulator env is (module, class, default kwargs, episode length,
-whether it runs under MJX) -- `envs.make_env` reads it directly, and every episode length
-lives only here -- and `TASKS` what each preset is: its env and downstream task, its offline
-generator, its observation layout, the paper's per-environment hyperparameters (appendix
-C.1/C.2: batch size, skill dimension, termination dims and threshold) and the downstream
-settings (target divergence, evaluation episodes). The other registries derive from these
-two: `config.PRESETS`, `data.generate.GENERATORS`, and `config_for_task` / `make_task_env`
-map a Config to its env. This module imports nothing from the package (a leaf), so every
-layer may read it.
-
-Backends are spelled one way everywhere: :data:`BACKENDS` = ("mujoco", "mjx").
+whether it runs under MJX; `envs.make_env` reads it, and every episode length lives only
+here); `TASKS` what each preset is: its env, offline generator, observation layout, the
+paper's per-environment hyperparameters (appendix C.1/C.2: batch size, skill dimension,
+termination dims and threshold) and its downstream settings (target divergence,
+evaluation episodes). `config.PRESETS`, `data.generate.GENERATORS` and the downstream
+envs (`agents.env_batch.make_task_env`) derive from these two. A leaf (it imports nothing
+from the package), so every layer may read it.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Any
 
+# Backends are spelled one way everywhere:
 BACKENDS = ("mujoco", "mjx")   # plain MuJoCo (C, CPU; the reference) | MuJoCo XLA (batched)
 
 
