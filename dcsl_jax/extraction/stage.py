@@ -1,7 +1,7 @@
 """DCSL extraction under the shared runner: the Stage for one seed or a seed sweep, and
 `extract`, the entry point behind `make extract` and the Python API.
 
-The Stage's programs are train.py's single-seed chunk, relabel and length summary, jitted
+The Stage's programs are dcsl/train.py's single-seed chunk, relabel and length summary, jitted
 as they are (one seed) or vmapped over a leading seed axis (`sweep_programs`); the run
 directory's per-seed artifacts are extraction/artifacts.py's.
 """
@@ -83,7 +83,7 @@ class SweepPrograms(NamedTuple):
 
 
 def sweep_programs(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None) -> SweepPrograms:
-    """The Stage's programs: train.py's `train_chunk`, `relabel_state` and
+    """The Stage's programs: dcsl/train.py's `train_chunk`, `relabel_state` and
     `lengths_summary` with the static `step_config(cfg)` -- as they are for one seed, and
     for n seeds the same three functions vmapped over a leading seed axis
     (sharding.seed_vmap: one `jit(vmap(...))`, on a mesh `shard_map`ped), seed k keyed
