@@ -192,7 +192,7 @@ def target_terms(params, batch: SkillBatch, skill: Skill, cfg, target_params=Non
     if cfg.target_encoder == "ema":
         if target_params is None:
             raise ValueError("target_encoder='ema' needs the EMA encoder's target_params "
-                             "(extract.TrainState.target_params)")
+                             "(extraction.dcsl.train.TrainState.target_params)")
         h_t = apply(cfg, params, "state_encoder", s_t)
         h_target = apply(cfg, target_params, "state_encoder", batch.target_state)
     else:
