@@ -170,7 +170,7 @@ def run(stage: Stage, run_dir=None, *, resume: bool = False, progress: bool = Tr
     """
     from tqdm.auto import tqdm
 
-    from dcsl_jax import checkpoint as ckpt
+    from dcsl_jax import checkpoint as ckpt   # here: importing Orbax costs ~2 s
 
     run_dir = Path(run_dir) if run_dir is not None else None
     if run_dir is not None:

@@ -7,15 +7,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from dcsl_jax.config import get_config
 from dcsl_jax.data.dataset import Dataset, from_arrays
+from dcsl_jax.data.errors import DatasetError
+from dcsl_jax.data.generate import ensure_dataset
+from dcsl_jax.data.loader import load_arrays
 
 
 def resolve_dataset_path(path, cfg, data_dir=None, progress: bool = True) -> Path:
     """The user's file, or the preset generator's cached file (generated if missing)."""
     if path is not None:
         return Path(path)
-    from dcsl_jax.data.errors import DatasetError
-    from dcsl_jax.data.generate import ensure_dataset
     if cfg.generator is None:
         raise DatasetError(f"{cfg.env}: no offline generator for this preset; pass a "
                            "D4RL .hdf5 file or Minari dataset folder with --dataset")
@@ -34,10 +36,8 @@ def load_dataset(path=None, cfg=None, data_dir=None, progress: bool = True) -> D
     have the file checked against it. ``path=None`` and ``cfg=None``: the default preset's
     generated dataset.
     """
-    from dcsl_jax.data.loader import load_arrays
     if cfg is None and path is not None:
         return from_arrays(load_arrays(Path(path)))
-    from dcsl_jax.config import get_config
     cfg = cfg or get_config()
     file = resolve_dataset_path(path, cfg, data_dir, progress)
     arrays = load_arrays(file, obs_dim=cfg.obs_dim, action_dim=cfg.action_dim,

@@ -9,11 +9,13 @@ run directory (`SkillSet.load`, Orbax, no dataset needed) or from a TrainState i
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from dcsl_jax.config import Config
@@ -50,11 +52,7 @@ class SkillSet(struct.PyTreeNode):
         leading seed axis) needs `seed=` (one of the sweep's seeds, cfg.seed ..
         cfg.seed + n - 1), or is named by one seed's folder `<run>/seed_<s>`; a single
         run takes `seed=` only as its own seed."""
-        import json
-
-        import numpy as np
-
-        from dcsl_jax import checkpoint as ckpt
+        from dcsl_jax import checkpoint as ckpt   # here: importing Orbax costs ~2 s
         run_dir = Path(run_dir)
         config_file = run_dir / "config.json"
         if not config_file.exists():

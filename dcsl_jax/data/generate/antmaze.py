@@ -20,6 +20,8 @@ import numpy as np
 from dcsl_jax.data.generate.antmaze_controller import (controller_action, next_cell_table,
                                                        path_points, sample_gait, waypoint)
 from dcsl_jax.data.generate.pool import run_episodes, worker_count
+from dcsl_jax.envs import antmaze as am
+from dcsl_jax.envs.antmaze import AntMaze, maze_walls
 from dcsl_jax.tasks import ENVS
 
 VERSION = 2  # recorded as generator_version by the registry (data/generate/__init__.py)
@@ -33,7 +35,6 @@ def _episode_rng(seed: int, episode: int) -> np.random.Generator:
 
 def sample_task(maze: str, rng: np.random.Generator, goal_cells: str = "d4rl"):
     """Random start xy (free cell + U(0,1)), goal xy (G cell + v2 noise), waypoint offset."""
-    from dcsl_jax.envs import antmaze as am
 
     walls = am.maze_walls(maze)
     free = np.argwhere(~walls)
@@ -80,7 +81,6 @@ def run_episode(env, table, seed: int, episode: int, steps: int | None = None,
     """
     import mujoco
 
-    from dcsl_jax.envs import antmaze as am
 
     steps = env_episode_length(env.maze) if steps is None else int(steps)
     plan = episode_plan(env, seed, episode, steps, goal_cells)
@@ -128,7 +128,6 @@ def run_episode(env, table, seed: int, episode: int, steps: int | None = None,
 
 def _mocap_key(maze: str, xy) -> tuple:
     """What :func:`~dcsl_jax.envs.antmaze.proxy_poses` depends on: the torso's cell and quadrant of it."""
-    from dcsl_jax.envs import antmaze as am
 
     s = am.MAZE_SIZE_SCALING
     col = int(np.round(xy[0] / s)); row = int(np.round(xy[1] / s))
@@ -137,7 +136,6 @@ def _mocap_key(maze: str, xy) -> tuple:
 
 def _make_worker(maze, walls):
     """A worker's plain-MuJoCo env and next-cell table, built once per process."""
-    from dcsl_jax.envs.antmaze import AntMaze, maze_walls
 
     return (AntMaze(maze, "mujoco", walls=walls, terminate_on_success=False),
             next_cell_table(maze_walls(maze)))
@@ -249,7 +247,6 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     bar = tqdm(total=episodes * steps, disable=not progress, desc=f"antmaze-{maze}",
                unit="step", unit_scale=True)
     if backend == "mjx":
-        from dcsl_jax.envs.antmaze import AntMaze, maze_walls
         env = AntMaze(maze, "mjx", walls=walls, terminate_on_success=False)
         rollout = mjx_rollout(env, next_cell_table(maze_walls(maze)), noise)
         processes = 0

@@ -11,6 +11,8 @@ from collections import deque
 
 import numpy as np
 
+from dcsl_jax.envs import antmaze as am
+
 __all__ = ["next_cell_table", "DEFAULT_GAIT", "GAIT_RANGES", "sample_gait", "controller_action",
            "choose_heading", "path_points", "waypoint", "LOOKAHEAD"]
 
@@ -128,7 +130,6 @@ def path_points(maze: str, table: np.ndarray, goal, wp_offset, xp=np):
     """[R, C, 3, 2] float32: for each cell, the polyline p0 -> p1 -> p2 of the cell's centre
     and the next two BFS cells' centres toward ``goal`` (+ the per-episode offset; the goal
     itself replaces a centre in the goal cell). Computed once per episode. Pure."""
-    from dcsl_jax.envs import antmaze as am
 
     tab = xp.asarray(table)
     rows, cols = tab.shape[:2]
@@ -154,7 +155,6 @@ def waypoint(maze: str, points, xy, xp=np, lookahead=None):
     diagonally at the next cell's centre from the cell's edge (which clipped wall
     corners and slowed the ant down in every cell). In the goal cell p0 = p1 = p2 = goal.
     """
-    from dcsl_jax.envs import antmaze as am
 
     lookahead = LOOKAHEAD if lookahead is None else lookahead
     r0, c0 = _reset_cell(maze)
@@ -175,7 +175,6 @@ _RESET_CELLS: dict = {}
 
 def _reset_cell(maze: str):
     if maze not in _RESET_CELLS:
-        from dcsl_jax.envs import antmaze as am
 
         _RESET_CELLS[maze] = am.reset_cell(maze)
     return _RESET_CELLS[maze]

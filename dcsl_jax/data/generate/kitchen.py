@@ -18,6 +18,7 @@ import numpy as np
 from dcsl_jax.data.generate.kitchen_controller import (IK_DAMPING, IK_GAIN, RETRIES, SPEED_CAP,
                                                        ScriptedKitchen)
 from dcsl_jax.data.generate.pool import run_episodes, worker_count
+from dcsl_jax.envs.kitchen import INFO_KEYS, SUBTASKS, Kitchen
 from dcsl_jax.tasks import ENVS
 
 VERSION = 2
@@ -42,7 +43,6 @@ def episode_plan(rng: np.random.Generator, subtasks=HELD_OUT) -> tuple[str, ...]
 def run_episode(seed: int, episode: int, noise: float = ACTION_NOISE,
                 length: int | None = None, plan=None, jitter: float = JITTER, env=None) -> dict:
     """One seeded episode (rng = default_rng([seed, episode])) -> per-step arrays + stats."""
-    from dcsl_jax.envs.kitchen import INFO_KEYS, SUBTASKS
 
     env = env if env is not None else _env()
     length = ENVS["kitchen"].episode_length if length is None else int(length)
@@ -81,7 +81,6 @@ def _env():
     """This process's kitchen env, built once (each worker process builds its own)."""
     global _ENV
     if _ENV is None:
-        from dcsl_jax.envs.kitchen import Kitchen
         _ENV = Kitchen(backend="mujoco", terminate_on_success=False)
     return _ENV
 
@@ -93,7 +92,6 @@ def _run_job(env, job):
 
 def completion_stats(results) -> dict:
     """Per-subtask completion rate among the episodes that attempted it (and counts)."""
-    from dcsl_jax.envs.kitchen import SUBTASKS
 
     att = np.array([r["attempted"] for r in results])
     done = np.array([r["done"] for r in results])
@@ -115,7 +113,6 @@ def generate(*, episodes: int | None = None, seed: int = 0, progress: bool = Tru
     processes (spawn), identical for any ``processes``."""
     from tqdm.auto import tqdm
 
-    from dcsl_jax.envs.kitchen import SUBTASKS
 
     episodes = DEFAULT_EPISODES if episodes is None else int(episodes)
     length = ENVS["kitchen"].episode_length if episode_length is None else int(episode_length)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dcsl_jax.envs.kitchen import SUBTASKS, subtask_spec
+
 __all__ = ["ScriptedKitchen", "Waypoint", "RETRIES"]
 
 IK_GAIN = 8.0              # 1/s Cartesian P gain (jitter +-5 %)
@@ -85,7 +87,6 @@ class ScriptedKitchen:
     def __init__(self, env, rng: np.random.Generator | None = None, jitter: float = 0.0):
         import mujoco
 
-        from dcsl_jax.envs.kitchen import SUBTASKS
 
         self.mujoco = mujoco
         self.env = env
@@ -217,7 +218,6 @@ class ScriptedKitchen:
         if task == "kettle":
             h = site("kettle_site")
             RK = rot_x(KETTLE_PITCH) @ R_DOWN
-            from dcsl_jax.envs.kitchen import subtask_spec
             goal = subtask_spec()[1]["kettle"]
             kettle_pos = d.xpos[m.body("kettle").id].copy()
             offset = goal[:3] - kettle_pos
