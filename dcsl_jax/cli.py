@@ -151,6 +151,7 @@ def downstream_config(task: str, overrides: dict):
     import dataclasses
 
     from dcsl_jax.agents.config import SUB_CONFIGS, DownstreamConfig
+    from dcsl_jax.config import check_types
     top = {f.name for f in dataclasses.fields(DownstreamConfig)} - set(SUB_CONFIGS)
     sub_fields = {name: {f.name for f in dataclasses.fields(c)} for name, c in SUB_CONFIGS.items()}
     flat, subs = {}, {name: {} for name in SUB_CONFIGS}
@@ -162,6 +163,9 @@ def downstream_config(task: str, overrides: dict):
             flat[key] = value
         else:
             raise ValueError(f"unknown downstream setting {key!r}")
+    check_types(DownstreamConfig, flat)
+    for name, sub in SUB_CONFIGS.items():
+        check_types(sub, subs[name], prefix=f"{name}.")
     return DownstreamConfig.for_task(task, **subs, **flat)
 
 

@@ -231,6 +231,37 @@ PRESETS: dict[str, dict] = {name: preset_fields(name) for name in TASKS}
 DEFAULT_PRESET = DEFAULT_TASK
 
 
+_TYPES = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,),
+          "None": (type(None),), "tuple": (tuple,), "dict": (dict,), "list": (list,)}
+
+
+def _accepted(annotation: str):
+    """The Python types a field annotation (a string: `from __future__ import
+    annotations`) accepts, or None where it says Any or something this check does not
+    read."""
+    out = []
+    for part in annotation.replace("Optional[", "None | ").rstrip("]").split("|"):
+        name = part.strip().split("[")[0]
+        if name not in _TYPES:
+            return None
+        out += _TYPES[name]
+    return tuple(out)
+
+
+def check_types(cls, values: dict, prefix: str = "") -> None:
+    """Raise ValueError naming the first of `values` (field -> value) that is not of the
+    type the dataclass `cls` declares for it (an int is a float too; a bool is not an
+    int): a user's `--set key=value` is checked before anything runs or is written."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key, value in values.items():
+        accepted = _accepted(str(fields[key].type)) if key in fields else None
+        if accepted is None:
+            continue
+        if isinstance(value, bool) and bool not in accepted or not isinstance(value, accepted):
+            raise ValueError(f"{prefix}{key}={value!r}: expected {fields[key].type}, got "
+                             f"{type(value).__name__}")
+
+
 def get_config(preset: str = DEFAULT_PRESET, **overrides) -> Config:
     """The preset's Config with `overrides` applied (`get_config("antmaze-large", steps=500)`)."""
     if preset not in PRESETS:
@@ -239,4 +270,5 @@ def get_config(preset: str = DEFAULT_PRESET, **overrides) -> Config:
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"unknown Config fields: {', '.join(unknown)}")
+    check_types(Config, overrides)
     return Config(**{**PRESETS[preset], **overrides})

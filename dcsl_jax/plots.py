@@ -78,6 +78,28 @@ def plot_learning_curves(rows: list[dict], refs: dict, dcfg, path: Path) -> None
     plt.close(fig)
 
 
+def plot_skill_durations(hist: np.ndarray, reasons, dcfg, path: Path) -> None:
+    """The training skills' durations, stacked by why each ended (target reached, step
+    cap, episode end): `hist` [reasons, max_steps + 1] counts summed over seeds."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
+    hist = np.asarray(hist, float)
+    steps, bottom = np.arange(hist.shape[1]), np.zeros(hist.shape[1])
+    total = max(hist.sum(), 1.0)
+    for counts, name in zip(hist, reasons):
+        ax.bar(steps, counts, bottom=bottom, width=0.9,
+               label=f"{name} ({counts.sum() / total:.0%})")
+        bottom += counts
+    ax.set_xlabel("skill duration (low-level steps)", fontsize=8)
+    ax.set_ylabel("skills", fontsize=8)
+    ax.legend(fontsize=7, title="ended by", title_fontsize=7)
+    ax.set_title(f"{dcfg.task}: {int(total)} training skills, {dcfg.agent}, "
+                 f"{dcfg.seeds} seed(s)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def plot_length_history(records: list[dict], cfg, path: Path) -> None:
     """The relabels of a run (relabels.jsonl records, relabel_log.to_record): the length
     histogram after each relabel (fraction of valid starts per H, one line per relabel,

@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,17 +165,43 @@ def run(stage: Stage, run_dir=None, *, resume: bool = False, progress: bool = Tr
 
     With `run_dir`: config.json, metrics.csv (one row per chunk), Orbax checkpoints every
     `checkpoint_every` units and at the end (async, keep the last few), summary.json; an
-    exception or Ctrl-C first checkpoints the last completed chunk. `resume=True` restores
-    the latest checkpoint and continues. `on_chunk(count, state)` runs after every chunk
-    (tests interrupt runs with it).
+    exception or Ctrl-C first checkpoints the last completed chunk. A fresh run that
+    fails before any chunk completes (a compile error, a bad setting found inside jit)
+    leaves nothing behind that would block a retry: its config.json, metrics.csv and
+    empty checkpoints folder are removed. `resume=True` restores the latest checkpoint
+    and continues. `on_chunk(count, state)` runs after every chunk (tests interrupt runs
+    with it).
     """
+    run_dir = Path(run_dir) if run_dir is not None else None
+    created = run_dir is not None and not run_dir.exists()
+    if run_dir is not None:
+        prepare_run_dir(run_dir, stage, resume)
+    try:
+        return _run(stage, run_dir, resume, progress, on_chunk)
+    except BaseException:
+        if run_dir is not None and not resume:
+            _remove_if_nothing_saved(run_dir, created)
+        raise
+
+
+def _remove_if_nothing_saved(run_dir: Path, created: bool) -> None:
+    """Undo a fresh run directory whose run saved no checkpoint."""
+    checkpoints = run_dir / "checkpoints"
+    if checkpoints.exists() and any(c.name.isdigit() for c in checkpoints.iterdir()):
+        return
+    shutil.rmtree(checkpoints, ignore_errors=True)
+    for name in ("config.json", "metrics.csv"):
+        (run_dir / name).unlink(missing_ok=True)
+    if created and not any(run_dir.iterdir()):
+        run_dir.rmdir()
+
+
+def _run(stage: Stage, run_dir: Optional[Path], resume: bool, progress: bool, on_chunk):
     from tqdm.auto import tqdm
 
     from dcsl_jax import checkpoint as ckpt   # here: importing Orbax costs ~2 s
 
-    run_dir = Path(run_dir) if run_dir is not None else None
     if run_dir is not None:
-        prepare_run_dir(run_dir, stage, resume)
         write_atomic(run_dir / "config.json", stage.config_json)
     mngr = ckpt.manager(run_dir / "checkpoints", stage.keep_checkpoints) if run_dir else None
     state, start = None, 0

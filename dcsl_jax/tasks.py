@@ -65,6 +65,14 @@ class Task:
     target_kl: float = 1.0                  # SPiRL's target divergence (mazes 1, kitchen 5)
     eval_episodes: int = 32
     downstream_reward: str = "sparse: 1 at the goal"   # what the env's reward is (docs)
+    # Downstream episodes end at the first success (sparse-reward tasks: D4RL AntMaze's
+    # eval semantics) or run to the time limit (dense-reward tasks, whose reward would
+    # otherwise pay more for hovering near the goal than for reaching it); either way
+    # the first success step is the task's "timesteps to complete".
+    terminate_on_success: bool = True
+    # env observation dims the high-level policy and critic see beside the skills' view:
+    # what the task varies per episode that the skills' obs_slice leaves out
+    goal_dims: tuple[int, ...] = ()
 
     @property
     def max_steps(self) -> int:
@@ -84,9 +92,12 @@ _POINT = dict(obs_dim=4, action_dim=2, batch_size=256, skill_dim=5, termination_
 _ANT = dict(obs_dim=29, action_dim=8, batch_size=256, skill_dim=5,
             termination_dims=_ANT_TERMINATION, termination_threshold=0.5,
             minari_obs_keys=("achieved_goal", "observation"))
+# Meta-World: dense reward up to ~10 per step, so episodes run their 200 steps (the first
+# success step is recorded), and each MT1 reset draws its own goal: obs[36:39]
 _META = dict(obs_dim=18, action_dim=4, obs_slice=18, batch_size=128, skill_dim=2,
              termination_dims=(0, 1, 2, 3), termination_threshold=0.02,
-             downstream_reward="metaworld's v3 reward; success = metaworld's")
+             downstream_reward="metaworld's v3 reward; success = metaworld's",
+             terminate_on_success=False, goal_dims=(36, 37, 38))
 
 
 _KITCHEN_MINARI_KEYS = ("observation[0:9]", "observation[18:39]", "observation[9:18]",

@@ -96,3 +96,23 @@ def test_data_cli_refuses_mjx_for_a_cpu_only_generator(tmp_path):
     assert out.returncode == 2 and out.stderr.startswith("error: ")
     assert "no 'mjx' backend" in out.stderr and "Traceback" not in out.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_downstream_bad_input_is_one_error_line_and_leaves_no_run(tmp_path):
+    """Skills of another task, and a value of the wrong type: `error: ...`, exit 2, and no
+    run directory (so a corrected retry is not refused)."""
+    data = write_d4rl(tmp_path / "mine.hdf5", random_arrays(0, n=400, episode_lengths=[200, 200]), {})
+    skills = tmp_path / "skills"
+    out = _cli("extract", "--dataset", str(data), "--run", str(skills), "--steps", "10",
+               "--no-progress", *_tiny_sets(steps=10))
+    assert out.returncode == 0, out.stderr
+    for args, message in (
+            (["--env", "antmaze-medium"], "do not fit task antmaze-medium"),
+            (["--set", "sac.target_kl=abc"], "sac.target_kl='abc': expected float")):
+        run = tmp_path / "run"
+        out = _cli("downstream", "--run", str(run), "--extract-run", str(skills),
+                   "--no-progress", *args)
+        assert out.returncode == 2, out.stderr
+        assert out.stderr.startswith("error: ") and message in out.stderr, out.stderr
+        assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
+        assert not run.exists()

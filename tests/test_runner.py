@@ -32,3 +32,41 @@ def test_seed_slice_of_a_resumed_sweep_row_is_the_seed_own_row(tmp_path):
     back = MetricsLog(path, keep_until=10, key="step").rows
     sliced = [seed_slice(r, 1, ("step",)) for r in back]
     assert sliced == [{"step": "5", "loss": 2.0}, {"step": "10", "loss": 4.0, "relabel_mean": 6.0}]
+
+
+def _stage(fail_at=None, total=4):
+    """A counting stage: state = units done; `advance` raises at unit `fail_at`."""
+    import jax.numpy as jnp
+
+    from dcsl_jax.runner import Stage
+
+    def advance(state, n):
+        if fail_at is not None and int(state["done"]) + n > fail_at:
+            raise TypeError("a bad setting found inside jit")
+        return {"done": state["done"] + n}, {"x": float(state["done"])}
+    return Stage(name="count", config_json='{"a": 1}', total=total, chunk=2,
+                 init=lambda: {"done": jnp.int32(0)}, advance=advance,
+                 count=lambda s: int(s["done"]),
+                 finish=lambda *a: {}, checkpoint_every=2)
+
+
+def test_a_run_that_fails_before_its_first_checkpoint_leaves_nothing_to_block_a_retry(tmp_path):
+    import pytest
+
+    from dcsl_jax.runner import run
+    run_dir = tmp_path / "run"
+    with pytest.raises(TypeError):
+        run(_stage(fail_at=1), run_dir, progress=False)
+    assert not run_dir.exists()
+    (tmp_path / "kept").mkdir()                       # a directory the user made stays
+    (tmp_path / "kept" / "notes.txt").write_text("mine")
+    with pytest.raises(TypeError):
+        run(_stage(fail_at=1), tmp_path / "kept", progress=False)
+    assert sorted(p.name for p in (tmp_path / "kept").iterdir()) == ["notes.txt"]
+    state, _ = run(_stage(), run_dir, progress=False)  # the retry is not refused
+    assert int(state["done"]) == 4
+    # a failure after a checkpoint keeps the run for --resume
+    with pytest.raises(TypeError):
+        run(_stage(fail_at=3), tmp_path / "later", progress=False)
+    assert (tmp_path / "later" / "config.json").exists()
+    assert sorted(p.name for p in (tmp_path / "later" / "checkpoints").iterdir()) == ["2"]

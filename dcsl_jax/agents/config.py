@@ -50,6 +50,7 @@ class DownstreamConfig:
     devices: Any = None                   # None: one device; "all" | int: seeds sharded
                                           # over that many local devices (sharding.py)
     checkpoint_every: Optional[int] = None  # episodes; None: every evaluation
+    observe_goal: bool = True             # pi and Q see the task's goal dims (Task.goal_dims)
     sac: SACConfig = field(default_factory=SACConfig)
     cem: CEMConfig = field(default_factory=CEMConfig)               # agent "cem": planning
     model: SkillModelConfig = field(default_factory=SkillModelConfig)  # agent "cem": model
@@ -94,6 +95,11 @@ class DownstreamConfig:
     @property
     def steps_per_episode(self) -> int:
         return self.episode_length or get_task(self.task).max_steps
+
+    @property
+    def goal_dims(self) -> tuple[int, ...]:
+        """The env observation dims pi and Q see beside the skills' view."""
+        return tuple(get_task(self.task).goal_dims) if self.observe_goal else ()
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)

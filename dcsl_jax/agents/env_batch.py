@@ -37,10 +37,13 @@ def make_task_env(task_name: str, backend: str = "mjx", episode_length: int | No
                   **env_kwargs) -> Env:
     """The task's env for downstream RL and evaluation (unbatched): the task's
     downstream kwargs (e.g. PointMaze's fixed cells; `env_kwargs` override them), success
-    ends the episode, and the time limit (`episode_length`, default the task's)."""
+    ends the episode where the task table says so (`Task.terminate_on_success`), and the
+    time limit (`episode_length`, default the task's)."""
     task = get_task(task_name)
     env = make_env(task.env, backend=backend, **{**task.downstream_env_kwargs, **env_kwargs})
-    return EpisodeWrapper(SuccessTermination(env), episode_length or task.max_steps)
+    if task.terminate_on_success:
+        env = SuccessTermination(env)
+    return EpisodeWrapper(env, episode_length or task.max_steps)
 
 
 def task_backend(task_name: str, backend: str) -> str:

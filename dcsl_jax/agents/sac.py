@@ -116,14 +116,19 @@ def _skill_dim(scfg: SACConfig, policy_params) -> int:
     return policy_params["mlp"][f"dense_{scfg.policy_layers - 1}"]["bias"].shape[-1] // 2
 
 
-def init_sac(rng, scfg: SACConfig, prior_head_params, obs_dim: int, skill_dim: int) -> SACState:
+def init_sac(rng, scfg: SACConfig, prior_head_params, obs_dim: int, skill_dim: int,
+             goal_dim: int = 0) -> SACState:
     """pi = a copy of the prior head's params (so pi == p at init); twin critics; targets = critics.
 
     SPiRL's "PI" = prior-initialised policies (spirl/rl/policies/prior_policies.py
     PriorInitializedPolicy, used by the HL agent in spirl/configs/hrl/{maze,kitchen}/
     spirl*/conf.py), so pi has the prior's architecture. The twins share one optax state,
     which equals two separate Adams because Adam is elementwise.
-    `prior_head_params` is `extraction_params["params"]["skill_prior_head"]`."""
+    `prior_head_params` is `extraction_params["params"]["skill_prior_head"]`.
+
+    `goal_dim` > 0: pi and Q see [s, g] (obs_dim + goal_dim inputs; a task's goal, which
+    the prior never saw). pi's first kernel is the prior's with goal_dim ZERO rows below,
+    so pi(s, g) == p(s) at initialisation and the goal's weights learn from there."""
     k_pi, k_q = jax.random.split(rng)
     obs, z = jnp.zeros((1, obs_dim)), jnp.zeros((1, skill_dim))
     expected = jax.eval_shape(_policy_net(scfg, skill_dim).init, k_pi, obs)["params"]
@@ -134,6 +139,13 @@ def init_sac(rng, scfg: SACConfig, prior_head_params, obs_dim: int, skill_dim: i
         raise ValueError("prior_head_params do not match SACConfig's policy architecture "
                          "(policy_hidden / policy_layers / skill_dim)")
     policy_params = jax.tree.map(lambda x: jnp.array(x, jnp.float32), prior_head_params)
+    if goal_dim:
+        first = policy_params["mlp"]["dense_0"]
+        kernel = jnp.concatenate([first["kernel"],
+                                  jnp.zeros((goal_dim,) + first["kernel"].shape[1:])])
+        policy_params = {**policy_params, "mlp": {**policy_params["mlp"],
+                                                  "dense_0": {**first, "kernel": kernel}}}
+    obs = jnp.zeros((1, obs_dim + goal_dim))
     q_params = jax.vmap(lambda k: _q_net(scfg).init(k, obs, z)["params"])(
         jax.random.split(k_q, 2))
     log_alpha = jnp.log(jnp.asarray(scfg.init_alpha, jnp.float32))

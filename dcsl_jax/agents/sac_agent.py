@@ -4,38 +4,60 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 
 from dcsl_jax.agents import replay, sac
 from dcsl_jax.agents.agent import Agent
 from dcsl_jax.agents.skill_env import stateless
+from dcsl_jax.data.normalize import normalize
+from dcsl_jax.extraction.dcsl.model import apply
 from dcsl_jax.extraction.skillset import SkillSet
 
 
+def network_input(skills: SkillSet, obs):
+    """What pi, Q and the prior take of a high-level observation [..., D (+ G)]: the
+    skills' dims on the scale the prior was trained on (the extraction's observation
+    normalisation, as SkillSet applies it; identity without), then the goal dims raw.
+    So pi, a copy of the prior head, equals the prior at initialisation under every
+    extraction switch."""
+    d = skills.obs_dim
+    s = normalize(obs[..., :d], skills.obs_norm)
+    return s if obs.shape[-1] == d else jnp.concatenate([s, obs[..., d:]], axis=-1)
+
+
 def make_sac_agent(dcfg, skills: SkillSet) -> Agent:
-    """The SAC agent of a DownstreamConfig `dcfg` (its `sac` settings, `buffer_capacity`);
-    pi gets the prior head's architecture, so it can start as a copy of the prior."""
+    """The SAC agent of a DownstreamConfig `dcfg` (its `sac` settings, `buffer_capacity`,
+    the task's goal dims); pi gets the prior head's architecture, so it starts as a copy
+    of the prior (plus zero weights on the goal dims)."""
     c = skills.cfg
     scfg = dataclasses.replace(dcfg.sac, policy_hidden=c.hidden, policy_layers=c.mlp_layers,
                                log_std_min=c.log_std_min, log_std_max=c.log_std_max)
-    prior_fn = lambda obs: jax.lax.stop_gradient(skills.prior(obs))
+    goal_dim, obs_dim = len(dcfg.goal_dims), skills.obs_dim
+    frozen = jax.lax.stop_gradient(skills.params)
+    prior_fn = lambda x: apply(c, frozen, "skill_prior", x[..., :obs_dim])   # x: network_input
     prior_head = skills.params["params"]["skill_prior_head"]
+    view = lambda obs: network_input(skills, obs)
 
     def policy(state, explore):
         if explore:
-            return stateless(lambda obs, rng: sac.sample_skill(scfg, state.policy_params, obs, rng))
-        return stateless(lambda obs, rng: sac.deterministic_skill(scfg, state.policy_params, obs))
+            return stateless(lambda obs, rng: sac.sample_skill(scfg, state.policy_params,
+                                                               view(obs), rng))
+        return stateless(lambda obs, rng: sac.deterministic_skill(scfg, state.policy_params,
+                                                                  view(obs)))
 
     def update(state, buffer, rng):
         k_batch, k_update = jax.random.split(rng)
-        return sac.update(scfg, state, replay.sample(buffer, k_batch, scfg.batch_size),
-                          prior_fn, k_update)
+        batch = replay.sample(buffer, k_batch, scfg.batch_size)
+        batch = batch.replace(obs=view(batch.obs), next_obs=view(batch.next_obs))
+        return sac.update(scfg, state, batch, prior_fn, k_update)
 
     return Agent(
-        init=lambda rng: sac.init_sac(rng, scfg, prior_head, skills.obs_dim, skills.skill_dim),
+        init=lambda rng: sac.init_sac(rng, scfg, prior_head, obs_dim, skills.skill_dim,
+                                      goal_dim),
         policy=policy, policy_state=lambda num_envs: (), update=update,
-        init_buffer=lambda: replay.init_buffer(dcfg.buffer_capacity, skills.obs_dim,
+        init_buffer=lambda: replay.init_buffer(dcfg.buffer_capacity, obs_dim + goal_dim,
                                                skills.skill_dim),
         remember=replay.add, ready=lambda buffer: buffer.size >= scfg.batch_size)
 
 
-__all__ = ["make_sac_agent"]
+__all__ = ["make_sac_agent", "network_input"]

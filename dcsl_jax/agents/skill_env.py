@@ -33,25 +33,33 @@ def stateless(fn: Callable[[jax.Array, jax.Array], jax.Array]) -> Policy:
 
 
 class SkillTransition(struct.PyTreeNode):
-    """One executed skill (a high-level transition); leaves [..., ...] of any batch."""
-    obs: jax.Array        # [..., D] observation where the skill started (skill-obs space)
+    """One executed skill (a high-level transition); leaves [..., ...] of any batch. The
+    observations are the high-level view: the skills' dims, then the task's goal dims."""
+    obs: jax.Array        # [..., D (+ G)] observation where the skill started
     z: jax.Array          # [..., Z] the skill, in (-1, 1)
     reward: jax.Array     # [...] summed low-level reward over the skill
-    next_obs: jax.Array   # [..., D] observation where the skill ended
+    next_obs: jax.Array   # [..., D (+ G)] observation where the skill ended
     terminal: jax.Array   # [...] 1.0 = true MDP termination (no bootstrap); truncation is 0
     duration: jax.Array   # [...] low-level steps the skill ran (>= 1)
 
 
+# why a skill ended: its predicted target was reached, it ran max_skill_steps, or the
+# episode ended (checked in this order of precedence: episode end, target, cap)
+END_REASONS = ("target", "cap", "episode_end")
+
+
 class StepOut(NamedTuple):
-    """A rollout's output: leaves [T, E] (time, env); `valid` where a skill ended."""
+    """A rollout's output: leaves [T, E] (time, env); `valid` where a skill ended, and
+    there `reason` indexes END_REASONS."""
     transition: SkillTransition
     valid: jax.Array
+    reason: Optional[jax.Array] = None
 
 
 class SkillCarry(struct.PyTreeNode):
     """Per-env skill-execution state of a batch (leaves [E, ...])."""
     z: jax.Array          # [E, Z] current skill
-    s0: jax.Array         # [E, D] observation where it started
+    s0: jax.Array         # [E, D (+ G)] high-level observation where it started
     target: jax.Array     # [E, D] its predicted target state
     steps: jax.Array      # [E] i32 low-level steps of the current skill
     ret: jax.Array        # [E] f32 reward summed over the current skill
@@ -66,21 +74,36 @@ class SkillCarry(struct.PyTreeNode):
     # info["completed"] over the info["task_*"] flags); None where the env has none
     subtasks: Optional[jax.Array] = None
     num_subtasks: int = struct.field(pytree_node=False, default=0)
+    # env observation dims the high-level policy sees beside the skills' (a task's goal)
+    goal_dims: tuple = struct.field(pytree_node=False, default=())
 
 
-def initial_carry(skills: SkillSet, e: int, policy_state=(), info=None) -> SkillCarry:
+def high_level_obs(skills: SkillSet, env_obs, goal_dims: tuple = ()):
+    """(the skills' view of the env observation, the high-level view). The high-level
+    policy and critic see the skills' dims and the task's goal dims (Meta-World: the goal
+    at obs[36:39], drawn per episode, which the skills' 18 dims leave out); the skills
+    keep their own view."""
+    env_obs = jnp.asarray(env_obs)
+    obs = skills.observe(env_obs)
+    if not goal_dims:
+        return obs, obs
+    return obs, jnp.concatenate([obs, env_obs[..., jnp.asarray(goal_dims)]], axis=-1)
+
+
+def initial_carry(skills: SkillSet, e: int, policy_state=(), info=None,
+                  goal_dims: tuple = ()) -> SkillCarry:
     """The carry of E envs at an episode's start; `info` (the reset's) says whether the
-    env reports subtasks."""
+    env reports subtasks; `goal_dims` the env observation dims the policy sees too."""
     zeros = lambda *shape: jnp.zeros((e,) + shape, jnp.float32)
     flags = sum(k.startswith("task_") for k in (info or {}))
     track = info is not None and "completed" in info and flags > 0
-    return SkillCarry(z=zeros(skills.skill_dim), s0=zeros(skills.obs_dim),
+    return SkillCarry(z=zeros(skills.skill_dim), s0=zeros(skills.obs_dim + len(goal_dims)),
                       target=zeros(skills.obs_dim), steps=jnp.zeros(e, jnp.int32),
                       ret=zeros(), need=jnp.ones(e, bool), alive=jnp.ones(e, bool),
                       episode_return=zeros(), success_step=jnp.full(e, -1, jnp.int32),
                       num_skills=jnp.zeros(e, jnp.int32), t=jnp.zeros((), jnp.int32),
                       policy_state=policy_state, subtasks=zeros() if track else None,
-                      num_subtasks=flags if track else 0)
+                      num_subtasks=flags if track else 0, goal_dims=tuple(goal_dims))
 
 
 def choose(skills: SkillSet, policy: Policy, carry: SkillCarry, env_obs, rng):
@@ -88,12 +111,12 @@ def choose(skills: SkillSet, policy: Policy, carry: SkillCarry, env_obs, rng):
     decoder's actions. Returns (carry, action); `carry.need` keeps the step's old value
     (`advance` reads it)."""
     rng_policy, rng_act = jax.random.split(rng)
-    obs = skills.observe(jnp.asarray(env_obs))
+    obs, view = high_level_obs(skills, env_obs, carry.goal_dims)
     need = carry.need
-    fresh, policy_state = policy(obs, need & carry.alive, rng_policy, carry.policy_state)
+    fresh, policy_state = policy(view, need & carry.alive, rng_policy, carry.policy_state)
     pick = lambda new, old: jnp.where(need[:, None], new, old)
     z = pick(fresh, carry.z)
-    carry = carry.replace(z=z, s0=pick(obs, carry.s0),
+    carry = carry.replace(z=z, s0=pick(view, carry.s0),
                           target=pick(skills.target(obs, fresh), carry.target),
                           steps=jnp.where(need, 0, carry.steps) + 1,
                           ret=jnp.where(need, 0.0, carry.ret), policy_state=policy_state)
@@ -118,13 +141,15 @@ def advance(skills: SkillSet, max_skill_steps: int, carry: SkillCarry, env_obs, 
     reward = jnp.asarray(reward, jnp.float32)
     done = jnp.asarray(done) > 0
     truncated = jnp.asarray(truncated) > 0
-    next_obs = skills.observe(jnp.asarray(env_obs))
+    next_obs, next_view = high_level_obs(skills, env_obs, carry.goal_dims)
     ret = carry.ret + reward
-    ended = skills.reached(carry.target, next_obs) | (carry.steps >= max_skill_steps) | done
-    transition = SkillTransition(obs=carry.s0, z=carry.z, reward=ret, next_obs=next_obs,
+    reached = skills.reached(carry.target, next_obs)
+    ended = reached | (carry.steps >= max_skill_steps) | done
+    transition = SkillTransition(obs=carry.s0, z=carry.z, reward=ret, next_obs=next_view,
                                  terminal=(done & ~truncated).astype(jnp.float32),
                                  duration=carry.steps.astype(jnp.float32))
-    out = StepOut(transition, ended & carry.alive)
+    reason = jnp.where(done, 2, jnp.where(reached, 0, 1)).astype(jnp.int32)
+    out = StepOut(transition, ended & carry.alive, reason)
     first = (jnp.asarray(success) > 0) & carry.alive & (carry.success_step < 0)
     subtasks = carry.subtasks
     if subtasks is not None:
@@ -146,10 +171,11 @@ def _advance_jit(skills, max_skill_steps, carry, results):
 
 
 def make_rollout(envs: EnvBatch, skills: SkillSet, make_policy: Callable[[Any], Policy],
-                 num_steps: int, max_skill_steps: int):
+                 num_steps: int, max_skill_steps: int, goal_dims: tuple = ()):
     """rollout(params, keys, rng, policy_state=()) -> (final SkillCarry, StepOut [T, E]):
     one synchronous episode of E = len(keys) envs, `num_steps` low-level steps, acting
-    with the Policy `make_policy(params)`; step keys `split(rng, num_steps)`.
+    with the Policy `make_policy(params)` on the high-level view (`goal_dims`:
+    `high_level_obs`); step keys `split(rng, num_steps)`.
 
     MJX (`envs.host` False): a pure function (one `lax.scan`; jit it from outside).
     Plain MuJoCo: a Python loop over the same two half-steps, each jitted (the policy's
@@ -157,7 +183,7 @@ def make_rollout(envs: EnvBatch, skills: SkillSet, make_policy: Callable[[Any], 
     if not envs.host:
         def rollout(params, keys, rng, policy_state=()):
             state = envs.reset(keys)
-            carry = initial_carry(skills, len(keys), policy_state, state.info)
+            carry = initial_carry(skills, len(keys), policy_state, state.info, goal_dims)
             policy = make_policy(params)
 
             def body(c, k):
@@ -175,7 +201,7 @@ def make_rollout(envs: EnvBatch, skills: SkillSet, make_policy: Callable[[Any], 
 
     def host_rollout(params, keys, rng, policy_state=()):
         state = envs.reset(keys)
-        carry = initial_carry(skills, len(keys), policy_state, state.info)
+        carry = initial_carry(skills, len(keys), policy_state, state.info, goal_dims)
         outs = []
         for k in jax.random.split(rng, num_steps):
             carry, action = choose_jit(params, carry, state.obs, k)
@@ -188,10 +214,10 @@ def make_rollout(envs: EnvBatch, skills: SkillSet, make_policy: Callable[[Any], 
 
 
 def rollout(envs: EnvBatch, skills: SkillSet, policy: Policy, keys, rng, num_steps: int,
-            max_skill_steps: int, policy_state=()) -> tuple[SkillCarry, StepOut]:
+            max_skill_steps: int, policy_state=(), goal_dims: tuple = ()) -> tuple[SkillCarry, StepOut]:
     """One episode of `policy` (no parameters): `make_rollout` run once."""
-    return make_rollout(envs, skills, lambda _: policy, num_steps, max_skill_steps)(
-        (), keys, rng, policy_state)
+    return make_rollout(envs, skills, lambda _: policy, num_steps, max_skill_steps,
+                        goal_dims)((), keys, rng, policy_state)
 
 
 def episode_stats(carry: SkillCarry, num_steps: int) -> dict:
@@ -208,6 +234,28 @@ def episode_stats(carry: SkillCarry, num_steps: int) -> dict:
     return stats
 
 
+def skill_end_stats(out: StepOut) -> dict:
+    """Over a rollout's ended skills: the fraction that ended for each of END_REASONS
+    (`ended_<reason>`) and their mean duration (`skill_duration`)."""
+    valid = out.valid.astype(jnp.float32)
+    n = jnp.maximum(jnp.sum(valid), 1.0)
+    stats = {f"ended_{name}": jnp.sum(valid * (out.reason == k)) / n
+             for k, name in enumerate(END_REASONS)}
+    stats["skill_duration"] = jnp.sum(valid * out.transition.duration) / n
+    return stats
+
+
+def duration_histogram(out: StepOut, max_steps: int) -> jax.Array:
+    """[len(END_REASONS), max_steps + 1] i32 counts of the ended skills by reason and
+    duration (a duration past max_steps, e.g. a larger cap, is counted in the last bin)."""
+    duration = jnp.clip(out.transition.duration.astype(jnp.int32), 0, max_steps)
+    flat = (out.reason * (max_steps + 1) + duration).reshape(-1)
+    counts = jnp.zeros(len(END_REASONS) * (max_steps + 1), jnp.int32)
+    counts = counts.at[flat].add(out.valid.reshape(-1).astype(jnp.int32))
+    return counts.reshape(len(END_REASONS), max_steps + 1)
+
+
 __all__ = ["Policy", "stateless", "SkillTransition", "StepOut", "SkillCarry",
-           "initial_carry", "choose", "step_results", "advance", "make_rollout", "rollout",
+           "END_REASONS", "high_level_obs", "initial_carry", "skill_end_stats",
+           "duration_histogram", "choose", "step_results", "advance", "make_rollout", "rollout",
            "episode_stats"]

@@ -7,6 +7,7 @@ agent; seed k uses `PRNGKey(dcfg.seed + k)`, so it equals the single-seed run wi
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Optional
 
@@ -21,10 +22,12 @@ from dcsl_jax.agents.train import dcfg_envs, make_train, references
 from dcsl_jax.config import get_config
 from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.extraction.stage import extract
-from dcsl_jax.plots import plot_learning_curves
-from dcsl_jax.runner import RunDirError, Stage, run, seed_row
+from dcsl_jax.agents.skill_env import END_REASONS
+from dcsl_jax.plots import plot_learning_curves, plot_skill_durations
+from dcsl_jax.runner import RunDirError, Stage, run, seed_row, write_atomic
 
-RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.json", "learning_curves.png")
+RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.json", "learning_curves.png",
+             "skill_durations.png", "skill_durations.json")
 CURVE_KEYS = ("success", "timesteps", "return", "subtasks")
 
 
@@ -75,8 +78,17 @@ def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None, workers: int 
         summary["devices"] = num_devices
         if envs.host:
             summary["env_workers"] = workers
+        hist = np.asarray(jax.device_get(state.skill_hist)).reshape(
+            (dcfg.seeds,) + state.skill_hist.shape[-2:])
+        summary["skills_ended"] = {name: int(hist[:, k].sum())
+                                   for k, name in enumerate(END_REASONS)}
         if run_dir:
             plot_learning_curves(rows, refs, dcfg, run_dir / "learning_curves.png")
+            plot_skill_durations(hist.sum(0), END_REASONS, dcfg,
+                                 run_dir / "skill_durations.png")
+            write_atomic(run_dir / "skill_durations.json", json.dumps(
+                {"reasons": list(END_REASONS), "duration": list(range(hist.shape[-1])),
+                 "counts_per_seed": hist.tolist()}))
         envs.close()
         return summary
 
@@ -87,6 +99,21 @@ def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None, workers: int 
                  checkpoint_every=dcfg.checkpoint_every or dcfg.eval_every, unit="episode",
                  target=target, may_change=("episodes", "devices"), run_files=RUN_FILES,
                  postfix=lambda row: {"eval_success": f"{row['eval_success']:.2f}"})
+
+
+BEATS_RULE = ("every seed's success exceeds the better reference's by more than 2 standard "
+              "errors of a success rate on the evaluation episodes at that rate "
+              "(floor: one episode's worth)")
+
+
+def beats_references(per_seed_success, refs: dict, num_eval: int) -> bool:
+    """Whether the learned policy beats both references by a margin one seed's
+    evaluation noise cannot reach (BEATS_RULE): p = the better reference's success,
+    margin = 2 sqrt(max(p (1 - p), 1 / n) / n) for n evaluation episodes, and every
+    seed above p + margin. 0.094 +- 0.094 against 0 / 0 (one seed at 0) does not."""
+    p = max(refs["prior"]["success"], refs["random"]["success"])
+    margin = 2.0 * float(np.sqrt(max(p * (1.0 - p), 1.0 / num_eval) / num_eval))
+    return bool(min(per_seed_success) > p + margin)
 
 
 def summarize(dcfg: DownstreamConfig, rows: list, refs: dict, first_chunk_s, run_dir) -> dict:
@@ -103,8 +130,9 @@ def summarize(dcfg: DownstreamConfig, rows: list, refs: dict, first_chunk_s, run
     return {"task": dcfg.task, "agent": dcfg.agent, "seeds": dcfg.seeds,
             "episodes": int(float(last.get("episode", 0))), "eval_episodes": dcfg.num_eval,
             "final": final, "references": refs,
-            "beats_references": bool(final["success"]["mean"] > max(
-                refs["prior"]["success"], refs["random"]["success"])),
+            "beats_references": beats_references(final["success"]["per_seed"], refs,
+                                                 dcfg.num_eval),
+            "beats_rule": BEATS_RULE,
             "first_chunk_s": first_chunk_s, "device": str(jax.devices()[0]),
             "run_dir": str(run_dir) if run_dir else None}
 
@@ -121,7 +149,8 @@ def format_summary(summary: dict) -> str:
                f"{v['timesteps']:.1f}, return {v['return']:.3f}"
                + (f", subtasks {v['subtasks']:.3f}" if "subtasks" in v else "")
                for name, v in r.items()),
-             f"  beats both references: {summary['beats_references']}"]
+             f"  beats both references: {summary['beats_references']} "
+             f"({summary.get('beats_rule', 'mean above both')})"]
     if summary.get("run_dir"):
         lines.append(f"  run directory: {summary['run_dir']} (config.json, metrics.csv, "
                      "checkpoints/, learning_curves.png, summary.json)")
@@ -150,11 +179,23 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills: Optional[SkillSe
     if skills is None:
         skills = _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress,
                          dict(dataset_path=dataset_path, data_dir=data_dir))
+    check_skills(skills, dcfg.task)
     stage = make_stage(dcfg, skills, env, env_workers)
     state, summary = run(stage, run_dir, resume=resume, progress=progress, on_chunk=on_chunk)
     if run_dir:
         (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
     return state, summary
+
+
+def check_skills(skills: SkillSet, task: str) -> None:
+    """Raise ValueError unless the skills fit the task: the observation dims they read,
+    the action dims they emit and the termination dims they end on are the task's."""
+    want, have = get_config(task), skills.cfg
+    fields = ("obs_dim", "action_dim", "termination_dims")
+    if any(getattr(want, f) != getattr(have, f) for f in fields):
+        show = lambda c: ", ".join(f"{f} {getattr(c, f)}" for f in fields)
+        raise ValueError(f"the skills (extracted for {have.env}: {show(have)}) do not fit "
+                         f"task {task} ({show(want)}); extract skills on {task}'s data")
 
 
 def _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress, data) -> SkillSet:
@@ -170,4 +211,5 @@ def _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress, data) -> 
     return SkillSet.from_state(cfg, state)
 
 
-__all__ = ["make_stage", "downstream", "summarize", "format_summary", "seed_keys"]
+__all__ = ["make_stage", "downstream", "summarize", "format_summary", "seed_keys",
+           "check_skills", "beats_references", "BEATS_RULE"]

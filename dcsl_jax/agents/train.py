@@ -21,7 +21,8 @@ from flax import struct
 from dcsl_jax.agents.agent import Agent
 from dcsl_jax.agents.config import AGENTS, DownstreamConfig
 from dcsl_jax.agents.env_batch import EnvBatch, task_envs
-from dcsl_jax.agents.skill_env import Policy, episode_stats, make_rollout, stateless
+from dcsl_jax.agents.skill_env import (END_REASONS, Policy, duration_histogram,
+                                       episode_stats, make_rollout, skill_end_stats, stateless)
 from dcsl_jax.extraction.skillset import SkillSet
 
 
@@ -32,12 +33,16 @@ class DownstreamState(struct.PyTreeNode):
     rng: jax.Array
     episodes: jax.Array      # i32 episodes rolled out
     updates: jax.Array       # i32 gradient updates done
+    # i32 [len(END_REASONS), max_skill_steps + 1]: the training skills by why they ended
+    # and their duration (skill_env.duration_histogram), over the whole run
+    skill_hist: jax.Array
 
 
 def prior_policy(skills: SkillSet) -> Policy:
-    """Reference: z ~ p(z | s), the learned skill prior."""
+    """Reference: z ~ p(z | s), the learned skill prior (on the skills' dims of the
+    high-level view)."""
     def policy(obs, rng):
-        mean, log_std = skills.prior(obs)
+        mean, log_std = skills.prior(obs[..., :skills.obs_dim])
         return jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape))
     return stateless(policy)
 
@@ -59,14 +64,15 @@ def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch, make
     subtasks]} means over the fixed evaluation episodes of the Policy
     `make_policy(params)` (resets and its sampling keys from dcfg.eval_seed)."""
     max_skill = dcfg.max_skill_steps or skills.max_skill_steps
-    rollout = make_rollout(envs, skills, make_policy, dcfg.steps_per_episode, max_skill)
+    rollout = make_rollout(envs, skills, make_policy, dcfg.steps_per_episode, max_skill,
+                           dcfg.goal_dims)
     keys_reset, key_run = jax.random.split(jax.random.PRNGKey(dcfg.eval_seed))
     keys = jax.random.split(keys_reset, dcfg.num_eval)
 
     def evaluate(params, policy_state=()):
-        carry, _ = rollout(params, keys, key_run, policy_state)
-        return {k: jnp.mean(v) for k, v in
-                episode_stats(carry, dcfg.steps_per_episode).items()}
+        carry, out = rollout(params, keys, key_run, policy_state)
+        stats = {k: jnp.mean(v) for k, v in episode_stats(carry, dcfg.steps_per_episode).items()}
+        return {**stats, **skill_end_stats(out)}
     return evaluate
 
 
@@ -80,7 +86,7 @@ def references(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch) -> dict
     return out
 
 
-def make_learn(dcfg: DownstreamConfig, agent: Agent):
+def make_learn(dcfg: DownstreamConfig, agent: Agent, max_skill: int):
     """(init(rng) -> DownstreamState, learn(state, out, rng, rng_upd) -> (state, metrics)):
     what follows a rollout of num_envs episodes (`out`: its [T, E] StepOut): remember
     them, then num_envs * updates_per_episode updates (kept only once the buffer is
@@ -91,7 +97,9 @@ def make_learn(dcfg: DownstreamConfig, agent: Agent):
         rng_agent, rng = jax.random.split(rng)
         return DownstreamState(agent=agent.init(rng_agent), buffer=agent.init_buffer(),
                                rng=rng, episodes=jnp.zeros((), jnp.int32),
-                               updates=jnp.zeros((), jnp.int32))
+                               updates=jnp.zeros((), jnp.int32),
+                               skill_hist=jnp.zeros((len(END_REASONS), max_skill + 1),
+                                                    jnp.int32))
 
     def learn(state: DownstreamState, out, rng, rng_upd):
         buffer = agent.remember(state.buffer, out)
@@ -105,9 +113,11 @@ def make_learn(dcfg: DownstreamConfig, agent: Agent):
                                             jax.random.split(rng_upd, num_updates))
         new = DownstreamState(agent=agent_state, buffer=buffer, rng=rng,
                               episodes=state.episodes + dcfg.num_envs,
-                              updates=state.updates + jnp.where(ready, num_updates, 0))
+                              updates=state.updates + jnp.where(ready, num_updates, 0),
+                              skill_hist=state.skill_hist + duration_histogram(out, max_skill))
         info = {k: jnp.mean(v) for k, v in metrics.items()}
         info["skill_transitions"] = jnp.sum(out.valid).astype(jnp.float32)
+        info.update({f"train_{k}": v for k, v in skill_end_stats(out).items()})
         return new, info
     return init, learn
 
@@ -151,9 +161,10 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
     max_skill = dcfg.max_skill_steps or skills.max_skill_steps
     steps = dcfg.steps_per_episode
     iters = dcfg.eval_every // dcfg.num_envs
-    explore = make_rollout(envs, skills, lambda a: agent.policy(a, True), steps, max_skill)
+    explore = make_rollout(envs, skills, lambda a: agent.policy(a, True), steps, max_skill,
+                           dcfg.goal_dims)
     evaluate = make_evaluate(dcfg, skills, envs, lambda a: agent.policy(a, False))
-    init, learn = make_learn(dcfg, agent)
+    init, learn = make_learn(dcfg, agent, max_skill)
     if envs.host:
         init, learn = jax.jit(init), jax.jit(learn)
 

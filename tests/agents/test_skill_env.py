@@ -171,3 +171,21 @@ def test_skillset_reached_uses_the_preset_dims_and_threshold():
                      [1.0, 1.0, -5.0, 5.0]])
     np.testing.assert_array_equal(np.asarray(skills.reached(s_hat, obs)), [True, False, True])
     assert skills.observe(jnp.zeros((2, 39))).shape == (2, 4)
+
+
+def test_why_each_skill_ended_is_logged_with_its_duration():
+    """Never-reached targets: four skills end at the cap (12), the last at the episode
+    end (2 steps); a reachable target: skills end on it."""
+    env = _env(50, terminate=False)
+    keys = jax.random.split(jax.random.PRNGKey(4), 3)
+    _, out = se.rollout(env, HandSkills.make(offset=[100.0, 0, 0, 0]), PUSH_X, keys,
+                        jax.random.PRNGKey(0), 50, 12)
+    stats = se.skill_end_stats(out)
+    np.testing.assert_allclose([stats["ended_cap"], stats["ended_episode_end"],
+                                stats["ended_target"]], [0.8, 0.2, 0.0])
+    np.testing.assert_allclose(stats["skill_duration"], 10.0)          # (4 * 12 + 2) / 5
+    hist = np.asarray(se.duration_histogram(out, 12))
+    assert hist.shape == (3, 13) and hist[1, 12] == 12 and hist[2, 2] == 3 and hist.sum() == 15
+    _, out = se.rollout(_env(60), HandSkills.make(offset=[0.15, 0, 0, 0]), PUSH_X, keys[:1],
+                        jax.random.PRNGKey(0), 60, 30)
+    assert se.skill_end_stats(out)["ended_target"] > 0.5
