@@ -15,6 +15,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from common import timed, write_results
 
@@ -37,7 +38,8 @@ def raw_env_rate(task: str, num_envs: int, steps: int) -> tuple[float, float]:
 
 
 def loop_rate(task: str, num_envs: int, seeds: int, updates_per_episode: int,
-              episode_length: int | None, eval_episodes: int, repeats: int) -> dict:
+              episode_length: int | None, eval_episodes: int, repeats: int,
+              collect: str = "sync", stream_steps: int = 50) -> dict:
     from dcsl_jax.agents.config import DownstreamConfig
     from dcsl_jax.agents.train import make_train
     from dcsl_jax.config import get_config
@@ -48,7 +50,9 @@ def loop_rate(task: str, num_envs: int, seeds: int, updates_per_episode: int,
     dcfg = DownstreamConfig.for_task(task, num_envs=num_envs, eval_every=num_envs,
                                      eval_episodes=eval_episodes,
                                      updates_per_episode=updates_per_episode,
-                                     episode_length=episode_length, buffer_capacity=200_000)
+                                     episode_length=episode_length, buffer_capacity=200_000,
+                                     collect=collect, stream_steps=stream_steps,
+                                     episodes=4000 * 100)
     init, chunk, _ = make_train(dcfg, skills)
     keys = jnp.stack([jax.random.PRNGKey(k) for k in range(seeds)])
     state = jax.jit(jax.vmap(init))(keys)
@@ -56,18 +60,24 @@ def loop_rate(task: str, num_envs: int, seeds: int, updates_per_episode: int,
     t0 = time.perf_counter()
     state, _ = jax.block_until_ready(step(state, jnp.int32(num_envs)))
     compile_s = time.perf_counter() - t0
-    times = []
+    while int(np.min(np.asarray(state.updates))) == 0:     # until the buffers hold a batch
+        state, _ = jax.block_until_ready(step(state, jnp.int32(num_envs)))
+    times, done = [], []
     for _ in range(repeats):
+        before = np.asarray(state.episodes).sum(), np.asarray(state.updates).sum()
         t0 = time.perf_counter()
         state, _ = jax.block_until_ready(step(state, jnp.int32(num_envs)))
         times.append(time.perf_counter() - t0)
-    t = sorted(times)[len(times) // 2]
-    # a chunk = one training episode per env + the evaluation episodes, for every seed
-    env_steps = (num_envs + eval_episodes) * dcfg.steps_per_episode * seeds
-    chunks = -(-dcfg.episodes // num_envs)          # the paper's 4000 episodes per seed
+        done.append((np.asarray(state.episodes).sum() - before[0],
+                     np.asarray(state.updates).sum() - before[1]))
+    k = int(np.argsort(times)[len(times) // 2])
+    t, (episodes, updates) = times[k], done[k]
+    # the chunk's completed training episodes (random skills fail, so each ran its full
+    # length) and the evaluation episodes of every seed, in low-level env steps
+    env_steps = (episodes + eval_episodes * seeds) * dcfg.steps_per_episode
+    chunks = -(-4000 // num_envs)                   # the paper's 4000 episodes per seed
     return {"chunk_s": t, "loop_env_steps_per_s": env_steps / t, "compile_s": compile_s,
-            "updates_per_s": seeds * num_envs * updates_per_episode / t,
-            "paper_budget_s_est": chunks * t}
+            "updates_per_s": updates / t, "paper_budget_s_est": chunks * t}
 
 
 def main():
@@ -79,6 +89,8 @@ def main():
     p.add_argument("--episode-length", type=int, default=None)
     p.add_argument("--eval-episodes", type=int, default=32)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--collect", default="sync", help="sync | stream | sync,stream (both)")
+    p.add_argument("--stream-steps", type=int, default=50)
     p.add_argument("--quick", action="store_true", help="pointmaze-medium, 16 envs, 100 steps")
     args = p.parse_args()
     if args.quick:
@@ -88,11 +100,12 @@ def main():
     for e in (int(x) for x in args.envs.split(",")):
         raw, raw_compile = raw_env_rate(args.task, e, args.episode_length or 200)
         one = None
-        for n in (int(x) for x in args.seeds.split(",")):
+        for n, collect in ((int(x), c) for x in args.seeds.split(",")
+                           for c in args.collect.split(",")):
             r = loop_rate(args.task, e, n, args.updates_per_episode, args.episode_length,
-                          args.eval_episodes, args.repeats)
+                          args.eval_episodes, args.repeats, collect, args.stream_steps)
             one = one or r["chunk_s"]
-            rows.append({"task": args.task, "envs": e, "seeds": n,
+            rows.append({"task": args.task, "envs": e, "seeds": n, "collect": collect,
                          "raw_env_steps_per_s": raw, "loop_env_steps_per_s": r["loop_env_steps_per_s"],
                          # vs the raw env at the same batch (goal <= 1.5); 1 seed only
                          "loop_cost_x": raw / r["loop_env_steps_per_s"] if n == 1 else None,

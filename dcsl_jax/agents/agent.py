@@ -23,6 +23,9 @@ class Agent(NamedTuple):
     remember: Callable[[Any, StepOut], Any]
     ready: Callable[[Any], jax.Array]            # bool: enough data for an update
     update: Callable[[Any, Any, jax.Array], tuple]
+    # `remember` takes chunks of streaming collection (partial episodes), not only whole
+    # synchronous episodes (agents/stream.py)
+    streams: bool = False
 
 
 __all__ = ["Agent"]

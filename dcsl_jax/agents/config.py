@@ -51,6 +51,11 @@ class DownstreamConfig:
                                           # over that many local devices (sharding.py)
     checkpoint_every: Optional[int] = None  # episodes; None: every evaluation
     observe_goal: bool = True             # pi and Q see the task's goal dims (Task.goal_dims)
+    # "sync": each iteration rolls out num_envs whole episodes, then their updates;
+    # "stream": envs run episodes back to back and updates follow completed episodes
+    # (agents/stream.py; MJX envs and agents that stream, i.e. SAC; else "sync")
+    collect: str = "sync"
+    stream_steps: int = 50                # low-level steps per streaming collection chunk
     sac: SACConfig = field(default_factory=SACConfig)
     cem: CEMConfig = field(default_factory=CEMConfig)               # agent "cem": planning
     model: SkillModelConfig = field(default_factory=SkillModelConfig)  # agent "cem": model
@@ -65,7 +70,11 @@ class DownstreamConfig:
                 problems.append(f"{name} must be > 0")
         if self.updates_per_episode < 0:
             problems.append("updates_per_episode must be >= 0")
-        if self.eval_every % self.num_envs:
+        if self.collect not in ("sync", "stream"):
+            problems.append("collect must be 'sync' or 'stream'")
+        if self.stream_steps <= 0:
+            problems.append("stream_steps must be > 0")
+        if self.collect == "sync" and self.eval_every % self.num_envs:
             problems.append("eval_every must be a multiple of num_envs")
         if (self.checkpoint_every or self.eval_every) % self.eval_every:
             problems.append("checkpoint_every must be a multiple of eval_every")

@@ -57,7 +57,8 @@ def make_sac_agent(dcfg, skills: SkillSet) -> Agent:
         policy=policy, policy_state=lambda num_envs: (), update=update,
         init_buffer=lambda: replay.init_buffer(dcfg.buffer_capacity, obs_dim + goal_dim,
                                                skills.skill_dim),
-        remember=replay.add, ready=lambda buffer: buffer.size >= scfg.batch_size)
+        remember=replay.add, ready=lambda buffer: buffer.size >= scfg.batch_size,
+        streams=True)
 
 
 __all__ = ["make_sac_agent", "network_input"]

@@ -68,7 +68,7 @@ class SkillCarry(struct.PyTreeNode):
     episode_return: jax.Array   # [E] f32
     success_step: jax.Array     # [E] i32 first low-level step with success (-1: none yet)
     num_skills: jax.Array       # [E] i32 skills started this episode
-    t: jax.Array                # [] i32 low-level step of the episode
+    t: jax.Array                # [E] i32 low-level step of the episode
     policy_state: Any = ()      # the policy's per-env acting state
     # [E] fraction of the env's subtasks completed at its last live step (kitchen:
     # info["completed"] over the info["task_*"] flags); None where the env has none
@@ -101,7 +101,7 @@ def initial_carry(skills: SkillSet, e: int, policy_state=(), info=None,
                       target=zeros(skills.obs_dim), steps=jnp.zeros(e, jnp.int32),
                       ret=zeros(), need=jnp.ones(e, bool), alive=jnp.ones(e, bool),
                       episode_return=zeros(), success_step=jnp.full(e, -1, jnp.int32),
-                      num_skills=jnp.zeros(e, jnp.int32), t=jnp.zeros((), jnp.int32),
+                      num_skills=jnp.zeros(e, jnp.int32), t=jnp.zeros(e, jnp.int32),
                       policy_state=policy_state, subtasks=zeros() if track else None,
                       num_subtasks=flags if track else 0, goal_dims=tuple(goal_dims))
 
@@ -164,6 +164,20 @@ def advance(skills: SkillSet, max_skill_steps: int, carry: SkillCarry, env_obs, 
     return carry, out
 
 
+def scan_steps(envs: EnvBatch, skills: SkillSet, policy: Policy, max_skill_steps: int,
+               env_state, carry: SkillCarry, keys):
+    """len(keys) low-level steps of a traceable env batch from (env_state, carry), in one
+    `lax.scan`: (env_state, carry, StepOut [len(keys), E])."""
+    def body(c, k):
+        env_state, carry = c
+        carry, action = choose(skills, policy, carry, env_state.obs, k)
+        nxt = envs.step(env_state, action)
+        carry, out = advance(skills, max_skill_steps, carry, **step_results(nxt))
+        return (nxt, carry), out
+    (env_state, carry), out = jax.lax.scan(body, (env_state, carry), keys)
+    return env_state, carry, out
+
+
 @functools.partial(jax.jit, static_argnums=(1,))
 def _advance_jit(skills, max_skill_steps, carry, results):
     """`advance` compiled once for every host rollout of the same skills and shapes."""
@@ -184,16 +198,8 @@ def make_rollout(envs: EnvBatch, skills: SkillSet, make_policy: Callable[[Any], 
         def rollout(params, keys, rng, policy_state=()):
             state = envs.reset(keys)
             carry = initial_carry(skills, len(keys), policy_state, state.info, goal_dims)
-            policy = make_policy(params)
-
-            def body(c, k):
-                env_state, carry = c
-                carry, action = choose(skills, policy, carry, env_state.obs, k)
-                nxt = envs.step(env_state, action)
-                carry, out = advance(skills, max_skill_steps, carry, **step_results(nxt))
-                return (nxt, carry), out
-            (_, carry), out = jax.lax.scan(body, (state, carry),
-                                           jax.random.split(rng, num_steps))
+            _, carry, out = scan_steps(envs, skills, make_policy(params), max_skill_steps,
+                                       state, carry, jax.random.split(rng, num_steps))
             return carry, out
         return rollout
 
@@ -257,5 +263,6 @@ def duration_histogram(out: StepOut, max_steps: int) -> jax.Array:
 
 __all__ = ["Policy", "stateless", "SkillTransition", "StepOut", "SkillCarry",
            "END_REASONS", "high_level_obs", "initial_carry", "skill_end_stats",
-           "duration_histogram", "choose", "step_results", "advance", "make_rollout", "rollout",
+           "duration_histogram", "choose", "step_results", "advance", "scan_steps",
+           "make_rollout", "rollout",
            "episode_stats"]

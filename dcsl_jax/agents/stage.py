@@ -95,7 +95,7 @@ def make_stage(dcfg: DownstreamConfig, skills: SkillSet, env=None, workers: int 
     return Stage(name=f"{dcfg.agent} {dcfg.task}" + (" (host)" if envs.host else ""),
                  config_json=dcfg.to_json(), total=dcfg.episodes, chunk=dcfg.eval_every,
                  init=init_all, advance=advance,
-                 count=lambda s: int(np.asarray(s.episodes).reshape(-1)[0]), finish=finish,
+                 count=lambda s: int(np.asarray(s.counted).reshape(-1)[0]), finish=finish,
                  checkpoint_every=dcfg.checkpoint_every or dcfg.eval_every, unit="episode",
                  target=target, may_change=("episodes", "devices"), run_files=RUN_FILES,
                  postfix=lambda row: {"eval_success": f"{row['eval_success']:.2f}"})

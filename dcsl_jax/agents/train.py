@@ -11,6 +11,7 @@ skills z ~ U(-1, 1)^Z.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -18,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from dcsl_jax.agents import stream
 from dcsl_jax.agents.agent import Agent
 from dcsl_jax.agents.config import AGENTS, DownstreamConfig
 from dcsl_jax.agents.env_batch import EnvBatch, task_envs
@@ -36,6 +38,8 @@ class DownstreamState(struct.PyTreeNode):
     # i32 [len(END_REASONS), max_skill_steps + 1]: the training skills by why they ended
     # and their duration (skill_env.duration_histogram), over the whole run
     skill_hist: jax.Array
+    counted: jax.Array       # i32 episodes the runner's schedule has counted (<= episodes)
+    collection: Any = None   # streaming envs between chunks (agents/stream.py), else None
 
 
 def prior_policy(skills: SkillSet) -> Policy:
@@ -86,7 +90,7 @@ def references(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch) -> dict
     return out
 
 
-def make_learn(dcfg: DownstreamConfig, agent: Agent, max_skill: int):
+def make_learn(dcfg: DownstreamConfig, agent: Agent, max_skill: int, init_collection=None):
     """(init(rng) -> DownstreamState, learn(state, out, rng, rng_upd) -> (state, metrics)):
     what follows a rollout of num_envs episodes (`out`: its [T, E] StepOut): remember
     them, then num_envs * updates_per_episode updates (kept only once the buffer is
@@ -95,11 +99,16 @@ def make_learn(dcfg: DownstreamConfig, agent: Agent, max_skill: int):
 
     def init(rng):
         rng_agent, rng = jax.random.split(rng)
+        zero = jnp.zeros((), jnp.int32)
+        collection = None
+        if init_collection is not None:
+            rng, rng_envs = jax.random.split(rng)
+            collection = init_collection(rng_envs)
         return DownstreamState(agent=agent.init(rng_agent), buffer=agent.init_buffer(),
-                               rng=rng, episodes=jnp.zeros((), jnp.int32),
-                               updates=jnp.zeros((), jnp.int32),
+                               rng=rng, episodes=zero, updates=zero,
                                skill_hist=jnp.zeros((len(END_REASONS), max_skill + 1),
-                                                    jnp.int32))
+                                                    jnp.int32),
+                               counted=zero, collection=collection)
 
     def learn(state: DownstreamState, out, rng, rng_upd):
         buffer = agent.remember(state.buffer, out)
@@ -111,10 +120,11 @@ def make_learn(dcfg: DownstreamConfig, agent: Agent, max_skill: int):
             return keep, metrics
         agent_state, metrics = jax.lax.scan(one_update, state.agent,
                                             jax.random.split(rng_upd, num_updates))
-        new = DownstreamState(agent=agent_state, buffer=buffer, rng=rng,
-                              episodes=state.episodes + dcfg.num_envs,
-                              updates=state.updates + jnp.where(ready, num_updates, 0),
-                              skill_hist=state.skill_hist + duration_histogram(out, max_skill))
+        new = state.replace(agent=agent_state, buffer=buffer, rng=rng,
+                            episodes=state.episodes + dcfg.num_envs,
+                            counted=state.counted + dcfg.num_envs,
+                            updates=state.updates + jnp.where(ready, num_updates, 0),
+                            skill_hist=state.skill_hist + duration_histogram(out, max_skill))
         info = {k: jnp.mean(v) for k, v in metrics.items()}
         info["skill_transitions"] = jnp.sum(out.valid).astype(jnp.float32)
         info.update({f"train_{k}": v for k, v in skill_end_stats(out).items()})
@@ -151,6 +161,10 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
     the state's key splits into (rng, reset, rollout, updates); the envs reset with
     `split(reset, num_envs)`.
 
+    `dcfg.collect == "stream"` (MJX envs, an agent that streams): the chunk collects
+    with agents/stream.py instead, episodes back to back and updates after each
+    collection chunk's completed episodes.
+
     With MJX envs (the default batch of the task) all three are pure and jittable, and
     `train` is what a seed sweep vmaps: `jax.jit(jax.vmap(train))(keys)`. With host envs
     (plain MuJoCo) they are Python functions over the same maths, jitted piecewise
@@ -164,9 +178,14 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
     explore = make_rollout(envs, skills, lambda a: agent.policy(a, True), steps, max_skill,
                            dcfg.goal_dims)
     evaluate = make_evaluate(dcfg, skills, envs, lambda a: agent.policy(a, False))
-    init, learn = make_learn(dcfg, agent, max_skill)
+    streaming = dcfg.collect == "stream" and not envs.host and agent.streams
+    init_envs = (functools.partial(stream.init_collection, envs, skills, dcfg.num_envs,
+                                   agent.policy_state(dcfg.num_envs), dcfg.goal_dims)
+                 if streaming else None)
+    init, learn = make_learn(dcfg, agent, max_skill, init_envs)
     if envs.host:
         init, learn = jax.jit(init), jax.jit(learn)
+    collect = stream.make_stream_chunk(dcfg, skills, envs, agent, max_skill) if streaming else None
 
     def iteration(state: DownstreamState):
         rng, rng_reset, rng_roll, rng_upd = jax.random.split(state.rng, 4)
@@ -177,10 +196,14 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
         return new, info
 
     def chunk(state: DownstreamState, n_active):
-        xp = np if envs.host else jnp
-        active = xp.arange(iters) * dcfg.num_envs < n_active
-        state, infos, w = _iterate(envs.host, iteration, state, active)
-        metrics = {k: jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0) for k, v in infos.items()}
+        if streaming:
+            state, metrics = collect(state, n_active)
+        else:
+            xp = np if envs.host else jnp
+            active = xp.arange(iters) * dcfg.num_envs < n_active
+            state, infos, w = _iterate(envs.host, iteration, state, active)
+            metrics = {k: jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0)
+                       for k, v in infos.items()}
         stats = evaluate(state.agent, agent.policy_state(dcfg.num_eval))
         metrics.update({f"eval_{k}": v for k, v in stats.items()})
         return state, metrics

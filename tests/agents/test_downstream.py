@@ -75,12 +75,15 @@ def _rows(run):
         return list(csv.DictReader(f))
 
 
-@pytest.mark.parametrize("backend", ["mjx", "mujoco"])
-def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_skills, backend):
+@pytest.mark.parametrize("backend,collect", [("mjx", "sync"), ("mujoco", "sync"),
+                                             ("mjx", "stream")])
+def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_skills, backend,
+                                                            collect):
     """Both env batches (MJX: the seeds vmapped; plain MuJoCo on the host: one after
-    another): killed after the first chunk and resumed, a 2-seed run ends bit-equal to
-    the uninterrupted one, and its seed 1 is the single-seed run with seed + 1."""
-    dcfg = _tiny(episodes=8, seeds=2, backend=backend)
+    another) and streaming collection (the envs' states carried across the kill): killed
+    after the first chunk and resumed, a 2-seed run ends bit-equal to the uninterrupted
+    one, and its seed 1 is the single-seed run with seed + 1."""
+    dcfg = _tiny(episodes=8, seeds=2, backend=backend, collect=collect, stream_steps=10)
     full, full_summary = downstream(dcfg, tmp_path / "full", skills=random_skills,
                                     progress=False)
 
