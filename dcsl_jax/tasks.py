@@ -111,12 +111,15 @@ TASKS: dict[str, Task] = {
     **{f"antmaze-{m}": Task(env=f"antmaze-{m}", generator=_gen("antmaze", maze=m), **_ANT)
        for m in ("medium", "large")},
     # Minari kitchen: dict observations mapped to D4RL's layout (= envs.kitchen.MINARI_OBS_KEYS,
-    # tested equal there; written out here so this table imports no simulator)
+    # tested equal there; written out here so this table imports no simulator).
+    # Downstream: kitchen-mixed-v0's subtask order (D4RL KitchenBase ENFORCE_TASK_ORDER,
+    # envs/kitchen.py; False: any order).
     "kitchen": Task(env="kitchen", generator=_gen("kitchen"), obs_dim=30, action_dim=9,
                     obs_slice=30, batch_size=256, skill_dim=5,
                     termination_dims=tuple(range(18)), termination_threshold=0.1,
                     target_kl=5.0, minari_obs_keys=_KITCHEN_MINARI_KEYS,
-                    downstream_reward="subtasks newly completed"),
+                    downstream_env_kwargs={"enforce_task_order": True},
+                    downstream_reward="subtasks newly completed, in kitchen-mixed's order"),
     **{f"{short}-{q}": Task(env=short, generator=_gen("metaworld", task=task, quality=q),
                             **_META)
        for short, task in (("pickplace", "pick-place-v3"), ("peginsert", "peg-insert-side-v3"))

@@ -3,9 +3,9 @@
 Plain MuJoCo only (MJX 3.3.0 cannot load the model; the task table's ``mjx`` column says so).
 gymnasium-robotics' model and dynamics with its observation noise off, so ``step`` is pure; a
 59-dim observation re-ordered so obs[:30] is D4RL's kitchen state (robot qpos, object qpos);
-kitchen-mixed's four subtasks (microwave, kettle, bottom burner, light switch) with sticky
-completion flags, reward = subtasks newly completed, done when all four are. Facts and
-decisions: docs/envs_kitchen.md.
+kitchen-mixed's four subtasks (microwave, kettle, bottom burner, light switch), credited in
+that order by default as D4RL's (`completed_subtasks`), sticky flags, reward = subtasks
+newly completed, done when all four are. Facts and decisions: docs/envs_kitchen.md.
 """
 
 from __future__ import annotations
@@ -20,11 +20,12 @@ from dcsl_jax.envs.core import MjEnv, State
 
 __all__ = ["Kitchen", "SUBTASKS", "INFO_KEYS", "ROBOT_JOINTS",
            "OBJECT_JOINTS", "INIT_QPOS", "OBS_SIZE", "GYM_TO_OURS", "MINARI_OBS_KEYS",
-           "model_path", "subtask_spec"]
+           "model_path", "subtask_spec", "completed_subtasks"]
 
 FRAME_SKIP = 40          # franka_env.py FrankaRobot.__init__(frame_skip=40)
 ACT_RNG = 2.0            # franka_env.py: act_mid 0, act_rng 2 (action -> rad/s or m/s)
 OBS_SIZE = 59
+# D4RL KitchenMicrowaveKettleBottomBurnerLightV0.TASK_ELEMENTS (kitchen-mixed-v0), in order
 SUBTASKS = ("microwave", "kettle", "bottom burner", "light switch")
 INFO_KEYS = tuple("task_" + t.replace(" ", "_") for t in SUBTASKS)
 ROBOT_JOINTS = tuple(f"robot:panda0_joint{i}" for i in range(1, 8)) + (
@@ -83,6 +84,25 @@ def subtask_spec() -> tuple[dict, dict, float]:
             float(k.BONUS_THRESH))
 
 
+def completed_subtasks(before, at_goal, in_order: bool = True) -> np.ndarray:
+    """[4] bool: the subtasks completed after a step, from those completed before it and
+    those at their goal now (both [4] bool, SUBTASKS order).
+
+    in_order (D4RL's kitchen envs, SPiRL's and SkiMo's ``kitchen-mixed-v0``: KitchenBase
+    ``ENFORCE_TASK_ORDER = True``, d4rl/kitchen/kitchen_envs.py ``_get_reward_n_score``):
+    going through the subtasks not yet completed, in order, one is credited only if it and
+    every uncompleted one before it are at their goal now; so a subtask done early is
+    credited once the ones before it are done, if it is still at its goal then. False:
+    any subtask at its goal is credited (gymnasium-robotics' FrankaKitchen). Completed
+    subtasks stay completed (``REMOVE_TASKS_WHEN_COMPLETE``)."""
+    before, at_goal = np.asarray(before, bool), np.asarray(at_goal, bool)
+    credit = ~before & at_goal
+    if in_order:
+        missing = ~before & ~at_goal
+        credit &= np.cumsum(missing) == 0      # no uncompleted one before it is missing
+    return before | credit
+
+
 def joint_addresses(m: mujoco.MjModel, names) -> tuple[np.ndarray, np.ndarray]:
     """(qpos addresses, dof addresses) of the joints ``names``, in that order."""
     qpos, dofs = [], []
@@ -96,12 +116,16 @@ def joint_addresses(m: mujoco.MjModel, names) -> tuple[np.ndarray, np.ndarray]:
 
 
 class Kitchen(MjEnv):
-    """Functional FrankaKitchen-v1 with kitchen-mixed's four subtasks (docs/envs_kitchen.md)."""
+    """Functional FrankaKitchen-v1 with kitchen-mixed's four subtasks (docs/envs_kitchen.md);
+    `enforce_task_order` (default True, D4RL's): credit them only in SUBTASKS order
+    (`completed_subtasks`), False: in any order."""
 
-    def __init__(self, backend: str = "mujoco", terminate_on_success: bool = True):
+    def __init__(self, backend: str = "mujoco", terminate_on_success: bool = True,
+                 enforce_task_order: bool = True):
         model = mujoco.MjModel.from_xml_path(model_path())
         super().__init__(model, backend=backend, frame_skip=FRAME_SKIP)
         self.terminate_on_success = bool(terminate_on_success)
+        self.enforce_task_order = bool(enforce_task_order)
         self.robot_qpos, self.robot_dofs = joint_addresses(model, ROBOT_JOINTS)
         self.object_qpos, self.object_dofs = joint_addresses(model, OBJECT_JOINTS)
         pos, vel = franka_bounds(model.nv)
@@ -143,10 +167,11 @@ class Kitchen(MjEnv):
 
     def reset_to(self, qpos, qvel=None) -> State:
         """Start from ``qpos`` (30) / ``qvel`` (29, default 0); subtasks already at their
-        goal count as completed at reset (no reward for them)."""
+        goal count as completed at reset (no reward for them), under the same order rule."""
         qvel = np.zeros(self.mj_model.nv) if qvel is None else np.asarray(qvel)
         data = self.pipeline_init(np.asarray(qpos, np.float64), qvel)
-        flags = self.subtask_status(data.qpos)
+        flags = completed_subtasks(np.zeros(len(SUBTASKS), bool),
+                                   self.subtask_status(data.qpos), self.enforce_task_order)
         return State(data=data, obs=self._obs(data), reward=np.float32(0),
                      done=np.float32(0), info=self._info(flags))
 
@@ -160,7 +185,8 @@ class Kitchen(MjEnv):
     def step(self, state: State, action) -> State:
         data = self.pipeline_step(state.data, self.control(state.data.qpos, action))
         before = np.array([state.info[k] > 0 for k in INFO_KEYS])
-        flags = before | self.subtask_status(data.qpos)
+        flags = completed_subtasks(before, self.subtask_status(data.qpos),
+                                   self.enforce_task_order)
         info = dict(state.info, **self._info(flags))
         reward = np.float32((flags & ~before).sum())
         done = np.float32(flags.all() and self.terminate_on_success)

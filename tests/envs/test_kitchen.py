@@ -1,5 +1,6 @@
-"""Kitchen env (envs/kitchen.py): layout by joint names, subtask flags/reward, gym parity,
-mjx refusal, AsyncVectorEnv adapter."""
+"""Kitchen env (envs/kitchen.py): layout by joint names, subtask flags/reward, D4RL's
+subtask order (and the any-order switch), gym parity, mjx refusal, AsyncVectorEnv adapter,
+the task row's downstream order."""
 import mujoco
 import numpy as np
 import pytest
@@ -57,6 +58,18 @@ def test_matches_gymnasium_robotics_without_noise(env):
     g.close()
 
 
+def _at_goals(names, base=None):
+    idx, goals, _ = K.subtask_spec()
+    q = (K.INIT_QPOS if base is None else base).copy()
+    for t in names:
+        q[idx[t]] = goals[t]
+    return q
+
+
+def _step_to(env, s, qpos):
+    return env.step(s.replace(data=s.data.replace(qpos=qpos)), np.zeros(9))
+
+
 def test_subtask_flags_and_reward_on_hand_set_states(env):
     s = env.reset(None)
     assert set(K.INFO_KEYS) <= set(s.info) and s.info["completed"] == 0
@@ -78,6 +91,65 @@ def test_subtask_flags_and_reward_on_hand_set_states(env):
     s4 = env.step(s3.replace(data=s3.data.replace(qpos=q)), np.zeros(9))
     assert s4.info["success"] == 1 and s4.info["completed"] == 4 and s4.done == 1
     assert s4.reward == 3
+
+
+def _d4rl_credit(remaining, at_goal, in_order):
+    """Oracle, D4RL's loop (kitchen_envs.py KitchenBase._get_reward_n_score): walk the
+    remaining subtasks in order; credit one at its goal while all walked so far were."""
+    credited, all_so_far = [], True
+    for t in remaining:
+        if at_goal[t] and (all_so_far or not in_order):
+            credited.append(t)
+        all_so_far = all_so_far and at_goal[t]
+    return credited
+
+
+@pytest.mark.parametrize("in_order", [True, False])
+def test_completed_subtasks_equals_d4rls_loop(in_order):
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        remaining = list(K.SUBTASKS)
+        done = np.zeros(4, bool)
+        for _ in range(6):
+            at_goal = rng.random(4) < 0.5
+            credited = _d4rl_credit(remaining, dict(zip(K.SUBTASKS, at_goal)), in_order)
+            remaining = [t for t in remaining if t not in credited]
+            done = K.completed_subtasks(done, at_goal, in_order)
+            assert [t for t, d in zip(K.SUBTASKS, done) if not d] == remaining
+
+
+def test_subtasks_count_only_in_kitchen_mixeds_order(env):
+    """D4RL's ENFORCE_TASK_ORDER: the light switch (last) done first earns nothing; once
+    microwave, kettle and burner are done it counts if it is still on."""
+    s = env.reset(None)
+    s = _step_to(env, s, _at_goals(["light switch"]))
+    assert s.reward == 0 and s.info["task_light_switch"] == 0 and s.info["completed"] == 0
+    s = _step_to(env, s, _at_goals(["light switch", "microwave"]))
+    assert s.reward == 1 and s.info["task_microwave"] == 1 and s.info["completed"] == 1
+    s = _step_to(env, s, _at_goals(["microwave", "kettle", "bottom burner"]))  # light off
+    assert s.reward == 2 and s.info["task_light_switch"] == 0 and s.done == 0
+    s = _step_to(env, s, _at_goals(list(K.SUBTASKS)))
+    assert s.reward == 1 and s.info["success"] == 1 and s.done == 1
+    # at reset the same rule: the kettle at its goal without the microwave is not done
+    assert env.reset_to(_at_goals(["kettle"])).info["completed"] == 0
+    assert env.reset_to(_at_goals(["microwave", "kettle"])).info["completed"] == 2
+
+
+def test_any_order_switch():
+    free = K.Kitchen(enforce_task_order=False)
+    s = free.reset(None)
+    s = _step_to(free, s, _at_goals(["light switch"]))
+    assert s.reward == 1 and s.info["task_light_switch"] == 1
+    assert free.reset_to(_at_goals(["kettle"])).info["completed"] == 1
+
+
+def test_downstream_env_enforces_the_order_and_the_table_can_switch_it():
+    from dcsl_jax.agents.env_batch import make_task_env
+    assert tasks.TASKS["kitchen"].downstream_env_kwargs == {"enforce_task_order": True}
+    inner = lambda e: e.env.env
+    assert inner(make_task_env("kitchen", "mujoco")).enforce_task_order
+    assert not inner(make_task_env("kitchen", "mujoco", enforce_task_order=False)
+                     ).enforce_task_order
 
 
 def test_mjx_backend_refused_with_reason():
@@ -106,3 +178,4 @@ def test_task_table_names_the_kitchen_env_and_minari_layout():
     spec = tasks.ENVS["kitchen"]
     assert tasks.TASKS["kitchen"].minari_obs_keys == K.MINARI_OBS_KEYS
     assert spec.module == K.__name__ and getattr(K, spec.attr) is K.Kitchen
+

@@ -18,7 +18,7 @@ import numpy as np
 from dcsl_jax.data.generate.kitchen_controller import (IK_DAMPING, IK_GAIN, RETRIES, SPEED_CAP,
                                                        ScriptedKitchen)
 from dcsl_jax.data.generate.pool import run_episodes, worker_count
-from dcsl_jax.envs.kitchen import INFO_KEYS, SUBTASKS, Kitchen
+from dcsl_jax.envs.kitchen import SUBTASKS, Kitchen, completed_subtasks
 from dcsl_jax.tasks import ENVS
 
 VERSION = 2
@@ -53,6 +53,10 @@ def run_episode(seed: int, episode: int, noise: float = ACTION_NOISE,
     ctrl.reset(state.data.qpos, plan)
     rows = {k: [] for k in ("observations", "actions", "rewards", "infos/qpos", "infos/qvel",
                             "infos/completed")}
+    # the data's record of what the controller did: subtasks in ANY order (the plans are
+    # random orderings), whatever order the env credits downstream
+    flags = completed_subtasks(np.zeros(len(SUBTASKS), bool),
+                               env.subtask_status(state.data.qpos), in_order=False)
     for _ in range(length):
         a = ctrl(state.data.qpos)
         if noise > 0:
@@ -63,8 +67,10 @@ def run_episode(seed: int, episode: int, noise: float = ACTION_NOISE,
         rows["infos/qvel"].append(state.data.qvel.copy())
         rows["actions"].append(a)
         state = env.step(state, a)
-        rows["rewards"].append(state.reward)
-        rows["infos/completed"].append([state.info[k] for k in INFO_KEYS])
+        now = completed_subtasks(flags, env.subtask_status(state.data.qpos), in_order=False)
+        rows["rewards"].append(np.float32((now & ~flags).sum()))
+        rows["infos/completed"].append(now.astype(np.float32))
+        flags = now
     out = {k: np.asarray(v) for k, v in rows.items()}
     done = out["infos/completed"][-1] > 0
     out["plan"] = plan
