@@ -32,10 +32,13 @@ class CEMConfig:
     min_std_start: float = 0.5     # skimo.yaml: max_std (start of the std floor)
     min_std_end: float = 0.05      # skimo.yaml: min_std (skimo_maze/kitchen.yaml: 0.01)
     min_std_steps: int = 25_000    # skimo.yaml: std_step (skimo_maze.yaml: 1e6)
-    # --- the CEM agent's acting (agents/cem_agent.py) -------------------------------------
+    # --- the CEM agent's acting and learning (agents/cem_agent.py) --------------------------
     score: str = "tdmpc"           # sequence_score's form ("tdmpc" | "paper"; its docstring)
-    warmup_episodes: int | None = None  # act with pi first; None: ceil(5000 / episode
-    #                                     length) (skimo.yaml warm_up_step 5000 env steps)
+    warmup_steps: int = 5000       # skimo.yaml: warm_up_step (skimo_maze.yaml: 50000)
+    warmup_episodes: int | None = None  # act with the prior first; None: warmup_steps in
+    #                                     whole episodes (cem_agent.warmup_episodes)
+    warmup_burst: int | None = None  # updates at the end of the warm-up; None: SkiMo's
+    #                                  count at our update ratio (cem_agent.warmup_burst)
     plan_all: bool = False         # True: plan every env at every low-level step
     plan_chunk: int | None = None  # envs planned per gather (None: max(1, E // 8))
 
@@ -46,6 +49,8 @@ class CEMConfig:
             raise ValueError("horizon and iterations must be >= 1")
         if self.score not in ("paper", "tdmpc"):
             raise ValueError("score must be 'paper' or 'tdmpc'")
+        if self.warmup_steps < 0 or min(self.warmup_episodes or 0, self.warmup_burst or 0) < 0:
+            raise ValueError("warmup_steps, warmup_episodes and warmup_burst must be >= 0")
 
 
 def linear_schedule(start: float, end: float, steps: int, step) -> jax.Array:

@@ -6,7 +6,7 @@ lambda_V ||Q(h_t, z_t) - Q_target||^2 with h = E(s), and points to SkiMo for the
 Every value it leaves out is SkiMo's (`clvrai/skimo`; the file is named next to each
 field; the model and heads are rolf's `TDMPCModel`, rolf/networks/tdmpc_model.py, as
 SkiMo imports it). `model_loss` and `actor_loss` give the losses and where we part from
-SkiMo's code; why pi is distilled from the prior first: docs/agents.md.
+SkiMo's code; `distill` stands in for SkiMo's pretrained pi (why: docs/agents.md).
 """
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ class SkillModelConfig:
     real_state_losses: bool = True    # SkiMo's extra R/Q terms on E(s_k)
     q_target_latent: str = "online"   # "online": sg E(s') (SkiMo) | "target": E_bar(s')
     discount: str = "skill"           # "skill": gamma per skill | "duration": gamma^duration
-    distill_steps: int = 1000         # updates distilling p(z|s) into pi(z|h) first (actor_loss)
+    distill_steps: int = 1000         # actor-only steps distilling p(z|s) into pi (`distill`)
     batch_size: int = 64              # skimo.yaml: batch_size (rows of `horizon` skills)
     episode_skills: int | None = None  # seq_replay cap S per episode; None: episode length // 2
 
@@ -256,19 +256,17 @@ def model_loss(mcfg: SkillModelConfig, ecfg, model, target, actor, batch, rng):
 
 
 def actor_loss(mcfg: SkillModelConfig, ecfg, model, actor, log_alpha, batch,
-               prior_fn: Callable, rng, distill):
-    """pi's loss; `distill` (bool, traced ok) picks the prior distillation.
+               prior_fn: Callable, rng):
+    """pi's RL loss. On the encoded real states h_k = sg(E(s_k)), k < K:
 
-    On the encoded real states h_k = sg(E(s_k)), k < K:
       1/K sum_k m_k rho^k [ -min_i Q_i(h_k, z_k) + alpha KL(pi(.|h_k) || p(.|s_k)) ],
+
     z_k ~ pi(.|h_k) reparametrised, KL clamped to +-max_divergence (SkiMo, 100), and alpha
     tuned as SkiMo / SPiRL (`update`). SkiMo's code writes the Q term at h_0 for every k
     (its rollout variable is never advanced in the actor loop); we use every h_k. The KL
     is DCSL's closed form for tanh-Gaussians, with the prior evaluated on the real state
     s_k of the same row: DCSL's p(z|s) reads s, not h, so unlike SkiMo's it cannot be
-    copied into pi(z|h). Instead, for the first `distill_steps` updates (`distill`) the
-    loss is the distillation KL(p(.|s_k) || pi(.|sg E(s_k))) -- SkiMo's own pretraining
-    loss for its policy, KL(q || pi) -- with alpha frozen meanwhile.
+    copied into pi(z|h) (`distill` makes pi match it instead).
 
     prior_fn(obs [..., D]) -> pre-tanh (mean, log_std) of DCSL's p(z|s). Returns
     (loss, (kl_mean, metrics)); kl_mean = masked mean KL(pi || p) for the alpha loss.
@@ -286,13 +284,51 @@ def actor_loss(mcfg: SkillModelConfig, ecfg, model, actor, log_alpha, batch,
              else mcfg.fixed_alpha)
     rho = mcfg.rho ** jnp.arange(num_skills)
     prior_term = alpha * kl if mcfg.use_prior else 0.0
-    rl = jnp.mean(jnp.sum(mask * rho * (-q + prior_term), 1)) / num_skills
-    fwd = jnp.clip(kl_tanh_gaussians(p_mean, p_log_std, mean, log_std), -lim, lim)
-    dist = jnp.mean(jnp.sum(mask * fwd, 1)) / num_skills
+    loss = jnp.mean(jnp.sum(mask * rho * (-q + prior_term), 1)) / num_skills
     kl_mean = jnp.sum(mask * kl) / jnp.maximum(jnp.sum(mask), 1.0)
-    loss = jnp.where(distill, dist, rl)
-    return loss, (kl_mean, {"actor_loss": rl, "distill_loss": dist, "prior_kl": kl_mean,
-                            "actor_q": jnp.mean(q), "alpha": jnp.asarray(alpha)})
+    return loss, (kl_mean, {"actor_loss": loss, "prior_kl": kl_mean, "actor_q": jnp.mean(q),
+                            "alpha": jnp.asarray(alpha)})
+
+
+def distill_loss(mcfg: SkillModelConfig, ecfg, model, actor, batch, prior_fn: Callable):
+    """KL(p(.|s_k) || pi(.|sg E(s_k))), masked, summed over the K skills / K, batch mean:
+    SkiMo's own pretraining loss for its policy, KL(q || pi), with DCSL's prior as q."""
+    obs, num_skills = batch["obs"][:, :-1], batch["z"].shape[1]
+    h = jax.lax.stop_gradient(encode(ecfg, model, obs))
+    mean, log_std = actor_dist(mcfg, actor, h)
+    p_mean, p_log_std = jax.tree.map(jax.lax.stop_gradient, prior_fn(obs))
+    lim = mcfg.max_divergence
+    kl = jnp.clip(kl_tanh_gaussians(p_mean, p_log_std, mean, log_std), -lim, lim)
+    return jnp.mean(jnp.sum(_mask(batch) * kl, 1)) / num_skills
+
+
+def distill(mcfg: SkillModelConfig, state: SkillModelState, batch_fn: Callable,
+            prior_fn: Callable, rng, steps):
+    """pi <- `steps` (traced ok; 0 runs nothing) Adam steps on `distill_loss`, each on
+    batch_fn(key); returns (state, last loss).
+
+    SkiMo starts RL with pi = its pretrained prior (skimo_agent.py: the checkpoint's
+    "meta_agent" copied into "skill_prior"), so no RL update is spent making pi match the
+    prior. DCSL's prior reads s, pi reads h = E(s): this distillation makes pi match it
+    instead, before the first RL update (the CEM agent runs it once, at the end of the
+    warm-up). Only the actor moves: the model, its target, alpha and `step` are untouched,
+    and the RL actor optimiser keeps its initial state (the distillation's Adam is its
+    own and discarded, as SkiMo's RL actor optimiser is fresh after pretraining).
+    """
+    ecfg = state.extraction_cfg
+    tx = _txs(mcfg)[1]
+    grad_fn = jax.value_and_grad(lambda a, b: distill_loss(mcfg, ecfg, state.model, a, b,
+                                                           prior_fn))
+
+    def body(i, carry):
+        actor, opt, _ = carry
+        loss, grads = grad_fn(actor, batch_fn(jax.random.fold_in(rng, i)))
+        upd, opt = tx.update(grads, opt, actor)
+        return optax.apply_updates(actor, upd), opt, loss
+
+    actor, _, loss = jax.lax.fori_loop(0, steps, body,
+                                       (state.actor, tx.init(state.actor), jnp.float32(0)))
+    return state.replace(actor=actor), loss
 
 
 def ema_update(target, online, tau: float):
@@ -304,7 +340,7 @@ def update(mcfg: SkillModelConfig, state: SkillModelState, batch, prior_fn: Call
     """One SkiMo update: model step, then actor step (on the new model), alpha, EMA target.
 
     alpha (unless `fixed_alpha`) follows SkiMo / SPiRL: loss_alpha = alpha (target_divergence
-    - sg(mean KL)), not stepped during the distillation updates.
+    - sg(mean KL)).
 
     Pure; jit with mcfg and prior_fn closed over (`jax.jit(lambda s, b, k: update(mcfg, s,
     b, prior_fn, k))`), vmappable over seeds. Returns (state, metrics).
@@ -317,9 +353,8 @@ def update(mcfg: SkillModelConfig, state: SkillModelState, batch, prior_fn: Call
     upd, model_opt = model_tx.update(grads, state.model_opt, state.model)
     model = optax.apply_updates(state.model, upd)
 
-    distill = state.step < mcfg.distill_steps
     (_, (kl_mean, a_info)), a_grads = jax.value_and_grad(actor_loss, argnums=3, has_aux=True)(
-        mcfg, ecfg, model, state.actor, state.log_alpha, batch, prior_fn, k_actor, distill)
+        mcfg, ecfg, model, state.actor, state.log_alpha, batch, prior_fn, k_actor)
     upd, actor_opt = actor_tx.update(a_grads, state.actor_opt, state.actor)
     actor = optax.apply_updates(state.actor, upd)
 
@@ -327,10 +362,8 @@ def update(mcfg: SkillModelConfig, state: SkillModelState, batch, prior_fn: Call
     if mcfg.fixed_alpha is None:
         alpha_grad = jax.grad(lambda la: jnp.exp(la) * (mcfg.target_divergence - kl_mean))(
             state.log_alpha)
-        upd, new_alpha_opt = alpha_tx.update(alpha_grad, state.alpha_opt)
-        keep = lambda old, new: jax.tree.map(lambda o, n: jnp.where(distill, o, n), old, new)
-        log_alpha = keep(log_alpha, optax.apply_updates(log_alpha, upd))
-        alpha_opt = keep(alpha_opt, new_alpha_opt)
+        upd, alpha_opt = alpha_tx.update(alpha_grad, state.alpha_opt)
+        log_alpha = optax.apply_updates(log_alpha, upd)
 
     step = state.step + 1
     blend = step % mcfg.target_update_every == 0

@@ -1,16 +1,19 @@
 """The CEM agent inside make_train: end to end on MJX PointMaze (tiny nets); the vmapped
 seed sweep of the downstream stage, killed and resumed, equals single-seed runs; planning
-only the envs that need a skill equals planning all of them; warm-up does not plan.
-(CPU compile time dominates: the stand-in env and one compile per program keep it down.)"""
+only the envs that need a skill equals planning all of them; the warm-up acts with the
+prior and does not plan; no update during the warm-up, then the distillation and SkiMo's
+burst once. (CPU compile time dominates: the stand-in env and one compile per program keep
+it down.)"""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcsl_jax.agents import cem_agent
+from dcsl_jax.agents import cem_agent, seq_replay
 from dcsl_jax.agents.cem import CEMConfig
 from dcsl_jax.agents.config import AGENTS, DownstreamConfig
 from dcsl_jax.agents.train import dcfg_envs, make_train
+from dcsl_jax.agents.skill_env import SkillTransition, StepOut
 from dcsl_jax.agents.skill_model import SkillModelConfig
 from dcsl_jax.envs import Env, EpisodeWrapper, State, SuccessTermination
 from dcsl_jax.extraction.dcsl.model import init_params
@@ -63,7 +66,11 @@ def test_cem_agent_runs_in_make_train_on_pointmaze():
     m = jax.device_get(m)
     assert all(np.all(np.isfinite(v)) for v in m.values())
     assert int(state.episodes) == 8 and int(state.updates) == 8
-    assert int(state.agent.model.step) == 8 and int(state.agent.episodes) == 8
+    # iteration 0 is the warm-up (4 episodes, no model update); iteration 1's 4 calls: the
+    # first adds the burst (4 warm-up episodes x 1 update) -> 4 + 4 model updates
+    assert cem_agent.warmup_burst(dcfg) == 4
+    assert int(state.agent.model.step) == 4 + 4 and int(state.agent.episodes) == 8
+    np.testing.assert_allclose(m["model_updates"], [0, (4 + 4) / 4])   # chunk means of calls
     buf = state.buffer
     # every env's episode is stored, each with the skills it completed
     assert int(buf.size) == 8 and int(buf.dropped) == 0
@@ -143,10 +150,66 @@ def test_planning_only_the_needing_envs_equals_planning_all():
     np.testing.assert_allclose(m_some, m_all, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(m_some[~need], prev[~need])      # untouched means
     assert not np.allclose(m_some[need], prev[need])
-    # warm-up: no planning, pi's skills, means untouched
+    # warm-up: no planning, means untouched
     z_w, m_w = policies[False](state.replace(episodes=jnp.int32(0)), obs, need, rng, prev)
     np.testing.assert_array_equal(m_w, prev)
     assert not np.allclose(z_w[need], z_some[need])
+
+
+def test_warmup_acts_with_the_prior():
+    """SkiMo's warm-up acts with pi sampled, and its pi is the prior's copy then: ours
+    draws z ~ p(z|s), the DCSL prior (the policy key's first half), not the fresh pi."""
+    dcfg = dcfg_for()
+    agent = AGENTS["cem"](dcfg, SKILLS)
+    state = agent.init(jax.random.PRNGKey(0))       # episodes 0 < warmup_episodes 4
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, 4))
+    need, rng = jnp.ones(5, bool), jax.random.PRNGKey(2)
+    prev = jnp.zeros((5, 3, CFG.skill_dim))
+    z, _ = jax.jit(lambda s: agent.policy(s, True)(obs, need, rng, prev))(state)
+    mean, log_std = SKILLS.prior(obs)
+    eps = jax.random.normal(jax.random.split(rng)[0], mean.shape)
+    np.testing.assert_allclose(z, jnp.tanh(mean + jnp.exp(log_std) * eps), rtol=1e-5,
+                               atol=1e-6)
+
+
+def _rollout_out(key, num_envs=4, steps=6):
+    """A fake rollout: every env ends a skill at every step (T x E valid skills)."""
+    k = jax.random.split(key, 4)
+    shape = (steps, num_envs)
+    t = SkillTransition(obs=jax.random.normal(k[0], shape + (4,)),
+                        z=jax.random.uniform(k[1], shape + (CFG.skill_dim,), minval=-0.9,
+                                             maxval=0.9),
+                        reward=jax.random.uniform(k[2], shape),
+                        next_obs=jax.random.normal(k[3], shape + (4,)),
+                        terminal=jnp.zeros(shape), duration=jnp.full(shape, 3.0))
+    return StepOut(t, jnp.ones(shape, bool))
+
+
+def test_no_update_in_warmup_then_distillation_and_burst_once():
+    """rolf's trainer: no update while collecting the warm-up; SkiMo's first update after
+    it adds warm_up_step * train_iter // train_every updates (here warmup_burst = 3), and
+    our prior distillation (distill_steps = 5, actor only) runs once before them."""
+    dcfg = dcfg_for(cem=CEMConfig(**{**TINY_CEM, "warmup_episodes": 8, "warmup_burst": 3}),
+                    model=SkillModelConfig(**{**TINY_MODEL, "distill_steps": 5}))
+    agent = AGENTS["cem"](dcfg, SKILLS)
+    update = jax.jit(agent.update)
+    state, buffer = agent.init(jax.random.PRNGKey(0)), agent.init_buffer()
+    runs = []
+    for i in range(4):                       # 4 rollouts of 4 episodes
+        buffer = agent.remember(buffer, _rollout_out(jax.random.PRNGKey(10 + i)))
+        new, m = update(state, buffer, jax.random.PRNGKey(20 + i))
+        runs.append((state, new, {k: float(v) for k, v in m.items()}))
+        state = new
+    for before, after, m in runs[:2]:        # rollouts 0, 1: the warm-up (8 episodes)
+        jax.tree.map(np.testing.assert_array_equal, after.model, before.model)
+        assert m["model_updates"] == 0 and m["distill_steps"] == 0
+    assert [int(s.episodes) for _, s, _ in runs] == [4, 8, 12, 16]
+    before, after, m = runs[2]               # the first planned rollout
+    assert m["distill_steps"] == 5 and m["model_updates"] == 3 + 1
+    assert int(after.model.step) == 4
+    before, after, m = runs[3]
+    assert m["distill_steps"] == 0 and m["model_updates"] == 1 and int(after.model.step) == 5
+    assert seq_replay.has_data(buffer)
 
 
 def test_config_round_trip_and_cli_settings():

@@ -1,11 +1,12 @@
-"""Skill model learning: the loss at hand-set constants, EMA, jit/vmap over seeds, learning."""
+"""Skill model learning: the loss at hand-set constants, EMA, jit/vmap over seeds, learning,
+the prior distillation (actor only, its own optimiser)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dcsl_jax.agents import cem
-from dcsl_jax.agents.skill_model import (SkillModelConfig, ema_update,
+from dcsl_jax.agents.skill_model import (SkillModelConfig, distill, distill_loss, ema_update,
                                          init_skill_model, model_loss, planning_fns, update)
 from dcsl_jax.config import Config
 from dcsl_jax.extraction.dcsl.model import apply, init_params
@@ -104,11 +105,9 @@ def test_ema_moves_by_exactly_one_minus_tau():
 def test_update_jit_vmap_over_seeds_equals_single_runs():
     batch = _batch()
     keys = jax.random.split(jax.random.PRNGKey(7), 3)
-    # start two updates before the distillation ends: both actor branches run
-    start = lambda k: _init(k).replace(step=jnp.asarray(MCFG.distill_steps - 2, jnp.int32))
-    states = jax.vmap(start)(keys)
+    states = jax.vmap(_init)(keys)
     vstep = jax.jit(jax.vmap(_update, (0, None, 0)))
-    singles = [start(k) for k in keys]
+    singles = [_init(k) for k in keys]
     for t in range(4):
         step_keys = jax.vmap(lambda k: jax.random.fold_in(k, t))(keys)
         states, vinfo = vstep(states, batch, step_keys)
@@ -120,7 +119,7 @@ def test_update_jit_vmap_over_seeds_equals_single_runs():
                      jax.tree.map(lambda x: x[i], (states.actor, states.model, states.log_alpha)),
                      (singles[i].actor, singles[i].model, singles[i].log_alpha))
     assert not np.allclose(vinfo["model_loss"][0], vinfo["model_loss"][1])   # seeds differ
-    assert float(states.log_alpha[0]) != 0.0      # log(alpha_init = 1) moved after distillation
+    assert float(states.log_alpha[0]) != 0.0      # log(alpha_init = 1) moved from the start
 
 
 def test_loss_decreases_on_a_fixed_batch():
@@ -134,14 +133,31 @@ def test_loss_decreases_on_a_fixed_batch():
     assert losses[-10:].mean() < 0.5 * losses[:5].mean(), (losses[:5], losses[-10:])
 
 
-def test_distill_phase_pulls_pi_to_the_prior_and_freezes_alpha():
+def test_distill_pulls_pi_to_the_prior_and_moves_nothing_else():
+    """`distill` (SkiMo's pi = prior at the start of RL, made so for DCSL's p(z|s)): the
+    closed-form KL(p || pi) falls; the model, its target, alpha, the RL actor optimiser
+    and the update count are untouched; zero steps (traced) leave pi as it was."""
     batch, state0 = _batch(5), _init(jax.random.PRNGKey(0))
-    state, kls = state0, []
-    for t in range(40):                       # all inside the distillation phase
-        state, info = STEP(state, batch, jax.random.PRNGKey(t))
-        kls.append(float(info["distill_loss"]))   # closed form: no sampling noise
-    assert kls[-1] < 0.5 * kls[0], kls
-    np.testing.assert_array_equal(state.log_alpha, state0.log_alpha)
+    loss = jax.jit(lambda a: distill_loss(MCFG, ECFG, state0.model, a, batch, PRIOR_FN))
+    run = jax.jit(lambda s, n: distill(MCFG, s, lambda k: batch, PRIOR_FN,
+                                       jax.random.PRNGKey(1), n))
+    state, last = run(state0, 40)
+    assert float(loss(state.actor)) < 0.5 * float(loss(state0.actor))
+    assert 0.0 < float(last) < float(loss(state0.actor))     # the last step's loss
+    for name in ("model", "target", "log_alpha", "actor_opt", "alpha_opt", "step"):
+        jax.tree.map(np.testing.assert_array_equal, getattr(state, name), getattr(state0, name))
+    assert not np.allclose(state.actor["params"]["mlp"]["dense_0"]["kernel"],
+                           state0.actor["params"]["mlp"]["dense_0"]["kernel"])
+    same, _ = run(state0, 0)
+    jax.tree.map(np.testing.assert_array_equal, same.actor, state0.actor)
+
+
+def test_update_steps_alpha_from_the_first_update():
+    """No update is a distillation update any more: alpha moves at once."""
+    state0 = _init(jax.random.PRNGKey(0))
+    state, info = STEP(state0, _batch(5), jax.random.PRNGKey(1))
+    assert float(state.log_alpha) != float(state0.log_alpha) and int(state.step) == 1
+    assert "distill_loss" not in info
 
 
 def test_planning_fns_plug_into_cem():
