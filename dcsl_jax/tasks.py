@@ -65,6 +65,13 @@ class Task:
     target_kl: float = 1.0                  # SPiRL's target divergence (mazes 1, kitchen 5)
     eval_episodes: int = 32
     downstream_reward: str = "sparse: 1 at the goal"   # what the env's reward is (docs)
+    # the agents' per-task settings read from the references (agents.config
+    # DownstreamConfig.for_task): SACConfig fields (SPiRL's hrl configs), CEMConfig and
+    # SkillModelConfig fields (SkiMo's skimo_<env>.yaml over config/algo/skimo.yaml).
+    # Meta-World has neither reference's config: the agents' defaults.
+    downstream_sac: dict = field(default_factory=dict)
+    downstream_cem: dict = field(default_factory=dict)
+    downstream_model: dict = field(default_factory=dict)
 
     @property
     def max_steps(self) -> int:
@@ -103,23 +110,38 @@ def _gen(module: str, **kwargs) -> tuple[str, str, dict]:
 _POINT_GOALS = {"medium": {"start_cell": (1, 1), "goal_cell": (6, 6)},
                 "large": {"start_cell": (1, 1), "goal_cell": (7, 10)}}
 
+# SkiMo's maze settings (config/skimo_maze.yaml: warm_up_step, horizon_step, std_step,
+# min_std; target_divergence) for both maze families: its maze is SPiRL's point-mass maze,
+# and it has no AntMaze config. SPiRL's maze SAC is SACConfig's default.
+_SKIMO_MAZE = dict(
+    downstream_cem={"warmup_steps": 50_000, "horizon_steps": 1_000_000,
+                    "min_std_steps": 1_000_000, "min_std_end": 0.01},
+    downstream_model={"target_divergence": 3.0})
+
 TASKS: dict[str, Task] = {
     **{f"pointmaze-{m}": Task(env=f"pointmaze-{m}", generator=_gen("pointmaze", maze=m),
-                              downstream_env_kwargs=_POINT_GOALS[m], **_POINT)
+                              downstream_env_kwargs=_POINT_GOALS[m], **_POINT,
+                              **_SKIMO_MAZE)
        for m in ("medium", "large")},
     # D4RL's evaluation goal: the G cell + v2 noise, sparse reward, success within 0.5 m
-    **{f"antmaze-{m}": Task(env=f"antmaze-{m}", generator=_gen("antmaze", maze=m), **_ANT)
+    **{f"antmaze-{m}": Task(env=f"antmaze-{m}", generator=_gen("antmaze", maze=m), **_ANT,
+                            **_SKIMO_MAZE)
        for m in ("medium", "large")},
     # Minari kitchen: dict observations mapped to D4RL's layout (= envs.kitchen.MINARI_OBS_KEYS,
     # tested equal there; written out here so this table imports no simulator).
     # Downstream: kitchen-mixed-v0's subtask order (D4RL KitchenBase ENFORCE_TASK_ORDER,
-    # envs/kitchen.py; False: any order).
+    # envs/kitchen.py; False: any order); SPiRL's kitchen critic (hrl/kitchen/base_conf.py
+    # hl_critic_params n_layers=5: input + 5 + head = 7 Dense); SkiMo's skimo_kitchen.yaml
+    # (target_divergence 5 with fixed_alpha 0.5, min_std 0.01).
     "kitchen": Task(env="kitchen", generator=_gen("kitchen"), obs_dim=30, action_dim=9,
                     obs_slice=30, batch_size=256, skill_dim=5,
                     termination_dims=tuple(range(18)), termination_threshold=0.1,
                     target_kl=5.0, minari_obs_keys=_KITCHEN_MINARI_KEYS,
                     downstream_env_kwargs={"enforce_task_order": True},
-                    downstream_reward="subtasks newly completed, in kitchen-mixed's order"),
+                    downstream_reward="subtasks newly completed, in kitchen-mixed's order",
+                    downstream_sac={"critic_layers": 7},
+                    downstream_cem={"min_std_end": 0.01},
+                    downstream_model={"target_divergence": 5.0, "fixed_alpha": 0.5}),
     **{f"{short}-{q}": Task(env=short, generator=_gen("metaworld", task=task, quality=q),
                             **_META)
        for short, task in (("pickplace", "pick-place-v3"), ("peginsert", "peg-insert-side-v3"))

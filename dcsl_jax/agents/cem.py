@@ -28,6 +28,8 @@ class CEMConfig:
     max_std: float = 2.0           # skimo_agent.py plan(): clamp(new_std, min_std, 2)
     clip: float = 0.999            # skimo_agent.py plan(): clamp(sample, -0.999, 0.999)
     horizon: int = 10              # skimo.yaml: n_skill (max planning horizon K)
+    # per task (tasks.Task.downstream_cem, DownstreamConfig.for_task): the ramps, the std
+    # floor's end and the warm-up below take skimo_maze / skimo_kitchen.yaml's values
     horizon_steps: int = 25_000    # skimo.yaml: horizon_step (skimo_maze.yaml: 1e6)
     min_std_start: float = 0.5     # skimo.yaml: max_std (start of the std floor)
     min_std_end: float = 0.05      # skimo.yaml: min_std (skimo_maze/kitchen.yaml: 0.01)

@@ -78,14 +78,21 @@ class DownstreamConfig:
     @classmethod
     def for_task(cls, task: str, sac: Optional[dict] = None, cem: Optional[dict] = None,
                  model: Optional[dict] = None, **overrides) -> "DownstreamConfig":
-        """The task's downstream settings: SAC batch = the preset's downstream batch
-        (table C.2: 256 AntMaze/Kitchen, 128 pick-place), target divergence from the task
-        table (SPiRL: 1 mazes, 5 kitchen); `sac` / `cem` / `model` / `overrides` win.
-        CEM and the skill model keep SkiMo's defaults."""
+        """The task's downstream settings, from the task table: the SAC and skill-model
+        batch = the preset's batch (table C.2's "Batch Size (Downstream learning)" row,
+        equal to its extraction row: 256 AntMaze / Kitchen, 128 pick-place), SAC's target
+        divergence (`Task.target_kl`, SPiRL: 1 mazes, 5 kitchen), and the task's reference
+        settings of each agent (`Task.downstream_sac` / `downstream_cem` /
+        `downstream_model`: SPiRL's kitchen critic, SkiMo's maze / kitchen values); the
+        sub-configs' own defaults (SkiMo's config/algo/skimo.yaml, SPiRL's maze) fill
+        the rest. `sac` / `cem` / `model` / `overrides` win."""
         t = get_task(task)
-        sac_fields = {"batch_size": t.batch_size, "target_kl": t.target_kl, **(sac or {})}
-        return cls(task=task, sac=SACConfig(**sac_fields), cem=CEMConfig(**(cem or {})),
-                   model=SkillModelConfig(**(model or {})), **overrides)
+        batch = {"batch_size": t.batch_size}
+        sac_fields = {**batch, "target_kl": t.target_kl, **t.downstream_sac, **(sac or {})}
+        model_fields = {**batch, **t.downstream_model, **(model or {})}
+        return cls(task=task, sac=SACConfig(**sac_fields),
+                   cem=CEMConfig(**{**t.downstream_cem, **(cem or {})}),
+                   model=SkillModelConfig(**model_fields), **overrides)
 
     @property
     def num_eval(self) -> int:

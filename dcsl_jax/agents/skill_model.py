@@ -37,6 +37,7 @@ class SkillModelConfig:
     actor_lr: float = 1e-3            # skimo.yaml: actor_lr
     alpha_lr: float = 3e-4            # skimo.yaml: alpha_lr
     alpha_init: float = 1.0           # skimo.yaml: alpha_init
+    # the next two per task (tasks.Task.downstream_model, DownstreamConfig.for_task):
     target_divergence: float = 1.0    # skimo.yaml (skimo_maze.yaml 3, skimo_kitchen.yaml 5)
     fixed_alpha: float | None = None  # skimo.yaml null (skimo_kitchen.yaml: 0.5)
     use_prior: bool = True            # skimo_maze/kitchen.yaml: use_prior true
@@ -56,7 +57,8 @@ class SkillModelConfig:
     q_target_latent: str = "online"   # "online": sg E(s') (SkiMo) | "target": E_bar(s')
     discount: str = "skill"           # "skill": gamma per skill | "duration": gamma^duration
     distill_steps: int = 1000         # actor-only steps distilling p(z|s) into pi (`distill`)
-    batch_size: int = 64              # skimo.yaml: batch_size (rows of `horizon` skills)
+    batch_size: int = 64              # skimo.yaml: batch_size (rows of `horizon` skills);
+    #                                   for_task: the task's, table C.2 (256 / 256 / 128)
     episode_skills: int | None = None  # seq_replay cap S per episode; None: episode length // 2
 
     def __post_init__(self):
