@@ -72,6 +72,7 @@ class Task:
     downstream_sac: dict = field(default_factory=dict)
     downstream_cem: dict = field(default_factory=dict)
     downstream_model: dict = field(default_factory=dict)
+    num_subtasks: int = 0                   # subtasks the env reports (kitchen 4), 0: none
 
     @property
     def max_steps(self) -> int:
@@ -141,7 +142,8 @@ TASKS: dict[str, Task] = {
                     downstream_reward="subtasks newly completed, in kitchen-mixed's order",
                     downstream_sac={"critic_layers": 7},
                     downstream_cem={"min_std_end": 0.01},
-                    downstream_model={"target_divergence": 5.0, "fixed_alpha": 0.5}),
+                    downstream_model={"target_divergence": 5.0, "fixed_alpha": 0.5},
+                    num_subtasks=4),
     **{f"{short}-{q}": Task(env=short, generator=_gen("metaworld", task=task, quality=q),
                             **_META)
        for short, task in (("pickplace", "pick-place-v3"), ("peginsert", "peg-insert-side-v3"))

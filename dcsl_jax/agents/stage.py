@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcsl_jax import sharding
+from dcsl_jax import sharding, tasks
 from dcsl_jax.agents.config import DownstreamConfig
 from dcsl_jax.agents.env_batch import task_backend
 from dcsl_jax.agents.train import dcfg_envs, make_train, references
@@ -95,11 +95,20 @@ def summarize(dcfg: DownstreamConfig, rows: list, refs: dict, first_chunk_s, run
                             if dcfg.seeds > 1 else [float(last.get(key, np.nan))])
     final = {}
     for key in CURVE_KEYS:
-        if key == "subtasks" and "eval_subtasks" not in last:
-            continue
+        if key == "subtasks" and not {"eval_subtasks", "eval_subtasks/s0"} & set(last):
+            continue                 # (a sweep's columns are per seed: eval_subtasks/s<k>)
         values = per_seed(f"eval_{key}")
         final[key] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
                       "per_seed": values}
+    # the paper's kitchen number reads as subtasks completed out of the task's 4: n x the
+    # fraction the metrics carry, beside it
+    n, sub = tasks.get_task(dcfg.task).num_subtasks, final.get("subtasks")
+    if sub and n:
+        final["subtasks_completed"] = {"mean": n * sub["mean"], "std": n * sub["std"],
+                                       "per_seed": [n * v for v in sub["per_seed"]], "of": n}
+        for ref in refs.values():
+            ref["subtasks_completed"] = n * ref["subtasks"]
+
     return {"task": dcfg.task, "agent": dcfg.agent, "seeds": dcfg.seeds,
             "episodes": int(float(last.get("episode", 0))), "eval_episodes": dcfg.num_eval,
             "final": final, "references": refs,
@@ -125,6 +134,11 @@ def format_summary(summary: dict) -> str:
     if summary.get("run_dir"):
         lines.append(f"  run directory: {summary['run_dir']} (config.json, metrics.csv, "
                      "checkpoints/, learning_curves.png, summary.json)")
+    done = f.get("subtasks_completed")
+    if done:
+        lines.insert(2, f"  subtasks completed (of {done['of']}): {pm(done)}; references: "
+                     + ", ".join(f"{name} {v['subtasks_completed']:.3f}"
+                                 for name, v in r.items()))
     return "\n".join(lines)
 
 

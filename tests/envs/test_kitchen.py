@@ -1,6 +1,6 @@
 """Kitchen env (envs/kitchen.py): layout by joint names, subtask flags/reward, D4RL's
 subtask order (and the any-order switch), gym parity, mjx refusal, AsyncVectorEnv adapter,
-the task row's downstream order."""
+the task row's downstream settings and the summary's subtasks out of 4."""
 import mujoco
 import numpy as np
 import pytest
@@ -146,6 +146,7 @@ def test_any_order_switch():
 def test_downstream_env_enforces_the_order_and_the_table_can_switch_it():
     from dcsl_jax.agents.env_batch import make_task_env
     assert tasks.TASKS["kitchen"].downstream_env_kwargs == {"enforce_task_order": True}
+    assert tasks.TASKS["kitchen"].num_subtasks == len(K.SUBTASKS)
     inner = lambda e: e.env.env
     assert inner(make_task_env("kitchen", "mujoco")).enforce_task_order
     assert not inner(make_task_env("kitchen", "mujoco", enforce_task_order=False)
@@ -179,3 +180,24 @@ def test_task_table_names_the_kitchen_env_and_minari_layout():
     assert tasks.TASKS["kitchen"].minari_obs_keys == K.MINARI_OBS_KEYS
     assert spec.module == K.__name__ and getattr(K, spec.attr) is K.Kitchen
 
+
+def test_summary_reports_subtasks_completed_out_of_four():
+    """The paper's kitchen number reads as subtasks completed of the 4: the summary and its
+    text carry 4 x the fraction (the metrics keep the fraction)."""
+    from dcsl_jax.agents.config import DownstreamConfig
+    from dcsl_jax.agents.stage import format_summary, summarize
+    dcfg = DownstreamConfig.for_task("kitchen", seeds=2)
+    row = {"episode": 4000, **{f"eval_{k}/s{i}": v for i, vals in enumerate(
+        [dict(success=0.5, timesteps=200.0, **{"return": 3.0}, subtasks=0.75),
+         dict(success=0.0, timesteps=280.0, **{"return": 2.0}, subtasks=0.5)])
+        for k, v in vals.items()}}
+    refs = {name: {"success": 0.0, "timesteps": 280.0, "return": 1.0, "subtasks": 0.25}
+            for name in ("prior", "random")}
+    summary = summarize(dcfg, [row], refs, 1.0, None)
+    assert summary["final"]["subtasks"]["per_seed"] == [0.75, 0.5]
+    done = summary["final"]["subtasks_completed"]
+    assert done["per_seed"] == [3.0, 2.0] and (done["mean"], done["std"], done["of"]) == (
+        2.5, 0.5, 4)
+    assert summary["references"]["prior"]["subtasks_completed"] == 1.0
+    assert ("subtasks completed (of 4): 2.500 ± 0.500; references: prior 1.000, random 1.000"
+            in format_summary(summary).splitlines()[2])
