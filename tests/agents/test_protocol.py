@@ -13,7 +13,7 @@ from dcsl_jax.agents.config import DownstreamConfig
 from dcsl_jax.agents.env_batch import make_task_env
 from dcsl_jax.agents.sac_agent import make_sac_agent, network_input
 from dcsl_jax.agents.skill_env import high_level_obs, rollout, stateless
-from dcsl_jax.agents.train import dcfg_envs
+from dcsl_jax.agents.train import dcfg_envs, make_train
 from dcsl_jax.config import get_config
 from dcsl_jax.data.generate.metaworld import scripted_policy
 from dcsl_jax.data.normalize import ObsNorm
@@ -155,3 +155,17 @@ def test_beating_the_references_needs_every_seed_past_the_noise_margin():
     assert beats_references([0.09375, 0.5], refs(0.0, 0.0), 32)       # 3 of 32 on every seed
     assert not beats_references([0.5, 0.55], refs(0.44, 0.1), 32)     # margin 0.175 at 0.44
     assert beats_references([0.7, 0.8], refs(0.44, 0.1), 32)
+
+
+def test_cem_runs_on_a_task_whose_observations_carry_a_goal(pick_skills):
+    """The CEM agent's latent model reads the skills' 18 dims of the 21-dim high-level
+    observations (plain MuJoCo pick-place, tiny planner)."""
+    from tests.agents.test_cem_agent import TINY_CEM, TINY_MODEL
+    dcfg = DownstreamConfig.for_task("pickplace-rp", agent="cem", backend="mujoco",
+                                     **{**TINY_DOWNSTREAM, "sac": {}, "num_envs": 2,
+                                        "episodes": 2, "eval_every": 2, "eval_episodes": 2,
+                                        "episode_length": 12},
+                                     cem={**TINY_CEM, "warmup_episodes": 0}, model=TINY_MODEL)
+    init, chunk, _ = make_train(dcfg, pick_skills, dcfg_envs(dcfg))
+    state, metrics = chunk(init(jax.random.PRNGKey(0)), 2)
+    assert state.buffer.data.obs.shape[-1] == 21 and np.isfinite(float(metrics["eval_return"]))
