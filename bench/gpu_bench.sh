@@ -57,6 +57,11 @@
 #              1M states), 1/5/32 then 8/4 seeds: chunk, relabel, length summary, stage host
 #              work, a whole 4000-step run; fixed vs per-seed fits, the two goals
 #              (estimated ~6-9 min, not run yet: one call alone, BENCH_TIMEOUT=560)
+#   paper      experiments/paper_task.py on $PAPER_TASKS (default pickplace-rp): one whole task
+#              per device call -- generated data, the 100k-step extraction, 5 seeds x 4000
+#              episodes of SAC (streaming, $PAPER_ARGS), evaluation -- timed by phase, results
+#              as a few small files in $OUT; stops the downstream stage at PAPER_DEADLINE
+#              (s, default 560; set BENCH_TIMEOUT=590)                           (~9-10 min)
 #   envs       pointmaze antmaze generator mwspeed (several calls' worth)
 #   all        everything (several calls' worth)
 # BENCH_TIMEOUT (s, default 400) bounds each python run.
@@ -122,6 +127,10 @@ for s in "${sections[@]}"; do
                    run bench/sharded_sweep_speed.py --what downstream --devices 1,2,4,8 --seeds 8 --tag downstream
                    run bench/sharded_sweep_speed.py --what downstream --devices 1,2,4,8 --seeds-per-device 2 --tag downstream_weak ;;
       downstream)  run bench/downstream_speed.py --task antmaze-large --envs 256 --seeds 1,5 --repeats 2 ;;
+      paper)       for t in ${PAPER_TASKS:-pickplace-rp}; do
+                     run experiments/paper_task.py --task "$t" --out "${OUT:-/tmp/paper}" \
+                       --deadline-s "${PAPER_DEADLINE:-560}" ${PAPER_ARGS:---set collect=stream --set num_envs=1024}
+                   done ;;
       results)     run experiments/downstream_sweep.py --tasks "${RESULT_TASKS:-pointmaze-medium}" \
                      --out /tmp/results --no-progress ${RESULT_ARGS:---seeds 5}
                    run experiments/make_results.py /tmp/results --docs /tmp/results_docs

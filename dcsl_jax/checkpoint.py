@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Optional
 
 import jax
+import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 
@@ -21,9 +22,26 @@ def manager(directory, keep: int = 3, async_save: bool = True) -> ocp.Checkpoint
     return ocp.CheckpointManager(Path(directory).absolute(), options=options)
 
 
+def _without_empty(tree):
+    """`tree` with its zero-size leaves left out (None): Orbax refuses to save them, and
+    their shape and dtype, which the restore target holds, are all there is to them
+    (e.g. an MJX model's empty `act` in a downstream state that carries env states)."""
+    return jax.tree_util.tree_map(lambda x: None if x.size == 0 else x, tree)
+
+
+def _with_empty(restored, abstract):
+    """The restored tree with the zero-size leaves of `abstract` put back as zeros."""
+    leaves, treedef = jax.tree_util.tree_flatten(abstract)
+    kept = iter(jax.tree_util.tree_leaves(restored))
+    full = [jnp.zeros(a.shape, a.dtype, device=getattr(a, "sharding", None))
+            if a.size == 0 else next(kept) for a in leaves]
+    return jax.tree_util.tree_unflatten(treedef, full)
+
+
 def save(mngr: ocp.CheckpointManager, step: int, state, config_json: str) -> None:
-    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                            config=ocp.args.JsonSave(json.loads(config_json))))
+    mngr.save(step, args=ocp.args.Composite(
+        state=ocp.args.StandardSave(_without_empty(state)),
+        config=ocp.args.JsonSave(json.loads(config_json))))
 
 
 def restore(mngr: ocp.CheckpointManager, abstract_state, step: Optional[int] = None):
@@ -32,8 +50,9 @@ def restore(mngr: ocp.CheckpointManager, abstract_state, step: Optional[int] = N
     if step is None:
         raise FileNotFoundError(f"{mngr.directory}: no checkpoint to restore")
     out = mngr.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(abstract_state), config=ocp.args.JsonRestore()))
-    return out.state, out.config
+        state=ocp.args.StandardRestore(_without_empty(abstract_state)),
+        config=ocp.args.JsonRestore()))
+    return _with_empty(out.state, abstract_state), out.config
 
 
 def load_stage(directory, init_fn, step: Optional[int] = None):

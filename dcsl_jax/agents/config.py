@@ -56,6 +56,7 @@ class DownstreamConfig:
     # (agents/stream.py; MJX envs and agents that stream, i.e. SAC; else "sync")
     collect: str = "sync"
     stream_steps: int = 50                # low-level steps per streaming collection chunk
+    stream_stagger: bool = True           # env e starts its first episode e / E episodes late
     sac: SACConfig = field(default_factory=SACConfig)
     cem: CEMConfig = field(default_factory=CEMConfig)               # agent "cem": planning
     model: SkillModelConfig = field(default_factory=SkillModelConfig)  # agent "cem": model

@@ -1,12 +1,12 @@
 """Streaming collection: E envs run episodes back to back, and the agent's updates follow
 the episodes as they complete (the paper: one training step after each episode).
 
-The envs advance in collection chunks of `stream_steps` low-level steps (one `lax.scan`).
-An env whose episode ends inside a chunk idles to the chunk's end; at each chunk boundary
-the idle envs start new episodes (never more, in all, than the episode budget), and the
-chunk's completed episodes are followed by `completed x updates_per_episode` updates, so
-with E = 1 it is the paper's loop exactly: one episode, then its updates. The envs'
-states persist across chunks and evaluations in the DownstreamState (exact resume).
+The envs advance in chunks of `stream_steps` low-level steps (one `lax.scan`). An env
+whose episode ends inside a chunk idles to its end; at each chunk boundary idle envs start
+new episodes (never more, in all, than the budget), and the chunk's completed episodes are
+followed by `completed x updates_per_episode` updates: with E = 1, the paper's loop. Env e
+starts its first episode e / E of an episode late, so equal-length failing episodes do not
+finish in waves of E. The envs' states live in the DownstreamState (exact resume).
 """
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ class Collection(struct.PyTreeNode):
     carry: SkillCarry      # their skill execution
     active: jax.Array      # [E] bool: an episode is under way (started, not yet counted)
     started: jax.Array     # [] i32 episodes started so far
+    clock: jax.Array       # [] i32 low-level steps collected so far
 
 
 def _select(mask, new, old):
@@ -41,18 +42,27 @@ def init_collection(envs, skills, num_envs: int, policy_state, goal_dims, rng) -
     """E idle envs (every one starts an episode at the first chunk boundary)."""
     state = envs.reset(jax.random.split(rng, num_envs))
     carry = initial_carry(skills, num_envs, policy_state, state.info, goal_dims)
+    zero = jnp.zeros((), jnp.int32)
     return Collection(env_state=state, carry=carry.replace(alive=jnp.zeros(num_envs, bool)),
-                      active=jnp.zeros(num_envs, bool), started=jnp.zeros((), jnp.int32))
+                      active=jnp.zeros(num_envs, bool), started=zero, clock=zero)
+
+
+def start_offsets(num_envs: int, episode_length: int, stream_steps: int, stagger: bool):
+    """[E] i32 clock at which each env may start its first episode: e / E of an episode,
+    on a chunk boundary (all 0 without stagger, and for E = 1)."""
+    offsets = jnp.arange(num_envs) * episode_length // num_envs
+    return (offsets // stream_steps * stream_steps * stagger).astype(jnp.int32)
 
 
 def collect(envs, skills, policy, policy_state, goal_dims, max_skill_steps: int,
-            stream_steps: int, budget: int, episode_length: int, col: Collection, rng):
-    """One collection chunk: restart the idle envs within the budget, run `stream_steps`
-    low-level steps. Returns (collection, StepOut [N, E], finished [E] bool: the episodes
-    that ended in this chunk, their episode_stats [E])."""
+            stream_steps: int, budget: int, episode_length: int, offsets, col: Collection,
+            rng):
+    """One collection chunk: restart the idle envs within the budget (from their start
+    offsets on), run `stream_steps` low-level steps. Returns (collection, StepOut [N, E],
+    finished [E] bool: the episodes that ended in this chunk, their episode_stats [E])."""
     rng_reset, rng_steps = jax.random.split(rng)
     num_envs = col.active.shape[0]
-    idle = ~col.active
+    idle = ~col.active & (col.clock >= offsets)
     rank = jnp.cumsum(idle.astype(jnp.int32)) - 1
     restart = idle & (col.started + rank < budget)
     fresh = envs.reset(jax.random.split(rng_reset, num_envs))
@@ -64,7 +74,8 @@ def collect(envs, skills, policy, policy_state, goal_dims, max_skill_steps: int,
     active = col.active | restart
     finished = active & ~carry.alive
     col = Collection(env_state=env_state, carry=carry, active=active & ~finished,
-                     started=col.started + jnp.sum(restart).astype(jnp.int32))
+                     started=col.started + jnp.sum(restart).astype(jnp.int32),
+                     clock=col.clock + stream_steps)
     return col, out, finished, episode_stats(carry, episode_length)
 
 
@@ -75,6 +86,7 @@ def make_stream_chunk(dcfg, skills, envs, agent, max_skill: int):
     followed by its episodes' updates. `state.counted` advances by `n_active`."""
     upe, steps = dcfg.updates_per_episode, dcfg.stream_steps
     num_envs = dcfg.num_envs
+    offsets = start_offsets(num_envs, dcfg.steps_per_episode, steps, dcfg.stream_stagger)
     probe = jax.eval_shape(lambda k: agent.update(agent.init(k), agent.init_buffer(), k)[1],
                            jax.random.PRNGKey(0))
 
@@ -83,7 +95,7 @@ def make_stream_chunk(dcfg, skills, envs, agent, max_skill: int):
         rng, k_collect, k_upd = jax.random.split(state.rng, 3)
         col, out, finished, stats = collect(
             envs, skills, agent.policy(state.agent, True), agent.policy_state(num_envs),
-            dcfg.goal_dims, max_skill, steps, dcfg.episodes, dcfg.steps_per_episode,
+            dcfg.goal_dims, max_skill, steps, dcfg.episodes, dcfg.steps_per_episode, offsets,
             state.collection, k_collect)
         buffer = agent.remember(state.buffer, out)
         done = jnp.sum(finished).astype(jnp.int32)

@@ -86,3 +86,11 @@ def test_sac_streams_with_the_sync_loops_metrics():
     _, sync_metrics = jax.jit(s_chunk)(jax.jit(s_init)(jax.random.PRNGKey(2)), 4)
     assert set(metrics) == set(sync_metrics)
     assert int(state.updates) == int(state.episodes) >= 4
+
+
+def test_staggered_starts_spread_the_first_episodes_over_one_episode():
+    from dcsl_jax.agents.stream import start_offsets
+    assert start_offsets(4, 1000, 50, True).tolist() == [0, 250, 500, 750]
+    assert start_offsets(4, 1000, 300, True).tolist() == [0, 0, 300, 600]   # chunk boundaries
+    assert start_offsets(4, 1000, 50, False).tolist() == [0, 0, 0, 0]
+    assert start_offsets(1, 1000, 50, True).tolist() == [0]
