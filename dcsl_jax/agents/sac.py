@@ -39,7 +39,8 @@ class SACConfig:
     alpha_lr: float = 3e-4         # ac_agent.py: the alpha optimiser uses policy_lr
     alpha_loss: str = "spirl"      # "spirl": alpha*(target-KL) (prior_sac_agent.py) | "log_alpha"
     alpha_min: float | None = None     # prior_sac_agent.py alpha_min (None = no floor)
-    kl_reduction: str = "mean"     # "mean" over skill dims (prior_policies.py) | "sum"
+    kl_reduction: str = "mean"     # "mean" over skill dims | "sum" = the references' full KL
+                                   # (prior_policies.py at 21a8813; see prior_divergence)
     max_divergence: float = 100.0  # prior_policies.py max_divergence_range
     critic_hidden: int = 256       # hrl/{maze,kitchen} hl_critic_params nz_mid
     critic_layers: int = 4         # Dense layers; maze n_layers=2 -> 4, kitchen n_layers=5 -> 7
@@ -186,13 +187,19 @@ def deterministic_skill(scfg: SACConfig, policy_params, obs):
 
 
 def prior_divergence(scfg: SACConfig, mean, log_std, p_mean, p_log_std):
-    """KL(pi || p) per row as SPiRL measures it: analytic, reduced over z, clamped.
+    """KL(pi || p) per row: analytic, reduced over z, clamped.
 
     Analytic (prior_policies.py `analytic_KL: True`): the KL of two tanh-Gaussians is the
-    KL of the pre-tanh Gaussians (tanh is a bijection), nets.kl_tanh_gaussians. AVERAGED
-    over the skill dimensions (prior_policies.py `_analytic_divergence`: per-dimension KL
-    `.mean(dim=-1)`), the quantity SPiRL's target divergences (1 maze, 5 kitchen) refer to;
-    `kl_reduction="sum"` gives the full KL. Clamped at `max_divergence` = 100
+    KL of the pre-tanh Gaussians (tanh is a bijection), nets.kl_tanh_gaussians. The
+    reduction over the skill dimensions is a decision: the references take the FULL KL
+    (clvrai/spirl spirl/rl/policies/prior_policies.py `_analytic_divergence` sums the
+    per-dimension KL `.sum(dim=-1)` since commit 21a8813 and averaged it `.mean(dim=-1)`
+    before; its default Monte-Carlo branch uses MultivariateGaussian.log_prob, summed over
+    dims, spirl/modules/variational_inference.py; SkiMo's `mc_kl`, skimo_agent.py, is the
+    full KL too). `kl_reduction="mean"` (the default) divides it by the skill dim, so
+    a target divergence is Z times looser than the references' reading of the same
+    number; the evidence for keeping it and the paper-task measurement that decides it
+    are in docs/agents.md ("The KL's reduction"). Clamped at `max_divergence` = 100
     (prior_policies.py PriorAugmentedPolicy `max_divergence_range`)."""
     kl = kl_tanh_gaussians(mean, log_std, p_mean, p_log_std)        # summed over z
     if scfg.kl_reduction == "mean":

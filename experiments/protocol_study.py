@@ -1,0 +1,106 @@
+"""Downstream settings measured on the same skills: one extraction, then n seeds of the
+downstream agent per named variant of downstream settings, all on the same fixed
+evaluation episodes, in one table beside the prior-drawn and random references.
+
+    python experiments/protocol_study.py --task pointmaze-medium --seeds 5 --episodes 1024 \
+        --extract-steps 2000 --extract-set hidden=64 --extract-set relabel_every=1000 \
+        --variants "kl_mean:;kl_sum:sac.kl_reduction='sum';kl_sum5:sac.kl_reduction='sum',sac.target_kl=5.0" \
+        --out runs/protocol                                            # CPU-sized
+
+Writes <out>/<task>/<variant>/ (run directories), <out>/<task>/study.json (per variant:
+settings, success / timesteps mean, std and per seed, references, wall time) and
+study.md (the table). A finished variant is skipped on a rerun. Results are on our
+generated data.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
+
+cpu_workaround()
+
+
+def table(rows: list[dict]) -> str:
+    pm = lambda d: f"{d['mean']:.3f} ± {d['std']:.3f}"
+    lines = ["| variant | settings | success | timesteps | per-seed success | prior / random "
+             "success | beats both | wall |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        f, refs = r["final"], r["references"]
+        lines.append(f"| {r['variant']} | `{r['settings'] or 'defaults'}` | {pm(f['success'])} | "
+                     f"{pm(f['timesteps'])} | {[round(v, 3) for v in f['success']['per_seed']]} | "
+                     f"{refs['prior']['success']:.3f} / {refs['random']['success']:.3f} | "
+                     f"{r['beats_references']} | {r['wall_s']:.0f} s |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    import jax
+
+    from dcsl_jax.agents.stage import downstream
+    from dcsl_jax.cli import _override, downstream_config, parse_variants
+    from dcsl_jax.config import get_config
+    from dcsl_jax.extraction.skillset import SkillSet
+    from dcsl_jax.extraction.stage import extract
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="pointmaze-medium")
+    p.add_argument("--agent", default="sac")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--episodes", type=int, default=1024)
+    p.add_argument("--extract-steps", type=int, default=2000)
+    p.add_argument("--extract-set", type=_override, action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE",
+                   help="downstream setting for every variant")
+    p.add_argument("--variants", type=parse_variants, required=True,
+                   help='named downstream settings, "name:key=value,key=value;name2:..."')
+    p.add_argument("--out", type=Path, default=Path("runs/protocol"))
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    root = args.out / args.task
+    root.mkdir(parents=True, exist_ok=True)
+    cfg = get_config(args.task, steps=args.extract_steps, **dict(args.extract_set))
+    ext = root / "extract"
+    if (ext / "summary.json").exists():
+        skills = SkillSet.load(ext)
+    else:
+        state, _ = extract(cfg, ext, resume=(ext / "config.json").exists(),
+                           progress=not args.no_progress)
+        skills = SkillSet.from_state(cfg, state)
+    study_file = root / "study.json"
+    rows = json.loads(study_file.read_text())["rows"] if study_file.exists() else []
+    done = {r["variant"] for r in rows}
+    for name, settings in args.variants.items():
+        if name in done:
+            continue
+        dcfg = downstream_config(args.task, {"seeds": args.seeds, "agent": args.agent,
+                                             "episodes": args.episodes, **dict(args.set),
+                                             **settings})
+        run = root / name
+        t0 = time.perf_counter()
+        _, summary = downstream(dcfg, run, skills=skills, resume=(run / "config.json").exists(),
+                                progress=not args.no_progress)
+        rows.append({"variant": name, "settings": ", ".join(f"{k}={v}" for k, v in settings.items()),
+                     "final": summary["final"], "references": summary["references"],
+                     "beats_references": summary["beats_references"],
+                     "wall_s": time.perf_counter() - t0})
+        study = {"task": args.task, "agent": args.agent, "seeds": args.seeds,
+                 "episodes": args.episodes, "extraction": json.loads(cfg.to_json()),
+                 "common_settings": dict(args.set), "device": str(jax.devices()[0]),
+                 "date": datetime.date.today().isoformat(), "data": "generated (ours)",
+                 "rows": rows}
+        study_file.write_text(json.dumps(study, indent=1))
+        (root / "study.md").write_text(table(rows) + "\n")
+        print(table(rows[-1:]), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
