@@ -105,9 +105,11 @@ def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_ski
     for name in ("learning_curves.png", "summary.json", "summary.txt", "config.json"):
         assert (tmp_path / "cut" / name).exists(), name
     # seed 1 of the sweep is the single-seed run with seed + 1 (exactly on the host; the
-    # vmapped MJX sweep to float tolerance: batched matmuls reduce in another order)
-    downstream(dataclasses.replace(dcfg, seeds=1, seed=1, episodes=4), tmp_path / "one",
-               skills=random_skills, progress=False)
+    # vmapped MJX sweep to float tolerance: batched matmuls reduce in another order).
+    # Streaming episodes run on past an evaluation, within the whole budget: same budget.
+    downstream(dataclasses.replace(dcfg, seeds=1, seed=1,
+                                   episodes=4 if collect == "sync" else 8),
+               tmp_path / "one", skills=random_skills, progress=False)
     one, swept = _rows(tmp_path / "one")[0], _rows(tmp_path / "full")[0]
     tol = 0.0 if backend == "mujoco" else 1e-4
     for key in ("critic_loss", "eval_return", "eval_skills", "train_skills", "q"):
