@@ -1,9 +1,11 @@
 # dcsl_jax — every target works on a fresh clone (each depends on setup).
-#   make extract [ENV=pointmaze-medium] [STEPS=..] [RUN=dir] [SEED=0] [DATASET=file] [DATA=dir]
+#   make extract [ENV=pointmaze-medium] [METHOD=dcsl|spirl|skimo|bc|dcsl-norelabel|...]
+#                [STEPS=..] [RUN=dir] [SEED=0] [DATASET=file] [DATA=dir]
 #                [RELABEL_EVERY=..] [N=generated episodes] [BACKEND=mujoco|mjx] [RESUME=1]
 #                [SEEDS=n] (seeds SEED..SEED+n-1 in one vmapped program; RUN/seed_<s>/ each)
 #                [DEVICES=all|N] (split the SEEDS over that many local GPUs; SEEDS a multiple)
-#   make downstream [ENV=pointmaze-medium] [AGENT=sac|cem] [SEEDS=1] [EPISODES=..] [EXTRACT_RUN=dir]
+#   make downstream [ENV=pointmaze-medium] [METHOD=..] [AGENT=sac|cem] [SEEDS=1] [EPISODES=..]
+#                [EXTRACT_RUN=dir]
 #                [EXTRACT_STEPS=..] [RUN=dir] [NUM_ENVS=..] [BACKEND=mjx|mujoco] [RESUME=1]
 #                [SET="key=value ..."] (downstream settings, e.g. SET="updates_per_episode=4")
 #                [EXTRACT_SET="key=value ..."] (settings of that extraction, e.g. "hidden=64")
@@ -35,7 +37,8 @@ test: setup
 	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 extract: setup
-	$(PY) -m dcsl_jax extract --env $(ENV) --seed $(SEED) $(call opt,--steps,$(STEPS)) \
+	$(PY) -m dcsl_jax extract --env $(ENV) --seed $(SEED) $(call opt,--method,$(METHOD)) \
+	  $(call opt,--steps,$(STEPS)) \
 	  $(call opt,--seeds,$(SEEDS)) $(call opt,--devices,$(DEVICES)) \
 	  $(call opt,--run,$(RUN)) $(call opt,--dataset,$(DATASET)) $(call opt,--data-dir,$(DATA)) \
 	  $(if $(RELABEL_EVERY),--set relabel_every=$(RELABEL_EVERY)) $(if $(N),--set generator_episodes=$(N)) \
@@ -43,7 +46,8 @@ extract: setup
 	  $(if $(RESUME),--resume)
 
 downstream: setup
-	$(PY) -m dcsl_jax downstream --env $(ENV) --seed $(SEED) $(call opt,--agent,$(AGENT)) \
+	$(PY) -m dcsl_jax downstream --env $(ENV) --seed $(SEED) $(call opt,--method,$(METHOD)) \
+	  $(call opt,--agent,$(AGENT)) \
 	  $(call opt,--seeds,$(SEEDS)) $(call opt,--devices,$(DEVICES)) \
 	  $(call opt,--episodes,$(EPISODES)) $(call opt,--run,$(RUN)) \
 	  $(call opt,--extract-run,$(EXTRACT_RUN)) $(call opt,--extract-steps,$(EXTRACT_STEPS)) \

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from dcsl_jax.config import DEFAULT_PRESET, PRESETS, get_config
+from dcsl_jax.extraction.methods import DEFAULT_METHOD, METHODS, get_method
 from dcsl_jax.tasks import BACKENDS
 
 
@@ -68,6 +69,7 @@ def _parser() -> argparse.ArgumentParser:
 
     ex = sub.add_parser("extract", help="learn skills and relabel their lengths")
     ex.add_argument("--env", default=DEFAULT_PRESET, choices=presets, help="preset")
+    _method_option(ex)
     ex.add_argument("--steps", type=int, help="training steps (preset: 100000)")
     ex.add_argument("--seed", type=int, default=0, help="seed (first seed of a sweep)")
     ex.add_argument("--seeds", type=int, default=1,
@@ -90,6 +92,7 @@ def _parser() -> argparse.ArgumentParser:
     dn = sub.add_parser("downstream", help="train a skill-level agent (SAC or CEM) with the "
                         "extracted skills; runs the extraction first if none is named")
     dn.add_argument("--env", default=DEFAULT_PRESET, choices=presets, help="task / preset")
+    _method_option(dn)
     dn.add_argument("--agent", default="sac", help="sac | cem")
     dn.add_argument("--seeds", type=int, default=1, help="seeds in one vmapped program")
     dn.add_argument("--seed", type=int, default=0, help="first seed (seeds seed..seed+n-1)")
@@ -129,15 +132,28 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+# --- methods (extraction/methods.py): --method, and where a method's runs go -------------
+def _method_option(parser) -> None:
+    parser.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS),
+                        help="skill model: DCSL (default), an ablation, or a baseline "
+                             "(spirl, skimo, bc); rows of dcsl_jax/extraction/methods.py")
+
+
+def _run_name(env: str, method: str) -> str:
+    """runs/<env>-... (DCSL) or runs/<env>-<method>-... (any other method)."""
+    return env if method == DEFAULT_METHOD else f"{env}-{method}"
+# --- end methods ----------------------------------------------------------------------
+
+
 def _extract(args) -> int:
     from dcsl_jax.extraction.artifacts import format_summary
     from dcsl_jax.extraction.stage import extract
     overrides = dict(args.set)
     if args.steps is not None:
         overrides["steps"] = args.steps
-    cfg = get_config(args.env, seed=args.seed, **overrides)
+    cfg = get_config(args.env, method=args.method, seed=args.seed, **overrides)
     last = f"-{cfg.seed + args.seeds - 1}" if args.seeds > 1 else ""
-    run_dir = args.run or Path("runs") / f"{cfg.env}-s{cfg.seed}{last}"
+    run_dir = args.run or Path("runs") / f"{_run_name(cfg.env, args.method)}-s{cfg.seed}{last}"
     _, summary = extract(cfg, run_dir, seeds=args.seeds, devices=args.devices,
                          dataset_path=args.dataset, data_dir=args.data_dir,
                          resume=args.resume, progress=not args.no_progress)
@@ -173,12 +189,13 @@ def _downstream(args) -> int:
                        ("backend", args.backend), ("devices", args.devices)):
         if value is not None:
             overrides.setdefault(key, value)
+    overrides.update(get_method(args.method).downstream)   # what the method fixes (BC)
     dcfg = downstream_config(args.env, overrides)
     extract_overrides = dict(args.extract_set)
     if args.extract_steps is not None:
         extract_overrides["steps"] = args.extract_steps
-    extract_cfg = get_config(args.env, seed=args.seed, **extract_overrides)
-    run_dir = args.run or Path("runs") / f"{args.env}-{dcfg.agent}"
+    extract_cfg = get_config(args.env, method=args.method, seed=args.seed, **extract_overrides)
+    run_dir = args.run or Path("runs") / f"{_run_name(args.env, args.method)}-{dcfg.agent}"
     _, summary = downstream(dcfg, run_dir, extract_run=args.extract_run,
                             extract_cfg=extract_cfg, dataset_path=args.dataset,
                             data_dir=args.data_dir, resume=args.resume,

@@ -13,7 +13,11 @@ import dataclasses
 import json
 from dataclasses import dataclass
 
+from dcsl_jax.extraction.methods import DEFAULT_METHOD, METHODS, method_fields
 from dcsl_jax.tasks import BACKENDS, DEFAULT_TASK, TASKS, preset_fields
+
+SKILL_ENCODERS = ("lstm", "mlp", "actions", "actions_mlp", "none")
+ACTION_ENCODERS = ("actions", "actions_mlp")   # q over the action sequence (baselines)
 
 
 @dataclass(frozen=True)
@@ -56,7 +60,12 @@ class Config:
     rep_layers: int = 2
     rep_dim: int = 16
     state_latent: int = 128               # E: "LSTM, hidden 128"
-    skill_encoder: str = "lstm"           # "lstm" (sec. 4.1) | "mlp" (appendix: 4-layer MLP)
+    # q's input: "lstm" (sec. 4.1: LSTM over the key states) | "mlp" (appendix: 4-layer MLP
+    # on them) | "actions" (SPiRL's closed-loop q: LSTM over (a_t, s_t), t < H; clvrai/spirl
+    # closed_loop_spirl_mdl.py) | "actions_mlp" (SkiMo's maze q: MLP on (a_0..a_{H-1},
+    # s_0); clvrai/skimo skimo_agent.py, skimo_maze.yaml lstm: false) | "none" (BC: no
+    # skill, the decoder sees s only). The action encoders need fixed lengths (below).
+    skill_encoder: str = "lstm"
     state_encoder: str = "lstm_cell"      # "lstm_cell" (one LSTM step) | "mlp"
     log_std_min: float = -5.0
     log_std_max: float = 2.0
@@ -100,6 +109,30 @@ class Config:
     relabel_probe: int = 2048
     relabel_probe_horizon: int = 120
 
+    # --- baselines (extraction/methods.py sets them per method; docs/baselines.md) ------
+    method: str = DEFAULT_METHOD          # the row of extraction/methods.py it was made
+                                          # from (get_config); config.json records it
+    # Skill execution downstream (SkillSet): "target" = until O(T(E(s0), z)) is reached or
+    # delta_max steps (DCSL, sec. 4.3) | "fixed" = exactly init_length steps (SPiRL, SkiMo:
+    # spirl/configs/hrl/maze/spirl_cl/conf.py hl_interval = n_rollout_steps), or the
+    # episode's end.
+    execution: str = "target"
+    # The beta term's KL(q || N(0, I)) over latent dims: "sum" (the KL of the vector; DCSL,
+    # SkiMo's mc_kl) | "mean" (SPiRL's KLDivLoss `.mean()`, spirl/modules/losses.py).
+    kl_reduction: str = "sum"
+    # The skill prior's fit to sg(q): "kl" = KL(sg(q) || p) (DCSL eq. 2, SkiMo) | "nll" =
+    # -log p(sg(u)) of q's pre-tanh sample, log-prob clamped to [-20, 10] (SPiRL:
+    # skill_prior_mdl.py nll_prior_train=True, variational_inference.py).
+    prior_loss: str = "kl"
+    # Consecutive skills per sampled row (SkiMo n_skill = 10): L_target becomes SkiMo's
+    # consistency over the latent rollout T(...T(E(s_t), z_0)..., z_l) against E'(s_{t+(l+1)H})
+    # weighted target_rho^l, and O reconstructs the L + 1 boundary states (losses.py).
+    # 1 = DCSL's single skill. > 1 needs fixed lengths; batch_size then counts rows.
+    skill_sequence: int = 1
+    target_rho: float = 0.5               # skimo.yaml scalars.rho (skill_sequence > 1 only)
+    optimizer: str = "adam"               # "adam" (the paper) | "radam" (spirl/train.py)
+    grad_clip: float | None = None        # global-norm clip (SkiMo skimo.yaml grad_clip 100)
+
     # --- engineering ---------------------------------------------------------------------
     seed: int = 0
     # Train steps per jitted host call (one lax.scan). Results do not depend on it: the
@@ -139,8 +172,8 @@ class Config:
                 problems.append(f"{name} must be > 0")
         if self.batch_size < 2:
             problems.append("batch_size must be >= 2 (in-batch negatives)")
-        if self.skill_encoder not in ("lstm", "mlp"):
-            problems.append("skill_encoder must be 'lstm' or 'mlp'")
+        if self.skill_encoder not in SKILL_ENCODERS:
+            problems.append(f"skill_encoder must be one of {SKILL_ENCODERS}")
         if self.state_encoder not in ("lstm_cell", "mlp"):
             problems.append("state_encoder must be 'lstm_cell' or 'mlp'")
         if self.bc_scope not in ("window", "key_states"):
@@ -163,6 +196,7 @@ class Config:
                             "L_contrastive the similarity f stays at its random init and "
                             "relabeling would follow it; the 'w/o sim' ablation is "
                             "fixed-length skills (set use_relabel=False)")
+        problems += self._baseline_problems()
         if self.flat_params and not self.flat_optimizer:
             problems.append("flat_params needs flat_optimizer=True (Adam on the flat vector)")
         if self.matmul_dtype not in ("float32", "bfloat16"):
@@ -184,6 +218,37 @@ class Config:
             problems.append("relabel_probe and relabel_probe_horizon must be >= 1")
         if problems:
             raise ValueError("invalid Config: " + "; ".join(problems))
+
+    def _baseline_problems(self) -> list[str]:
+        problems = []
+        if self.method not in METHODS:
+            problems.append(f"method must be one of {tuple(METHODS)}")
+        if self.execution not in ("target", "fixed"):
+            problems.append("execution must be 'target' or 'fixed'")
+        if self.kl_reduction not in ("sum", "mean"):
+            problems.append("kl_reduction must be 'sum' or 'mean'")
+        if self.prior_loss not in ("kl", "nll"):
+            problems.append("prior_loss must be 'kl' or 'nll'")
+        if self.optimizer not in ("adam", "radam"):
+            problems.append("optimizer must be 'adam' or 'radam'")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            problems.append("grad_clip must be None or > 0")
+        if self.skill_sequence < 1:
+            problems.append("skill_sequence must be >= 1")
+        if not 0.0 < self.target_rho <= 1.0:
+            problems.append("target_rho must be in (0, 1]")
+        fixed = not self.use_relabel and self.delta_min == self.init_length
+        needs = [what for what, on in (
+            (f"skill_encoder={self.skill_encoder!r}", self.skill_encoder in ACTION_ENCODERS
+             + ("none",)), (f"skill_sequence={self.skill_sequence}", self.skill_sequence > 1))
+            if on]
+        if needs and not fixed:
+            problems.append(f"{' and '.join(needs)} need fixed-length skills: use_relabel="
+                            "False and delta_min == init_length (every window H steps)")
+        if self.skill_encoder == "none" and self.use_contrastive:
+            problems.append("skill_encoder='none' (BC) has no skill to contrast: "
+                            "use_contrastive=False")
+        return problems
 
     @property
     def chunk_steps(self) -> int:
@@ -231,12 +296,14 @@ PRESETS: dict[str, dict] = {name: preset_fields(name) for name in TASKS}
 DEFAULT_PRESET = DEFAULT_TASK
 
 
-def get_config(preset: str = DEFAULT_PRESET, **overrides) -> Config:
-    """The preset's Config with `overrides` applied (`get_config("antmaze-large", steps=500)`)."""
+def get_config(preset: str = DEFAULT_PRESET, method: str = DEFAULT_METHOD,
+               **overrides) -> Config:
+    """The preset's Config with the method's row (extraction/methods.py) and then
+    `overrides` applied (`get_config("antmaze-large", method="spirl", steps=500)`)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
     fields = {f.name for f in dataclasses.fields(Config)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"unknown Config fields: {', '.join(unknown)}")
-    return Config(**{**PRESETS[preset], **overrides})
+    return Config(**{**PRESETS[preset], **method_fields(method, preset), **overrides})

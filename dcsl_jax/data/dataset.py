@@ -93,6 +93,15 @@ def start_table(valid: jax.Array) -> tuple[jax.Array, jax.Array]:
     return idx.astype(jnp.int32), jnp.sum(valid).astype(jnp.int32)
 
 
+def sample_starts(dataset: Dataset, lengths: jax.Array, cfg) -> tuple[jax.Array, jax.Array]:
+    """The start table training samples from: starts whose skill fits its episode, or with
+    cfg.skill_sequence = L > 1 (SkiMo's rows of L consecutive skills; fixed lengths H)
+    starts t with t + L H <= episode_end[t], so every skill of the row and its target lie
+    in t's episode."""
+    span = lengths if cfg.skill_sequence == 1 else lengths * cfg.skill_sequence
+    return start_table(valid_starts(dataset, span))
+
+
 def random_key_offsets(rng: jax.Array, length: jax.Array, num_key_states: int,
                        max_length: int) -> jax.Array:
     """Sorted offsets [K] of the key states of one window of `length` states.
@@ -142,13 +151,19 @@ class SkillBatch:
 
 def sample_batch(rng: jax.Array, dataset: Dataset, lengths: jax.Array,
                  starts: jax.Array, num_starts: jax.Array, cfg) -> SkillBatch:
-    """Sample `cfg.batch_size` skill windows uniformly from the valid starts."""
+    """Sample `cfg.batch_size` skill windows uniformly from the valid starts. With
+    cfg.skill_sequence = L > 1, `cfg.batch_size` rows of L consecutive skills (start t,
+    t + H, ..., t + (L-1) H, H = the fixed length; `starts` from `sample_starts`) as
+    B * L windows, row-major: window b * L + l is skill l of row b."""
     rng_idx, rng_key = jax.random.split(rng)
     pick = jax.random.randint(rng_idx, (cfg.batch_size,), 0, jnp.maximum(num_starts, 1))
     index = starts[pick]
+    if cfg.skill_sequence > 1:
+        steps = jnp.arange(cfg.skill_sequence, dtype=index.dtype) * cfg.init_length
+        index = (index[:, None] + steps[None, :]).reshape(-1)
     length = lengths[index]
     offsets = jax.vmap(random_key_offsets, in_axes=(0, 0, None, None))(
-        jax.random.split(rng_key, cfg.batch_size), length, cfg.num_key_states, cfg.delta_max)
+        jax.random.split(rng_key, index.shape[0]), length, cfg.num_key_states, cfg.delta_max)
     batch = gather_windows(dataset, index, length, offsets, cfg.delta_max)
     if cfg.episode_negatives > 0:
         # its own stream (fold_in), so the windows drawn are those of the switch off

@@ -94,8 +94,9 @@ class SkillSet(struct.PyTreeNode):
     @property
     def max_skill_steps(self) -> int:
         """Default cap on a skill's low-level steps: delta_max (the paper: "a certain
-        number of timesteps")."""
-        return self.cfg.delta_max
+        number of timesteps"); for fixed-length skills (cfg.execution="fixed": SPiRL,
+        SkiMo, BC) their length H = init_length, which `reached` never cuts short."""
+        return self.cfg.init_length if self.cfg.execution == "fixed" else self.cfg.delta_max
 
     # ---- observation layout
     def observe(self, env_obs: jax.Array) -> jax.Array:
@@ -148,7 +149,10 @@ class SkillSet(struct.PyTreeNode):
         """Whether the skill's predicted target state is reached (appendix C.1):
         ||s_hat[dims] - s[dims]||_2 < threshold on the preset's termination dims
         (antmaze 11 named dims / 0.5, kitchen obs[:18] / 0.1, pick-place hand xyz +
-        gripper / 0.02; tasks.py)."""
+        gripper / 0.02; tasks.py). Fixed-length skills (cfg.execution="fixed") never reach
+        a target: they end after max_skill_steps, or with the episode."""
+        if self.cfg.execution == "fixed":
+            return jnp.zeros(jnp.broadcast_shapes(s_hat.shape, obs.shape)[:-1], bool)
         return self.distance(s_hat, obs) < self.cfg.termination_threshold
 
 

@@ -10,11 +10,12 @@ derivations and SkiMo's code behind the switches: docs/extraction.md.
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 
+from dcsl_jax.config import ACTION_ENCODERS
 from dcsl_jax.data.dataset import SkillBatch
 from dcsl_jax.extraction.dcsl.model import apply
 from dcsl_jax.nets import gaussian_log_prob, kl_tanh_gaussians
@@ -24,14 +25,31 @@ class Skill(NamedTuple):
     mean: jax.Array       # [B, Z] pre-tanh
     log_std: jax.Array    # [B, Z]
     z: jax.Array          # [B, Z] tanh-squashed sample
+    pre_tanh: Optional[jax.Array] = None   # [B, Z] the sample before tanh
+
+
+def encoder_inputs(batch: SkillBatch, cfg) -> jax.Array:
+    """q's input: the key states [B, K, D], or for the action encoders (SPiRL, SkiMo) the
+    window's first H = init_length (a_t, s_t) pairs [B, H, A + D], actions first as
+    SPiRL's `cat(actions, states[:-1])` (closed_loop_spirl_mdl.py `_run_inference`).
+    Those need fixed lengths (Config), so every one of the H pairs lies in the skill."""
+    if cfg.skill_encoder not in ACTION_ENCODERS:
+        return batch.key_states
+    h = cfg.init_length
+    return jnp.concatenate([batch.window_actions[:, :h], batch.window_obs[:, :h]], -1)
 
 
 def encode_skill(params, batch: SkillBatch, rng: jax.Array, cfg) -> Skill:
     """One reparameterised sample z = tanh(mu + sigma * eps) per window: the paper's E_q[...],
-    shared by all three losses, so the gradients of every term reach q through it."""
-    mean, log_std = apply(cfg, params, "skill_encoder", batch.key_states)
+    shared by all three losses, so the gradients of every term reach q through it. BC
+    (cfg.skill_encoder="none") has no q: z = 0, q = N(0, I) (both KL terms vanish)."""
+    if cfg.skill_encoder == "none":
+        zeros = jnp.zeros((batch.index.shape[0], cfg.skill_dim), jnp.float32)
+        return Skill(zeros, zeros, zeros, zeros)
+    mean, log_std = apply(cfg, params, "skill_encoder", encoder_inputs(batch, cfg))
     eps = jax.random.normal(rng, mean.shape)
-    return Skill(mean, log_std, jnp.tanh(mean + jnp.exp(log_std) * eps))
+    u = mean + jnp.exp(log_std) * eps
+    return Skill(mean, log_std, jnp.tanh(u), u)
 
 
 def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -55,6 +73,7 @@ def embedding_terms(params, batch: SkillBatch, skill: Skill, cfg):
     config/skimo_maze.yaml = our lambda_BC); the decoder's log-std then gets no gradient.
     The KL terms of tanh-Gaussians are the closed-form KL of the pre-tanh Gaussians (tanh
     is a bijection, KL is invariant under it); the skill prior is fitted to sg(q).
+    The baselines' readings of the two KL terms: `kl_terms`.
     """
     if cfg.bc_scope == "window":
         obs, act, mask = batch.window_obs, batch.window_actions, batch.window_mask
@@ -66,15 +85,42 @@ def embedding_terms(params, batch: SkillBatch, skill: Skill, cfg):
     nll = masked_mean(-gaussian_log_prob(act, a_mean, a_log_std), mask)
     bc = nll if cfg.bc_loss == "nll" else masked_mean(jnp.mean((a_mean - act) ** 2, -1), mask)
 
-    zeros = jnp.zeros_like(skill.mean)
-    kl_reg = jnp.mean(kl_tanh_gaussians(skill.mean, skill.log_std, zeros, zeros))
-    p_mean, p_log_std = apply(cfg, params, "skill_prior", batch.key_states[:, 0])
-    q_sg = jax.lax.stop_gradient((skill.mean, skill.log_std))
-    kl_prior = jnp.mean(kl_tanh_gaussians(*q_sg, p_mean, p_log_std))
-
+    kl_reg, kl_prior = kl_terms(params, batch, skill, cfg)
     loss = cfg.lambda_bc * bc + cfg.beta * kl_reg + cfg.lambda_sp * kl_prior
     return loss, {"bc": bc, "bc_nll": nll, "kl_q_prior": kl_reg, "kl_skill_prior": kl_prior,
                   "action_mse": masked_mean(jnp.sum((a_mean - act) ** 2, -1), mask)}
+
+
+def kl_terms(params, batch: SkillBatch, skill: Skill, cfg):
+    """(KL(q || N(0, I)), the skill prior's fit to sg(q)), each averaged over the batch.
+
+    KL(q || N(0, I)) is summed over latent dims (cfg.kl_reduction="sum": the KL of the
+    vector, DCSL and SkiMo's mc_kl) or averaged ("mean": SPiRL's KLDivLoss `.mean()`
+    over batch and dims, spirl/modules/losses.py). The prior's fit is KL(sg(q) ||
+    p(z | s_t)) (cfg.prior_loss="kl") or SPiRL's NLL of the detached posterior sample
+    ("nll", skill_prior_mdl.py `nll_prior_train`): -log p(sg(u)) of the pre-tanh sample u
+    under the pre-tanh prior (tanh's log-Jacobian does not depend on p), the log-prob
+    summed over dims and clamped to [-20, 10] as SPiRL's MultivariateGaussian.log_prob.
+    """
+    zeros = jnp.zeros_like(skill.mean)
+    if cfg.kl_reduction == "sum":
+        kl_reg = jnp.mean(kl_tanh_gaussians(skill.mean, skill.log_std, zeros, zeros))
+    else:
+        kl_reg = jnp.mean(normal_kl(skill.mean, skill.log_std, zeros, zeros))
+    p_mean, p_log_std = apply(cfg, params, "skill_prior", batch.key_states[:, 0])
+    if cfg.prior_loss == "nll":
+        u = jax.lax.stop_gradient(skill.pre_tanh)
+        log_p = jnp.clip(gaussian_log_prob(u, p_mean, p_log_std), -20.0, 10.0)
+        return kl_reg, jnp.mean(-log_p)
+    q_sg = jax.lax.stop_gradient((skill.mean, skill.log_std))
+    return kl_reg, jnp.mean(kl_tanh_gaussians(*q_sg, p_mean, p_log_std))
+
+
+def normal_kl(mean_p, log_std_p, mean_q, log_std_q) -> jax.Array:
+    """Per-dimension KL(N_p || N_q) of diagonal Gaussians, [..., Z] (its sum over the last
+    axis is nets.kl_tanh_gaussians)."""
+    var_p, var_q = jnp.exp(2 * log_std_p), jnp.exp(2 * log_std_q)
+    return log_std_q - log_std_p + (var_p + (mean_p - mean_q) ** 2) / (2 * var_q) - 0.5
 
 
 # ---------------------------------------------------------------- L_contrastive
@@ -187,7 +233,11 @@ def target_terms(params, batch: SkillBatch, skill: Skill, cfg, target_params=Non
     The latent error is summed over the state_latent dims (cfg.target_reduction="sum", the
     paper's ||.||^2) or averaged ("mean", SkiMo's `mse(...).mean(dim=1)`). The metric
     `latent_norm` (mean ||E(s_t)||_2) shows whether E shrinks its outputs (docs/extraction.md).
+    With cfg.skill_sequence > 1 the batch holds rows of consecutive skills: SkiMo's
+    form, `sequence_target_terms`.
     """
+    if cfg.skill_sequence > 1:
+        return sequence_target_terms(params, batch, skill, cfg, target_params)
     s_t = batch.key_states[:, 0]
     if cfg.target_encoder == "ema":
         if target_params is None:
@@ -207,6 +257,49 @@ def target_terms(params, batch: SkillBatch, skill: Skill, cfg, target_params=Non
     loss = cfg.lambda_re * recon + cfg.lambda_st * target
     return loss, {"reconstruction": recon, "target_prediction": target,
                   "latent_norm": jnp.mean(jnp.linalg.norm(h_t, axis=-1))}
+
+
+def _target_latents(params, target_params, states, h, cfg):
+    """E'(states) as cfg.target_encoder reads it; `h` = E(states) of the online encoder."""
+    if cfg.target_encoder == "online":
+        return h
+    if cfg.target_encoder == "ema":
+        if target_params is None:
+            raise ValueError("target_encoder='ema' needs the EMA encoder's target_params "
+                             "(extraction.dcsl.train.TrainState.target_params)")
+        h = apply(cfg, target_params, "state_encoder", states)
+    return jax.lax.stop_gradient(h)
+
+
+def sequence_target_terms(params, batch: SkillBatch, skill: Skill, cfg, target_params=None):
+    """SkiMo's skill-dynamics loss over rows of L = cfg.skill_sequence consecutive skills
+    (clvrai/skimo skimo_agent.py `_pretrain`); the batch's B * L windows are row-major
+    (data.dataset.sample_batch), the boundary states s_t, s_{t+H}, ..., s_{t+LH}:
+
+      lambda_RE * mean over the L + 1 boundary states of ||s - O(E(s))||^2
+    + lambda_ST * mean_rows sum_{l < L} rho^l ||T(...T(E(s_t), z_0)..., z_l) - E'(s_{t+(l+1)H})||^2
+
+    The latent rollout starts from E(s_t) and feeds T its own predictions (SkiMo's
+    `h = h_next_pred`); E' and the latent reduction are cfg.target_encoder /
+    cfg.target_reduction as in `target_terms`, rho^l = cfg.target_rho ** l.
+    """
+    L, d = cfg.skill_sequence, batch.key_states.shape[-1]
+    starts = batch.key_states[:, 0].reshape(-1, L, d)
+    last = batch.target_state.reshape(-1, L, d)[:, -1:]
+    boundaries = jnp.concatenate([starts, last], 1)                       # [B, L + 1, D]
+    h = apply(cfg, params, "state_encoder", boundaries)
+    targets = _target_latents(params, target_params, boundaries[:, 1:], h[:, 1:], cfg)
+    recon = jnp.mean(jnp.sum((boundaries - apply(cfg, params, "obs_decoder", h)) ** 2, -1))
+    z = skill.z.reshape(-1, L, skill.z.shape[-1])
+    reduce = jnp.sum if cfg.target_reduction == "sum" else jnp.mean
+    pred, consistency = h[:, 0], 0.0
+    for l in range(L):
+        pred = apply(cfg, params, "target_predictor", pred, z[:, l])
+        consistency = consistency + cfg.target_rho ** l * reduce((pred - targets[:, l]) ** 2, -1)
+    target = jnp.mean(consistency)
+    loss = cfg.lambda_re * recon + cfg.lambda_st * target
+    return loss, {"reconstruction": recon, "target_prediction": target,
+                  "latent_norm": jnp.mean(jnp.linalg.norm(h[:, 0], axis=-1))}
 
 
 # ---------------------------------------------------------------- public losses

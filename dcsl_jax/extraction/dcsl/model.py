@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from dcsl_jax import nets
+from dcsl_jax.config import ACTION_ENCODERS
 from dcsl_jax.nets import MLP, GaussianHead, LSTMEncoder, lstm_cell
 
 
@@ -19,8 +20,9 @@ class DCSLModel(nn.Module):
     """The sub-networks, in the paper's words (appendix C.1's sizes from cfg):
 
       skill_encoder    q(z | key states)    LSTM over the K key states, then a 4-layer MLP
-                                            Gaussian head (cfg.skill_encoder)
-      skill_decoder    pi(a | s, z)         4-layer MLP, hidden 256, ELU; Gaussian
+                                            Gaussian head (cfg.skill_encoder; the baselines:
+                                            q(z | a_0..a_{H-1}, s_0..) or none for BC)
+      skill_decoder    pi(a | s, z)         4-layer MLP, hidden 256, ELU; Gaussian (BC: pi(a|s))
       skill_prior      p(z | s_t)           4-layer MLP Gaussian head (pre-tanh)
       skill_state_rep  phi(s, z) -> R^16    2-layer MLP, hidden 128, ReLU
       state_rep        psi(s') -> R^16      2-layer MLP, hidden 128, ReLU
@@ -36,7 +38,10 @@ class DCSLModel(nn.Module):
                     log_std_max=c.log_std_max)
         if c.skill_encoder == "lstm":
             self.key_state_lstm = LSTMEncoder(c.hidden)
-        self.skill_encoder_head = GaussianHead(out=c.skill_dim, **head)
+        elif c.skill_encoder == "actions":
+            self.action_lstm = LSTMEncoder(c.hidden)
+        if c.skill_encoder != "none":
+            self.skill_encoder_head = GaussianHead(out=c.skill_dim, **head)
         self.skill_decoder_head = GaussianHead(out=c.action_dim, **head)
         self.skill_prior_head = GaussianHead(out=c.skill_dim, **head)
         self.skill_state_rep_mlp = MLP(c.rep_hidden, c.rep_layers, c.rep_dim, "relu")
@@ -48,19 +53,24 @@ class DCSLModel(nn.Module):
         self.obs_decoder_mlp = MLP(c.hidden, c.mlp_layers, c.obs_dim, "elu")
         self.target_predictor_mlp = MLP(c.hidden, c.mlp_layers, c.state_latent, "elu")
 
-    # q(z | s_t, s_{t+a}, s_{t+b}, s_{t+H-1}): key_states [..., K, D]
-    def skill_encoder(self, key_states):
+    # q(z | s_t, s_{t+a}, s_{t+b}, s_{t+H-1}): inputs = key states [..., K, D]; the action
+    # encoders read (a_t, s_t) pairs [..., H, A + D] instead (`encoder_inputs`)
+    def skill_encoder(self, inputs):
         """The paper calls q both "LSTM-based" (sec. 4.1) and "a 4-layer MLP" (appendix).
         Default ("lstm"): an LSTM over the key states, then the appendix's MLP as the
-        Gaussian head; "mlp": the MLP head on the concatenated key states."""
-        if self.cfg.skill_encoder == "lstm":
-            features = self.key_state_lstm(key_states)
+        Gaussian head; "mlp": the MLP head on the concatenated key states. The baselines'
+        ("actions", "actions_mlp"): `flat_features`."""
+        c = self.cfg
+        if c.skill_encoder == "lstm":
+            features = self.key_state_lstm(inputs)
+        elif c.skill_encoder == "actions":
+            features = self.action_lstm(inputs)
         else:
-            features = key_states.reshape(key_states.shape[:-2] + (-1,))
+            features = flat_features(c, inputs)
         return self.skill_encoder_head(features)
 
     def skill_decoder(self, obs, z):
-        return self.skill_decoder_head(jnp.concatenate([obs, z], -1))
+        return self.skill_decoder_head(decoder_input(self.cfg, obs, z))
 
     def skill_prior(self, obs):
         return self.skill_prior_head(obs)
@@ -100,20 +110,46 @@ class DCSLModel(nn.Module):
         cfg.fused_heads can run them as one stacked MLP."""
         return self.skill_state_rep(obs, z), self.state_rep(next_obs)
 
-    def __call__(self, key_states, obs, z):
+    def __call__(self, encoder_inputs, obs, z):
         """Touches every sub-network once (used only by init)."""
         h = self.state_encoder(obs)
-        return (self.skill_encoder(key_states), self.skill_decoder(obs, z),
+        q = () if self.cfg.skill_encoder == "none" else self.skill_encoder(encoder_inputs)
+        return (q, self.skill_decoder(obs, z),
                 self.skill_prior(obs), self.similarity(obs, z, obs),
                 self.obs_decoder(h), self.target_predictor(h, z))
 
 
+def encoder_input_shape(cfg) -> tuple[int, int]:
+    """(steps, dims) of q's input: the K key states, or the H (a_t, s_t) pairs."""
+    if cfg.skill_encoder in ACTION_ENCODERS:
+        return cfg.init_length, cfg.action_dim + cfg.obs_dim
+    return cfg.num_key_states, cfg.obs_dim
+
+
+def flat_features(cfg, inputs):
+    """q's MLP input. "mlp": the K key states concatenated. "actions_mlp": SkiMo's maze
+    encoder input (clvrai/skimo skimo_agent.py `_pretrain`, lstm: false: `cat([actions
+    flattened, ll_embed[:, :-1:H]])`), the H actions flattened and the first state s_0
+    (SkiMo's low-level encoder E_ll is one linear layer before q's MLP, which q's first
+    Dense absorbs, so q reads s_0 itself)."""
+    if cfg.skill_encoder == "actions_mlp":
+        a = inputs[..., : cfg.action_dim]
+        return jnp.concatenate([a.reshape(a.shape[:-2] + (-1,)),
+                                inputs[..., 0, cfg.action_dim:]], -1)
+    return inputs.reshape(inputs.shape[:-2] + (-1,))
+
+
+def decoder_input(cfg, obs, z):
+    """pi's input: (s, z); BC (skill_encoder="none") sees s alone, so it ignores z."""
+    return obs if cfg.skill_encoder == "none" else jnp.concatenate([obs, z], -1)
+
+
 def init_params(rng: jax.Array, cfg) -> dict:
     model = DCSLModel(cfg)
-    key_states = jnp.zeros((1, cfg.num_key_states, cfg.obs_dim))
+    encoder_inputs = jnp.zeros((1,) + encoder_input_shape(cfg))
     obs = jnp.zeros((1, cfg.obs_dim))
     z = jnp.zeros((1, cfg.skill_dim))
-    return model.init(rng, key_states, obs, z)
+    return model.init(rng, encoder_inputs, obs, z)
 
 
 def uses_fast_path(cfg) -> bool:
@@ -154,11 +190,12 @@ def _fast_apply(cfg, p: dict, method: str, *args):
         mean, log_std = jnp.split(y, 2, axis=-1)
         return mean, jnp.clip(log_std, cfg.log_std_min, cfg.log_std_max)
 
-    def skill_encoder(key_states):
-        if cfg.skill_encoder == "lstm":
-            features = lstm(p["key_state_lstm"]["cell"], key_states)
+    def skill_encoder(inputs):
+        if cfg.skill_encoder in ("lstm", "actions"):
+            name = "key_state_lstm" if cfg.skill_encoder == "lstm" else "action_lstm"
+            features = lstm(p[name]["cell"], inputs)
         else:
-            features = key_states.reshape(key_states.shape[:-2] + (-1,))
+            features = flat_features(cfg, inputs)
         return head("skill_encoder_head", features)
 
     def state_encoder(obs):
@@ -186,7 +223,7 @@ def _fast_apply(cfg, p: dict, method: str, *args):
 
     methods = {
         "skill_encoder": skill_encoder,
-        "skill_decoder": lambda obs, z: head("skill_decoder_head", cat(obs, z)),
+        "skill_decoder": lambda obs, z: head("skill_decoder_head", decoder_input(cfg, obs, z)),
         "skill_prior": lambda obs: head("skill_prior_head", obs),
         "skill_state_rep": skill_state_rep,
         "state_rep": state_rep,

@@ -19,7 +19,7 @@ from jax.flatten_util import ravel_pytree
 
 from dcsl_jax import sharding
 from dcsl_jax.config import Config
-from dcsl_jax.data.dataset import (Dataset, initial_lengths, sample_batch, start_table,
+from dcsl_jax.data.dataset import (Dataset, initial_lengths, sample_batch, sample_starts,
                                    valid_starts)
 from dcsl_jax.data.normalize import ObsNorm, dataset_obs_norm, model_view
 from dcsl_jax.extraction.dcsl.losses import state_encoder_params, total_loss
@@ -49,9 +49,14 @@ class TrainState(struct.PyTreeNode):
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     """Adam(lr) as in the paper; with cfg.flat_optimizer the ~60 parameter leaves are
-    updated as one flat vector (same arithmetic, far fewer GPU kernel launches)."""
-    adam = optax.adam(cfg.lr)
-    return optax.flatten(adam) if cfg.flat_optimizer else adam
+    updated as one flat vector (same arithmetic, far fewer GPU kernel launches). The
+    baselines' settings: cfg.optimizer="radam" (SPiRL's default optimizer, spirl/train.py;
+    optax's RAdam, betas 0.9 / 0.999 as there) and cfg.grad_clip (a global-norm clip
+    before the update: SkiMo's AdamAMP grad_clip, config/algo/skimo.yaml)."""
+    opt = optax.adam(cfg.lr) if cfg.optimizer == "adam" else optax.radam(cfg.lr)
+    if cfg.grad_clip is not None:
+        opt = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), opt)
+    return optax.flatten(opt) if cfg.flat_optimizer else opt
 
 
 def init_train_state(rng: jax.Array, cfg: Config, dataset: Dataset) -> TrainState:
@@ -105,7 +110,7 @@ def _update(state: TrainState, dataset: Dataset, starts, num_starts, cfg: Config
 def train_step(state: TrainState, dataset: Dataset, cfg: Config):
     """One gradient step on a batch of valid skill windows: (state, metrics)."""
     data = model_view(dataset, state.obs_norm)
-    return _update(state, data, *start_table(valid_starts(dataset, state.lengths)), cfg)
+    return _update(state, data, *sample_starts(dataset, state.lengths, cfg), cfg)
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
@@ -114,7 +119,7 @@ def train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
     unchanged), so a run's last partial chunk compiles nothing new. Returns (state,
     metrics averaged over the active steps). The valid-start table and the model's view
     of the dataset (normalised when cfg.obs_norm) are built once per chunk."""
-    starts, num_starts = start_table(valid_starts(dataset, state.lengths))
+    starts, num_starts = sample_starts(dataset, state.lengths, cfg)
     dataset = model_view(dataset, state.obs_norm)
     # cfg.flat_params: the scan carries the parameters as the one vector flattened Adam
     # already works on (same order, same Adam state), so no per-leaf op is left in a step
