@@ -1,0 +1,152 @@
+"""The paper's comparison (Tables 1 and 2) on our data: every method on the same budget.
+
+    python experiments/baselines_table.py --out runs/baselines        # 2 mazes x 5 seeds (CPU: hours)
+    python experiments/baselines_table.py --out /tmp/bq --quick        # every row, tiny (minutes)
+
+Rows: DCSL-SAC, DCSL-CEM, SPiRL-SAC, SkiMo-SAC, SkiMo-CEM, BC, DCSL w/o relabel, each
+with its references on the same fixed evaluation episodes (skills drawn from the prior,
+uniform random skills). One extraction per (task, method), shared by its agents, into
+<out>/<task>-<method>-extract; then <out>/<task>-<method>-<agent>/ with `--seeds` downstream
+seeds in one vmapped program (the convention of experiments/downstream_sweep.py). A
+finished run is skipped, an unfinished one resumed. Writes <out>/baselines_table.json and
+<out>/baselines_table.md (success, timesteps to complete, references, extraction speed).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
+
+cpu_workaround()
+
+# (label, method, agent): the paper's rows that our package holds
+ROWS = (("DCSL-SAC", "dcsl", "sac"), ("DCSL-CEM", "dcsl", "cem"),
+        ("SPiRL-SAC", "spirl", "sac"), ("SkiMo-SAC", "skimo", "sac"),
+        ("SkiMo-CEM", "skimo", "cem"), ("BC", "bc", "sac"),
+        ("DCSL w/o relabel", "dcsl-norelabel", "sac"))
+
+# The shared budget. Extraction: 3000 steps at 64-wide nets, relabeled every 1000 steps;
+# 128 skill windows per step (SkiMo: rows of 10 skills, so 13 rows; BC: windows of 2
+# pairs, so 64 windows = 128 pairs). Downstream: 1024 episodes, 4 updates per episode.
+EXTRACT = dict(steps=3000, relabel_every=1000, hidden=64, rep_hidden=32, state_latent=32)
+BATCH = {"skimo": 13, "bc": 64}         # others: 128
+DOWNSTREAM = dict(episodes=1024, updates_per_episode=4)
+CEM = {"cem.num_samples": 64, "cem.num_policy": 8, "cem.num_elites": 8, "cem.iterations": 3,
+       "cem.horizon": 3, "model.horizon": 3}   # SkiMo's planner at CPU size (README)
+
+# --quick: every row in a few minutes (plain-MuJoCo envs, tiny nets and budgets)
+QUICK_EXTRACT = dict(steps=20, relabel_every=10, scan_steps=10, checkpoint_every=10,
+                     hidden=16, rep_hidden=8, state_latent=8, generator_episodes=12)
+QUICK_BATCH = {"skimo": 2, "bc": 8}     # others: 16
+QUICK_DOWNSTREAM = {"episodes": 4, "num_envs": 2, "eval_every": 2, "eval_episodes": 2,
+                    "episode_length": 40, "updates_per_episode": 1, "buffer_capacity": 256,
+                    "sac.batch_size": 8, "sac.critic_hidden": 16, "cem.num_samples": 8,
+                    "cem.num_policy": 2, "cem.num_elites": 2, "cem.iterations": 1,
+                    "cem.horizon": 2, "cem.warmup_episodes": 0, "model.horizon": 2,
+                    "model.batch_size": 4, "model.heads_hidden": 8, "model.heads_layers": 2}
+
+
+def extraction_config(task: str, method: str, quick: bool):
+    from dcsl_jax.config import get_config
+    base, batch = (QUICK_EXTRACT, QUICK_BATCH.get(method, 16)) if quick else \
+        (EXTRACT, BATCH.get(method, 128))
+    return get_config(task, method=method, batch_size=batch, **base)
+
+
+def downstream_settings(method: str, agent: str, seeds: int, quick: bool, backend) -> dict:
+    """The downstream budget of a row; BC's method row fixes its own (evaluation only)."""
+    from dcsl_jax.extraction.methods import get_method
+    out = {"seeds": seeds, "agent": agent, **(QUICK_DOWNSTREAM if quick else DOWNSTREAM)}
+    if agent == "cem" and not quick:
+        out.update(CEM)
+    if backend:
+        out["backend"] = backend
+    return {**out, **get_method(method).downstream}
+
+
+def run_rows(args) -> list[dict]:
+    from dcsl_jax.agents.stage import downstream, format_summary
+    from dcsl_jax.cli import downstream_config
+    from dcsl_jax.extraction.stage import extract
+    results = []
+    for task in args.tasks.split(","):
+        extractions = {}
+        for label, method, agent in ROWS:
+            ex_dir = args.out / f"{task}-{method}-extract"
+            if method not in extractions:
+                cfg = extraction_config(task, method, args.quick)
+                t0 = time.perf_counter()
+                if not (ex_dir / "summary.json").exists():
+                    extract(cfg, ex_dir, data_dir=args.data_dir, progress=not args.no_progress,
+                            resume=(ex_dir / "config.json").exists())
+                summary = json.loads((ex_dir / "summary.json").read_text())
+                extractions[method] = {"steps_per_s": summary["steps_per_s"],
+                                       "lengths": summary["lengths"],
+                                       "wall_s": time.perf_counter() - t0}
+            run = args.out / f"{task}-{method}-{agent}"
+            dcfg = downstream_config(task, downstream_settings(method, agent, args.seeds,
+                                                               args.quick, args.backend))
+            t0 = time.perf_counter()
+            if not (run / "summary.json").exists():
+                _, summary = downstream(dcfg, run, extract_run=ex_dir, progress=not args.no_progress,
+                                        resume=(run / "config.json").exists())
+                print(format_summary(summary), flush=True)
+            summary = json.loads((run / "summary.json").read_text())
+            results.append({"task": task, "row": label, "method": method, "agent": agent,
+                            "seeds": summary["seeds"], "episodes": summary["episodes"],
+                            "final": summary["final"], "references": summary["references"],
+                            "extraction": extractions[method], "device": summary["device"],
+                            "downstream_wall_s": time.perf_counter() - t0, "run_dir": str(run)})
+    return results
+
+
+def markdown(results: list[dict]) -> str:
+    pm = lambda d, scale=1.0: f"{d['mean'] * scale:.1f} ± {d['std'] * scale:.1f}"
+    lines = ["| task | method | seeds | episodes | success % | timesteps | prior-drawn "
+             "success % / timesteps | random success % / timesteps | extraction steps/s | "
+             "skill length H mean |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        ref, ex = r["references"], r["extraction"]
+        refs = [f"{100 * ref[k]['success']:.1f} / {ref[k]['timesteps']:.0f}"
+                for k in ("prior", "random")]
+        lines.append(f"| {r['task']} | {r['row']} | {r['seeds']} | {r['episodes']} | "
+                     f"{pm(r['final']['success'], 100)} | {pm(r['final']['timesteps'])} | "
+                     f"{refs[0]} | {refs[1]} | {ex['steps_per_s']:.0f} | "
+                     f"{ex['lengths']['H_mean']:.1f} |")
+    lines += ["", "BC ignores the skill, so its references are BC itself; its row's episodes "
+              "are one chunk without updates before the evaluation (extraction/methods.py). "
+              f"Device: {results[0]['device'] if results else '-'}."]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", default="pointmaze-medium,pointmaze-large")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--out", type=Path, default=Path("runs/baselines"))
+    p.add_argument("--data-dir", type=Path, help="cache of the generated datasets")
+    p.add_argument("--backend", choices=("mjx", "mujoco"),
+                   help="downstream envs (default mjx; --quick: mujoco)")
+    p.add_argument("--quick", action="store_true",
+                   help="every row at tiny sizes, pointmaze-medium, 2 seeds (a smoke run)")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.tasks, args.seeds = "pointmaze-medium", min(args.seeds, 2)
+        args.backend = args.backend or "mujoco"
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = run_rows(args)
+    (args.out / "baselines_table.json").write_text(json.dumps(results, indent=2))
+    (args.out / "baselines_table.md").write_text(markdown(results) + "\n")
+    print(markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""experiments/baselines_table.py and random_skills_figure.py in their --quick modes:
+every row of the table, its references and extraction speed; one figure of 3 panels."""
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
+import baselines_table  # noqa: E402
+import random_skills_figure  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    out, data = tmp_path_factory.mktemp("table"), tmp_path_factory.mktemp("data")
+    assert baselines_table.main(["--quick", "--out", str(out), "--data-dir", str(data),
+                                 "--no-progress"]) == 0
+    return out, data
+
+
+def test_the_quick_table_has_every_row_with_its_references(quick):
+    out, _ = quick
+    rows = json.loads((out / "baselines_table.json").read_text())
+    assert [r["row"] for r in rows] == [label for label, _, _ in baselines_table.ROWS]
+    for r in rows:
+        assert r["seeds"] == 2 and set(r["references"]) == {"prior", "random"}
+        assert 0.0 <= r["final"]["success"]["mean"] <= 1.0
+        assert r["extraction"]["steps_per_s"] > 0
+        assert json.loads((Path(r["run_dir"]) / "config.json").read_text())["agent"] == r["agent"]
+    by = {r["row"]: r for r in rows}
+    assert by["DCSL-SAC"]["extraction"] == by["DCSL-CEM"]["extraction"]   # one extraction
+    assert by["SPiRL-SAC"]["extraction"]["lengths"]["H_mean"] == 10.0
+    text = (out / "baselines_table.md").read_text()
+    assert text.count("| pointmaze-medium |") == len(rows)
+    # a second call finds every run done and only redraws the table
+    assert baselines_table.main(["--quick", "--out", str(out), "--no-progress"]) == 0
+
+
+def test_the_random_skills_figure_draws_three_methods(quick, tmp_path):
+    out, data = quick
+    fig = tmp_path / "fig.png"
+    assert random_skills_figure.main(["--quick", "--runs", str(out), "--out", str(fig),
+                                      "--skills", "8", "--data-dir", str(data)]) == 0
+    assert fig.stat().st_size > 10_000
