@@ -220,17 +220,11 @@ class Config:
             raise ValueError("invalid Config: " + "; ".join(problems))
 
     def _baseline_problems(self) -> list[str]:
-        problems = []
-        if self.method not in METHODS:
-            problems.append(f"method must be one of {tuple(METHODS)}")
-        if self.execution not in ("target", "fixed"):
-            problems.append("execution must be 'target' or 'fixed'")
-        if self.kl_reduction not in ("sum", "mean"):
-            problems.append("kl_reduction must be 'sum' or 'mean'")
-        if self.prior_loss not in ("kl", "nll"):
-            problems.append("prior_loss must be 'kl' or 'nll'")
-        if self.optimizer not in ("adam", "radam"):
-            problems.append("optimizer must be 'adam' or 'radam'")
+        choices = {"method": tuple(METHODS), "execution": ("target", "fixed"),
+                   "kl_reduction": ("sum", "mean"), "prior_loss": ("kl", "nll"),
+                   "optimizer": ("adam", "radam")}
+        problems = [f"{name} must be one of {allowed}" for name, allowed in choices.items()
+                    if getattr(self, name) not in allowed]
         if self.grad_clip is not None and not self.grad_clip > 0:
             problems.append("grad_clip must be None or > 0")
         if self.skill_sequence < 1:

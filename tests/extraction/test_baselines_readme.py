@@ -5,6 +5,7 @@ import json
 import re
 import shlex
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -15,15 +16,11 @@ from dcsl_jax.extraction.methods import METHODS
 from tests.helpers import random_arrays
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "experiments"))
+import baselines_table  # noqa: E402
 
-SHRINK_EXTRACT = {"hidden": 16, "rep_hidden": 8, "state_latent": 8, "scan_steps": 5,
-                  "relabel_every": 5, "checkpoint_every": 5, "relabel_chunk": 64}
-SHRINK_DOWNSTREAM = {"eval_every": 2, "eval_episodes": 2, "episode_length": 20,
-                     "updates_per_episode": 1, "buffer_capacity": 256, "sac.batch_size": 8,
-                     "sac.critic_hidden": 16, "cem.num_samples": 8, "cem.num_policy": 2,
-                     "cem.num_elites": 2, "cem.iterations": 1, "cem.horizon": 2,
-                     "cem.warmup_episodes": 0, "model.horizon": 2, "model.batch_size": 4,
-                     "model.heads_hidden": 8, "model.heads_layers": 2}
+# the budget of baselines_table.py --quick: seconds per command
+SHRINK_EXTRACT = {k: v for k, v in baselines_table.QUICK_EXTRACT.items() if k != "steps"}
 
 
 def readme_commands() -> list[str]:
@@ -82,10 +79,10 @@ def test_a_readme_command_runs(which, data, tmp_path, capsys):
         assert cli.main(args + shrink) == 0
         saved = json.loads((run / "config.json").read_text())
     else:
-        shrink += ["--extract-steps", "10", "--episodes", "4", "--num-envs", "2",
-                   "--backend", "mujoco",
+        shrink += ["--extract-steps", "10", "--backend", "mujoco",
                    *sum((["--extract-set", f"{k}={v}"] for k, v in SHRINK_EXTRACT.items()), []),
-                   *sum((["--set", f"{k}={v}"] for k, v in SHRINK_DOWNSTREAM.items()), [])]
+                   *sum((["--set", f"{k}={v}"] for k, v in
+                         baselines_table.QUICK_DOWNSTREAM.items()), [])]
         assert cli.main(args + shrink) == 0
         saved = json.loads((run / "extract" / "config.json").read_text())
         summary = json.loads((run / "summary.json").read_text())

@@ -240,16 +240,11 @@ def target_terms(params, batch: SkillBatch, skill: Skill, cfg, target_params=Non
         return sequence_target_terms(params, batch, skill, cfg, target_params)
     s_t = batch.key_states[:, 0]
     if cfg.target_encoder == "ema":
-        if target_params is None:
-            raise ValueError("target_encoder='ema' needs the EMA encoder's target_params "
-                             "(extraction.dcsl.train.TrainState.target_params)")
-        h_t = apply(cfg, params, "state_encoder", s_t)
-        h_target = apply(cfg, target_params, "state_encoder", batch.target_state)
+        h_t, h_online = apply(cfg, params, "state_encoder", s_t), None
     else:
         both = apply(cfg, params, "state_encoder", jnp.stack([s_t, batch.target_state]))
-        h_t, h_target = both[0], both[1]
-    if cfg.target_encoder != "online":
-        h_target = jax.lax.stop_gradient(h_target)
+        h_t, h_online = both[0], both[1]
+    h_target = target_latents(target_params, batch.target_state, h_online, cfg)
     decoded, pred = apply(cfg, params, "target_heads", h_t, skill.z)   # O(h_t), T(h_t, z)
     recon = jnp.mean(jnp.sum((s_t - decoded) ** 2, -1))
     reduce = jnp.sum if cfg.target_reduction == "sum" else jnp.mean
@@ -259,16 +254,17 @@ def target_terms(params, batch: SkillBatch, skill: Skill, cfg, target_params=Non
                   "latent_norm": jnp.mean(jnp.linalg.norm(h_t, axis=-1))}
 
 
-def _target_latents(params, target_params, states, h, cfg):
-    """E'(states) as cfg.target_encoder reads it; `h` = E(states) of the online encoder."""
+def target_latents(target_params, states, h_online, cfg):
+    """E'(states) as cfg.target_encoder reads it: `h_online` (= E(states), the online
+    encoder's; None for "ema") with its gradient, without it, or the EMA encoder's."""
     if cfg.target_encoder == "online":
-        return h
+        return h_online
     if cfg.target_encoder == "ema":
         if target_params is None:
             raise ValueError("target_encoder='ema' needs the EMA encoder's target_params "
                              "(extraction.dcsl.train.TrainState.target_params)")
-        h = apply(cfg, target_params, "state_encoder", states)
-    return jax.lax.stop_gradient(h)
+        h_online = apply(cfg, target_params, "state_encoder", states)
+    return jax.lax.stop_gradient(h_online)
 
 
 def sequence_target_terms(params, batch: SkillBatch, skill: Skill, cfg, target_params=None):
@@ -288,7 +284,8 @@ def sequence_target_terms(params, batch: SkillBatch, skill: Skill, cfg, target_p
     last = batch.target_state.reshape(-1, L, d)[:, -1:]
     boundaries = jnp.concatenate([starts, last], 1)                       # [B, L + 1, D]
     h = apply(cfg, params, "state_encoder", boundaries)
-    targets = _target_latents(params, target_params, boundaries[:, 1:], h[:, 1:], cfg)
+    online = None if cfg.target_encoder == "ema" else h[:, 1:]
+    targets = target_latents(target_params, boundaries[:, 1:], online, cfg)
     recon = jnp.mean(jnp.sum((boundaries - apply(cfg, params, "obs_decoder", h)) ** 2, -1))
     z = skill.z.reshape(-1, L, skill.z.shape[-1])
     reduce = jnp.sum if cfg.target_reduction == "sum" else jnp.mean
