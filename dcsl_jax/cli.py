@@ -134,9 +134,10 @@ def _parser() -> argparse.ArgumentParser:
 
 # --- methods (extraction/methods.py): --method, and where a method's runs go -------------
 def _method_option(parser) -> None:
+    rows = "; ".join(f"{name}: {m.summary}" for name, m in METHODS.items())
     parser.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS),
-                        help="skill model: DCSL (default), an ablation, or a baseline "
-                             "(spirl, skimo, bc); rows of dcsl_jax/extraction/methods.py")
+                        metavar="METHOD", help=f"a row of dcsl_jax/extraction/methods.py "
+                                               f"(default {DEFAULT_METHOD}). {rows}")
 
 
 def _run_name(env: str, method: str) -> str:

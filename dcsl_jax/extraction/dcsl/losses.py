@@ -5,7 +5,8 @@
 with one skill sample z ~ q per window shared by the three (`total_loss`). Each term's
 formula and the readings the paper leaves open (BC scope and loss, negatives, the NCE
 logit, L_target's target encoder and reduction) are in its `*_terms` docstring; the
-derivations and SkiMo's code behind the switches: docs/extraction.md.
+derivations and SkiMo's code behind the switches: docs/extraction.md; the baselines'
+switches (SPiRL's, SkiMo's, BC's terms): docs/baselines.md.
 """
 from __future__ import annotations
 
