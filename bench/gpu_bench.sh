@@ -19,7 +19,8 @@
 #   mwbest     pick-place at 4096 (20-step rollouts), then peg-insert at 1024 (3-step
 #              rollouts; at 4096 its reset runs out of memory on an H200 with the 883-vertex hand
 #              hull), CPU baselines of both: the best-batch rows in one short call (~5 min)
-#   downstream SAC loop vs raw env, antmaze-large, 256 envs/seed, 1 and 5 vmapped seeds (~4 min)
+#   downstream SAC loop vs raw env, antmaze-medium, 256 / 1024 envs per seed x 5 vmapped seeds,
+#              sync vs streaming collection, 200-step episodes (~6-8 min)
 #   results    experiments/downstream_sweep.py on $RESULT_TASKS (default pointmaze-medium)
 #              with $RESULT_ARGS (default: 5 seeds, the paper's budgets); the run dirs
 #              (checkpoints left out) come back as $OUT/results.tgz, tables/figures as
@@ -126,7 +127,8 @@ for s in "${sections[@]}"; do
       multigpu)    run bench/sharded_sweep_speed.py --what extract --devices 1,2,4,8 --seeds 8 --tag extract
                    run bench/sharded_sweep_speed.py --what downstream --devices 1,2,4,8 --seeds 8 --tag downstream
                    run bench/sharded_sweep_speed.py --what downstream --devices 1,2,4,8 --seeds-per-device 2 --tag downstream_weak ;;
-      downstream)  run bench/downstream_speed.py --task antmaze-large --envs 256 --seeds 1,5 --repeats 2 ;;
+      downstream)  run bench/downstream_speed.py --task antmaze-medium --envs 256,1024 --seeds 5 \
+                     --collect sync,stream --episode-length 200 --repeats 1 ;;
       paper)       for t in ${PAPER_TASKS:-pickplace-rp}; do
                      run experiments/paper_task.py --task "$t" --out "${OUT:-/tmp/paper}" \
                        --deadline-s "${PAPER_DEADLINE:-560}" ${PAPER_ARGS:---set collect=stream --set num_envs=1024}
