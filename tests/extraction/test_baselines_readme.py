@@ -2,6 +2,7 @@
 (`make -n` gives the command line the Makefile builds; the test runs it through the CLI
 with its budget shrunk to seconds: the later flags win)."""
 import json
+import os
 import re
 import shlex
 import subprocess
@@ -32,10 +33,14 @@ def readme_commands() -> list[str]:
 
 def cli_args(make_line: str) -> list[str]:
     """The `python -m dcsl_jax ...` arguments `make -n` prints for a README line."""
-    out = subprocess.run(["make", "-n", *shlex.split(make_line)[1:]], cwd=ROOT, text=True,
-                         capture_output=True, check=True).stdout
-    command = out.replace("\\\n", " ").strip().splitlines()[-1]
-    return shlex.split(command.split("-m dcsl_jax", 1)[1])
+    # under `make test` the environment carries MAKELEVEL/MAKEFLAGS: a sub-make would print
+    # "Entering/Leaving directory" lines, so the line that runs the CLI is looked for
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKELEVEL", "MAKEFLAGS", "MFLAGS")}
+    out = subprocess.run(["make", "-n", "--no-print-directory", *shlex.split(make_line)[1:]],
+                         cwd=ROOT, text=True, capture_output=True, check=True, env=env).stdout
+    lines = [l for l in out.replace("\\\n", " ").splitlines() if "-m dcsl_jax" in l]
+    assert len(lines) == 1, out
+    return shlex.split(lines[0].split("-m dcsl_jax", 1)[1])
 
 
 def test_every_method_has_a_readme_command():
