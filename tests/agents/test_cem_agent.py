@@ -54,7 +54,7 @@ TINY_MODEL = dict(horizon=3, heads_hidden=16, heads_layers=2, batch_size=8, dist
 
 def dcfg_for(**kw):
     base = dict(task="pointmaze-medium", agent="cem", episodes=12, num_envs=4, eval_every=4,
-                eval_episodes=4, episode_length=40, buffer_capacity=400,
+                eval_episodes=4, episode_length=40, buffer_capacity=400, updates_per_episode=1,
                 cem=CEMConfig(**TINY_CEM), model=SkillModelConfig(**TINY_MODEL))
     return DownstreamConfig(**{**base, **kw})
 
