@@ -193,7 +193,7 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills: Optional[SkillSe
     if skills is None:
         skills = _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress,
                          dict(dataset_path=dataset_path, data_dir=data_dir))
-    check_skills(skills, dcfg.task)
+    check_skills(skills, dcfg)
     stage = make_stage(dcfg, skills, env, env_workers)
     state, summary = run(stage, run_dir, resume=resume, progress=progress, on_chunk=on_chunk)
     if run_dir:
@@ -201,10 +201,17 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills: Optional[SkillSe
     return state, summary
 
 
-def check_skills(skills: SkillSet, task: str) -> None:
+def check_skills(skills: SkillSet, dcfg) -> None:
     """Raise ValueError unless the skills fit the task: the observation dims they read,
-    the action dims they emit and the termination dims they end on are the task's."""
+    the action dims they emit and the termination dims they end on are the task's; and
+    unless a flat policy (BC: skill_encoder "none", z ignored) runs without skill-level
+    updates, which could not change what it does (its method row: --method bc)."""
+    task = dcfg.task
     want, have = get_config(task), skills.cfg
+    if have.skill_encoder == "none" and dcfg.updates_per_episode > 0:
+        raise ValueError("the skills are a flat policy (skill_encoder 'none', BC): no skill "
+                         "choice changes what it does, so there is nothing to train; run it "
+                         "with --method bc (evaluation only)")
     fields = ("obs_dim", "action_dim", "termination_dims")
     if any(getattr(want, f) != getattr(have, f) for f in fields):
         show = lambda c: ", ".join(f"{f} {getattr(c, f)}" for f in fields)

@@ -169,3 +169,15 @@ def test_cem_runs_on_a_task_whose_observations_carry_a_goal(pick_skills):
     init, chunk, _ = make_train(dcfg, pick_skills, dcfg_envs(dcfg))
     state, metrics = chunk(init(jax.random.PRNGKey(0)), 2)
     assert state.buffer.data.obs.shape[-1] == 21 and np.isfinite(float(metrics["eval_return"]))
+
+
+def test_a_flat_bc_policy_is_refused_skill_level_training_and_allowed_evaluation():
+    from dcsl_jax.agents.stage import check_skills
+    from dcsl_jax.extraction.methods import get_method
+    bc = SkillSet(params={}, cfg=get_config("pointmaze-medium", method="bc"))
+    with pytest.raises(ValueError, match="--method bc"):
+        check_skills(bc, DownstreamConfig.for_task("pointmaze-medium"))
+    check_skills(bc, DownstreamConfig.for_task("pointmaze-medium",
+                                               **get_method("bc").downstream))
+    check_skills(SkillSet(params={}, cfg=tiny_config()),
+                 DownstreamConfig.for_task("pointmaze-medium"))
