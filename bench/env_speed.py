@@ -142,8 +142,8 @@ def main():
     from dcsl_jax.envs import make_env
     from dcsl_jax.tasks import ENVS
     if args.stock_rk4:
-        from dcsl_jax.envs import mjx_fixes
-        mjx_fixes._INSTALLED["rolled_rk4"] = True  # pretend installed: MJX stays stock
+        from dcsl_jax.envs.backends import MjxBackend
+        MjxBackend.rolled_rk4 = False  # this bench process only: MJX's own RK4 unrolling
 
     batches = [int(b) for b in (args.batches or ("1,8" if args.quick else "1,128,1024,4096")).split(",")]
     steps = args.steps or (5 if args.quick else 100)

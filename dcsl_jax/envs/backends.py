@@ -55,39 +55,46 @@ class MjxBackend:
 
     ``mjx.put_model`` is done once here (the model is a constant of the env, closed over
     by jitted code). Substeps run in a ``lax.fori_loop`` so that the compiled graph holds
-    one physics step, not ``frame_skip`` copies (compile time). Before the first model is
-    put, MJX's plane-capsule contact frame is replaced by MuJoCo C's
-    (``envs/mjx_fixes.py``), so that MJX and the plain-MuJoCo backend solve the same
-    contact problem, and MJX's RK4 stages become a rolled scan (two copies of
-    ``mjx.forward`` per compiled step instead of four; same arithmetic).
+    one physics step, not ``frame_skip`` copies (compile time). Every MJX call runs inside
+    ``envs/mjx_fixes.fixed_mjx`` (scoped, nothing process-wide): MuJoCo C's plane-capsule
+    contact frame, so that MJX and the plain-MuJoCo backend solve the same contact
+    problem, and MJX's RK4 stages as a rolled scan (two copies of ``mjx.forward`` per
+    compiled step instead of four; same arithmetic; ``rolled_rk4 = False`` keeps MJX's).
+    Subclasses add collision-table entries through ``colliders``.
     """
 
     name = "mjx"
     xp = jnp
 
+    rolled_rk4 = True
+    colliders: dict = {}      # extra MJX collision-table entries {(GeomType, GeomType): fn}
+
     def __init__(self, mj_model, frame_skip: int):
         from mujoco import mjx  # local import: importing the envs package stays cheap
-
-        from dcsl_jax.envs.mjx_fixes import install_c_contact_frames, install_rolled_rk4
-        install_c_contact_frames()
-        install_rolled_rk4()
         self._mjx = mjx
         self.mj_model = mj_model
-        self.model = mjx.put_model(mj_model)
+        with self.fixed():        # the contact slots put_model/make_data lay out
+            self.model = mjx.put_model(mj_model)
         self.frame_skip = int(frame_skip)
+
+    def fixed(self):
+        """The scope every MJX call of this backend runs in (``mjx_fixes.fixed_mjx``)."""
+        from dcsl_jax.envs.mjx_fixes import fixed_mjx
+        return fixed_mjx(rolled_rk4=self.rolled_rk4, colliders=self.colliders)
 
     def init(self, qpos, qvel, *, ctrl=None, mocap_pos=None, mocap_quat=None):
         mjx = self._mjx
-        data = mjx.make_data(self.model)
-        fields = {"qpos": jnp.asarray(qpos, data.qpos.dtype),
-                  "qvel": jnp.asarray(qvel, data.qvel.dtype)}
-        if ctrl is not None:
-            fields["ctrl"] = jnp.asarray(ctrl, data.ctrl.dtype)
-        if mocap_pos is not None:
-            fields["mocap_pos"] = jnp.asarray(mocap_pos, data.mocap_pos.dtype)
-        if mocap_quat is not None:
-            fields["mocap_quat"] = jnp.asarray(mocap_quat, data.mocap_quat.dtype)
-        return mjx.forward(self.model, data.replace(**fields))
+        with self.fixed():
+            data = mjx.make_data(self.model)
+            fields = {"qpos": jnp.asarray(qpos, data.qpos.dtype),
+                      "qvel": jnp.asarray(qvel, data.qvel.dtype)}
+            if ctrl is not None:
+                fields["ctrl"] = jnp.asarray(ctrl, data.ctrl.dtype)
+            if mocap_pos is not None:
+                fields["mocap_pos"] = jnp.asarray(mocap_pos, data.mocap_pos.dtype)
+            if mocap_quat is not None:
+                fields["mocap_quat"] = jnp.asarray(mocap_quat, data.mocap_quat.dtype)
+            return mjx.forward(self.model, data.replace(**fields))
 
     def step(self, data, ctrl, *, mocap_pos=None, mocap_quat=None):
         mjx = self._mjx
@@ -97,7 +104,9 @@ class MjxBackend:
         if mocap_quat is not None:
             fields["mocap_quat"] = jnp.asarray(mocap_quat, data.mocap_quat.dtype)
         data = data.replace(**fields)
-        return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.model, d), data)
+        with self.fixed():
+            return jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(self.model, d),
+                                     data)
 
 
 class MujocoBackend:

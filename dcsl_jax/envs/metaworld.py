@@ -19,7 +19,7 @@ import numpy as np
 from dcsl_jax.envs.backends import MjxBackend, MujocoBackend, solver_iterations_for
 from dcsl_jax.envs.core import MjEnv, State
 from dcsl_jax.envs.metaworld_model import TASKS, build_model, mt1_rand_vecs
-from dcsl_jax.envs.mjx_box_box import c_box_box_installed, install_c_box_box
+from dcsl_jax.envs.mjx_box_box import c_box_box_colliders
 
 __all__ = ["MetaWorld", "MJX_SOLVER", "OBS_SIZE"]
 
@@ -91,22 +91,20 @@ class _KinematicMjx(MjxBackend):
     (``mjx.step`` leaves xpos etc. at the pre-integration state.) Kinematics, not
     ``forward``: MJX's forward would also overwrite ``qacc_warmstart`` and change the
     next step, while metaworld's ``mj_forward`` does not. Boxes collide with C's box-box
-    algorithm (:func:`install_c_box_box`) unless ``box_box="mjx"``.
+    algorithm (``mjx_box_box.c_box_box_colliders``, in the backend's scope only) unless
+    ``box_box="mjx"``.
     """
 
     def __init__(self, mj_model, frame_skip, box_box="c"):
-        if box_box == "c":
-            install_c_box_box()
-        elif box_box == "mjx":
-            if c_box_box_installed():
-                raise RuntimeError("box_box='mjx': C's box-box collider is already installed in "
-                                   "this process (process-wide); use a fresh process")
-        else:
+        if box_box not in ("c", "mjx"):
             raise ValueError(f"box_box must be 'c' or 'mjx', got {box_box!r}")
+        self.colliders = c_box_box_colliders() if box_box == "c" else {}
         super().__init__(mj_model, frame_skip)
 
     def step(self, data, ctrl, **kw):
-        return self._mjx.kinematics(self.model, super().step(data, ctrl, **kw))
+        data = super().step(data, ctrl, **kw)
+        with self.fixed():
+            return self._mjx.kinematics(self.model, data)
 
 
 class _KinematicMujoco(MujocoBackend):

@@ -5,8 +5,8 @@ Why: MJX 3.3.0's box-box is another algorithm (SAT + face clipping) and differs 
 exactly what the Meta-World grasp depends on (C reports a face contact's dist as half the
 penetration, puts the point midway between the surfaces, and picks other points). This port
 follows C step by step, including the driver's removal of box-box contacts at identical
-positions and C's contact frame; any MJX model traced after :func:`install_c_box_box` uses it
-for every box pair. Measurements and the known residual: docs/envs_metaworld.md,
+positions and C's contact frame; a backend puts it in MJX's collision table for its own
+calls only (:func:`c_box_box_colliders`, ``mjx_fixes.fixed_mjx``). Measurements and the known residual: docs/envs_metaworld.md,
 "peg-insert in MJX".
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 
 from dcsl_jax.envs.mjx_fixes import c_frame, pinned_mjx
 
-__all__ = ["install_c_box_box", "box_box_collider", "c_box_box_installed"]
+__all__ = ["c_box_box_colliders", "box_box_collider"]
 
 _MINVAL = 1e-15  # mujoco.mjMINVAL
 _BOX_NCON = 4
@@ -291,31 +291,17 @@ def box_box_collider(m, d, key, geom):
 box_box_collider.ncon = _BOX_NCON
 
 
-_INSTALLED = {"c": False}
+def c_box_box_colliders() -> dict:
+    """{(BOX, BOX): :func:`box_box_collider`}: the entry a backend puts in MJX's collision
+    table for its own calls (``mjx_fixes.fixed_mjx``), or {} where mujoco-mjx is not 3.3.x,
+    whose C collider it reproduces (later C versions changed it).
 
-
-def install_c_box_box() -> bool:
-    """Make MJX collide boxes with :func:`box_box_collider` (C's algorithm); idempotent.
-
-    Process-wide (MJX's collision table), like ``envs/mjx_fixes.py``: every MJX model traced
-    afterwards uses it. Contact slots stay 4 per box pair (same data layout as stock MJX; C
-    never produced more than 4 per pair in the scripted peg-insert episodes measured). Only
-    for mujoco-mjx 3.3.x, whose C collider it reproduces (later C versions changed it).
-    Explicit ``<pair>`` margins are not used (the margin is the geoms' max, as C's dynamic
-    pairs; Meta-World has no explicit pairs).
+    Contact slots stay 4 per box pair (same data layout as stock MJX; C never produced
+    more than 4 per pair in the scripted peg-insert episodes measured). Explicit ``<pair>``
+    margins are not used (the margin is the geoms' max, as C's dynamic pairs; Meta-World
+    has no explicit pairs).
     """
-    if _INSTALLED["c"]:
-        return True
     if not pinned_mjx("C box-box collider (MJX's own box-box stays)"):
-        return False
-    from mujoco.mjx._src import collision_driver
+        return {}
     from mujoco.mjx._src.types import GeomType
-
-    collision_driver._COLLISION_FUNC[(GeomType.BOX, GeomType.BOX)] = box_box_collider
-    _INSTALLED["c"] = True
-    return True
-
-
-def c_box_box_installed() -> bool:
-    """Whether :func:`install_c_box_box` has replaced MJX's collider in this process."""
-    return _INSTALLED["c"]
+    return {(GeomType.BOX, GeomType.BOX): box_box_collider}

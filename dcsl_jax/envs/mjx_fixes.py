@@ -1,22 +1,22 @@
-"""Patches of mujoco-mjx 3.3.0 that MjxBackend installs before its first model (3.3.x only,
-idempotent; other versions are left alone with a warning).
+"""MJX (mujoco-mjx 3.3.x) as our backends run it, scoped: :func:`fixed_mjx` puts the fixes
+in place for the MJX calls inside its block (eager or while jit traces them) and puts
+MJX back as it was on leaving it, so no other MJX code in the process sees them. Other
+mujoco versions are left alone with a warning.
 
-:func:`install_c_contact_frames`: MJX's plane-capsule contact frame becomes MuJoCo C's (C
-projects the capsule axis onto the plane as the tangent; MJX 3.3.0 falls back to a fixed
-tangent when a capsule is within 30 degrees of the normal, which rotates a pyramidal friction
-cone): without it MJX and C AntMaze rollouts diverge from the first ground contact.
-:func:`install_rolled_rk4`: MJX's RK4 stages run as a rolled scan (two copies of
-``mjx.forward`` per compiled step instead of four; same arithmetic). Evidence:
+The fixes: MJX's plane-capsule contact frame becomes MuJoCo C's (without it MJX and C
+AntMaze rollouts diverge from the first ground contact); MJX's RK4 stages run as a rolled
+scan (two copies of ``mjx.forward`` per compiled step instead of four; same arithmetic);
+callers may add collision-table entries (Meta-World: C's box-box). Evidence:
 docs/envs_antmaze.md.
 """
 from __future__ import annotations
 
+import contextlib
+import functools
 import warnings
 
 import jax
 import jax.numpy as jnp
-
-_INSTALLED = {"plane_capsule": False, "rolled_rk4": False}
 
 
 def c_frame(normal, tangent_hint):
@@ -43,19 +43,11 @@ def _make_plane_capsule(collider, plane_sphere):
     return plane_capsule
 
 
-def install_c_contact_frames() -> bool:
-    """Install the fixed plane-capsule collider into MJX; True if it is in place."""
-    if _INSTALLED["plane_capsule"]:
-        return True
-    if not pinned_mjx("contact-frame fix"):
-        return False
-    from mujoco.mjx._src import collision_driver, collision_primitive
-    from mujoco.mjx._src.types import GeomType
-    key = (GeomType.PLANE, GeomType.CAPSULE)
-    collision_driver._COLLISION_FUNC[key] = _make_plane_capsule(
-        collision_primitive.collider, collision_primitive._plane_sphere)
-    _INSTALLED["plane_capsule"] = True
-    return True
+@functools.cache
+def c_plane_capsule():
+    """The plane-capsule collider with C's contact frame (MJX collision-table entry)."""
+    from mujoco.mjx._src import collision_primitive
+    return _make_plane_capsule(collision_primitive.collider, collision_primitive._plane_sphere)
 
 
 def pinned_mjx(what: str) -> bool:
@@ -87,13 +79,32 @@ class _JaxWithRolledScan:
         return getattr(jax, name)
 
 
-def install_rolled_rk4() -> bool:
-    """Make MJX's RK4 stages a rolled scan (compile time; docs/envs_antmaze.md)."""
-    if _INSTALLED["rolled_rk4"]:
-        return True
-    if not pinned_mjx("rolled-RK4 patch"):
-        return False
-    from mujoco.mjx._src import forward
-    forward.jax = _JaxWithRolledScan()
-    _INSTALLED["rolled_rk4"] = True
-    return True
+@contextlib.contextmanager
+def fixed_mjx(*, rolled_rk4: bool = True, colliders=None):
+    """Within the block, MJX runs with C's plane-capsule contact frame, the rolled RK4
+    stages (unless ``rolled_rk4=False``) and ``colliders`` ({(GeomType, GeomType): fn})
+    in its collision table; on leaving, every entry and ``forward.jax`` are restored.
+    MJX looks both up when a step is traced and jits nothing of its own, so what is
+    traced inside the block has the fixes and nothing traced outside does (jax caches a
+    trace by function: a ``jax.jit(mjx.step)`` traced inside stays fixed; the backends
+    trace their own closures). Nesting is fine."""
+    if not pinned_mjx("fixes (C contact frames, rolled RK4)"):
+        yield
+        return
+    from mujoco.mjx._src import collision_driver, forward
+    from mujoco.mjx._src.types import GeomType
+    table = collision_driver._COLLISION_FUNC
+    entries = {(GeomType.PLANE, GeomType.CAPSULE): c_plane_capsule(), **(colliders or {})}
+    saved = {k: table.get(k) for k in entries}, forward.jax
+    table.update(entries)
+    if rolled_rk4:
+        forward.jax = _JaxWithRolledScan()
+    try:
+        yield
+    finally:
+        for k, fn in saved[0].items():
+            if fn is None:
+                table.pop(k, None)
+            else:
+                table[k] = fn
+        forward.jax = saved[1]
