@@ -59,12 +59,17 @@ def extraction_config(task: str, method: str, quick: bool):
     return get_config(task, method=method, batch_size=batch, **base)
 
 
-def downstream_settings(method: str, agent: str, seeds: int, quick: bool, backend) -> dict:
-    """The downstream budget of a row; BC's method row fixes its own (evaluation only)."""
+def downstream_settings(method: str, agent: str, seeds: int, quick: bool, backend,
+                        cem_episodes=None) -> dict:
+    """The downstream budget of a row; BC's method row fixes its own (evaluation only).
+    `cem_episodes`: a shorter budget for the CEM rows (planning per skill is the CPU's
+    slow part), evaluated every quarter of it; the table's episodes column shows it."""
     from dcsl_jax.extraction.methods import get_method
     out = {"seeds": seeds, "agent": agent, **(QUICK_DOWNSTREAM if quick else DOWNSTREAM)}
     if agent == "cem" and not quick:
         out.update(CEM)
+        if cem_episodes:
+            out.update(episodes=cem_episodes, eval_every=cem_episodes // 4)
     if backend:
         out["backend"] = backend
     return {**out, **get_method(method).downstream}
@@ -78,6 +83,9 @@ def run_rows(args) -> list[dict]:
     for task in args.tasks.split(","):
         extractions = {}
         for label, method, agent in ROWS:
+            run = args.out / f"{task}-{method}-{agent}"
+            if args.rows and label not in args.rows and not (run / "summary.json").exists():
+                continue                    # not asked for and not run before
             ex_dir = args.out / f"{task}-{method}-extract"
             if method not in extractions:
                 cfg = extraction_config(task, method, args.quick)
@@ -89,9 +97,9 @@ def run_rows(args) -> list[dict]:
                 extractions[method] = {"steps_per_s": summary["steps_per_s"],
                                        "lengths": summary["lengths"],
                                        "wall_s": time.perf_counter() - t0}
-            run = args.out / f"{task}-{method}-{agent}"
             dcfg = downstream_config(task, downstream_settings(method, agent, args.seeds,
-                                                               args.quick, args.backend))
+                                                               args.quick, args.backend,
+                                                               args.cem_episodes))
             t0 = time.perf_counter()
             if not (run / "summary.json").exists():
                 _, summary = downstream(dcfg, run, extract_run=ex_dir, progress=not args.no_progress,
@@ -135,6 +143,11 @@ def main(argv=None) -> int:
                    help="downstream envs (default mjx; --quick: mujoco)")
     p.add_argument("--quick", action="store_true",
                    help="every row at tiny sizes, pointmaze-medium, 2 seeds (a smoke run)")
+    p.add_argument("--rows", type=lambda s: s.split(","), default=None,
+                   help='run only these rows (labels, e.g. "SPiRL-SAC,BC"); rows run before '
+                        "stay in the table")
+    p.add_argument("--cem-episodes", type=int, default=None,
+                   help="episodes of the CEM rows (default: the shared budget)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.quick:
