@@ -77,7 +77,8 @@ def test_sac_streams_with_the_sync_loops_metrics():
     dcfg = _dcfg("sac", num_envs=4, episodes=8, eval_every=4, updates_per_episode=1)
     dcfg = DownstreamConfig.for_task("pointmaze-medium", **{
         **{k: getattr(dcfg, k) for k in ("episodes", "num_envs", "eval_every", "eval_episodes",
-                                         "episode_length", "collect", "stream_steps")},
+                                         "episode_length", "collect", "stream_steps",
+                                         "updates_per_episode")},
         "buffer_capacity": 512, "sac": dict(batch_size=8, critic_hidden=16)})
     init, chunk, _ = make_train(dcfg, SKILLS, dcfg_envs(dcfg, toy_env()))
     state, metrics = jax.jit(chunk)(jax.jit(init)(jax.random.PRNGKey(2)), 4)
