@@ -27,12 +27,14 @@ class DownstreamConfig:
     """The budget (paper, table C.2: "Max Global Step (Downstream learning) 4,000"; figure
     caption: "A single training step was conducted after rolling out one episode"): one
     global step = one episode, so the budget is `episodes` = 4000 episodes per seed, and
-    `updates_per_episode` gradient updates follow each episode. Default 10: a "training step"
-    read as in the downstream learners the paper reuses (§4.3): SkiMo's trainer (rolf,
-    clvrai/skimo config/algo/skimo.yaml) runs `train_iter: 10` gradient steps per step. The caption read
-    as one gradient update (1) learned nothing on pointmaze in 1,024 episodes, 10 did
-    (docs/results.md, "Downstream protocol"); SkiMo's rate (10 per 500 env steps) is ~12
-    per 600-step episode, SPiRL's one per skill step ~22 at our mean skill length.
+    `updates_per_episode` gradient updates follow each episode. Default 22: SPiRL's one
+    update per skill transition (the downstream learners the paper reuses, §4.3) at
+    PointMaze's measured rate (600-step episodes / 27.5 steps per executed skill), and
+    the only value measured to learn on every seed there (docs/results.md, "Downstream
+    protocol": 1 update per episode -- the caption read literally -- 0/5 seeds, 10 --
+    SkiMo's `train_iter` per training step, clvrai/skimo config/algo/skimo.yaml -- 2/5,
+    22 -- 5/5). A fixed count stands in for a per-transition rule: AntMaze's 1000-step
+    episodes would earn more, pick-place's 200 fewer.
     With E batched envs an iteration rolls out E episodes at
     once and then runs E * updates_per_episode updates, so the update-to-data ratio does
     not depend on E. Updates count once the agent's buffer is `ready` (SAC: it holds a
@@ -41,7 +43,7 @@ class DownstreamConfig:
     agent: str = "sac"                    # "sac" (SPiRL's skill-prior SAC) | "cem" (SkiMo's CEM)
     episodes: int = 4000                  # the paper's 4,000 global steps (class docstring)
     num_envs: int = 16                    # episodes rolled out at once
-    updates_per_episode: int = 10         # gradient updates per episode (docstring)
+    updates_per_episode: int = 22         # gradient updates per episode (docstring)
     eval_every: int = 400                 # episodes between evaluations (a runner chunk)
     eval_episodes: Optional[int] = None   # None: the task's
     eval_seed: int = 2025                 # fixes the evaluation episodes (all seeds/refs)

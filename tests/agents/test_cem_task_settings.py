@@ -38,7 +38,7 @@ def test_skimo_warmup_and_schedules_per_task():
     assert (c.warmup_steps, c.horizon_steps, c.min_std_steps, c.min_std_end) == (
         50_000, 1_000_000, 1_000_000, 0.01)
     assert cem_agent.warmup_episodes(maze) == 84          # ceil(50000 / 600)
-    assert cem_agent.warmup_burst(maze) == 84 * 10         # x 10 updates per episode
+    assert cem_agent.warmup_burst(maze) == 84 * 22         # x 22 updates per episode
     assert cem_agent.warmup_burst(DownstreamConfig.for_task(
         "pointmaze-medium", updates_per_episode=3)) == 3 * 84
     kitchen = DownstreamConfig.for_task("kitchen", agent="cem")
