@@ -131,7 +131,7 @@ for s in "${sections[@]}"; do
                      --collect sync,stream --episode-length 200 --repeats 1 ;;
       paper)       for t in ${PAPER_TASKS:-pickplace-rp}; do
                      run experiments/paper_task.py --task "$t" --out "${OUT:-/tmp/paper}" \
-                       --deadline-s "${PAPER_DEADLINE:-560}" ${PAPER_ARGS:---set collect=stream --set num_envs=1024}
+                       --deadline-s "${PAPER_DEADLINE:-560}" ${PAPER_ARGS:---set collect=stream --set num_envs=256}
                    done ;;
       results)     run experiments/downstream_sweep.py --tasks "${RESULT_TASKS:-pointmaze-medium}" \
                      --out /tmp/results --no-progress ${RESULT_ARGS:---seeds 5}
