@@ -18,11 +18,11 @@ import numpy as np
 from dcsl_jax import sharding, tasks
 from dcsl_jax.agents.config import DownstreamConfig
 from dcsl_jax.agents.env_batch import task_backend
+from dcsl_jax.agents.skill_env import END_REASONS
 from dcsl_jax.agents.train import dcfg_envs, make_train, references
 from dcsl_jax.config import get_config
 from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.extraction.stage import extract
-from dcsl_jax.agents.skill_env import END_REASONS
 from dcsl_jax.plots import plot_learning_curves, plot_skill_durations
 from dcsl_jax.runner import RunDirError, Stage, run, seed_row, write_atomic
 
