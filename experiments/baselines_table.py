@@ -9,14 +9,14 @@ uniform random skills). One extraction per (task, method), shared by its agents,
 <out>/<task>-<method>-extract; then <out>/<task>-<method>-<agent>/ with `--seeds` downstream
 seeds in one vmapped program (the convention of experiments/downstream_sweep.py). A
 finished run is skipped, an unfinished one resumed. Writes <out>/baselines_table.json and
-<out>/baselines_table.md (success, timesteps to complete, references, extraction speed).
+<out>/baselines_table.md (success, timesteps to complete, references, extraction speed)
+and the figures of `figures` (learning curves per task, relabeled lengths).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -33,10 +33,13 @@ ROWS = (("DCSL-SAC", "dcsl", "sac"), ("DCSL-CEM", "dcsl", "cem"),
 
 # The shared budget. Extraction: 3000 steps at 64-wide nets, relabeled every 1000 steps;
 # 128 skill windows per step (SkiMo: rows of 10 skills, so 13 rows; BC: windows of 2
-# pairs, so 64 windows = 128 pairs). Downstream: 1024 episodes, 4 updates per episode.
+# pairs, so 64 windows = 128 pairs). Downstream: 1024 episodes at the default 22 updates
+# per episode (the UTD that learns on every seed in docs/results.md "Downstream protocol";
+# 4 learned on too few seeds to rank anything), with a 128-wide critic (the default 256 is
+# ~3x the CPU time per update: the table would not fit the 2-core machine's two hours).
 EXTRACT = dict(steps=3000, relabel_every=1000, hidden=64, rep_hidden=32, state_latent=32)
 BATCH = {"skimo": 13, "bc": 64}         # others: 128
-DOWNSTREAM = dict(episodes=1024, updates_per_episode=4)
+DOWNSTREAM = {"episodes": 1024, "updates_per_episode": 22, "sac.critic_hidden": 128}
 CEM = {"cem.num_samples": 64, "cem.num_policy": 8, "cem.num_elites": 8, "cem.iterations": 3,
        "cem.horizon": 3, "model.horizon": 3}   # SkiMo's planner at CPU size (README)
 
@@ -75,6 +78,16 @@ def downstream_settings(method: str, agent: str, seeds: int, quick: bool, backen
     return {**out, **get_method(method).downstream}
 
 
+def run_wall_s(run: Path):
+    """The run's own wall time: the last `wall_s` of its metrics.csv (counted from the
+    run's last start, so a resumed run reports its resumed part), so a row skipped here
+    as finished still reports what it cost."""
+    import csv
+    with (run / "metrics.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r.get("wall_s")]
+    return float(rows[-1]["wall_s"]) if rows else None
+
+
 def run_rows(args) -> list[dict]:
     from dcsl_jax.agents.stage import downstream, format_summary
     from dcsl_jax.cli import downstream_config
@@ -89,18 +102,16 @@ def run_rows(args) -> list[dict]:
             ex_dir = args.out / f"{task}-{method}-extract"
             if method not in extractions:
                 cfg = extraction_config(task, method, args.quick)
-                t0 = time.perf_counter()
                 if not (ex_dir / "summary.json").exists():
                     extract(cfg, ex_dir, data_dir=args.data_dir, progress=not args.no_progress,
                             resume=(ex_dir / "config.json").exists())
                 summary = json.loads((ex_dir / "summary.json").read_text())
                 extractions[method] = {"steps_per_s": summary["steps_per_s"],
                                        "lengths": summary["lengths"],
-                                       "wall_s": time.perf_counter() - t0}
+                                       "wall_s": run_wall_s(ex_dir)}
             dcfg = downstream_config(task, downstream_settings(method, agent, args.seeds,
                                                                args.quick, args.backend,
                                                                args.cem_episodes))
-            t0 = time.perf_counter()
             if not (run / "summary.json").exists():
                 _, summary = downstream(dcfg, run, extract_run=ex_dir, progress=not args.no_progress,
                                         resume=(run / "config.json").exists())
@@ -110,8 +121,49 @@ def run_rows(args) -> list[dict]:
                             "seeds": summary["seeds"], "episodes": summary["episodes"],
                             "final": summary["final"], "references": summary["references"],
                             "extraction": extractions[method], "device": summary["device"],
-                            "downstream_wall_s": time.perf_counter() - t0, "run_dir": str(run)})
+                            "downstream_wall_s": run_wall_s(run), "run_dir": str(run)})
     return results
+
+
+def figures(results: list[dict], out: Path) -> list[Path]:
+    """<out>/<task>-curves.png (the paper's Fig. 4: every row's eval success over episodes,
+    mean ± std over seeds, the best of the rows' prior-drawn / random references dashed;
+    BC has no skills and is left out of that level) and <out>/lengths.png (Fig. 7: the
+    relabeled lengths of each task's DCSL extraction, as violins; every start of the
+    dataset, the ~1 % too close to an episode's end to be sampled included)."""
+    import csv
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from make_results import plot_curves
+    paths, tasks = [], list(dict.fromkeys(r["task"] for r in results))
+    for task in tasks:
+        rows = [r for r in results if r["task"] == task]
+        lines = []
+        for r in rows:
+            with (Path(r["run_dir"]) / "metrics.csv").open() as f:
+                lines.append((r["row"], list(csv.DictReader(f))))
+        level = max((r["references"][k]["success"] for r in rows if r["method"] != "bc"
+                     for k in ("prior", "random")), default=0.0)
+        paths.append(out / f"{task}-curves.png")
+        plot_curves(lines, [("best reference (prior-drawn / random skills)", level)],
+                    paths[-1], f"{task}: {rows[0]['seeds']} seeds per row (generated data)")
+    lengths = {t: np.load(out / f"{t}-dcsl-extract" / "skill_lengths.npy") for t in tasks
+               if (out / f"{t}-dcsl-extract" / "skill_lengths.npy").exists()}
+    if lengths:
+        fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(lengths), 3.4), dpi=120)
+        ax.violinplot(list(lengths.values()), showmeans=True, showextrema=True)
+        ax.set_xticks(range(1, len(lengths) + 1), list(lengths))
+        ax.set_ylabel("relabeled skill length H")
+        ax.set_title("DCSL's relabeled lengths (generated data)", fontsize=9)
+        fig.tight_layout()
+        paths.append(out / "lengths.png")
+        fig.savefig(paths[-1])
+        plt.close(fig)
+    return paths
 
 
 def markdown(results: list[dict]) -> str:
@@ -158,6 +210,7 @@ def main(argv=None) -> int:
     (args.out / "baselines_table.json").write_text(json.dumps(results, indent=2))
     (args.out / "baselines_table.md").write_text(markdown(results) + "\n")
     print(markdown(results))
+    print("figures:", *map(str, figures(results, args.out)))
     return 0
 
 

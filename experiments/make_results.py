@@ -67,27 +67,37 @@ def table(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def figure(run: dict, path: Path) -> None:
+def plot_curves(lines, references, path: Path, title: str) -> None:
+    """Eval success against episodes: one line per (label, metrics.csv rows), mean ± std
+    over seeds shaded; each (label, success) of `references` a dashed level."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    rows = run["rows"]
-    x = np.array([float(r["episode"]) for r in rows])
-    mean = np.array([float(r["eval_success"]) for r in rows])
-    std = np.array([float(r.get("eval_success_std", 0.0)) for r in rows])
-    fig, ax = plt.subplots(figsize=(5, 3.4), dpi=120)
-    ax.plot(x, mean, label=f"{run['agent']} ({run['seeds']} seeds)")
-    ax.fill_between(x, mean - std, mean + std, alpha=0.25)
-    for (name, ref), color in zip(run["references"].items(), ("tab:green", "tab:gray")):
-        ax.axhline(ref["success"], color=color, ls="--", lw=1, label=f"{name} skills")
+    fig, ax = plt.subplots(figsize=(5.6, 3.6), dpi=120)
+    for label, rows in lines:
+        rows = [r for r in rows if r.get("eval_success")]
+        x = np.array([float(r["episode"]) for r in rows])
+        mean = np.array([float(r["eval_success"]) for r in rows])
+        std = np.array([float(r.get("eval_success_std") or 0.0) for r in rows])
+        ax.plot(x, mean, marker="o" if len(x) == 1 else None, label=label)
+        ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.2)
+    for (label, level), color in zip(references, ("k", "tab:gray")):
+        ax.axhline(level, color=color, ls="--", lw=1, label=label)
     ax.set_xlabel("episodes")
     ax.set_ylabel("eval success rate")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_title(f"{run['task']} {run.get('variant') or ''} (generated data)", fontsize=9)
+    ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
+
+
+def figure(run: dict, path: Path) -> None:
+    plot_curves([(f"{run['agent']} ({run['seeds']} seeds)", run["rows"])],
+                [(f"{name} skills", ref["success"]) for name, ref in run["references"].items()],
+                path, f"{run['task']} {run.get('variant') or ''} (generated data)")
 
 
 def main(argv=None) -> int:

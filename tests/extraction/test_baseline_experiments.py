@@ -27,14 +27,21 @@ def test_the_quick_table_has_every_row_with_its_references(quick):
         assert r["seeds"] == 2 and set(r["references"]) == {"prior", "random"}
         assert 0.0 <= r["final"]["success"]["mean"] <= 1.0
         assert r["extraction"]["steps_per_s"] > 0
+        # the runs' own wall times (their metrics.csv), not the time of this call's skip
+        assert r["extraction"]["wall_s"] > 0 and r["downstream_wall_s"] > 0
         assert json.loads((Path(r["run_dir"]) / "config.json").read_text())["agent"] == r["agent"]
     by = {r["row"]: r for r in rows}
     assert by["DCSL-SAC"]["extraction"] == by["DCSL-CEM"]["extraction"]   # one extraction
     assert by["SPiRL-SAC"]["extraction"]["lengths"]["H_mean"] == 10.0
     text = (out / "baselines_table.md").read_text()
     assert text.count("| pointmaze-medium |") == len(rows)
-    # a second call finds every run done and only redraws the table
+    # the learning curves of every row and DCSL's relabeled lengths
+    assert (out / "pointmaze-medium-curves.png").stat().st_size > 10_000
+    assert (out / "lengths.png").stat().st_size > 5_000
+    # a second call finds every run done and only redraws the table, with the same wall times
     assert baselines_table.main(["--quick", "--out", str(out), "--no-progress"]) == 0
+    again = json.loads((out / "baselines_table.json").read_text())
+    assert [r["downstream_wall_s"] for r in again] == [r["downstream_wall_s"] for r in rows]
 
 
 def test_the_random_skills_figure_draws_three_methods(quick, tmp_path):
