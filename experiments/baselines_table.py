@@ -168,17 +168,22 @@ def figures(results: list[dict], out: Path) -> list[Path]:
 
 def markdown(results: list[dict]) -> str:
     pm = lambda d, scale=1.0: f"{d['mean'] * scale:.1f} ± {d['std'] * scale:.1f}"
-    lines = ["| task | method | seeds | episodes | success % | timesteps | prior-drawn "
-             "success % / timesteps | random success % / timesteps | extraction steps/s | "
-             "skill length H mean |", "|---|---|---|---|---|---|---|---|---|---|"]
+    seeds = lambda d, scale=1.0: ", ".join(f"{v * scale:.0f}" for v in d["per_seed"])
+    wall = lambda s: "—" if s is None else f"{s / 60:.1f}"
+    lines = ["| task | method | seeds | episodes | success % | per-seed success % | timesteps | "
+             "per-seed timesteps | prior-drawn success % / timesteps | random success % / "
+             "timesteps | extraction steps/s | skill length H mean | wall min (extract / "
+             "downstream) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
-        ref, ex = r["references"], r["extraction"]
+        ref, ex, f = r["references"], r["extraction"], r["final"]
         refs = [f"{100 * ref[k]['success']:.1f} / {ref[k]['timesteps']:.0f}"
                 for k in ("prior", "random")]
         lines.append(f"| {r['task']} | {r['row']} | {r['seeds']} | {r['episodes']} | "
-                     f"{pm(r['final']['success'], 100)} | {pm(r['final']['timesteps'])} | "
+                     f"{pm(f['success'], 100)} | {seeds(f['success'], 100)} | "
+                     f"{pm(f['timesteps'])} | {seeds(f['timesteps'])} | "
                      f"{refs[0]} | {refs[1]} | {ex['steps_per_s']:.0f} | "
-                     f"{ex['lengths']['H_mean']:.1f} |")
+                     f"{ex['lengths']['H_mean']:.1f} | {wall(ex.get('wall_s'))} / "
+                     f"{wall(r.get('downstream_wall_s'))} |")
     lines += ["", "BC ignores the skill, so its references are BC itself; its row's episodes "
               "are one chunk without updates before the evaluation (extraction/methods.py). "
               f"Device: {results[0]['device'] if results else '-'}."]

@@ -12,11 +12,13 @@ the same 50 skills z = tanh(eps), eps ~ N(0, I) (the skills' prior p(z); `--draw
 uniform`: U(-1, 1)) by its own execution rule (SPiRL / SkiMo 10 steps, DCSL until its
 target or delta_max; `--horizon N`: N steps for all) from the same start: PointMaze's
 free cell nearest the maze centre; `--arena`: the paper's open floor (AntMaze with no
-wall collisions, the ant at the maze centre).
+wall collisions, the ant at the maze centre). Each panel and `<out>.json` give the end
+points' reach and spread (`spread`).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -87,6 +89,18 @@ def execute(skills, env, state0, z, horizon: int | None):
     return jnp.swapaxes(xy, 0, 1), jnp.swapaxes(live, 0, 1)
 
 
+def spread(xy, live) -> dict:
+    """Where the skills end, in the plane: `reach` the mean distance of the end points from
+    the start, `spread` their mean distance from their own centroid (0 when every skill
+    does the same thing, whatever its reach)."""
+    import numpy as np
+    last = live.sum(axis=1) - 1                           # the last live index per skill
+    ends = xy[np.arange(xy.shape[0]), last]
+    return {"reach": float(np.linalg.norm(ends - xy[0, 0], axis=1).mean()),
+            "spread": float(np.linalg.norm(ends - ends.mean(0), axis=1).mean()),
+            "steps": float(last.mean())}
+
+
 def draw(panels, walls, path: Path, title: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -139,7 +153,7 @@ def main(argv=None) -> int:
     skill_dim = extraction_config(args.task, "dcsl", args.quick).skill_dim
     z = (jnp.tanh(jax.random.normal(key, (args.skills, skill_dim))) if args.draw == "normal"
          else jax.random.uniform(key, (args.skills, skill_dim), minval=-1.0, maxval=1.0))
-    panels = []
+    panels, stats = [], {}
     for label, method in METHODS:
         run = args.runs / f"{args.task}-{method}-extract"
         if not (run / "summary.json").exists():
@@ -150,10 +164,16 @@ def main(argv=None) -> int:
         rule = (f"{args.horizon} steps" if args.horizon else
                 f"{skills.max_skill_steps} steps" if skills.cfg.execution == "fixed" else
                 f"to its target, <= {skills.max_skill_steps}")
-        panels.append((f"{label} ({rule})", np.asarray(xy), np.asarray(live)))
+        xy, live = np.asarray(xy), np.asarray(live)
+        stats[label] = spread(xy, live)
+        panels.append((f"{label} ({rule})\nreach {stats[label]['reach']:.3f}, spread "
+                       f"{stats[label]['spread']:.3f}", xy, live))
     draw(panels, walls, args.out, f"{args.skills} skills ({args.draw} draw), "
          f"{args.task}{' open floor' if args.arena else ''}, from one start")
-    print(args.out)
+    args.out.with_suffix(".json").write_text(json.dumps(
+        {"task": args.task, "arena": args.arena, "skills": args.skills, "draw": args.draw,
+         "horizon": args.horizon, "runs": str(args.runs), "per_method": stats}, indent=1))
+    print(args.out, json.dumps(stats))
     return 0
 
 

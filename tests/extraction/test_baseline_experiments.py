@@ -50,3 +50,16 @@ def test_the_random_skills_figure_draws_three_methods(quick, tmp_path):
     assert random_skills_figure.main(["--quick", "--runs", str(out), "--out", str(fig),
                                       "--skills", "8", "--data-dir", str(data)]) == 0
     assert fig.stat().st_size > 10_000
+    stats = json.loads(fig.with_suffix(".json").read_text())["per_method"]
+    assert set(stats) == {"SPiRL", "SkiMo", "DCSL"}
+    assert stats["SPiRL"]["steps"] == 10.0 and stats["SkiMo"]["steps"] == 10.0
+
+
+def test_spread_measures_where_the_skills_end():
+    import numpy as np
+    # two skills from the origin: one ends at (1, 0) after 2 steps, one at (-1, 0) after 1
+    xy = np.array([[[0, 0], [0.5, 0], [1, 0]], [[0, 0], [-1, 0], [7, 7]]], float)
+    live = np.array([[1, 1, 1], [1, 1, 0]], bool)
+    assert random_skills_figure.spread(xy, live) == {"reach": 1.0, "spread": 1.0, "steps": 1.5}
+    same = random_skills_figure.spread(xy[:1].repeat(3, 0), live[:1].repeat(3, 0))
+    assert same["spread"] == 0.0 and same["reach"] == 1.0
