@@ -4,7 +4,7 @@ from one start state, one panel per method.
     python experiments/random_skills_figure.py --task pointmaze-medium \
         --out docs/figures/random_skills_pointmaze-medium_cpu.png            # CPU
     python experiments/random_skills_figure.py --task antmaze-large --arena \
-        --out docs/figures/random_skills_antmaze-large.png                   # GPU
+        --out docs/figures/random_skills_antmaze-large_arena_cpu.png  # CPU ~15 min
 
 Skills come from `<runs>/<task>-<method>-extract` (experiments/baselines_table.py's
 extractions; a missing one is run first with that script's budget). Every method executes
