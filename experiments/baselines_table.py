@@ -35,8 +35,9 @@ ROWS = (("DCSL-SAC", "dcsl", "sac"), ("DCSL-CEM", "dcsl", "cem"),
 # 128 skill windows per step (SkiMo: rows of 10 skills, so 13 rows; BC: windows of 2
 # pairs, so 64 windows = 128 pairs). Downstream: 1024 episodes at the default 22 updates
 # per episode (the UTD that learns on every seed in docs/results.md "Downstream protocol";
-# 4 learned on too few seeds to rank anything), with a 128-wide critic (the default 256 is
-# ~3x the CPU time per update: the table would not fit the 2-core machine's two hours).
+# 4 learned on too few seeds to rank anything), with a 128-wide critic (at the default 256
+# the protocol study's 22-update row took 66 min of the shared 2 cores, these take 8-10:
+# the table would not fit the machine's two hours).
 EXTRACT = dict(steps=3000, relabel_every=1000, hidden=64, rep_hidden=32, state_latent=32)
 BATCH = {"skimo": 13, "bc": 64}         # others: 128
 DOWNSTREAM = {"episodes": 1024, "updates_per_episode": 22, "sac.critic_hidden": 128}
