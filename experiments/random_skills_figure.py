@@ -92,7 +92,7 @@ def execute(skills, env, state0, z, horizon: int | None):
 def spread(xy, live) -> dict:
     """Where the skills end, in the plane: `reach` the mean distance of the end points from
     the start, `spread` their mean distance from their own centroid (0 when every skill
-    does the same thing, whatever its reach)."""
+    does the same thing, whatever its reach), `steps` the mean steps executed."""
     import numpy as np
     last = live.sum(axis=1) - 1                           # the last live index per skill
     ends = xy[np.arange(xy.shape[0]), last]
