@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     del state
 
     def guard(count, _):
-        if args.deadline_s and time.perf_counter() - t_start > args.deadline_s:
+        if args.deadline_s is not None and time.perf_counter() - t_start > args.deadline_s:
             raise Deadline(count)
 
     t0, complete, summary = time.perf_counter(), True, None

@@ -1,0 +1,87 @@
+"""experiments/paper_task.py (one task end to end, what a GPU call returns) and
+protocol_study.py (downstream variants on one extraction) at the baselines table's --quick
+budget: their result files, the deadline cut, settings reaching the runs, skip on rerun."""
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import baselines_table  # noqa: E402
+import paper_task  # noqa: E402
+import protocol_study  # noqa: E402
+
+TASK = "pointmaze-medium"
+
+
+def _flags(flag: str, settings: dict) -> list[str]:
+    return [a for k, v in settings.items() for a in (flag, f"{k}={v!r}")]
+
+
+EXTRACT = _flags("--extract-set", {k: v for k, v in baselines_table.QUICK_EXTRACT.items()
+                                   if k != "steps"} | {"batch_size": 16})
+DOWNSTREAM = _flags("--set", {k: v for k, v in baselines_table.QUICK_DOWNSTREAM.items()
+                              if k != "episodes"} | {"backend": "mujoco"})
+STEPS = str(baselines_table.QUICK_EXTRACT["steps"])
+EPISODES = str(baselines_table.QUICK_DOWNSTREAM["episodes"])
+
+
+@pytest.fixture(scope="module")
+def paper(tmp_path_factory):
+    work, out = tmp_path_factory.mktemp("work"), tmp_path_factory.mktemp("out")
+    argv = ["--task", TASK, "--seeds", "2", "--episodes", EPISODES, "--extract-steps", STEPS,
+            "--work", str(work), *EXTRACT, *DOWNSTREAM]
+    assert paper_task.main([*argv, "--out", str(out)]) == 0
+    return argv, work, out
+
+
+def test_paper_task_writes_one_whole_task(paper):
+    _, _, out = paper
+    result = json.loads((out / f"{TASK}-sac.json").read_text())
+    assert result["complete"] is True and result["data"].startswith("generated")
+    assert set(result["timings"]) == {"data_s", "extract_s", "downstream_s", "total_s"}
+    assert result["timings"]["total_s"] >= result["timings"]["extract_s"] > 0
+    assert result["extract_config"]["steps"] == int(STEPS)
+    assert result["downstream_config"]["seeds"] == 2
+    final = result["summary"]["final"]["success"]
+    assert len(final["per_seed"]) == 2 and 0.0 <= final["mean"] <= 1.0
+    assert set(result["summary"]["references"]) == {"prior", "random"}
+    assert result["curves"] and result["curves"][-1]["episode"] == int(EPISODES)
+    assert result["extraction"]["lengths"]["H_mean"] > 0
+    for png in (f"{TASK}-sac-curves.png", f"{TASK}-lengths.png", f"{TASK}-sac-durations.png"):
+        assert (out / png).stat().st_size > 5_000
+
+
+def test_paper_task_past_its_deadline_says_incomplete(paper, tmp_path):
+    argv, _, _ = paper
+    assert paper_task.main([*argv, "--out", str(tmp_path), "--deadline-s", "0"]) == 0
+    result = json.loads((tmp_path / f"{TASK}-sac.json").read_text())
+    assert result["complete"] is False and result["summary"] is None
+    assert result["extraction"]["lengths"]["H_mean"] > 0       # the extraction still counts
+
+
+def test_protocol_study_runs_each_variant_on_one_extraction(tmp_path):
+    argv = ["--task", TASK, "--seeds", "2", "--episodes", EPISODES, "--extract-steps", STEPS,
+            *EXTRACT, *DOWNSTREAM, "--out", str(tmp_path), "--no-progress",
+            "--variants", "base:;utd2:updates_per_episode=2"]
+    assert protocol_study.main(argv) == 0
+    root = tmp_path / TASK
+    study = json.loads((root / "study.json").read_text())
+    assert [r["variant"] for r in study["rows"]] == ["base", "utd2"]
+    assert study["rows"][1]["settings"] == "updates_per_episode=2"
+    cfg = lambda v: json.loads((root / v / "config.json").read_text())
+    assert cfg("base")["updates_per_episode"] == 1 and cfg("utd2")["updates_per_episode"] == 2
+    for r in study["rows"]:
+        assert len(r["final"]["success"]["per_seed"]) == 2
+        assert set(r["references"]) == {"prior", "random"}
+    # both variants act on the same skills: one extraction, the same reference episodes
+    assert study["rows"][0]["references"] == study["rows"][1]["references"]
+    assert sorted(p.name for p in root.iterdir() if p.is_dir()) == ["base", "extract", "utd2"]
+    rows = (root / "study.md").read_text().splitlines()[2:]             # under header and rule
+    assert [r.split(" | ")[0] for r in rows] == ["| base", "| utd2"]
+    # a rerun with one more variant skips the finished two
+    assert protocol_study.main([*argv[:-1], "base:;utd2:updates_per_episode=2;b:"]) == 0
+    again = json.loads((root / "study.json").read_text())["rows"]
+    assert [r["variant"] for r in again] == ["base", "utd2", "b"]
+    assert [r["wall_s"] for r in again[:2]] == [r["wall_s"] for r in study["rows"]]
