@@ -61,7 +61,8 @@ def test_paper_task_past_its_deadline_says_incomplete(paper, tmp_path):
     assert result["extraction"]["lengths"]["H_mean"] > 0       # the extraction still counts
 
 
-def test_protocol_study_runs_each_variant_on_one_extraction(tmp_path):
+def test_protocol_study_runs_each_variant_on_one_extraction(tmp_path, monkeypatch):
+    monkeypatch.setenv("DCSL_DATA", str(tmp_path / "data"))      # its generated data
     argv = ["--task", TASK, "--seeds", "2", "--episodes", EPISODES, "--extract-steps", STEPS,
             *EXTRACT, *DOWNSTREAM, "--out", str(tmp_path), "--no-progress",
             "--variants", "base:;utd2:updates_per_episode=2"]
@@ -78,6 +79,7 @@ def test_protocol_study_runs_each_variant_on_one_extraction(tmp_path):
     # both variants act on the same skills: one extraction, the same reference episodes
     assert study["rows"][0]["references"] == study["rows"][1]["references"]
     assert sorted(p.name for p in root.iterdir() if p.is_dir()) == ["base", "extract", "utd2"]
+    assert list((tmp_path / "data").glob("pointmaze-medium-*.hdf5"))
     rows = (root / "study.md").read_text().splitlines()[2:]             # under header and rule
     assert [r.split(" | ")[0] for r in rows] == ["| base", "| utd2"]
     # a rerun with one more variant skips the finished two
