@@ -96,7 +96,7 @@ def run_rows(args) -> list[dict]:
     results = []
     for task in args.tasks.split(","):
         extractions = {}
-        for label, method, agent in ROWS:
+        for label, method, agent in ROWS + tuple((m, m, "sac") for m in args.methods):
             run = args.out / f"{task}-{method}-{agent}"
             if args.rows and label not in args.rows and not (run / "summary.json").exists():
                 continue                    # not asked for and not run before
@@ -204,6 +204,9 @@ def main(argv=None) -> int:
     p.add_argument("--rows", type=lambda s: s.split(","), default=None,
                    help='run only these rows (labels, e.g. "SPiRL-SAC,BC"); rows run before '
                         "stay in the table")
+    p.add_argument("--methods", type=lambda s: s.split(","), default=[],
+                   help="also these methods of the method table (extraction/methods.py, "
+                        'e.g. "dcsl-eps-5,dcsl-k10"), with SAC, labelled by their name')
     p.add_argument("--cem-episodes", type=int, default=None,
                    help="episodes of the CEM rows (default: the shared budget)")
     p.add_argument("--no-progress", action="store_true")

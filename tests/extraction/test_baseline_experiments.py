@@ -63,3 +63,16 @@ def test_spread_measures_where_the_skills_end():
     assert random_skills_figure.spread(xy, live) == {"reach": 1.0, "spread": 1.0, "steps": 1.5}
     same = random_skills_figure.spread(xy[:1].repeat(3, 0), live[:1].repeat(3, 0))
     assert same["spread"] == 0.0 and same["reach"] == 1.0
+
+
+def test_a_method_of_the_method_table_joins_the_table_as_its_own_row(quick):
+    out, data = quick
+    assert baselines_table.main(["--quick", "--out", str(out), "--data-dir", str(data),
+                                 "--no-progress", "--methods", "dcsl-eps-5",
+                                 "--rows", "dcsl-eps-5"]) == 0
+    rows = json.loads((out / "baselines_table.json").read_text())
+    assert [r["row"] for r in rows] == [label for label, _, _ in baselines_table.ROWS] + \
+        ["dcsl-eps-5"]
+    extract_cfg = json.loads((out / "pointmaze-medium-dcsl-eps-5-extract" / "config.json")
+                             .read_text())
+    assert extract_cfg["eps"] == 5.0 and rows[-1]["agent"] == "sac"
