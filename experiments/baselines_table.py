@@ -134,12 +134,9 @@ def figures(results: list[dict], out: Path) -> list[Path]:
     dataset, the ~1 % too close to an episode's end to be sampled included)."""
     import csv
 
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
-    from make_results import plot_curves
+    from make_results import plot_curves, plot_violins
     paths, tasks = [], list(dict.fromkeys(r["task"] for r in results))
     for task in tasks:
         rows = [r for r in results if r["task"] == task]
@@ -155,15 +152,8 @@ def figures(results: list[dict], out: Path) -> list[Path]:
     lengths = {t: np.load(out / f"{t}-dcsl-extract" / "skill_lengths.npy") for t in tasks
                if (out / f"{t}-dcsl-extract" / "skill_lengths.npy").exists()}
     if lengths:
-        fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(lengths), 3.4), dpi=120)
-        ax.violinplot(list(lengths.values()), showmeans=True, showextrema=True)
-        ax.set_xticks(range(1, len(lengths) + 1), list(lengths))
-        ax.set_ylabel("relabeled skill length H")
-        ax.set_title("DCSL's relabeled lengths (generated data)", fontsize=9)
-        fig.tight_layout()
         paths.append(out / "lengths.png")
-        fig.savefig(paths[-1])
-        plt.close(fig)
+        plot_violins(lengths, paths[-1], "DCSL's relabeled lengths (generated data)")
     return paths
 
 

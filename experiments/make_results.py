@@ -18,14 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-# The paper's Ours-SAC numbers (Tables 1 and 2): success % and timesteps to complete.
-PAPER = {"antmaze-medium": ("68.0 ± 36.9 %", "453.6 ± 143.7"),
-         "antmaze-large": ("73.7 ± 5.9 %", "672.2 ± 72.9"),
-         "kitchen": ("94.7 ± 1.5 (subtasks %)", "165.1 ± 4.4"),
-         "pickplace-me": ("—", "80.1 ± 13.7"), "pickplace-mr": ("—", "56.1 ± 5.1"),
-         "pickplace-rp": ("—", "64.4 ± 16.3")}
-
-
 def load_runs(root: Path) -> list[dict]:
     runs = []
     for summary_file in sorted(root.glob("*/summary.json")):
@@ -44,6 +36,12 @@ def load_runs(root: Path) -> list[dict]:
     return runs
 
 
+def paper_ours_sac(task: str) -> tuple[str, str]:
+    """The paper's Ours-SAC success and timesteps for a task (paper_tables.TABLES)."""
+    from paper_tables import TABLES
+    return tuple(t.paper.get(task, {}).get("DCSL-SAC", "—") for t in TABLES[:2])
+
+
 def table(runs: list[dict]) -> str:
     pm = lambda d, scale=1.0, fmt="{:.1f}": (f"{fmt.format(d['mean'] * scale)} ± "
                                             f"{fmt.format(d['std'] * scale)}")
@@ -53,7 +51,7 @@ def table(runs: list[dict]) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         f, ref = r["final"], r["references"]
-        paper = PAPER.get(r["task"], ("—", "—"))
+        paper = paper_ours_sac(r["task"])
         L = r.get("extract_lengths")
         lengths = (f"{L['H_mean']:.1f} ({L['H_p5']:.0f}/{L['H_p50']:.0f}/{L['H_p95']:.0f})"
                    if L else "—")
@@ -88,6 +86,23 @@ def plot_curves(lines, references, path: Path, title: str) -> None:
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_violins(samples: dict, path: Path, title: str) -> None:
+    """One violin (mean and extremes marked) per (name, 1-D array) of `samples`: the
+    relabeled skill lengths of each task (the paper's Fig. 7)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(samples), 3.4), dpi=120)
+    ax.violinplot(list(samples.values()), showmeans=True, showextrema=True)
+    ax.set_xticks(range(1, len(samples) + 1), list(samples))
+    ax.set_ylabel("relabeled skill length H")
+    ax.set_title(title, fontsize=9)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)

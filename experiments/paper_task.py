@@ -1,16 +1,18 @@
 """One paper task end to end in one process, timed by phase: the generated dataset, the
-extraction, n seeds of the downstream agent with evaluation, and a few small result
-files (no checkpoints) -- what one GPU call returns.
+extraction of one method, n seeds of the downstream agent with evaluation, and a few
+small result files (no checkpoints) -- what one GPU call returns.
 
     python experiments/paper_task.py --task antmaze-medium --out $OUT          # GPU, paper budget
+    python experiments/paper_task.py --task antmaze-medium --method spirl --out $OUT   # a baseline
     python experiments/paper_task.py --task pointmaze-medium --out /tmp/pt --seeds 2 \
         --episodes 64 --extract-steps 300 --extract-set hidden=32 --set num_envs=8  # CPU smoke
 
-Writes into --out: `<task>-<agent>.json` (configs, summary with per-seed values and the
-references, the evaluation curves per seed, the extraction's length statistics and
-histogram, phase timings, device, date; "complete": false if --deadline-s cut the run),
-`<task>-<agent>-curves.png`, `<task>-lengths.png`, `<task>-<agent>-durations.png`.
-Results are on our generated data.
+Writes into --out, with name = `<task>-<method>-<agent>`: `<name>.json` (configs, summary
+with per-seed values and the references, the evaluation curves per seed, the extraction's
+length statistics and histogram, phase timings, device, date; "complete": false if
+--deadline-s cut the run), `<name>-curves.png`, `<task>-<method>-lengths.png`,
+`<name>-durations.png`; experiments/paper_tables.py reads the JSONs into the paper's
+tables. Results are on our generated data.
 """
 from __future__ import annotations
 
@@ -48,11 +50,14 @@ def main(argv=None) -> int:
     from dcsl_jax.cli import _override, downstream_config
     from dcsl_jax.config import get_config
     from dcsl_jax.data import load_dataset
+    from dcsl_jax.extraction.methods import METHODS, get_method
     from dcsl_jax.extraction.skillset import SkillSet
     from dcsl_jax.extraction.stage import extract
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="antmaze-medium")
+    p.add_argument("--method", default="dcsl", choices=list(METHODS),
+                   help="the skill method (extraction/methods.py): dcsl, spirl, skimo, bc, ...")
     p.add_argument("--agent", default="sac")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--episodes", type=int, default=4000)
@@ -66,6 +71,8 @@ def main(argv=None) -> int:
     p.add_argument("--work", type=Path, default=Path("/tmp/paper_task"),
                    help="run directories and data (checkpoints stay here)")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--env-workers", type=int, default=0,
+                   help="plain-MuJoCo envs (kitchen): step them in this many processes")
     p.add_argument("--deadline-s", type=float, default=None,
                    help="stop the downstream stage at this many seconds after start")
     args = p.parse_args(argv)
@@ -76,10 +83,12 @@ def main(argv=None) -> int:
     extract_overrides = {"steps": args.extract_steps, **dict(args.extract_set)}
     if backend:
         extract_overrides["generator_backend"] = backend
-    cfg = get_config(args.task, **extract_overrides)
+    cfg = get_config(args.task, method=args.method, **extract_overrides)
+    # the method's own downstream fields last (BC: evaluation only), as baselines_table
     dcfg = downstream_config(args.task, {"seeds": args.seeds, "agent": args.agent,
-                                         "episodes": args.episodes, **dict(args.set)})
-    name = f"{args.task}-{args.agent}"
+                                         "episodes": args.episodes, **dict(args.set),
+                                         **get_method(args.method).downstream})
+    name = f"{args.task}-{args.method}-{args.agent}"
     shutil.rmtree(args.work / name, ignore_errors=True)
     args.out.mkdir(parents=True, exist_ok=True)
     timings = {}
@@ -102,7 +111,7 @@ def main(argv=None) -> int:
     t0, complete, summary = time.perf_counter(), True, None
     try:
         _, summary = downstream(dcfg, args.work / name / "downstream", skills=skills,
-                                progress=False, on_chunk=guard)
+                                progress=False, on_chunk=guard, env_workers=args.env_workers)
     except Deadline:
         complete = False
     timings["downstream_s"] = time.perf_counter() - t0
@@ -113,7 +122,8 @@ def main(argv=None) -> int:
     relabels = [json.loads(line) for line in
                 (run / "extract" / "relabels.jsonl").read_text().splitlines()] \
         if (run / "extract" / "relabels.jsonl").exists() else []
-    result = {"task": args.task, "agent": args.agent, "complete": complete,
+    result = {"task": args.task, "method": args.method, "agent": args.agent,
+              "complete": complete,
               "data": "generated (ours), not D4RL",
               "device": str(jax.devices()[0]), "device_kind": getattr(jax.devices()[0],
                                                                       "device_kind", ""),
@@ -125,7 +135,7 @@ def main(argv=None) -> int:
               "summary": summary, "curves": _rows(run / "downstream" / "metrics.csv")}
     (args.out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
     for src, dst in (("downstream/learning_curves.png", f"{name}-curves.png"),
-                     ("extract/skill_lengths.png", f"{args.task}-lengths.png"),
+                     ("extract/skill_lengths.png", f"{args.task}-{args.method}-lengths.png"),
                      ("downstream/skill_durations.png", f"{name}-durations.png")):
         if (run / src).exists():
             shutil.copy(run / src, args.out / dst)

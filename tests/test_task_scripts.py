@@ -1,6 +1,7 @@
-"""experiments/paper_task.py (one task end to end, what a GPU call returns) and
-protocol_study.py (downstream variants on one extraction) at the baselines table's --quick
-budget: their result files, the deadline cut, settings reaching the runs, skip on rerun."""
+"""experiments/paper_task.py (one task end to end, what a GPU call returns),
+paper_tables.py (its results as the paper's tables) and protocol_study.py (downstream
+variants on one extraction) at the baselines table's --quick budget: their result files,
+the deadline cut, the method reaching the run, the table cells, skip on rerun."""
 import json
 import sys
 from pathlib import Path
@@ -9,6 +10,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import baselines_table  # noqa: E402
+import paper_tables  # noqa: E402
 import paper_task  # noqa: E402
 import protocol_study  # noqa: E402
 
@@ -38,8 +40,8 @@ def paper(tmp_path_factory):
 
 def test_paper_task_writes_one_whole_task(paper):
     _, _, out = paper
-    result = json.loads((out / f"{TASK}-sac.json").read_text())
-    assert result["complete"] is True and result["data"].startswith("generated")
+    result = json.loads((out / f"{TASK}-dcsl-sac.json").read_text())
+    assert result["method"] == "dcsl" and result["complete"] is True and result["data"].startswith("generated")
     assert set(result["timings"]) == {"data_s", "extract_s", "downstream_s", "total_s"}
     assert result["timings"]["total_s"] >= result["timings"]["extract_s"] > 0
     assert result["extract_config"]["steps"] == int(STEPS)
@@ -49,16 +51,70 @@ def test_paper_task_writes_one_whole_task(paper):
     assert set(result["summary"]["references"]) == {"prior", "random"}
     assert result["curves"] and result["curves"][-1]["episode"] == int(EPISODES)
     assert result["extraction"]["lengths"]["H_mean"] > 0
-    for png in (f"{TASK}-sac-curves.png", f"{TASK}-lengths.png", f"{TASK}-sac-durations.png"):
+    for png in (f"{TASK}-dcsl-sac-curves.png", f"{TASK}-dcsl-lengths.png",
+                f"{TASK}-dcsl-sac-durations.png"):
         assert (out / png).stat().st_size > 5_000
 
 
 def test_paper_task_past_its_deadline_says_incomplete(paper, tmp_path):
     argv, _, _ = paper
     assert paper_task.main([*argv, "--out", str(tmp_path), "--deadline-s", "0"]) == 0
-    result = json.loads((tmp_path / f"{TASK}-sac.json").read_text())
+    result = json.loads((tmp_path / f"{TASK}-dcsl-sac.json").read_text())
     assert result["complete"] is False and result["summary"] is None
     assert result["extraction"]["lengths"]["H_mean"] > 0       # the extraction still counts
+
+
+def test_paper_task_runs_the_method_it_is_given(paper, tmp_path):
+    argv, _, _ = paper
+    assert paper_task.main([*argv, "--out", str(tmp_path), "--method", "bc"]) == 0
+    result = json.loads((tmp_path / f"{TASK}-bc-sac.json").read_text())
+    assert result["method"] == "bc" and result["extract_config"]["skill_encoder"] == "none"
+    # BC's own downstream fields win over --set: evaluation only, no updates
+    assert result["downstream_config"]["updates_per_episode"] == 0
+
+
+def _as_task(result: dict, task: str) -> dict:
+    return {**result, "task": task}
+
+
+def test_paper_tables_fill_the_cells_they_have_and_name_the_command_of_the_rest(paper, tmp_path):
+    _, _, out = paper
+    real = json.loads((out / f"{TASK}-dcsl-sac.json").read_text())
+    folder = tmp_path / "results"
+    folder.mkdir()
+    (folder / "a.json").write_text(json.dumps(_as_task(real, "antmaze-medium")))
+    kitchen = _as_task(real, "kitchen")
+    kitchen["summary"] = {**real["summary"], "final": {**real["summary"]["final"],
+        "subtasks_completed": {"mean": 2.5, "std": 0.5, "per_seed": [2.0, 3.0], "of": 4}},
+        "references": {"prior": {**real["summary"]["references"]["prior"],
+                                 "subtasks_completed": 1.0},
+                       "random": {**real["summary"]["references"]["random"],
+                                  "subtasks_completed": 0.0}}}
+    (folder / "k.json").write_text(json.dumps(kitchen))
+    (folder / "other.json").write_text(json.dumps({"not": "a result"}))
+    md = tmp_path / "docs" / "paper_tables.md"
+    assert paper_tables.main([str(folder), "--out", str(md)]) == 0
+    lines = md.read_text().splitlines()
+    cells = lambda task, label: [line for line in lines
+                                 if line.startswith(f"| {task} | {label} |")]
+    # every cell of the paper's three tables has its row, in each table it belongs to
+    for table in paper_tables.TABLES:
+        for task in table.tasks:
+            for label in table.rows:
+                assert cells(task, label)
+    s = real["summary"]["final"]["success"]
+    first = cells("antmaze-medium", "DCSL-SAC")[0]
+    assert f"| {100 * s['mean']:.1f} ± {100 * s['std']:.1f} % |" in first
+    assert "| 68.0 ± 36.9 |" in first and real["date"] in first
+    t = real["summary"]["final"]["timesteps"]
+    assert f"| {t['mean']:.1f} ± {t['std']:.1f} |" in cells("antmaze-medium", "DCSL-SAC")[1]
+    assert "| 2.5 ± 0.5 of 4 | 2.0, 3.0 | 1.0 of 4 | 0.0 of 4 |" in cells("kitchen", "DCSL-SAC")[0]
+    missing = cells("antmaze-large", "SkiMo-CEM")[1]                   # in Table 2
+    assert "not run" in missing and "PAPER_TASKS=antmaze-large PAPER_METHOD=skimo " \
+        "PAPER_AGENT=cem" in missing and "| 993.5 ± 13.9 |" in missing
+    assert "--env-workers 16" in cells("kitchen", "BC")[0]         # kitchen steps on host cores
+    assert (md.parent / "figures" / "paper_antmaze-medium-curves.png").stat().st_size > 5_000
+    assert (md.parent / "figures" / "paper_lengths.png").stat().st_size > 5_000
 
 
 def test_protocol_study_runs_each_variant_on_one_extraction(tmp_path, monkeypatch):

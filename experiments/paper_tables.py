@@ -1,0 +1,198 @@
+"""The paper's Tables 1-3 and Figs. 4 and 7 on our generated data, from the result files of
+experiments/paper_task.py (one `<task>-<method>-<agent>.json` per GPU call).
+
+    python experiments/paper_tables.py docs/bench_results/paper --out docs/paper_tables.md
+    # figures: docs/figures/paper_*.png
+
+Every cell the paper has gets a row: ours (mean ± std over seeds, per seed), the
+prior-drawn and random references of the same run, whether it beats both, its budget,
+card and date, and the paper's number (D4RL data) for orientation; a cell without its
+result file says "not run" with the GPU command that makes it. Figures in --figures:
+`paper_<task>-curves.png` (Fig. 4: every method found for the task) and
+`paper_lengths.png` (Fig. 7: the relabeled lengths of DCSL's extraction per task, from its
+last relabel's histogram).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from baselines_table import ROWS  # noqa: E402  (label -> method, agent: the one row table)
+from make_results import plot_curves, plot_violins  # noqa: E402
+
+ANTMAZE = ("antmaze-medium", "antmaze-large")
+PICKPLACE = ("pickplace-me", "pickplace-mr", "pickplace-rp")
+
+
+class Table(NamedTuple):
+    title: str
+    metric: str                 # "success" (kitchen: subtasks completed of 4) | "timesteps"
+    tasks: tuple
+    rows: tuple                 # labels of baselines_table.ROWS
+    paper: dict                 # task -> label -> the paper's number, as printed there
+
+
+# The paper's numbers (dcsl.tex; D4RL data, their budget): Table 1 in % (kitchen's 94.7
+# and 47.5 read as % of the 4 subtasks), Tables 2 and 3 in timesteps to complete.
+TABLES = (
+    Table("Table 1: success rate", "success", (*ANTMAZE, "kitchen"),
+          ("BC", "DCSL-SAC", "SPiRL-SAC", "SkiMo-SAC", "SkiMo-CEM", "DCSL-CEM"),
+          {"antmaze-medium": {"BC": "0.0", "DCSL-SAC": "68.0 ± 36.9"},
+           "antmaze-large": {"BC": "0.0", "DCSL-SAC": "73.7 ± 5.9"},
+           "kitchen": {"BC": "47.5 %", "DCSL-SAC": "94.7 ± 1.5 %"}}),
+    Table("Table 2: timesteps to complete", "timesteps", (*ANTMAZE, "kitchen", *PICKPLACE),
+          ("SPiRL-SAC", "SkiMo-CEM", "SkiMo-SAC", "DCSL-CEM", "DCSL-SAC"),
+          {"antmaze-medium": {"SPiRL-SAC": "988.5 ± 19.8", "SkiMo-CEM": "311.2 ± 95.7",
+                              "SkiMo-SAC": "833.7 ± 288.0", "DCSL-CEM": "1000.0 ± 0.0",
+                              "DCSL-SAC": "453.6 ± 143.7"},
+           "antmaze-large": {"SPiRL-SAC": "990.2 ± 19.5", "SkiMo-CEM": "993.5 ± 13.9",
+                             "SkiMo-SAC": "881.5 ± 164.9", "DCSL-CEM": "1000.0 ± 0.0",
+                             "DCSL-SAC": "672.2 ± 72.9"},
+           "kitchen": {"SPiRL-SAC": "276.6 ± 5.9", "SkiMo-CEM": "205.8 ± 29.0",
+                       "SkiMo-SAC": "251.3 ± 23.7", "DCSL-CEM": "262.0 ± 20.1",
+                       "DCSL-SAC": "165.1 ± 4.4"},
+           "pickplace-me": {"SPiRL-SAC": "87.8 ± 65.0", "SkiMo-CEM": "54.1 ± 21.3",
+                            "SkiMo-SAC": "58.0 ± 6.8", "DCSL-CEM": "76.0 ± 15.8",
+                            "DCSL-SAC": "80.1 ± 13.7"},
+           "pickplace-mr": {"SPiRL-SAC": "138.0 ± 63.2", "SkiMo-CEM": "184.8 ± 24.0",
+                            "SkiMo-SAC": "87.3 ± 57.6", "DCSL-CEM": "62.9 ± 5.8",
+                            "DCSL-SAC": "56.1 ± 5.1"},
+           "pickplace-rp": {"SPiRL-SAC": "130.6 ± 69.4", "SkiMo-CEM": "193.2 ± 13.5",
+                            "SkiMo-SAC": "200.0 ± 0.0", "DCSL-CEM": "85.1 ± 22.3",
+                            "DCSL-SAC": "64.4 ± 16.3"}}),
+    Table("Table 3: timesteps with and without relabeling", "timesteps", PICKPLACE,
+          ("DCSL w/o relabel", "DCSL-SAC"),
+          {"pickplace-me": {"DCSL w/o relabel": "75.1 ± 16.9", "DCSL-SAC": "80.1 ± 13.7"},
+           "pickplace-mr": {"DCSL w/o relabel": "77.8 ± 8.1", "DCSL-SAC": "56.1 ± 5.1"},
+           "pickplace-rp": {"DCSL w/o relabel": "98.9 ± 10.8", "DCSL-SAC": "64.4 ± 16.3"}}),
+)
+METHOD_OF = {label: (method, agent) for label, method, agent in ROWS}
+
+
+# kitchen has no MJX model: its envs step on the GPU host's 16 cores (plain MuJoCo)
+KITCHEN_ARGS = "PAPER_ARGS='--set num_envs=16 --env-workers 16' "
+
+
+def command(task: str, label: str) -> str:
+    """The device call (carry .whl) that writes this cell's result file."""
+    method, agent = METHOD_OF[label]
+    return (f"PAPER_TASKS={task} PAPER_METHOD={method} PAPER_AGENT={agent} "
+            + (KITCHEN_ARGS if task == "kitchen" else "")
+            + "BENCH_TIMEOUT=550 PAPER_DEADLINE=470 bash bench/gpu_bench.sh paper")
+
+
+def load_results(folder: Path) -> dict:
+    """{(task, method, agent): paper_task.py's result} of every JSON in folder."""
+    out = {}
+    for file in sorted(folder.glob("*.json")):
+        r = json.loads(file.read_text())
+        if {"task", "method", "agent", "summary"} <= set(r):
+            out[r["task"], r["method"], r["agent"]] = r
+    return out
+
+
+def measure(result: dict, metric: str):
+    """(final {mean, std, per_seed}, {reference: value}, unit) of the table's metric:
+    success in %, kitchen's subtasks completed of 4, or timesteps."""
+    final, refs = result["summary"]["final"], result["summary"]["references"]
+    if metric == "success" and "subtasks_completed" in final:
+        f = final["subtasks_completed"]
+        return f, {k: v["subtasks_completed"] for k, v in refs.items()}, f" of {f['of']}"
+    if metric == "success":
+        f = {"mean": 100 * final["success"]["mean"], "std": 100 * final["success"]["std"],
+             "per_seed": [100 * v for v in final["success"]["per_seed"]]}
+        return f, {k: 100 * v["success"] for k, v in refs.items()}, " %"
+    return final["timesteps"], {k: v["timesteps"] for k, v in refs.items()}, ""
+
+
+def cell_row(table: Table, task: str, label: str, results: dict) -> str:
+    paper = table.paper.get(task, {}).get(label, "—")
+    r = results.get((task, *METHOD_OF[label]))
+    if r is None or not r.get("summary"):
+        why = "not run" if r is None else "cut at its deadline (its curves are in the JSON)"
+        return (f"| {task} | {label} | {why} | | | | | `{command(task, label)}` (carry .whl) "
+                f"| | {paper} |")
+    f, refs, unit = measure(r, table.metric)
+    ex, dcfg = r["extract_config"], r["downstream_config"]
+    budget = (f"{ex['steps']:,} extraction steps; {r['summary']['episodes']:,} episodes × "
+              f"{dcfg['seeds']} seeds, {dcfg['num_envs']} envs"
+              + ("" if r["complete"] else " (cut at its deadline)"))
+    seeds = ", ".join(f"{v:.1f}" for v in f["per_seed"])
+    return (f"| {task} | {label} | {f['mean']:.1f} ± {f['std']:.1f}{unit} | {seeds} | "
+            f"{refs['prior']:.1f}{unit} | {refs['random']:.1f}{unit} | "
+            f"{r['summary'].get('beats_references')} | {budget} | "
+            f"{r.get('device_kind') or r['device']}, {r['date']} | {paper} |")
+
+
+def markdown(results: dict, source: Path) -> str:
+    head = ("| task | method | ours (generated data) | per seed | prior-drawn | random | "
+            "beats both | budget | card, date | paper (D4RL data) |")
+    parts = ["# The paper's Tables 1–3 on our generated data\n\n"
+             f"Written by `experiments/paper_tables.py` from `{source}/` (do not edit by "
+             "hand). Ours: mean ± std over seeds of the last evaluation on the "
+             "fixed episodes, on our generated datasets (not D4RL); the paper's numbers are "
+             "D4RL's, for orientation only. Success in %, kitchen's as subtasks completed of "
+             "4; timesteps to complete count a failure as the episode cap."]
+    for table in TABLES:
+        lines = [f"### {table.title}", "", head, "|" + "---|" * 10]
+        lines += [cell_row(table, task, label, results)
+                  for task in table.tasks for label in table.rows]
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts)
+
+
+def figures(results: dict, out: Path) -> list[Path]:
+    """`paper_<task>-curves.png` per task with results (every method's eval success, the best of
+    their references dashed; BC left out) and `lengths.png` (DCSL's relabeled lengths per
+    task, from the histogram of the extraction's last relabel), into `out`."""
+    import numpy as np
+    label_of = {ma: label for label, ma in METHOD_OF.items()}
+    paths = []
+    for task in dict.fromkeys(t for t, _, _ in results):
+        found = [(label_of.get((m, a), f"{m}-{a}"), r) for (t, m, a), r in results.items()
+                 if t == task and r.get("summary") and m != "bc"]
+        if not found:
+            continue
+        level = max(v["success"] for _, r in found
+                    for v in r["summary"]["references"].values())
+        paths.append(out / f"paper_{task}-curves.png")
+        plot_curves([(label, r["curves"]) for label, r in found],
+                    [("best reference (prior-drawn / random skills)", level)], paths[-1],
+                    f"{task} (generated data)")
+    lengths = {}
+    for (task, method, _), r in results.items():
+        relabel = r["extraction"].get("last_relabel")
+        if method == "dcsl" and relabel and task not in lengths:
+            lengths[task] = np.repeat(relabel["hist"]["H"], relabel["hist"]["count"])
+    if lengths:
+        paths.append(out / "paper_lengths.png")
+        plot_violins(lengths, paths[-1], "DCSL's relabeled lengths (generated data)")
+    return paths
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("results", type=Path, help="folder of paper_task.py result JSONs")
+    p.add_argument("--out", type=Path, required=True, help="the tables' markdown file")
+    p.add_argument("--figures", type=Path, default=None,
+                   help="folder of the figures (default: figures/ beside --out)")
+    args = p.parse_args(argv)
+    if not args.results.is_dir():
+        print(f"{args.results}: not a folder of paper_task.py results", file=sys.stderr)
+        return 2
+    results = load_results(args.results)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    text = markdown(results, args.results)
+    args.out.write_text(text + "\n")
+    print(text)
+    print("figures:", *map(str, figures(results, args.figures or args.out.parent / "figures")))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
