@@ -37,8 +37,8 @@ def load_runs(root: Path) -> list[dict]:
 
 
 def paper_ours_sac(task: str) -> tuple[str, str]:
-    """The paper's Ours-SAC success and timesteps for a task (paper_tables.TABLES)."""
-    from paper_tables import TABLES
+    """The paper's Ours-SAC success and timesteps for a task (paper_numbers.TABLES)."""
+    from paper_numbers import TABLES
     return tuple(t.paper.get(task, {}).get("DCSL-SAC", "—") for t in TABLES[:2])
 
 
