@@ -10,7 +10,8 @@ card and date, and the paper's number (D4RL data) for orientation; a cell withou
 result file says "not run" with the GPU command that makes it. Figures in --figures:
 `paper_<task>-curves.png` (Fig. 4: every method found for the task) and
 `paper_lengths.png` (Fig. 7: the relabeled lengths of DCSL's extraction per task, from its
-last relabel's histogram).
+last relabel's histogram), `paper_<task>-skill-usage.png` (Fig. 6: the skills seed 0's
+policy picks along episodes, one panel per method; skill_usage.py).
 """
 from __future__ import annotations
 
@@ -23,13 +24,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from baselines_table import ROWS  # noqa: E402  (label -> method, agent: the one row table)
 from make_results import plot_curves, plot_violins  # noqa: E402
-from paper_numbers import TABLES, Table  # noqa: E402
+from paper_numbers import PICKPLACE, TABLES, Table  # noqa: E402
+import skill_usage  # noqa: E402
 
 METHOD_OF = {label: (method, agent) for label, method, agent in ROWS}
 
 
-# kitchen has no MJX model: its envs step on the GPU host's 16 cores (plain MuJoCo)
-KITCHEN_ARGS = "PAPER_ARGS='--set num_envs=16 --env-workers 16' "
+# Kitchen has no MJX model: its envs step on the GPU host's 16 cores (plain MuJoCo), and
+# the physics bounds the budget. 5 seeds x 4,000 episodes x 280 steps = 5.6 M steps at
+# <= 16 cores x ~477 steps/s (one env per core, docs/benchmarks.md) takes >= 12 min, past
+# one call even with every core busy. Sized to fit: 400 episodes per seed (a tenth of the
+# paper's budget, stated in every kitchen cell), 4 evaluations, ~0.76 M steps with
+# evaluation, ~3 min at ~4,000 steps/s with 16 workers; the deadline still guards it.
+KITCHEN_ARGS = ("PAPER_ARGS='--episodes 400 --set eval_every=100 --set num_envs=16 "
+                "--env-workers 16' ")
 
 
 def command(task: str, label: str) -> str:
@@ -97,7 +105,44 @@ def markdown(results: dict, source: Path) -> str:
         lines += [cell_row(table, task, label, results)
                   for task in table.tasks for label in table.rows]
         parts.append("\n".join(lines))
+    parts.append(usage_markdown(results))
     return "\n\n".join(parts)
+
+
+# Fig. 6's panels (the paper: SPiRL and DCSL on pick-place), in this order
+USAGE_ROWS = ("SPiRL-SAC", "SkiMo-SAC", "DCSL-SAC")
+
+
+def usage_panels(results: dict, task: str) -> list:
+    """[(label, skill_usage record)] of the task's results that have one."""
+    return [(label, r["skill_usage"]) for label in USAGE_ROWS
+            if (r := results.get((task, *METHOD_OF[label]))) and r.get("skill_usage")]
+
+
+def usage_markdown(results: dict) -> str:
+    """Fig. 6 as numbers: per pick-place task and method, the consistency of the chosen
+    skills across episodes at the same high-level step, or the command that records it."""
+    lines = ["### Fig. 6: skills the policy picks along pick-place episodes", "",
+             "Seed 0's greedy policy, each skill held 10 low-level steps (as the paper); "
+             "consistency (skill_usage.py): the std across episodes of the chosen skill's "
+             "PC 1 at the same high-level step over its std overall (0: every episode picks "
+             "alike; about 1: the step says nothing). Figures: "
+             "`figures/paper_<task>-skill-usage.png`.", "",
+             "| task | method | consistency | PC 1 variance | episodes succeeded |",
+             "|---|---|---|---|---|"]
+    for task in PICKPLACE:
+        have = dict(usage_panels(results, task))
+        for label in USAGE_ROWS:
+            usage = have.get(label)
+            if usage is None:
+                lines.append(f"| {task} | {label} | not run: `{command(task, label)}` "
+                             "(carry .whl) | | |")
+                continue
+            pcs, explained = skill_usage.project(usage["z"])
+            lines.append(f"| {task} | {label} | {skill_usage.consistency(pcs):.2f} | "
+                         f"{100 * explained:.0f} % | {int(sum(usage['success']))} of "
+                         f"{len(usage['success'])} |")
+    return "\n".join(lines)
 
 
 def figures(results: dict, out: Path) -> list[Path]:
@@ -126,6 +171,11 @@ def figures(results: dict, out: Path) -> list[Path]:
     if lengths:
         paths.append(out / "paper_lengths.png")
         plot_violins(lengths, paths[-1], "DCSL's relabeled lengths (generated data)")
+    for task in dict.fromkeys(t for t, _, _ in results):
+        panels = usage_panels(results, task)
+        if panels:
+            paths.append(out / f"paper_{task}-skill-usage.png")
+            skill_usage.draw(panels, paths[-1], f"{task}, skills chosen (generated data)")
     return paths
 
 

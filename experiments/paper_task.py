@@ -10,9 +10,10 @@ small result files (no checkpoints) -- what one GPU call returns.
 Writes into --out, with name = `<task>-<method>-<agent>`: `<name>.json` (configs, summary
 with per-seed values and the references, the evaluation curves per seed, the extraction's
 length statistics and histogram, phase timings, device, date; "complete": false if
---deadline-s cut the run), `<name>-curves.png`, `<task>-<method>-lengths.png`,
-`<name>-durations.png`; experiments/paper_tables.py reads the JSONs into the paper's
-tables. Results are on our generated data.
+--deadline-s cut the run; "skill_usage": the skills seed 0's policy picks, for Fig. 6),
+`<name>-curves.png`, `<task>-<method>-lengths.png`, `<name>-durations.png`;
+experiments/paper_tables.py reads the JSONs into the paper's tables and figures. Results
+are on our generated data.
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
 
@@ -54,6 +56,8 @@ def main(argv=None) -> int:
     from dcsl_jax.extraction.skillset import SkillSet
     from dcsl_jax.extraction.stage import extract
 
+    import skill_usage
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="antmaze-medium")
     p.add_argument("--method", default="dcsl", choices=list(METHODS),
@@ -75,6 +79,9 @@ def main(argv=None) -> int:
                    help="plain-MuJoCo envs (kitchen): step them in this many processes")
     p.add_argument("--deadline-s", type=float, default=None,
                    help="stop the downstream stage at this many seconds after start")
+    p.add_argument("--usage-episodes", type=int, default=None,
+                   help="episodes of seed 0's policy with skills held 10 steps for Fig. 6 "
+                        "(skill_usage.py; default 8 on pick-place tasks, else 0)")
     args = p.parse_args(argv)
     t_start = time.perf_counter()
     gpu = jax.devices()[0].platform == "gpu"
@@ -104,13 +111,16 @@ def main(argv=None) -> int:
     skills = SkillSet.from_state(cfg, state)
     del state
 
-    def guard(count, _):
+    last = {}
+
+    def guard(count, state):
+        last["state"] = state          # the state a deadline cut leaves (for skill_usage)
         if args.deadline_s is not None and time.perf_counter() - t_start > args.deadline_s:
             raise Deadline(count)
 
     t0, complete, summary = time.perf_counter(), True, None
     try:
-        _, summary = downstream(dcfg, args.work / name / "downstream", skills=skills,
+        last["state"], summary = downstream(dcfg, args.work / name / "downstream", skills=skills,
                                 progress=False, on_chunk=guard, env_workers=args.env_workers)
     except Deadline:
         complete = False
@@ -133,7 +143,17 @@ def main(argv=None) -> int:
               "extraction": {"summary": extract_summary, "lengths": lengths,
                              "last_relabel": relabels[-1] if relabels else None},
               "summary": summary, "curves": _rows(run / "downstream" / "metrics.csv")}
-    (args.out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
+    write = lambda: (args.out / f"{name}.json").write_text(json.dumps(result, indent=1,
+                                                                         default=str))
+    write()       # before the figure's rollout, so a time limit cannot lose the result
+    usage = (args.usage_episodes if args.usage_episodes is not None
+             else 8 * args.task.startswith("pickplace"))
+    if usage and last.get("state") is not None:
+        t0 = time.perf_counter()
+        seed0 = jax.tree_util.tree_map(lambda x: x[0], last["state"].agent)
+        result["skill_usage"] = skill_usage.record(dcfg, skills, seed0, usage)
+        timings["usage_s"] = time.perf_counter() - t0
+        write()
     for src, dst in (("downstream/learning_curves.png", f"{name}-curves.png"),
                      ("extract/skill_lengths.png", f"{args.task}-{args.method}-lengths.png"),
                      ("downstream/skill_durations.png", f"{name}-durations.png")):

@@ -33,7 +33,7 @@ EPISODES = str(baselines_table.QUICK_DOWNSTREAM["episodes"])
 def paper(tmp_path_factory):
     work, out = tmp_path_factory.mktemp("work"), tmp_path_factory.mktemp("out")
     argv = ["--task", TASK, "--seeds", "2", "--episodes", EPISODES, "--extract-steps", STEPS,
-            "--work", str(work), *EXTRACT, *DOWNSTREAM]
+            "--work", str(work), "--usage-episodes", "2", *EXTRACT, *DOWNSTREAM]
     assert paper_task.main([*argv, "--out", str(out)]) == 0
     return argv, work, out
 
@@ -42,7 +42,8 @@ def test_paper_task_writes_one_whole_task(paper):
     _, _, out = paper
     result = json.loads((out / f"{TASK}-dcsl-sac.json").read_text())
     assert result["method"] == "dcsl" and result["complete"] is True and result["data"].startswith("generated")
-    assert set(result["timings"]) == {"data_s", "extract_s", "downstream_s", "total_s"}
+    assert set(result["timings"]) == {"data_s", "extract_s", "downstream_s", "total_s",
+                                      "usage_s"}
     assert result["timings"]["total_s"] >= result["timings"]["extract_s"] > 0
     assert result["extract_config"]["steps"] == int(STEPS)
     assert result["downstream_config"]["seeds"] == 2
@@ -51,6 +52,12 @@ def test_paper_task_writes_one_whole_task(paper):
     assert set(result["summary"]["references"]) == {"prior", "random"}
     assert result["curves"] and result["curves"][-1]["episode"] == int(EPISODES)
     assert result["extraction"]["lengths"]["H_mean"] > 0
+    # Fig. 6's record: seed 0's skills, each held 10 steps, along 2 episodes
+    usage = result["skill_usage"]
+    steps = baselines_table.QUICK_DOWNSTREAM["episode_length"]
+    assert usage["hold"] == 10 and len(usage["success"]) == 2
+    assert [len(z) for z in usage["z"]] == [steps // 10] * 2
+    assert {len(v) for z in usage["z"] for v in z} == {result["extract_config"]["skill_dim"]}
     for png in (f"{TASK}-dcsl-sac-curves.png", f"{TASK}-dcsl-lengths.png",
                 f"{TASK}-dcsl-sac-durations.png"):
         assert (out / png).stat().st_size > 5_000
@@ -73,6 +80,19 @@ def test_paper_task_runs_the_method_it_is_given(paper, tmp_path):
     assert result["downstream_config"]["updates_per_episode"] == 0
 
 
+def test_skill_usage_measures_how_alike_the_episodes_choose():
+    import skill_usage
+    line = [[[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]] * 3       # 3 episodes, the same choices
+    pcs, explained = skill_usage.project(line)
+    assert explained == pytest.approx(1.0) and skill_usage.consistency(pcs) == 0.0
+    assert pcs[0] == pytest.approx([-2 ** 0.5, 0.0, 2 ** 0.5]) or \
+        pcs[0] == pytest.approx([2 ** 0.5, 0.0, -2 ** 0.5])
+    # two episodes choosing the same two skills in opposite order: the step says nothing
+    assert skill_usage.consistency([[0.0, 1.0], [1.0, 0.0]]) == pytest.approx(1.0)
+    # an episode that ended early counts only at the steps it reached
+    assert skill_usage.consistency([[0.0, 1.0, 5.0], [0.0, 1.0]]) == 0.0
+
+
 def _as_task(result: dict, task: str) -> dict:
     return {**result, "task": task}
 
@@ -91,6 +111,7 @@ def test_paper_tables_fill_the_cells_they_have_and_name_the_command_of_the_rest(
                        "random": {**real["summary"]["references"]["random"],
                                   "subtasks_completed": 0.0}}}
     (folder / "k.json").write_text(json.dumps(kitchen))
+    (folder / "p.json").write_text(json.dumps(_as_task(real, "pickplace-rp")))
     (folder / "other.json").write_text(json.dumps({"not": "a result"}))
     md = tmp_path / "docs" / "paper_tables.md"
     assert paper_tables.main([str(folder), "--out", str(md)]) == 0
@@ -112,9 +133,18 @@ def test_paper_tables_fill_the_cells_they_have_and_name_the_command_of_the_rest(
     missing = cells("antmaze-large", "SkiMo-CEM")[1]                   # in Table 2
     assert "not run" in missing and "PAPER_TASKS=antmaze-large PAPER_METHOD=skimo " \
         "PAPER_AGENT=cem" in missing and "| 993.5 ± 13.9 |" in missing
+    assert "--episodes 400 " in cells("kitchen", "BC")[0]           # sized to fit one call
     assert "--env-workers 16" in cells("kitchen", "BC")[0]         # kitchen steps on host cores
     assert (md.parent / "figures" / "paper_antmaze-medium-curves.png").stat().st_size > 5_000
     assert (md.parent / "figures" / "paper_lengths.png").stat().st_size > 5_000
+    # Fig. 6: the pick-place result with its skill usage has its number and figure
+    usage = lines[lines.index("### Fig. 6: skills the policy picks along pick-place episodes"):]
+    pcs, _ = paper_tables.skill_usage.project(real["skill_usage"]["z"])
+    done = [line for line in usage if line.startswith("| pickplace-rp | DCSL-SAC |")]
+    assert done == [line for line in done
+                    if f"| {paper_tables.skill_usage.consistency(pcs):.2f} |" in line] != []
+    assert "not run" in [line for line in usage if line.startswith("| pickplace-mr | SPiRL-SAC")][0]
+    assert (md.parent / "figures" / "paper_pickplace-rp-skill-usage.png").stat().st_size > 5_000
 
 
 def test_protocol_study_runs_each_variant_on_one_extraction(tmp_path, monkeypatch):

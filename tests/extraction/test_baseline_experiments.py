@@ -9,6 +9,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
 import baselines_table  # noqa: E402
 import random_skills_figure  # noqa: E402
+import skill_usage  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -53,6 +54,18 @@ def test_the_random_skills_figure_draws_three_methods(quick, tmp_path):
     stats = json.loads(fig.with_suffix(".json").read_text())["per_method"]
     assert set(stats) == {"SPiRL", "SkiMo", "DCSL"}
     assert stats["SPiRL"]["steps"] == 10.0 and stats["SkiMo"]["steps"] == 10.0
+
+
+def test_the_skill_usage_figure_reads_the_finished_runs(quick, tmp_path):
+    out, _ = quick
+    fig = tmp_path / "usage.png"
+    assert skill_usage.main(["--runs", str(out), "--out", str(fig), "--episodes", "2"]) == 0
+    assert fig.stat().st_size > 10_000
+    stats = json.loads(fig.with_suffix(".json").read_text())["methods"]
+    assert set(stats) == {"SPiRL", "SkiMo", "DCSL"}
+    assert all(len(v["success"]) == 2 and 0.0 < v["pc1_variance"] <= 1.0 for v in stats.values())
+    # a run that is not there says which and what makes it
+    assert skill_usage.main(["--runs", str(tmp_path), "--out", str(fig)]) == 2
 
 
 def test_spread_measures_where_the_skills_end():
