@@ -120,8 +120,9 @@ def main(argv=None) -> int:
 
     t0, complete, summary = time.perf_counter(), True, None
     try:
-        last["state"], summary = downstream(dcfg, args.work / name / "downstream", skills=skills,
-                                progress=False, on_chunk=guard, env_workers=args.env_workers)
+        last["state"], summary = downstream(
+            dcfg, args.work / name / "downstream", skills=skills, progress=False,
+            on_chunk=guard, env_workers=args.env_workers)
     except Deadline:
         complete = False
     timings["downstream_s"] = time.perf_counter() - t0
