@@ -34,9 +34,10 @@ METHOD_OF = {label: (method, agent) for label, method, agent in ROWS}
 # the physics bounds the budget. 5 seeds x 4,000 episodes x 280 steps = 5.6 M steps at
 # <= 16 cores x ~477 steps/s (one env per core, docs/benchmarks.md) takes >= 12 min, past
 # one call even with every core busy. Sized to fit: 400 episodes per seed (a tenth of the
-# paper's budget, stated in every kitchen cell), 4 evaluations, ~0.76 M steps with
-# evaluation, ~3 min at ~4,000 steps/s with 16 workers; the deadline still guards it.
-KITCHEN_ARGS = ("PAPER_ARGS='--episodes 400 --set eval_every=100 --set num_envs=16 "
+# paper's budget, stated in every kitchen cell), 5 evaluations (every 80 episodes: a
+# multiple of the 16 envs), ~0.78 M steps with evaluation, ~3.3 min at ~4,000 steps/s
+# with 16 workers; the deadline still guards it.
+KITCHEN_ARGS = ("PAPER_ARGS='--episodes 400 --set eval_every=80 --set num_envs=16 "
                 "--env-workers 16' ")
 
 

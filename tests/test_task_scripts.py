@@ -147,6 +147,24 @@ def test_paper_tables_fill_the_cells_they_have_and_name_the_command_of_the_rest(
     assert (md.parent / "figures" / "paper_pickplace-rp-skill-usage.png").stat().st_size > 5_000
 
 
+def test_every_paper_command_makes_a_valid_downstream_config():
+    """The settings each cell's device command passes (gpu_bench.sh's default PAPER_ARGS,
+    kitchen's own) build a DownstreamConfig, so no call fails on its arguments."""
+    import shlex
+
+    from dcsl_jax.cli import _override, downstream_config
+    default = ["--set", "collect=stream", "--set", "num_envs=256"]     # gpu_bench.sh paper
+    kitchen = shlex.split(shlex.split(paper_tables.KITCHEN_ARGS)[0].split("=", 1)[1])
+    for task, args in (("antmaze-medium", default), ("pickplace-rp", default),
+                       ("kitchen", kitchen)):
+        sets = dict(_override(v) for flag, v in zip(args, args[1:]) if flag == "--set")
+        episodes = int(args[args.index("--episodes") + 1]) if "--episodes" in args else 4000
+        dcfg = downstream_config(task, {"seeds": 5, "agent": "sac", "episodes": episodes,
+                                        **sets})
+        assert dcfg.episodes == episodes and dcfg.num_envs == sets["num_envs"]
+    assert dcfg.episodes == 400 and dcfg.episodes % dcfg.eval_every == 0   # kitchen's
+
+
 def test_protocol_study_runs_each_variant_on_one_extraction(tmp_path, monkeypatch):
     monkeypatch.setenv("DCSL_DATA", str(tmp_path / "data"))      # its generated data
     argv = ["--task", TASK, "--seeds", "2", "--episodes", EPISODES, "--extract-steps", STEPS,
