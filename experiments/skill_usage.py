@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 USAGE_SEED_OFFSET = 1
 
 
-def record(dcfg, skills, agent_state, episodes: int = 8, hold: int = 10, envs=None) -> dict:
+def record(dcfg, skills, agent_state, episodes: int = 8, hold: int = 10) -> dict:
     """{"hold", "z" [episode][high-level step][Z], "success" [episode]}: `episodes`
     episodes of the greedy policy of `agent_state` (one seed's agent state), every skill
     executed for exactly `hold` steps (the skills' execution set to "fixed"), resets from
@@ -50,8 +50,7 @@ def record(dcfg, skills, agent_state, episodes: int = 8, hold: int = 10, envs=No
         cfg, execution="fixed", init_length=hold, delta_max=max(cfg.delta_max, hold),
         delta_min=hold if cfg.delta_min == cfg.init_length else min(cfg.delta_min, hold)))
     agent = AGENTS[dcfg.agent](dcfg, skills)
-    own = envs is None
-    envs = dcfg_envs(dcfg) if own else envs
+    envs = dcfg_envs(dcfg)
     rollout = make_rollout(envs, held, lambda a: agent.policy(a, False), dcfg.steps_per_episode,
                            hold, dcfg.goal_dims)
     if not envs.host:
@@ -60,8 +59,7 @@ def record(dcfg, skills, agent_state, episodes: int = 8, hold: int = 10, envs=No
     carry, out = rollout(agent_state, jax.random.split(keys_reset, episodes), key_run,
                          agent.policy_state(episodes))
     success = np.asarray(episode_stats(carry, dcfg.steps_per_episode)["success"])
-    if own:
-        envs.close()
+    envs.close()
     z, valid = np.asarray(out.transition.z), np.asarray(out.valid)     # [T, E, Z], [T, E]
     return {"hold": hold, "seed_offset": USAGE_SEED_OFFSET,
             "z": [np.round(z[valid[:, e], e], 4).tolist() for e in range(episodes)],
@@ -74,10 +72,10 @@ def project(z_per_episode: list) -> tuple[list, float]:
     import numpy as np
     flat = np.concatenate([np.asarray(z, float).reshape(-1, np.shape(z)[-1])
                            for z in z_per_episode if len(z)])
-    centred = flat - flat.mean(0)
-    _, sv, vt = np.linalg.svd(centred, full_matrices=False)
+    mean = flat.mean(0)
+    _, sv, vt = np.linalg.svd(flat - mean, full_matrices=False)
     explained = float(sv[0] ** 2 / max(np.sum(sv ** 2), 1e-12))
-    return [((np.asarray(z, float) - flat.mean(0)) @ vt[0]).tolist() if len(z) else []
+    return [((np.asarray(z, float) - mean) @ vt[0]).tolist() if len(z) else []
             for z in z_per_episode], explained
 
 
@@ -145,7 +143,8 @@ def main(argv=None) -> int:
     p.add_argument("--hold", type=int, default=10)
     p.add_argument("--out", type=Path, required=True, help="the figure; <out>.json beside it")
     args = p.parse_args(argv)
-    labels = {"spirl": "SPiRL", "skimo": "SkiMo", "dcsl": "DCSL"}
+    from random_skills_figure import METHODS       # (label, method) of Fig. 5's panels
+    labels = {method: label for label, method in METHODS}
     panels = []
     for method in args.methods.split(","):
         run, ex = (args.runs / f"{args.task}-{method}-sac", args.runs / f"{args.task}-{method}-extract")
