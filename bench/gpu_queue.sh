@@ -13,8 +13,9 @@
 # no queue says so and does nothing. Each collect waits until every cell is done or
 # QUEUE_WAIT s (default 540) have passed, then copies to $OUT what newly finished: per
 # cell <cell>.tgz (result JSONs and figures) and each method's <task>-<method>-skills.tgz
-# (SkillSet.load reads its folder), at most 6 files a call (the tool returns 8), the rest
-# at the next; plus partial.tgz (the running cells' metrics so far) and queue.log.
+# (SkillSet.load reads its folder; sent once its extraction finished, from a running or
+# cut cell too), at most 6 files a call (the tool returns 8), the rest at the next; plus
+# partial.tgz (the running cells' metrics, summaries and result JSONs so far) and queue.log.
 # Settings: QUEUE_PARALLEL cells at once (default 1), CELL_ARGS extra arguments of every
 # cell (default --gpu: each task's GPU budget, paper_row.GPU_SETTINGS), QUEUE_PYTHON,
 # QUEUE_SETUP (a script sourced before the cells; default bench/gpu_env.sh where .whl is).
@@ -43,7 +44,7 @@ run_cell() {   # in the tree copy; results in $Q/results/<name>/, done mark $Q/d
   touch "$work/started"
   echo "$(date -u +%T) start $cell $resume" >> "$Q/log"
   # shellcheck disable=SC2086  # CELL_ARGS is a list of arguments
-  ${QUEUE_PYTHON:-python3} experiments/paper_row.py --task "$task" --methods "$methods" \
+  PYTHONUNBUFFERED=1 ${QUEUE_PYTHON:-python3} experiments/paper_row.py --task "$task" --methods "$methods" \
     --agent "$agent" --out "$res" --work "$work" $resume \
     ${CELL_ARGS:---gpu} >> "$Q/log.$name" 2>&1
   local rc=$?
@@ -112,11 +113,14 @@ collect() {
     [ -e "$Q/pack/$name.tgz" ] || tar czf "$Q/pack/$name.tgz" -C "$Q/results" \
       --exclude='*-skills.tgz' "$name"
     send "$Q/pack/$name.tgz" || break
-    for s in "$Q/results/$name"/*-skills.tgz; do
-      [ -e "$s" ] && { send "$s" || break 2; }
-    done
   done
-  (cd "$Q" && find work -name metrics.csv -newer cells -print0 2>/dev/null \
+  # a method's skills are final once written (paper_row renames them into place after
+  # its extraction), so they come back from running and cut cells too
+  for s in "$Q"/results/*/*-skills.tgz; do
+    [ -e "$s" ] && { send "$s" || break; }
+  done
+  (cd "$Q" && find work results \( -name metrics.csv -o -name summary.json -o -name '*.json' \
+       -path 'results/*' \) -newer cells -print0 2>/dev/null \
      | tar czf "$OUT/partial.tgz" --null -T - log.* 2>/dev/null) || true
   cp "$Q/log" "$OUT/queue.log" 2>/dev/null
   if running; then echo "queue running"; else echo "queue not running"; fi

@@ -153,12 +153,17 @@ def populations(task: str, methods: list, settings: dict) -> list:
 
 
 def export_skills(skills, summary, out: Path, name: str, work: Path) -> None:
-    """`<out>/<name>-skills.tgz`: the skills alone (SkillSet.save), a few MB."""
+    """`<out>/<name>-skills.tgz`: the skills alone (SkillSet.save), a few MB. Written
+    under a temporary name and renamed, so a reader (the GPU queue collects them while
+    the row runs) sees the whole archive or none."""
     folder = work / "skills" / name
     shutil.rmtree(folder, ignore_errors=True)
     skills.save(folder, step=skills.cfg.steps, summary=summary)
-    with tarfile.open(out / f"{name}-skills.tgz", "w:gz") as tar:
+    final = out / f"{name}-skills.tgz"
+    part = final.with_name(final.name + ".part")
+    with tarfile.open(part, "w:gz") as tar:
         tar.add(folder, arcname=f"{name}-skills")
+    part.replace(final)
 
 
 def main(argv=None) -> int:
@@ -198,6 +203,7 @@ def main(argv=None) -> int:
     for m in methods:
         skills[m], extracted[m], extract_s[m] = extract_method(
             cfgs[m], work / "extract" / m, dataset, args.resume)
+        export_skills(skills[m], extracted[m], args.out, f"{args.task}-{m}", work)
     del dataset
 
     cut = False
@@ -221,6 +227,7 @@ def main(argv=None) -> int:
             complete, cut = False, True
         downstream_s = time.perf_counter() - t_pop
         rows = read_csv(run / "metrics.csv")
+        results = []
         for k, m in enumerate(members):
             name = f"{args.task}-{m}-{args.agent}"
             ex = work / "extract" / m
@@ -243,18 +250,8 @@ def main(argv=None) -> int:
                 "extraction": {"summary": extracted[m], "lengths": extracted[m]["lengths"],
                                "last_relabel": relabels[-1] if relabels else None},
                 "summary": mine, "curves": group_rows(rows, m, several)}
-            write = lambda: (args.out / f"{name}.json").write_text(
-                json.dumps(result, indent=1, default=str))
-            write()      # before the figure's rollout, so a time limit cannot lose it
-            export_skills(skills[m], extracted[m], args.out, f"{args.task}-{m}", work)
-            usage = (args.usage_episodes if args.usage_episodes is not None
-                     else 8 * args.task.startswith("pickplace"))
-            if usage and last.get("state") is not None:
-                t1 = time.perf_counter()
-                seed0 = jax.tree_util.tree_map(lambda x: x[k * dcfg.seeds], last["state"].agent)
-                result["skill_usage"] = skill_usage.record(dcfg, skills[m], seed0, usage)
-                result["timings"]["usage_s"] = time.perf_counter() - t1
-                write()
+            (args.out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
+            results.append((k, m, name, result))
             tag = f"_{m}" if several else ""
             for src, dst in ((run / f"learning_curves{tag}.png", f"{name}-curves.png"),
                              (ex / "skill_lengths.png", f"{args.task}-{m}-lengths.png"),
@@ -265,6 +262,16 @@ def main(argv=None) -> int:
             print(f"{name}: complete {complete}, success {final.get('mean')} +- "
                   f"{final.get('std')}, extract {extract_s[m]:.1f} s, population "
                   f"{downstream_s:.1f} s ({len(members)} methods)", flush=True)
+        # Fig. 6's rollouts after every member's result is written, so a time limit
+        # during them loses none
+        usage = (args.usage_episodes if args.usage_episodes is not None
+                 else 8 * args.task.startswith("pickplace"))
+        for k, m, name, result in results if usage and last.get("state") is not None else ():
+            t1 = time.perf_counter()
+            seed0 = jax.tree_util.tree_map(lambda x: x[k * dcfg.seeds], last["state"].agent)
+            result["skill_usage"] = skill_usage.record(dcfg, skills[m], seed0, usage)
+            result["timings"]["usage_s"] = time.perf_counter() - t1
+            (args.out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
     return CUT if cut else 0
 
 

@@ -76,7 +76,10 @@ def test_queue_outlives_the_tree_collects_and_resumes_a_cut_cell(setup):
     assert "queue not running" in said and "end cutB:m3:sac rc=3" in said
     assert "rowA-sac-m1.m2.tgz" in files                    # the finished cell's results
     assert {"rowA-m1-skills.tgz", "rowA-m2-skills.tgz", "queue.log"} <= set(files)
-    assert not any(f.startswith("cutB") for f in files)      # the cut cell is not done
+    # the cut cell is not done, but its skills are final: they come back already
+    assert [f for f in files if f.startswith("cutB")] == ["cutB-m3-skills.tgz"]
+    with tarfile.open(tmp / "out1" / "partial.tgz") as tar:   # the cut cell's JSON so far
+        assert "results/cutB-sac-m3/cutB-m3-sac.json" in tar.getnames()
     with tarfile.open(tmp / "out1" / "rowA-sac-m1.m2.tgz") as tar:
         names = tar.getnames()
     assert "rowA-sac-m1.m2/rowA-m1-sac.json" in names
@@ -86,7 +89,7 @@ def test_queue_outlives_the_tree_collects_and_resumes_a_cut_cell(setup):
     assert "sent 0 file(s)" in said and not any(f.endswith("skills.tgz") for f in files)
     # a new start reruns only the cut cell, resumed
     said, files = _queue(repo, env, "start", out=tmp / "out3")
-    assert "cutB-sac-m3.tgz" in files and "cutB-m3-skills.tgz" in files
+    assert "cutB-sac-m3.tgz" in files and "cutB-m3-skills.tgz" not in files  # sent once
     calls = _calls(tmp)
     assert [(c["task"], c["resume"]) for c in calls] == [("rowA", False), ("cutB", False),
                                                          ("cutB", True)]
