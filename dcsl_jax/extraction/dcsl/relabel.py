@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcsl_jax.data.dataset import Dataset, even_key_offsets, steps_left
+from dcsl_jax.extraction.dcsl.checks import check_dataset, check_lengths, check_params
 from dcsl_jax.extraction.dcsl.losses import phi_logit_rep, psi_logit_rep
 from dcsl_jax.extraction.dcsl.model import apply
 
@@ -92,7 +93,13 @@ def relabel(params, dataset: Dataset, lengths: jax.Array, cfg) -> jax.Array:
     O(chunk * delta_max * 16) beyond the dataset. Pure and jit-compiled with `cfg` static.
     To relabel many seeds at once:
     `jax.vmap(lambda p: relabel(p, dataset, lengths, cfg))(stacked_params)`.
+    Arguments that do not fit cfg (parameters of another model, a dataset of other dims,
+    lengths of another size or dtype) raise a ValueError naming them, while tracing
+    (checks.py).
     """
+    check_dataset(dataset, cfg)
+    check_lengths(lengths, dataset)
+    check_params(params, cfg)
     psi = state_reps(params, dataset.observations, cfg)
     left = steps_left(dataset)
     chunk = min(cfg.relabel_chunk, dataset.size)

@@ -22,6 +22,7 @@ from dcsl_jax.config import Config
 from dcsl_jax.data.dataset import (Dataset, initial_lengths, sample_batch, sample_starts,
                                    valid_starts)
 from dcsl_jax.data.normalize import ObsNorm, dataset_obs_norm, model_view
+from dcsl_jax.extraction.dcsl.checks import check_dataset, check_state
 from dcsl_jax.extraction.dcsl.losses import state_encoder_params, total_loss
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.extraction.dcsl.relabel import length_stats, relabel
@@ -61,9 +62,7 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
 
 def init_train_state(rng: jax.Array, cfg: Config, dataset: Dataset) -> TrainState:
     """Fresh parameters, Adam state, initial lengths H_t = cfg.init_length (where it fits)."""
-    if dataset.obs_dim != cfg.obs_dim or dataset.action_dim != cfg.action_dim:
-        raise ValueError(f"dataset has obs/action dims {dataset.obs_dim}/{dataset.action_dim}, "
-                         f"config expects {cfg.obs_dim}/{cfg.action_dim}")
+    check_dataset(dataset, cfg)
     rng_params, rng = jax.random.split(rng)
     params = init_params(rng_params, cfg)
     # The EMA target starts as a copy of E (SkiMo: copy_network(model_target, model)).
@@ -108,7 +107,10 @@ def _update(state: TrainState, dataset: Dataset, starts, num_starts, cfg: Config
 
 @functools.partial(jax.jit, static_argnames="cfg")
 def train_step(state: TrainState, dataset: Dataset, cfg: Config):
-    """One gradient step on a batch of valid skill windows: (state, metrics)."""
+    """One gradient step on a batch of valid skill windows: (state, metrics). A state or
+    dataset that does not fit cfg raises a ValueError naming it, while tracing."""
+    check_dataset(dataset, cfg)
+    check_state(state, dataset, cfg)
     data = model_view(dataset, state.obs_norm)
     return _update(state, data, *sample_starts(dataset, state.lengths, cfg), cfg)
 
@@ -118,7 +120,10 @@ def train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
     """cfg.chunk_steps updates in one lax.scan; steps >= num_active are masked out (state
     unchanged), so a run's last partial chunk compiles nothing new. Returns (state,
     metrics averaged over the active steps). The valid-start table and the model's view
-    of the dataset (normalised when cfg.obs_norm) are built once per chunk."""
+    of the dataset (normalised when cfg.obs_norm) are built once per chunk. Checked as
+    train_step."""
+    check_dataset(dataset, cfg)
+    check_state(state, dataset, cfg)
     starts, num_starts = sample_starts(dataset, state.lengths, cfg)
     dataset = model_view(dataset, state.obs_norm)
     # cfg.flat_params: the scan carries the parameters as the one vector flattened Adam
