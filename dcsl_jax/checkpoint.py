@@ -3,11 +3,17 @@
 Saves are asynchronous (training continues while the previous save is written); the
 manager keeps the last `keep` steps. Restoring needs an abstract target (shapes/dtypes),
 which the caller builds with `jax.eval_shape` of its own init, so a checkpoint from a
-different config fails loudly instead of loading into the wrong shapes.
+different config fails loudly instead of loading into the wrong shapes. A checkpoint that
+cannot be read (a truncated or missing file) is told apart from the others by
+`restore_readable`, which falls back to the newest one that reads.
 """
 from __future__ import annotations
 
+import contextlib
+import gc
+import io
 import json
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -53,6 +59,89 @@ def restore(mngr: ocp.CheckpointManager, abstract_state, step: Optional[int] = N
         state=ocp.args.StandardRestore(_without_empty(abstract_state)),
         config=ocp.args.JsonRestore()))
     return _with_empty(out.state, abstract_state), out.config
+
+
+@contextlib.contextmanager
+def quiet():
+    """While a read of a damaged checkpoint fails, Orbax / TensorStore print tracebacks
+    from their worker threads and from the coroutines the failed read abandons (an
+    "Event loop is closed" per array); inside this block they are dropped, and leaving
+    it collects those coroutines first. Catch the failure inside the block: an exception
+    still in flight keeps them alive. Reads still in flight when the block ends report
+    the same "Event loop is closed" later, from TensorStore's threads: from then on the
+    process drops that one report (`_drop_closed_loop_reports`)."""
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):
+            try:
+                yield
+            finally:
+                gc.collect()
+    finally:
+        sys.unraisablehook = _drop_closed_loop_reports(hook)
+
+
+def _drop_closed_loop_reports(hook):
+    """`hook` (a sys.unraisablehook) but for asyncio's "Event loop is closed", which
+    only a callback to the loop of a finished read raises here."""
+    if getattr(hook, "drops_closed_loop_reports", False):
+        return hook
+
+    def drop(unraisable):
+        value = unraisable.exc_value
+        if not (isinstance(value, RuntimeError) and str(value) == "Event loop is closed"):
+            hook(unraisable)
+    drop.drops_closed_loop_reports = True
+    return drop
+
+
+def read_failure(err: BaseException) -> str:
+    """One short line for why a checkpoint did not read (TensorStore's messages run to
+    thousands of characters of spec)."""
+    text = (str(err).strip().splitlines() or [""])[0]
+    for cut in (". See full TensorStore details", " [tensorstore_spec", " [source locations"):
+        text = text.split(cut)[0]
+    text = text if len(text) <= 160 else text[:157] + "..."
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+class UnreadableCheckpoints(ValueError):
+    """No checkpoint of a folder can be read; `failures` maps step -> read_failure."""
+
+    def __init__(self, directory, failures: dict):
+        self.failures = failures
+        listed = "; ".join(f"step {s}: {why}" for s, why in failures.items())
+        super().__init__(f"{directory}: no checkpoint can be read ({listed})")
+
+
+def restore_readable(mngr: ocp.CheckpointManager, abstract_state):
+    """(state, step, skipped) from the newest checkpoint that reads, where `skipped`
+    maps each newer step that did not to its read_failure. None for the state and step
+    when there is no checkpoint; UnreadableCheckpoints when none reads."""
+    failures = {}
+    for step in sorted(mngr.all_steps(), reverse=True):
+        with quiet():
+            try:
+                state, _ = restore(mngr, abstract_state, step)
+            except Exception as err:    # any failed read: Orbax raises bare Exception
+                failures[step] = read_failure(err)
+        if step not in failures:
+            return state, step, failures
+    if failures:
+        raise UnreadableCheckpoints(mngr.directory, failures)
+    return None, None, failures
+
+
+def saved_steps(directory) -> list[int]:
+    """The steps checkpointed under `directory` (a stage's `checkpoints/`), ascending."""
+    if not Path(directory).is_dir():
+        return []
+    mngr = manager(directory, async_save=False)
+    try:
+        return sorted(mngr.all_steps())
+    finally:
+        mngr.close()
 
 
 def load_stage(directory, init_fn, step: Optional[int] = None):

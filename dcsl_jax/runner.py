@@ -16,6 +16,7 @@ import json
 import os
 import shutil
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -40,7 +41,11 @@ class Stage:
     the abstract state a checkpoint restores into (ShapeDtypeStructs with shardings, for
     a sharded sweep); default `jax.eval_shape(init)` (which carries no shardings).
     `read_config(text)` reads a config.json into the dict the resume check compares (a
-    stage maps an older file onto the current fields with it); default json.loads.
+    stage maps an older file onto the current fields with it, and leaves out what may
+    differ without changing the run, e.g. where its dataset lies); default json.loads.
+    `recorded` lists the config.json keys that record the run's inputs (the dataset's
+    fingerprint, the skills'), `run_files` the files the stage writes besides the
+    runner's (RUNNER_FILES), which the fresh-run guard names when it finds one.
     """
     name: str
     config_json: str
@@ -55,29 +60,63 @@ class Stage:
     unit: str = "step"
     may_change: tuple[str, ...] = ("steps",)
     postfix: Callable[[dict], dict] = field(default=lambda row: {})
-    run_files: tuple[str, ...] = ("config.json", "metrics.csv", "checkpoints", "summary.json")
+    run_files: tuple[str, ...] = ()
     target: Optional[Callable[[], Any]] = None
     read_config: Callable[[str], dict] = json.loads
+    recorded: tuple[str, ...] = ()
 
 
-def prepare_run_dir(run_dir: Path, stage: Stage, resume: bool) -> None:
-    """Never overwrite a run; on resume, the saved config must match (but `may_change`)."""
+# what the runner itself writes into a run directory (a stage's own files: Stage.run_files)
+RUNNER_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.json",
+                "checkpoints_unreadable")
+
+
+def check_fresh(run_dir: Path, run_files=(), keep=()) -> None:
+    """A fresh run starts in a folder that is absent or empty, so that it overwrites
+    nothing it did not write; `keep` names entries the same command put there first (a
+    downstream run's `extract/`). Raises RunDirError naming what is in the way."""
+    if not run_dir.exists():
+        return
+    if not run_dir.is_dir():
+        raise RunDirError(f"{run_dir}: is a file, not a run directory")
+    if (run_dir / "config.json").exists():
+        raise RunDirError(f"{run_dir}: already holds a run; pass --resume to continue it "
+                          "or choose another --run directory (nothing was overwritten)")
+    found = sorted(p.name for p in run_dir.iterdir() if p.name not in keep)
+    if found:
+        ours = [name for name in found if name in RUNNER_FILES + tuple(run_files)]
+        name = (ours or found)[0]
+        what = "which this run would overwrite" if ours else "which this run did not write"
+        more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
+        raise RunDirError(f"{run_dir}: holds {name}{more}, {what}; a run starts in an empty "
+                          "folder: choose another --run directory (nothing was changed)")
+
+
+def prepare_run_dir(run_dir: Path, stage: Stage, resume: bool, keep=()) -> None:
+    """Never overwrite a run or a user's file (check_fresh); on resume, the saved config
+    must match, but for `may_change`. A `recorded` key (the run's inputs: its dataset,
+    its skills) that the saved file lacks predates that record: it is not compared, and a
+    warning says so."""
     config_file = run_dir / "config.json"
     if resume:
         if not config_file.exists():
             raise RunDirError(f"{run_dir}: nothing to resume (no config.json)")
         saved = stage.read_config(config_file.read_text())
         now = stage.read_config(stage.config_json)
+        unrecorded = sorted(k for k in stage.recorded if k not in saved)
+        if unrecorded:
+            warnings.warn(f"{config_file} predates the record of its {', '.join(unrecorded)}: "
+                          "resuming without checking that they are the same", stacklevel=4)
         differs = sorted(k for k in set(saved) | set(now)
-                         if k not in stage.may_change and saved.get(k) != now.get(k))
+                         if k not in stage.may_change and k not in unrecorded
+                         and saved.get(k) != now.get(k))
         if differs:
             allowed = ", ".join(f"--{k}" for k in stage.may_change) or "nothing"
             raise RunDirError(f"{run_dir}: saved config differs in {', '.join(differs)}; "
-                              f"resume with the same settings (only {allowed} may change)")
+                              f"resume with the same settings and inputs (only {allowed} "
+                              "may change)")
         return
-    if run_dir.exists() and any((run_dir / name).exists() for name in stage.run_files):
-        raise RunDirError(f"{run_dir}: already holds a run; pass --resume to continue it "
-                          "or choose another --run directory (nothing was overwritten)")
+    check_fresh(run_dir, stage.run_files, keep)
     run_dir.mkdir(parents=True, exist_ok=True)
 
 
@@ -160,40 +199,86 @@ def seed_slice(row: dict, k: int, shared: tuple[str, ...] = ()) -> dict:
 
 
 def run(stage: Stage, run_dir=None, *, resume: bool = False, progress: bool = True,
-        on_chunk: Optional[Callable[[int, Any], None]] = None):
+        on_chunk: Optional[Callable[[int, Any], None]] = None, keep: tuple[str, ...] = ()):
     """Run `stage` to its total; returns (final state, summary dict).
 
     With `run_dir`: config.json, metrics.csv (one row per chunk), Orbax checkpoints every
     `checkpoint_every` units and at the end (async, keep the last few), summary.json; an
-    exception or Ctrl-C first checkpoints the last completed chunk. A fresh run that
-    fails before any chunk completes (a compile error, a bad setting found inside jit)
-    leaves nothing behind that would block a retry: its config.json, metrics.csv and
-    empty checkpoints folder are removed. `resume=True` restores the latest checkpoint
-    and continues. `on_chunk(count, state)` runs after every chunk (tests interrupt runs
-    with it).
+    exception or Ctrl-C first checkpoints the last completed chunk. A fresh run goes into
+    an absent or empty folder (`keep`: entries the same command put there before, left
+    alone), and one that fails before any checkpoint (a compile error, a bad setting
+    found inside jit) removes what it wrote, so nothing blocks a retry. `resume=True`
+    restores the newest checkpoint that reads (a damaged newer one is moved to
+    `checkpoints_unreadable/` with a warning) and continues; a total below the restored
+    count is refused before anything is written. `on_chunk(count, state)` runs after
+    every chunk (tests interrupt runs with it).
     """
     run_dir = Path(run_dir) if run_dir is not None else None
     created = run_dir is not None and not run_dir.exists()
     if run_dir is not None:
-        prepare_run_dir(run_dir, stage, resume)
+        prepare_run_dir(run_dir, stage, resume, keep)
+    found = set(os.listdir(run_dir)) if run_dir is not None else set()
     try:
         return _run(stage, run_dir, resume, progress, on_chunk)
     except BaseException:
         if run_dir is not None and not resume:
-            _remove_if_nothing_saved(run_dir, created)
+            _remove_if_nothing_saved(run_dir, created, found)
         raise
 
 
-def _remove_if_nothing_saved(run_dir: Path, created: bool) -> None:
-    """Undo a fresh run directory whose run saved no checkpoint."""
+def _remove_if_nothing_saved(run_dir: Path, created: bool, found: set) -> None:
+    """Undo a fresh run whose run saved no checkpoint: remove every entry of run_dir that
+    was not there before it started (`found`)."""
     checkpoints = run_dir / "checkpoints"
     if checkpoints.exists() and any(c.name.isdigit() for c in checkpoints.iterdir()):
         return
-    shutil.rmtree(checkpoints, ignore_errors=True)
-    for name in ("config.json", "metrics.csv"):
-        (run_dir / name).unlink(missing_ok=True)
+    for path in run_dir.iterdir():
+        if path.name not in found:
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
     if created and not any(run_dir.iterdir()):
         run_dir.rmdir()
+
+
+def _restore(stage: Stage, run_dir: Path):
+    """(state, count, skipped) of the newest checkpoint of run_dir that reads, or (None,
+    0, {}) when there is none; `skipped` maps the newer steps that did not read to why."""
+    from dcsl_jax import checkpoint as ckpt
+    folder = run_dir / "checkpoints"
+    if not folder.is_dir():
+        return None, 0, {}
+    target = stage.target() if stage.target else jax.eval_shape(stage.init)
+    mngr = ckpt.manager(folder, stage.keep_checkpoints, async_save=False)
+    try:
+        state, step, skipped = ckpt.restore_readable(mngr, target)
+    except ckpt.UnreadableCheckpoints as err:
+        raise RunDirError(f"{err}; nothing was changed") from None
+    finally:
+        mngr.close()
+    if state is None:
+        return None, 0, {}
+    if stage.target is None:
+        # a stage without a restore target builds its state uncommitted to a device;
+        # Orbax's restore is committed, and jit keys on that: one more compile per resume
+        state = jax.tree_util.tree_map(lambda x: jax.numpy.asarray(np.asarray(x)), state)
+    return state, stage.count(state), skipped
+
+
+def _set_aside(run_dir: Path, skipped: dict, unit: str, count: int) -> None:
+    """Move the checkpoints that did not read to `checkpoints_unreadable/` (kept for the
+    user, and out of the way of the run saving those steps again); one warning."""
+    folder, aside = run_dir / "checkpoints", run_dir / "checkpoints_unreadable"
+    aside.mkdir(exist_ok=True)
+    for step in skipped:
+        dest = aside / str(step)
+        while dest.exists():
+            dest = dest.with_name(dest.name + "_")
+        shutil.move(str(folder / str(step)), dest)
+    listed = "; ".join(f"{folder / str(s)} ({why})" for s, why in skipped.items())
+    warnings.warn(f"cannot read {listed}; resuming from {unit} {count} instead (moved to "
+                  f"{aside})", stacklevel=5)
 
 
 def _run(stage: Stage, run_dir: Optional[Path], resume: bool, progress: bool, on_chunk):
@@ -201,14 +286,17 @@ def _run(stage: Stage, run_dir: Optional[Path], resume: bool, progress: bool, on
 
     from dcsl_jax import checkpoint as ckpt   # here: importing Orbax costs ~2 s
 
+    state, start, skipped = (_restore(stage, run_dir) if resume and run_dir is not None
+                             else (None, 0, {}))
+    if start > stage.total:
+        raise RunDirError(f"{run_dir}: the run is at {stage.unit} {start}, past the "
+                          f"{stage.total} asked for; resume with --{stage.unit}s {start} or "
+                          "more (nothing was changed)")
+    if skipped:
+        _set_aside(run_dir, skipped, stage.unit, start)
     if run_dir is not None:
         write_atomic(run_dir / "config.json", stage.config_json)
     mngr = ckpt.manager(run_dir / "checkpoints", stage.keep_checkpoints) if run_dir else None
-    state, start = None, 0
-    if resume and mngr is not None and mngr.latest_step() is not None:
-        target = stage.target() if stage.target else jax.eval_shape(stage.init)
-        state, _ = ckpt.restore(mngr, target)
-        start = stage.count(state)
     if state is None:
         state = stage.init()
     key = stage.unit
@@ -250,4 +338,5 @@ def _run(stage: Stage, run_dir: Optional[Path], resume: bool, progress: bool, on
 
 
 __all__ = ["Stage", "RunDirError", "MetricsLog", "run", "chunk_plan", "prepare_run_dir",
-           "write_atomic", "write_csv", "seed_row", "seed_slice"]
+           "check_fresh", "RUNNER_FILES", "write_atomic", "write_csv", "seed_row",
+           "seed_slice"]

@@ -58,11 +58,10 @@ def test_a_run_that_fails_before_its_first_checkpoint_leaves_nothing_to_block_a_
     with pytest.raises(TypeError):
         run(_stage(fail_at=1), run_dir, progress=False)
     assert not run_dir.exists()
-    (tmp_path / "kept").mkdir()                       # a directory the user made stays
-    (tmp_path / "kept" / "notes.txt").write_text("mine")
+    (tmp_path / "kept").mkdir()                       # an empty folder the user made stays
     with pytest.raises(TypeError):
         run(_stage(fail_at=1), tmp_path / "kept", progress=False)
-    assert sorted(p.name for p in (tmp_path / "kept").iterdir()) == ["notes.txt"]
+    assert (tmp_path / "kept").is_dir() and not any((tmp_path / "kept").iterdir())
     state, _ = run(_stage(), run_dir, progress=False)  # the retry is not refused
     assert int(state["done"]) == 4
     # a failure after a checkpoint keeps the run for --resume
