@@ -14,6 +14,13 @@ from dcsl_jax.data.generate import ensure_dataset
 from dcsl_jax.data.loader import load_arrays
 
 
+def generator_settings(cfg) -> dict:
+    """What makes the preset's generated dataset: the generator, its episodes, seed and
+    simulator (the record a run keeps of generated data)."""
+    return {"name": cfg.generator, "episodes": cfg.generator_episodes, "seed": 0,
+            "backend": cfg.generator_backend}
+
+
 def resolve_dataset_path(path, cfg, data_dir=None, progress: bool = True) -> Path:
     """The user's file, or the preset generator's cached file (generated if missing)."""
     if path is not None:
@@ -21,8 +28,9 @@ def resolve_dataset_path(path, cfg, data_dir=None, progress: bool = True) -> Pat
     if cfg.generator is None:
         raise DatasetError(f"{cfg.env}: no offline generator for this preset; pass a "
                            "D4RL .hdf5 file or Minari dataset folder with --dataset")
-    return ensure_dataset(cfg.generator, data_dir, episodes=cfg.generator_episodes,
-                          seed=0, progress=progress, backend=cfg.generator_backend)
+    g = generator_settings(cfg)
+    return ensure_dataset(g["name"], data_dir, episodes=g["episodes"], seed=g["seed"],
+                          progress=progress, backend=g["backend"])
 
 
 def load_dataset(path=None, cfg=None, data_dir=None, progress: bool = True) -> Dataset:
@@ -46,4 +54,4 @@ def load_dataset(path=None, cfg=None, data_dir=None, progress: bool = True) -> D
     return from_arrays(arrays)
 
 
-__all__ = ["Dataset", "from_arrays", "load_dataset", "resolve_dataset_path"]
+__all__ = ["Dataset", "from_arrays", "load_dataset", "resolve_dataset_path", "generator_settings"]

@@ -18,20 +18,20 @@ import numpy as np
 
 from dcsl_jax import sharding
 from dcsl_jax.config import Config, step_config
-from dcsl_jax.data import load_dataset
+from dcsl_jax.data import generator_settings, load_dataset, resolve_dataset_path
 from dcsl_jax.data.dataset import Dataset
+from dcsl_jax.data.provenance import dataset_identity, dataset_record
 from dcsl_jax.data.normalize import model_view
 from dcsl_jax.extraction.artifacts import finish_one, format_summary, sweep_summary
 from dcsl_jax.extraction.dcsl.relabel import make_probe, relabel_stats
 from dcsl_jax.extraction.dcsl.relabel_log import RelabelLog
 from dcsl_jax.extraction.dcsl.train import (TrainState, init_train_state, lengths_summary,
                                             relabel_state, train_chunk)
-from dcsl_jax.runner import Stage, run, seed_row, seed_slice
+from dcsl_jax.runner import Stage, check_fresh, run, seed_row, seed_slice
 
-RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "skill_lengths.png",
-             "training_curves.png", "skill_lengths.npy", "summary.txt", "relabels.jsonl",
-             "skill_lengths_history.png", "lengths_along_trajectories.png")
-SWEEP_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.txt", "summary.json")
+RUN_FILES = ("skill_lengths.png", "training_curves.png", "skill_lengths.npy", "summary.txt",
+             "relabels.jsonl", "skill_lengths_history.png", "lengths_along_trajectories.png")
+SWEEP_FILES = ("summary.txt",)      # and seed_<s>/ per seed (make_stage)
 SHARED_COLUMNS = ("step", "steps_per_s", "wall_s")   # metrics.csv columns without a seed axis
 
 
@@ -40,20 +40,32 @@ def seed_config(cfg: Config, k: int) -> Config:
     return dataclasses.replace(cfg, seed=cfg.seed + k)
 
 
-def sweep_json(cfg: Config, seeds: int, devices) -> str:
-    """config.json of a sweep: the first seed's Config plus `seeds` and `devices`
-    (Config.from_json ignores both, so it reads back the first seed's Config)."""
-    return json.dumps({**json.loads(cfg.to_json()), "seeds": seeds, "devices": devices},
+def run_json(cfg: Config, data: dict, seeds: int = 1, devices=None) -> str:
+    """config.json of an extraction: its Config, the record of its dataset
+    (`data.provenance.dataset_record`) under "dataset", and for a sweep `seeds` and
+    `devices` (Config.from_json ignores these keys, so a sweep's file reads back as its
+    first seed's Config)."""
+    sweep = {"seeds": seeds, "devices": devices} if seeds > 1 else {}
+    return json.dumps({**json.loads(cfg.to_json()), **sweep, "dataset": data},
                       indent=2, sort_keys=True)
+
+
+def stage_files(cfg: Config, seeds: int) -> tuple[str, ...]:
+    """What an extraction writes into its run directory besides the runner's files."""
+    if seeds == 1:
+        return RUN_FILES
+    return SWEEP_FILES + tuple(f"seed_{cfg.seed + k}" for k in range(seeds))
 
 
 def read_run_config(text: str) -> dict:
     """A saved config.json as the current Config writes it, for the resume check: fields the
     file lacks take their defaults (every switch's default is the behaviour without it),
-    renamed ones are mapped (Config.from_json), a sweep's `seeds` / `devices` kept. So a
+    renamed ones are mapped (Config.from_json), a sweep's `seeds` / `devices` kept, and of
+    the dataset record what identifies the data (`dataset_identity`: not its path). So a
     run directory whose config.json lacks a switch resumes instead of being refused."""
     raw = json.loads(text)
-    return {**{k: raw[k] for k in ("seeds", "devices") if k in raw},
+    data = {"dataset": dataset_identity(raw["dataset"])} if "dataset" in raw else {}
+    return {**{k: raw[k] for k in ("seeds", "devices") if k in raw}, **data,
             **json.loads(Config.from_json(text).to_json())}
 
 
@@ -125,7 +137,8 @@ def relabel_records(state, before, dataset: Dataset, probe, logs: list, cfg: Con
 
 
 def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
-               programs: Optional[SweepPrograms] = None, run_dir=None) -> Stage:
+               programs: Optional[SweepPrograms] = None, run_dir=None,
+               data_record: Optional[dict] = None) -> Stage:
     """Skill extraction as a runner Stage: chunks of cfg.chunk_steps updates, a relabel
     after every chunk that ends on a multiple of cfg.relabel_every, its statistics
     (relabel.relabel_stats on a fixed probe of starts) in relabels.jsonl of every seed's
@@ -150,6 +163,8 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
 
     `programs`: `sweep_programs(cfg, dataset, seeds, devices)` built already (of these
     same arguments), so a caller that also runs them directly (bench/) compiles once.
+    `data_record`: the dataset's record for config.json (`dataset_record`; default: arrays in
+    memory), which a resume must match.
     """
     progs = programs or sweep_programs(cfg, dataset, seeds, devices)
     seeds, mesh, data = progs.seeds, progs.mesh, progs.data
@@ -200,13 +215,13 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
 
     sweep = seeds > 1
     return Stage(name=f"extract {cfg.env}" + (f" x{seeds} seeds" if sweep else ""),
-                 config_json=sweep_json(cfg, seeds, devices) if sweep else cfg.to_json(),
+                 config_json=run_json(cfg, data_record or dataset_record(dataset), seeds, devices),
                  total=cfg.steps, chunk=cfg.chunk_steps, init=progs.init, advance=advance,
                  count=count, finish=finish, checkpoint_every=cfg.checkpoint_every,
                  keep_checkpoints=cfg.keep_checkpoints, unit="step", target=progs.target,
                  may_change=("steps", "devices") if sweep else ("steps",),
-                 read_config=read_run_config,
-                 run_files=SWEEP_FILES if sweep else RUN_FILES,
+                 read_config=read_run_config, recorded=("dataset",),
+                 run_files=stage_files(cfg, seeds),
                  postfix=lambda row: {"loss": f"{row['loss_total']:.3f}",
                                       "H": f"{row['H_mean']:.1f}"})
 
@@ -219,10 +234,13 @@ def extract(cfg: Config, run_dir=None, *, seeds: int = 1, devices=None,
 
     The host side is the shared runner (dcsl_jax/runner.py). With `run_dir`, writes
     config.json, metrics.csv, Orbax checkpoints (async, keep last cfg.keep_checkpoints),
-    skill_lengths.png/.npy, training_curves.png, summary.txt/.json. `resume=True`
-    continues from the latest checkpoint in run_dir and ends bit-identical to an
-    uninterrupted run. `on_chunk(step, state)` is called after every chunk (tests use it
-    to interrupt a run).
+    skill_lengths.png/.npy, training_curves.png, summary.txt/.json; config.json records
+    the dataset (data/provenance.py: its file or generator, and a content fingerprint).
+    A fresh run needs an absent or empty run_dir. `resume=True` continues from the
+    newest readable checkpoint in run_dir, on the same data (a dataset of another
+    fingerprint is refused), and ends bit-identical to an uninterrupted run.
+    `on_chunk(step, state)` is called after every chunk (tests use it to interrupt a
+    run).
 
     `seeds` > 1: a sweep of seeds cfg.seed .. cfg.seed + seeds - 1 in one vmapped program
     (make_stage); the state has a leading seed axis; run_dir holds the sweep's
@@ -233,7 +251,15 @@ def extract(cfg: Config, run_dir=None, *, seeds: int = 1, devices=None,
     refused before the dataset is loaded.
     """
     sweep_mesh(seeds, devices)     # fail before loading (or generating) the dataset
+    if run_dir is not None and not resume:
+        check_fresh(Path(run_dir), stage_files(cfg, seeds))   # before the data is read
     if dataset is None:
-        dataset = load_dataset(dataset_path, cfg, data_dir=data_dir, progress=progress)
-    return run(make_stage(cfg, dataset, seeds, devices, run_dir=run_dir), run_dir,
+        file = resolve_dataset_path(dataset_path, cfg, data_dir, progress)
+        dataset = load_dataset(file, cfg, progress=progress)
+        record = dataset_record(dataset, file,
+                                None if dataset_path else generator_settings(cfg))
+    else:
+        record = dataset_record(dataset)
+    return run(make_stage(cfg, dataset, seeds, devices, run_dir=run_dir, data_record=record),
+               run_dir,
                resume=resume, progress=progress, on_chunk=on_chunk)
