@@ -5,7 +5,7 @@
 #                [SEEDS=n] (seeds SEED..SEED+n-1 in one vmapped program; RUN/seed_<s>/ each)
 #                [DEVICES=all|N] (split the SEEDS over that many local GPUs; SEEDS a multiple)
 #   make downstream [ENV=pointmaze-medium] [METHOD=..] [AGENT=sac|cem] [SEEDS=1] [EPISODES=..]
-#                [EXTRACT_RUN=dir]
+#                [EXTRACT_RUN=dir] [EXTRACT_STEP=N | ALLOW_PARTIAL=1] (an unfinished EXTRACT_RUN)
 #                [EXTRACT_STEPS=..] [RUN=dir] [NUM_ENVS=..] [BACKEND=mjx|mujoco] [RESUME=1]
 #                [SET="key=value ..."] (downstream settings, e.g. SET="updates_per_episode=4")
 #                [EXTRACT_SET="key=value ..."] (settings of that extraction, e.g. "hidden=64")
@@ -59,6 +59,7 @@ downstream: setup
 	  $(call opt,--seeds,$(SEEDS)) $(call opt,--devices,$(DEVICES)) \
 	  $(call opt,--episodes,$(EPISODES)) $(call opt,--run,$(RUN)) \
 	  $(call opt,--extract-run,$(EXTRACT_RUN)) $(call opt,--extract-steps,$(EXTRACT_STEPS)) \
+	  $(call opt,--extract-step,$(EXTRACT_STEP)) $(if $(ALLOW_PARTIAL),--allow-partial) \
 	  $(call opt,--num-envs,$(NUM_ENVS)) $(call opt,--backend,$(BACKEND)) \
 	  $(call opt,--dataset,$(DATASET)) $(call opt,--data-dir,$(DATA)) $(if $(RESUME),--resume) \
 	  $(foreach s,$(SET),--set $(s)) $(foreach s,$(EXTRACT_SET),--extract-set $(s))

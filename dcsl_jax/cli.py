@@ -2,7 +2,8 @@
 `make downstream` and `make data`.
 
 Errors a user can fix (bad dataset file, occupied run directory, unknown preset) are
-printed as one line `error: ...` with exit code 2; nothing is overwritten.
+printed as one line `error: ...` with exit code 2; nothing is overwritten. Warnings (a
+skipped unreadable checkpoint, dropped short episodes) are one line `warning: ...`.
 """
 from __future__ import annotations
 
@@ -109,6 +110,11 @@ def _parser() -> argparse.ArgumentParser:
     dn.add_argument("--extract-run", type=Path,
                     help="extraction run whose skills to use (default: run the extraction "
                          "first, into <run>/extract)")
+    dn.add_argument("--extract-step", type=int, metavar="N",
+                    help="use checkpoint N of --extract-run (an unfinished extraction is "
+                         "refused without this or --allow-partial)")
+    dn.add_argument("--allow-partial", action="store_true",
+                    help="use the newest checkpoint of an unfinished --extract-run")
     dn.add_argument("--extract-steps", type=int, help="steps of that extraction (preset: 100000)")
     dn.add_argument("--dataset", type=Path, help="dataset of that extraction")
     dn.add_argument("--data-dir", type=Path, help="cache for generated datasets")
@@ -202,6 +208,7 @@ def _downstream(args) -> int:
     extract_cfg = get_config(args.env, method=args.method, seed=args.seed, **extract_overrides)
     run_dir = args.run or Path("runs") / f"{_run_name(args.env, args.method)}-{dcfg.agent}"
     _, summary = downstream(dcfg, run_dir, extract_run=args.extract_run,
+                            extract_step=args.extract_step, allow_partial=args.allow_partial,
                             extract_cfg=extract_cfg, dataset_path=args.dataset,
                             data_dir=args.data_dir, resume=args.resume,
                             progress=not args.no_progress, env_workers=args.env_workers)
@@ -220,13 +227,20 @@ def _data(args) -> int:
     return 0
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"warning: {message}", file=file or sys.stderr)
+
+
 def main(argv=None) -> int:
+    import warnings
     args = _parser().parse_args(argv)
     from dcsl_jax.data.errors import DatasetError
     from dcsl_jax.runner import RunDirError
     try:
-        return {"extract": _extract, "data": _data,
-                "downstream": _downstream}[args.command](args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning   # a warning is one line, as an error
+            return {"extract": _extract, "data": _data,
+                    "downstream": _downstream}[args.command](args)
     except (DatasetError, RunDirError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -85,9 +85,12 @@ class DownstreamConfig:
             problems.append("collect must be 'sync' or 'stream'")
         if self.stream_steps <= 0:
             problems.append("stream_steps must be > 0")
-        if self.collect == "sync" and self.eval_every % self.num_envs:
+        if self.checkpoint_every is not None and self.checkpoint_every <= 0:
+            problems.append("checkpoint_every must be > 0 (or None: every evaluation)")
+        counts_ok = self.num_envs > 0 and self.eval_every > 0   # else reported above
+        if counts_ok and self.collect == "sync" and self.eval_every % self.num_envs:
             problems.append("eval_every must be a multiple of num_envs")
-        if (self.checkpoint_every or self.eval_every) % self.eval_every:
+        if counts_ok and (self.checkpoint_every or self.eval_every) % self.eval_every:
             problems.append("checkpoint_every must be a multiple of eval_every")
         try:
             check_devices(self.devices)

@@ -22,13 +22,16 @@ from dcsl_jax.agents.skill_env import END_REASONS
 from dcsl_jax.agents.population import SEP, group_rows, make_population, metrics_row
 from dcsl_jax.agents.train import dcfg_envs, make_member, make_train, references
 from dcsl_jax.config import get_config
+from dcsl_jax.extraction.provenance import (check_reusable, load_skills, record_identity,
+                                            skills_record)
 from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.extraction.stage import extract
 from dcsl_jax.plots import plot_learning_curves, plot_skill_durations
-from dcsl_jax.runner import RunDirError, Stage, run, write_atomic
+from dcsl_jax.runner import RunDirError, Stage, check_fresh, run, write_atomic
 
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.json", "learning_curves.png",
-             "skill_durations.png", "skill_durations.json")
+             "skill_durations.png", "skill_durations.json", "summary.txt")
+EXTRACT_DIR = "extract"      # where downstream runs its own extraction, in its run directory
 CURVE_KEYS = ("success", "timesteps", "return", "subtasks")
 
 
@@ -202,9 +205,10 @@ def format_summary(summary: dict) -> str:
 
 
 def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills=None,
-               extract_run=None, extract_cfg=None, dataset_path=None, data_dir=None,
-               resume: bool = False, progress: bool = True, on_chunk=None, env=None,
-               env_workers: int = 0):
+               extract_run=None, extract_step: Optional[int] = None,
+               allow_partial: bool = False, extract_cfg=None, dataset_path=None,
+               data_dir=None, resume: bool = False, progress: bool = True, on_chunk=None,
+               env=None, env_workers: int = 0):
     """Train dcfg.seeds seeds of the downstream agent; returns (state, summary).
 
     Tasks whose env has no MJX model (kitchen) and `dcfg.backend == "mujoco"` step their
@@ -212,26 +216,50 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills=None,
 
     Skills come from `skills` (a SkillSet; or {method: SkillSet} of one task, a population
     trained as one program whose summary holds each method's under "groups"), else the
-    extraction run `extract_run`, else an extraction
-    with `extract_cfg` (default: the task's preset) run first into `<run_dir>/extract`
-    (resumed if it is there and unfinished) on `dataset_path` (default: the preset's
-    generated dataset, cached in `data_dir`)."""
+    extraction run `extract_run` (its final checkpoint; an unfinished run only with
+    `extract_step` = one of its checkpoints, or `allow_partial`: its newest), else an
+    extraction with `extract_cfg` (default: the task's preset) run first into
+    `<run_dir>/extract` (resumed if it is there and unfinished; reused if finished with
+    the same settings) on `dataset_path` (default: the preset's generated dataset, cached
+    in `data_dir`). config.json records them under "extraction" (extraction/provenance.py;
+    a population: each method's record under its name), and a resume with other skills
+    is refused."""
     run_dir = Path(run_dir) if run_dir is not None else None
-    if run_dir is not None and not resume and any((run_dir / f).exists() for f in RUN_FILES):
-        raise RunDirError(f"{run_dir}: already holds a run; pass --resume to continue it "
-                          "or choose another --run directory (nothing was overwritten)")
+    if run_dir is not None and resume and not (run_dir / "config.json").exists():
+        raise RunDirError(f"{run_dir}: nothing to resume (no config.json)")
+    if run_dir is not None and not resume:   # before an extraction runs
+        check_fresh(run_dir, RUN_FILES, keep=(EXTRACT_DIR,))
     if dcfg.devices is not None:   # a device count that cannot work fails before extraction
         sharding.check_even(dcfg.seeds, sharding.seed_mesh(dcfg.devices))
     if skills is None:
-        skills = _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress,
-                         dict(dataset_path=dataset_path, data_dir=data_dir))
+        skills, record = _skills(dcfg, run_dir, extract_run, extract_step, allow_partial,
+                                 extract_cfg, progress,
+                                 dict(dataset_path=dataset_path, data_dir=data_dir))
+    elif isinstance(skills, dict):
+        record = {name: skills_record(one) for name, one in skills.items()}
+    else:
+        record = skills_record(skills)
     for one in (skills.values() if isinstance(skills, dict) else [skills]):
         check_skills(one, dcfg)
-    stage = make_stage(dcfg, skills, env, env_workers)
-    state, summary = run(stage, run_dir, resume=resume, progress=progress, on_chunk=on_chunk)
+    stage = with_skills_record(make_stage(dcfg, skills, env, env_workers), record)
+    state, summary = run(stage, run_dir, resume=resume, progress=progress, on_chunk=on_chunk,
+                         keep=(EXTRACT_DIR,))
     if run_dir:
         (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
     return state, summary
+
+
+def with_skills_record(stage: Stage, record: dict) -> Stage:
+    """The stage with the skills' record under "extraction" in its config.json, which a
+    resume compares (but for where the extraction run lies)."""
+    def read_config(text):
+        raw = json.loads(text)
+        if "extraction" in raw:
+            raw["extraction"] = record_identity(raw["extraction"])
+        return raw
+    config = {**json.loads(stage.config_json), "extraction": record}
+    return dataclasses.replace(stage, config_json=json.dumps(config, indent=2, sort_keys=True),
+                               read_config=read_config, recorded=("extraction",))
 
 
 def check_skills(skills: SkillSet, dcfg) -> None:
@@ -252,18 +280,27 @@ def check_skills(skills: SkillSet, dcfg) -> None:
                          f"task {task} ({show(want)}); extract skills on {task}'s data")
 
 
-def _skills(dcfg, run_dir, extract_run, extract_cfg, resume, progress, data) -> SkillSet:
+def _skills(dcfg, run_dir, extract_run, extract_step, allow_partial, extract_cfg, progress,
+            data):
+    """(skills, record) of the extraction run named, or of `<run_dir>/extract`."""
     if extract_run is not None:
-        return SkillSet.load(extract_run)
+        return load_skills(extract_run, extract_step, allow_partial)
+    if extract_step is not None or allow_partial:
+        raise ValueError("--extract-step and --allow-partial pick a checkpoint of the "
+                         "--extract-run named; without one the extraction runs to its end")
     cfg = extract_cfg or get_config(dcfg.task)
-    target = run_dir / "extract" if run_dir is not None else None
-    done = target is not None and (target / "summary.json").exists()
-    if done:
-        return SkillSet.load(target)
-    again = resume and target is not None and (target / "config.json").exists()
+    target = run_dir / EXTRACT_DIR if run_dir is not None else None
+    if target is not None and (target / "summary.json").exists():
+        check_reusable(target, cfg, data["dataset_path"])
+        return load_skills(target)
+    again = target is not None and (target / "config.json").exists()
     state, _ = extract(cfg, target, resume=again, progress=progress, **data)
-    return SkillSet.from_state(cfg, state)
+    skills = SkillSet.from_state(cfg, state)
+    if target is None:
+        return skills, skills_record(skills)
+    return skills, skills_record(skills, target, cfg.steps,
+                                 (target / "config.json").read_text())
 
 
-__all__ = ["make_stage", "downstream", "summarize", "format_summary",
+__all__ = ["make_stage", "downstream", "with_skills_record", "summarize", "format_summary",
            "check_skills", "beats_references", "BEATS_RULE"]

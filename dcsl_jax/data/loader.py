@@ -110,7 +110,8 @@ def episode_lengths(timeouts: np.ndarray) -> np.ndarray:
 
 def drop_short_episodes(path: Path, arrays: dict[str, np.ndarray],
                         min_episode_length: int) -> dict[str, np.ndarray]:
-    """Arrays without the episodes shorter than `min_episode_length`, with ONE warning.
+    """Arrays without the episodes shorter than `min_episode_length`, with ONE warning
+    (a DatasetError when that leaves none).
 
     An episode with fewer than δmin+1 steps cannot hold a single skill window of δmin
     states plus its target state, so none of its steps can ever be a valid start; it
@@ -121,6 +122,9 @@ def drop_short_episodes(path: Path, arrays: dict[str, np.ndarray],
     short = lengths < min_episode_length
     if not short.any():
         return arrays
+    if short.all():      # nothing left: the error alone says it (no warning before it)
+        raise DatasetError(path, f"empty dataset: every episode is shorter than "
+                                 f"{min_episode_length} steps")
     keep = np.repeat(~short, lengths)
     warnings.warn(f"{path}: dropped {int(short.sum())} of {len(lengths)} episodes shorter "
                   f"than {min_episode_length} steps ({int(lengths[short].sum())} of "
@@ -166,8 +170,4 @@ def load_arrays(path: str | os.PathLike, *, obs_dim: int | None = None,
     check_finite(path, arrays)
     warn_if_unsplit(path, arrays)
     arrays["timeouts"] = force_last_timeout(arrays["timeouts"])
-    arrays = drop_short_episodes(path, arrays, min_episode_length)
-    if arrays["observations"].shape[0] == 0:
-        raise DatasetError(path, f"empty dataset: every episode is shorter than "
-                                 f"{min_episode_length} steps")
-    return arrays
+    return drop_short_episodes(path, arrays, min_episode_length)

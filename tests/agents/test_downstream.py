@@ -184,6 +184,13 @@ def test_downstream_cli_end_to_end(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["seeds"] == 2 and len(summary["final"]["success"]["per_seed"]) == 2
     assert (run / "extract" / "summary.json").exists() and (run / "learning_curves.png").exists()
+    # provenance: the generated data's settings and fingerprint, the skills' run and step
+    data = json.loads((run / "extract" / "config.json").read_text())["dataset"]
+    assert data["source"] == "generated" and data["transitions"] == 6 * 500
+    assert data["generator"] == {"name": "pointmaze-medium", "episodes": 6, "seed": 0,
+                                 "backend": None}
+    skills = json.loads((run / "config.json").read_text())["extraction"]
+    assert skills["run"] == str((run / "extract").resolve()) and skills["step"] == 10
     again = _cli(*args, "--set", "seeds=2")
     assert again.returncode == 2 and "already holds a run" in again.stderr
     bad = _cli("downstream", "--run", str(tmp_path / "r2"), "--set", "nonsense=1")

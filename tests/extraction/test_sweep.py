@@ -157,6 +157,21 @@ def test_skillset_loads_one_seed_of_a_sweep(runs):
         np.testing.assert_array_equal(a, b)
 
 
+def test_downstream_takes_one_seed_of_a_finished_sweep(runs):
+    """extraction.provenance reads `<sweep>/seed_<s>` as seed s of the sweep's run: the
+    sweep's checkpoints, its finished state and its config; the sweep root alone is
+    refused (which seed?)."""
+    from dcsl_jax.data.provenance import fingerprint
+    from dcsl_jax.extraction.provenance import load_skills
+    run = runs["tmp"] / "sweep"
+    skills, record = load_skills(run / "seed_1")
+    assert (record["seed"], record["step"], skills.cfg.seed) == (1, 20, 1)
+    assert record["params_fingerprint"] == fingerprint(SkillSet.load(run, seed=1).params)
+    assert record["config_fingerprint"] == load_skills(run / "seed_0")[1]["config_fingerprint"]
+    with pytest.raises(ValueError, match="sweep of 2 seeds: name one seed's folder"):
+        load_skills(run)
+
+
 def test_length_summary_is_cached_between_relabels_and_still_exact(runs, dataset):
     """The single-seed stage sorts the lengths only after a relabel (and at the start);
     every row's H columns still equal the summary of that chunk's lengths."""
