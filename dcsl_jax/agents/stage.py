@@ -296,10 +296,7 @@ def _skills(dcfg, run_dir, extract_run, extract_step, allow_partial, extract_cfg
     again = target is not None and (target / "config.json").exists()
     state, _ = extract(cfg, target, resume=again, progress=progress, **data)
     skills = SkillSet.from_state(cfg, state)
-    if target is None:
-        return skills, skills_record(skills)
-    return skills, skills_record(skills, target, cfg.steps,
-                                 (target / "config.json").read_text())
+    return skills, skills_record(skills, target, cfg.steps if target else None)
 
 
 __all__ = ["make_stage", "downstream", "with_skills_record", "summarize", "format_summary",

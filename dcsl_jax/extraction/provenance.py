@@ -5,8 +5,8 @@ asks for and its summary.json is written. `load_skills` takes the final checkpoi
 finished run; an unfinished run's only when asked: `step=N` (that checkpoint) or
 `allow_partial` (the newest). `skills_record` is what downstream writes under
 "extraction" in its config.json: the run, the step, the method, the seed, a fingerprint
-of the extraction's config (its dataset record included) and one of the skills'
-parameters. A resume compares `record_identity` (all of it but where the run lies).
+of the skills' Config and one of the networks downstream reads (the same for the run and
+for its skills exported by SkillSet.save). A resume compares `record_identity` (all of it but where the run lies).
 """
 from __future__ import annotations
 
@@ -17,7 +17,6 @@ from typing import NamedTuple, Optional
 from dcsl_jax.config import Config
 from dcsl_jax.data.provenance import fingerprint, json_fingerprint
 from dcsl_jax.extraction.skillset import SkillSet
-from dcsl_jax.extraction.stage import read_run_config
 from dcsl_jax.runner import RunDirError
 
 
@@ -76,19 +75,24 @@ def load_skills(run, step: Optional[int] = None, allow_partial: bool = False):
             failure = ckpt.read_failure(err)
     if failure:
         raise ValueError(f"{ex.root / 'checkpoints' / str(step)} cannot be read ({failure})")
-    return skills, skills_record(skills, run, step, (ex.root / "config.json").read_text())
+    return skills, skills_record(skills, run, step)
 
 
-def skills_record(skills: SkillSet, run=None, step: Optional[int] = None,
-                  config_text: Optional[str] = None) -> dict:
-    """The record of `skills`: taken from the extraction run `run` at `step` (whose
-    root config.json reads `config_text`), or handed over in memory (run None)."""
-    config = read_run_config(config_text or skills.cfg.to_json())
-    config.pop("devices", None)               # a sweep may resume on other devices
+def skills_record(skills: SkillSet, run=None, step: Optional[int] = None) -> dict:
+    """The record of `skills`: taken from the extraction run `run` at `step`, or handed
+    over in memory (run None). The config fingerprint is of the skills' Config (a sweep
+    member's own seed; the dataset is in the run's own config.json)."""
     return {"run": str(Path(run).resolve()) if run is not None else None, "step": step,
             "method": skills.cfg.method, "seed": skills.cfg.seed, "decoder": skills.decoder,
-            "config_fingerprint": json_fingerprint(config),
-            "params_fingerprint": fingerprint(skills.params)}
+            "config_fingerprint": json_fingerprint(json.loads(skills.cfg.to_json())),
+            "params_fingerprint": skills_fingerprint(skills)}
+
+
+def skills_fingerprint(skills: SkillSet) -> str:
+    """A fingerprint of what downstream reads of the skills: the networks it runs
+    (SkillSet.downstream_view, as SkillSet.save exports them) and the normalisation."""
+    return fingerprint({"params": skills.downstream_view().params,
+                        "obs_shift": skills.obs_shift, "obs_scale": skills.obs_scale})
 
 
 def record_identity(record: Optional[dict]) -> Optional[dict]:
@@ -119,4 +123,4 @@ def check_reusable(run, cfg: Config, dataset_path=None) -> None:
 
 
 __all__ = ["Extraction", "read_extraction", "load_skills", "skills_record",
-           "record_identity", "check_reusable"]
+           "skills_fingerprint", "record_identity", "check_reusable"]

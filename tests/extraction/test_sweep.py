@@ -161,13 +161,12 @@ def test_downstream_takes_one_seed_of_a_finished_sweep(runs):
     """extraction.provenance reads `<sweep>/seed_<s>` as seed s of the sweep's run: the
     sweep's checkpoints, its finished state and its config; the sweep root alone is
     refused (which seed?)."""
-    from dcsl_jax.data.provenance import fingerprint
-    from dcsl_jax.extraction.provenance import load_skills
+    from dcsl_jax.extraction.provenance import load_skills, skills_fingerprint
     run = runs["tmp"] / "sweep"
     skills, record = load_skills(run / "seed_1")
     assert (record["seed"], record["step"], skills.cfg.seed) == (1, 20, 1)
-    assert record["params_fingerprint"] == fingerprint(SkillSet.load(run, seed=1).params)
-    assert record["config_fingerprint"] == load_skills(run / "seed_0")[1]["config_fingerprint"]
+    assert record["params_fingerprint"] == skills_fingerprint(SkillSet.load(run, seed=1))
+    assert record["method"] == "dcsl" and load_skills(run / "seed_0")[1]["seed"] == 0
     with pytest.raises(ValueError, match="sweep of 2 seeds: name one seed's folder"):
         load_skills(run)
 

@@ -11,8 +11,7 @@ import pytest
 
 from dcsl_jax.agents.config import DownstreamConfig
 from dcsl_jax.agents.stage import downstream
-from dcsl_jax.data.provenance import fingerprint
-from dcsl_jax.extraction.provenance import load_skills
+from dcsl_jax.extraction.provenance import load_skills, skills_fingerprint
 from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.extraction.stage import extract
 from dcsl_jax.runner import RunDirError
@@ -61,7 +60,11 @@ def test_an_unfinished_extraction_is_refused_unless_a_checkpoint_is_asked_for(
     with pytest.raises(ValueError, match=r"no checkpoint at step 15 \(saved: 10\)"):
         load_skills(partial, step=15)
     skills, record = load_skills(extractions / "done")
-    assert record["step"] == 20 and record["params_fingerprint"] == fingerprint(skills.params)
+    assert record["step"] == 20 and record["params_fingerprint"] == skills_fingerprint(skills)
+    # the skills exported alone (SkillSet.save: only the networks downstream reads) are
+    # the same skills to a resume
+    exported = skills.save(tmp_path / "exported", step=20, summary={})
+    assert load_skills(exported)[1]["params_fingerprint"] == record["params_fingerprint"]
 
 
 def test_a_damaged_extraction_checkpoint_is_one_clear_error(extractions, tmp_path):
@@ -96,7 +99,7 @@ def test_config_json_records_the_skills_and_a_resume_with_others_is_refused(extr
     skills = SkillSet.load(done)
     assert record == {"run": str(done.resolve()), "step": 20, "method": "dcsl", "seed": 0,
                       "decoder": "mean", "config_fingerprint": record["config_fingerprint"],
-                      "params_fingerprint": fingerprint(skills.params)}
+                      "params_fingerprint": skills_fingerprint(skills)}
     before = snapshot(run)
     with pytest.raises(RunDirError, match="differs in extraction"):
         downstream(_dcfg(), run, extract_run=other, progress=False, resume=True)
