@@ -49,6 +49,10 @@ class DownstreamConfig:
     eval_seed: int = 2025                 # fixes the evaluation episodes (all seeds/refs)
     max_skill_steps: Optional[int] = None  # None: the skills' own caps (delta_max 30; H
                                            # for fixed-length skills); an int: every skill's
+    # None: the skills' own target threshold (the task's, appendix C.1: pick-place 0.02 on
+    # hand xyz + gripper); a float: every target-ended skill's (agents/train.py
+    # executed_skills; fixed-length skills have no target)
+    termination_threshold: Optional[float] = None
     episode_length: Optional[int] = None  # None: the task's time limit
     buffer_capacity: int = 1_000_000      # skill transitions (cem: // episode_skills episodes)
     backend: str = "mjx"
@@ -76,6 +80,8 @@ class DownstreamConfig:
         for name in ("episodes", "num_envs", "eval_every", "buffer_capacity", "seeds"):
             if getattr(self, name) <= 0:
                 problems.append(f"{name} must be > 0")
+        if self.termination_threshold is not None and self.termination_threshold <= 0:
+            problems.append("termination_threshold must be > 0 (or None)")
         if self.updates_per_episode < 0:
             problems.append("updates_per_episode must be >= 0")
         if self.collect not in ("sync", "stream"):

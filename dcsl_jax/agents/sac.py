@@ -39,6 +39,9 @@ class SACConfig:
     alpha_lr: float = 3e-4         # ac_agent.py: the alpha optimiser uses policy_lr
     alpha_loss: str = "spirl"      # "spirl": alpha*(target-KL) (prior_sac_agent.py) | "log_alpha"
     alpha_min: float | None = None     # prior_sac_agent.py alpha_min (None = no floor)
+    alpha_max: float | None = None     # ours: a ceiling on alpha (None = none; alpha_value)
+    fixed_alpha: float | None = None   # ours: alpha held at this value, never tuned (None:
+                                       # tuned toward target_kl); SkiMo's fixed_alpha
     kl_reduction: str = "mean"     # "mean" over skill dims | "sum" = the references' full KL
                                    # (prior_policies.py at 21a8813; see prior_divergence)
     max_divergence: float = 100.0  # prior_policies.py max_divergence_range
@@ -52,7 +55,8 @@ class SACConfig:
     adam_b1: float = 0.9           # agent.py adam_beta, betas=(adam_beta, 0.999)
     adam_b2: float = 0.999
     grad_clip: float | None = None     # agent.py gradient_clip (None = off)
-    reward_scale: float = 1.0      # ac_agent.py reward_scale
+    reward_scale: float = 1.0      # ac_agent.py reward_scale: r in the critic's target is
+                                   # reward_scale * r (critic_target)
     clip_q_target: bool = False    # base_conf.py clip_q_target; True clips y to +-1/(1-gamma)
 
     def __post_init__(self):
@@ -62,6 +66,12 @@ class SACConfig:
             raise ValueError("alpha_loss must be 'spirl' or 'log_alpha'")
         if self.kl_reduction not in ("mean", "sum"):
             raise ValueError("kl_reduction must be 'mean' or 'sum'")
+        for name in ("alpha_min", "alpha_max", "fixed_alpha"):
+            if getattr(self, name) is not None and getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0 (or None)")
+        if (self.alpha_min is not None and self.alpha_max is not None
+                and self.alpha_min > self.alpha_max):
+            raise ValueError("alpha_min must be <= alpha_max")
 
 
 class QNetwork(nn.Module):
@@ -149,7 +159,8 @@ def init_sac(rng, scfg: SACConfig, prior_head_params, obs_dim: int, skill_dim: i
     obs = jnp.zeros((1, obs_dim + goal_dim))
     q_params = jax.vmap(lambda k: _q_net(scfg).init(k, obs, z)["params"])(
         jax.random.split(k_q, 2))
-    log_alpha = jnp.log(jnp.asarray(scfg.init_alpha, jnp.float32))
+    log_alpha = jnp.log(jnp.asarray(scfg.init_alpha if scfg.fixed_alpha is None
+                                    else scfg.fixed_alpha, jnp.float32))
     return SACState(
         policy_params=policy_params, q_params=q_params,
         target_q_params=jax.tree.map(jnp.copy, q_params), log_alpha=log_alpha,
@@ -208,6 +219,19 @@ def prior_divergence(scfg: SACConfig, mean, log_std, p_mean, p_log_std):
 
 
 def alpha_value(scfg: SACConfig, log_alpha):
+    """The temperature the losses use: exp(log_alpha), floored at `alpha_min` (SPiRL's
+    clamp); `fixed_alpha` where set.
+
+    The two switches against a runaway temperature are ours, not the references':
+    SPiRL's controller raises alpha at Adam's rate for as long as KL(pi || p) stays
+    above its target, and where alpha * KL comes to dominate the critic (Q ~ -alpha),
+    raising alpha no longer pulls pi back (docs/results.md, "Why SPiRL-SAC collapses").
+    `alpha_max` bounds it: log_alpha itself is clipped at log(alpha_max) after each
+    temperature step (`update`), so the bound holds no wind-up and alpha comes back down
+    at the first step the KL is under its target. `fixed_alpha` takes the controller out
+    (as SkiMo's `fixed_alpha`, skill_model.py)."""
+    if scfg.fixed_alpha is not None:
+        return jnp.asarray(scfg.fixed_alpha, jnp.float32)
     alpha = jnp.exp(log_alpha)
     return alpha if scfg.alpha_min is None else jnp.maximum(alpha, scfg.alpha_min)
 
@@ -244,6 +268,7 @@ def update(scfg: SACConfig, state: SACState, batch: SkillTransition, prior_fn, r
     """One SPiRL update -> (new state, scalar metrics).
 
         L_alpha = alpha * (target_kl - sg(KL))  (SPiRL's form; "log_alpha": log_alpha * (...))
+                  (no step with `fixed_alpha`; log_alpha clipped at log(alpha_max))
         L_Q     = sum_i 0.5 * mean((Q_i(s, z) - y)^2)            (critic_target's y)
         L_pi    = mean(alpha * KL(pi(.|s) || p(.|s)) - min_i Q_i(s, z~pi))  (z reparameterised)
 
@@ -267,9 +292,12 @@ def update(scfg: SACConfig, state: SACState, batch: SkillTransition, prior_fn, r
         return scale * gap
 
     alpha_loss, alpha_grad = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
-    alpha_step, alpha_opt = _adam(scfg, scfg.alpha_lr).update(alpha_grad, state.alpha_opt)
-    state = state.replace(log_alpha=optax.apply_updates(state.log_alpha, alpha_step),
-                          alpha_opt=alpha_opt)
+    if scfg.fixed_alpha is None:
+        alpha_step, alpha_opt = _adam(scfg, scfg.alpha_lr).update(alpha_grad, state.alpha_opt)
+        log_alpha = optax.apply_updates(state.log_alpha, alpha_step)
+        if scfg.alpha_max is not None:
+            log_alpha = jnp.minimum(log_alpha, jnp.log(jnp.float32(scfg.alpha_max)))
+        state = state.replace(log_alpha=log_alpha, alpha_opt=alpha_opt)
     alpha = alpha_value(scfg, state.log_alpha)
 
     # --- critics and actor, both from the pre-update parameters ----------------------

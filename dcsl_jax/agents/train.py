@@ -57,6 +57,19 @@ def random_policy(skills: SkillSet) -> Policy:
         rng, (obs.shape[0], skills.skill_dim), minval=-1.0, maxval=1.0))
 
 
+def executed_skills(dcfg: DownstreamConfig, skills: SkillSet) -> SkillSet:
+    """The skills as `dcfg` executes them: with `dcfg.termination_threshold` set, every
+    member's target threshold replaced by it (the cap's override, `max_skill_steps`, is
+    applied by skill_env.skill_cap); else `skills` unchanged. Applied where make_train and
+    make_evaluate take the skills, so training, evaluation and both references run the
+    same rule. Idempotent."""
+    if dcfg.termination_threshold is None:
+        return skills
+    rule = skills.rule
+    threshold = jnp.full_like(rule.threshold, dcfg.termination_threshold)
+    return skills.replace(execution=rule.replace(threshold=threshold))
+
+
 def dcfg_envs(dcfg: DownstreamConfig, env=None, workers: int = 0) -> EnvBatch:
     """The env batch of dcfg's task, backend and episode length (`env`: another
     unbatched task env; `workers`: processes stepping plain-MuJoCo envs)."""
@@ -67,6 +80,7 @@ def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch, make
     """evaluate(params, policy_state=()) -> {success, timesteps, return, skills[,
     subtasks]} means over the fixed evaluation episodes of the Policy
     `make_policy(params)` (resets and its sampling keys from dcfg.eval_seed)."""
+    skills = executed_skills(dcfg, skills)
     rollout = make_rollout(envs, skills, make_policy, dcfg.steps_per_episode,
                            dcfg.max_skill_steps, dcfg.goal_dims)
     keys_reset, key_run = jax.random.split(jax.random.PRNGKey(dcfg.eval_seed))
@@ -180,6 +194,7 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
     (the two half-steps of skill execution, `learn`), with the same results.
     """
     envs = envs if envs is not None else dcfg_envs(dcfg)
+    skills = executed_skills(dcfg, skills)
     agent = AGENTS[dcfg.agent](dcfg, skills)
     hist_steps = dcfg.max_skill_steps or skills.max_skill_steps
     steps = dcfg.steps_per_episode
@@ -254,5 +269,6 @@ def make_member(dcfg: DownstreamConfig, envs: EnvBatch):
 
 
 __all__ = ["DownstreamState", "make_learn", "make_train", "make_member", "make_evaluate",
+           "executed_skills",
            "references", "reference_stats", "REFERENCES", "prior_policy", "random_policy",
            "dcfg_envs"]

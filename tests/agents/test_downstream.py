@@ -11,7 +11,7 @@ import pytest
 from dcsl_jax.agents.config import DownstreamConfig
 from dcsl_jax.agents.env_batch import make_task_env
 from dcsl_jax.agents.stage import downstream
-from dcsl_jax.agents.train import dcfg_envs, make_train, references
+from dcsl_jax.agents.train import dcfg_envs, executed_skills, make_train, references
 from dcsl_jax.config import get_config
 from dcsl_jax.extraction.stage import extract
 from dcsl_jax.extraction.dcsl.model import init_params
@@ -124,6 +124,31 @@ def test_evaluation_episodes_are_fixed_and_shared_by_the_references(random_skill
     b = references(dataclasses.replace(dcfg, seed=7, seeds=2), random_skills, envs)
     assert a == b                     # neither the training seed nor the sweep changes them
     assert set(a) == {"prior", "random"} and set(a["prior"]) >= {"success", "timesteps", "return"}
+
+
+def test_termination_threshold_override_reaches_training_evaluation_and_references(
+        random_skills):
+    """None keeps the skills' own threshold; a threshold no step can miss ends every skill
+    at its first step (or the episode's end), in the references, the evaluation and the
+    training rollouts."""
+    dcfg = _tiny()
+    assert executed_skills(dcfg, random_skills) is random_skills
+    wide = _tiny(termination_threshold=1e6)
+    assert float(executed_skills(wide, random_skills).rule.threshold) == 1e6
+    assert float(random_skills.rule.threshold) == pytest.approx(random_skills.cfg.termination_threshold)
+    envs = dcfg_envs(dcfg)
+    own, every = references(dcfg, random_skills, envs), references(wide, random_skills, envs)
+    for name in ("prior", "random"):
+        # every skill ends at its target, but for each episode's last (its end comes first)
+        assert every[name]["ended_target"] + every[name]["ended_episode_end"] == pytest.approx(1.0)
+        assert every[name]["ended_cap"] == 0.0 and every[name]["skill_duration"] == 1.0
+        assert own[name]["ended_target"] < 0.5
+    _, _, train = make_train(wide, random_skills)
+    _, metrics = jax.jit(train)(jax.random.PRNGKey(0))
+    np.testing.assert_allclose(metrics["eval_skill_duration"], 1.0)
+    np.testing.assert_allclose(metrics["train_skill_duration"], 1.0)
+    with pytest.raises(ValueError, match="termination_threshold"):
+        _tiny(termination_threshold=0.0)
 
 
 # ------------------------------------------------------------------ learning (CPU, ~2 min)

@@ -150,6 +150,70 @@ def test_alpha_first_adam_step(form):
     assert float(new.log_alpha) == pytest.approx(math.log(2.0) + 1e-2, rel=1e-5)
 
 
+def _far_policy(state, scfg):
+    """pi's mean moved 2 away from the prior's in every skill dim: KL(pi || p) > 1."""
+    far = jax.tree.map(lambda x: x, state.policy_params)
+    last = far["mlp"][f"dense_{scfg.policy_layers - 1}"]
+    last["bias"] = last["bias"].at[:Z].add(2.0)
+    return state.replace(policy_params=far)
+
+
+def test_alpha_max_bounds_alpha_without_wind_up():
+    scfg = dataclasses.replace(SCFG, alpha_max=2.0)        # alpha_lr 1e-2, target_kl 0.5
+    batch = random_batch()
+    state = sac.init_sac(jax.random.PRNGKey(0), scfg, PRIOR, D, Z)
+    # KL above the target at the bound: the controller pushes up, the bound holds exactly
+    at_bound = _far_policy(state, scfg).replace(log_alpha=jnp.log(jnp.float32(2.0)))
+    new, info = update(scfg, at_bound, batch, PRIOR_FN, jax.random.PRNGKey(1))
+    assert float(info["prior_divergence"]) > 1.0
+    assert float(new.log_alpha) == pytest.approx(math.log(2.0), rel=1e-6)
+    assert float(info["alpha"]) == pytest.approx(2.0, rel=1e-6)
+    for _ in range(5):                                      # pushed up again and again
+        new, info = update(scfg, new.replace(policy_params=at_bound.policy_params), batch,
+                           PRIOR_FN, jax.random.PRNGKey(1))
+    assert float(new.log_alpha) == pytest.approx(math.log(2.0), rel=1e-6)
+    # KL under the target (pi == p): alpha leaves the bound at the first step, by lr
+    back = state.replace(log_alpha=jnp.log(jnp.float32(2.0)))
+    new, _ = update(scfg, back, batch, PRIOR_FN, jax.random.PRNGKey(1))
+    assert float(new.log_alpha) == pytest.approx(math.log(2.0) - 1e-2, rel=1e-5)
+    # the default has no bound: the same push takes alpha above 2
+    new, _ = update(SCFG, at_bound, batch, PRIOR_FN, jax.random.PRNGKey(1))
+    assert float(new.log_alpha) == pytest.approx(math.log(2.0) + 1e-2, rel=1e-5)
+
+
+def test_fixed_alpha_is_never_tuned_and_enters_both_losses():
+    scfg = dataclasses.replace(SCFG, fixed_alpha=0.3)
+    batch = random_batch()
+    state = _far_policy(sac.init_sac(jax.random.PRNGKey(0), scfg, PRIOR, D, Z), scfg)
+    assert float(sac.alpha_value(scfg, state.log_alpha)) == pytest.approx(0.3, rel=1e-6)
+    new = state
+    for k in range(3):
+        new, info = update(scfg, new, batch, PRIOR_FN, jax.random.PRNGKey(k))
+        assert float(info["alpha"]) == pytest.approx(0.3, rel=1e-6)
+    assert float(new.log_alpha) == float(state.log_alpha)
+    # the critic's target uses 0.3 whatever the state's log_alpha says
+    moved = state.replace(log_alpha=jnp.float32(5.0))
+    y_fixed = sac.critic_target(scfg, moved, batch, PRIOR_FN, jax.random.PRNGKey(3))
+    tuned = dataclasses.replace(SCFG)                       # exp(log_alpha) = 0.3 by hand
+    y_hand = sac.critic_target(tuned, state.replace(log_alpha=jnp.log(jnp.float32(0.3))),
+                               batch, PRIOR_FN, jax.random.PRNGKey(3))
+    np.testing.assert_allclose(y_fixed, y_hand, rtol=1e-6)
+    with pytest.raises(ValueError):
+        sac.SACConfig(fixed_alpha=0.0)
+    with pytest.raises(ValueError):
+        sac.SACConfig(alpha_min=2.0, alpha_max=1.0)
+
+
+def test_reward_scale_scales_the_reward_in_the_critic_target():
+    batch = random_batch()
+    state = sac.init_sac(jax.random.PRNGKey(0), SCFG, PRIOR, D, Z)
+    key = jax.random.PRNGKey(3)
+    y1 = sac.critic_target(SCFG, state, batch, PRIOR_FN, key)
+    y01 = sac.critic_target(dataclasses.replace(SCFG, reward_scale=0.1), state, batch,
+                            PRIOR_FN, key)
+    np.testing.assert_allclose(y1 - y01, 0.9 * np.asarray(batch.reward), rtol=1e-5, atol=1e-6)
+
+
 def test_polyak_target_update_exact():
     state = sac.init_sac(jax.random.PRNGKey(0), SCFG, PRIOR, D, Z)
     old_target = jax.tree.map(lambda x: x + 0.25, state.target_q_params)
