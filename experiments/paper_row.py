@@ -16,7 +16,8 @@ each population one run directory checkpointed at every evaluation, so with --re
 row killed at any point goes on where it stopped; without it the row's folders under
 --work are made anew. --deadline-s cuts a population that many seconds after its own
 start (the extractions do not count), leaving its checkpoint for --resume; the row then
-exits with status 3.
+exits with status 3. --extract-jobs N (default: every method at once with --gpu) runs the
+extractions in N processes side by side, each writing its skills archive when it ends.
 
 Writes into --out, per method (name = `<task>-<method>-<agent>`): `<name>.json` (configs,
 summary with per-seed values and the references, curves, the extraction's lengths, phase
@@ -31,6 +32,7 @@ import argparse
 import csv
 import datetime
 import json
+import os
 import shutil
 import sys
 import tarfile
@@ -108,6 +110,11 @@ def parser(doc: str = __doc__) -> argparse.ArgumentParser:
                    help="plain-MuJoCo envs (kitchen): step them in this many processes")
     p.add_argument("--deadline-s", type=float, default=None,
                    help="stop a downstream population this many seconds after its start")
+    p.add_argument("--extract-jobs", type=int, default=None,
+                   help="extract this many methods at once, each in a process of its own "
+                        "(default: all of them with --gpu, else 1)")
+    p.add_argument("--extract-only", action="store_true",
+                   help="stop after the extractions (and their skills archives)")
     p.add_argument("--usage-episodes", type=int, default=None,
                    help="episodes of seed 0's policy with skills held 10 steps for Fig. 6 "
                         "(skill_usage.py; default 8 on pick-place tasks, else 0)")
@@ -125,6 +132,39 @@ def extract_method(cfg, run_dir: Path, dataset, resume: bool):
     again = resume and (run_dir / "config.json").exists()
     state, summary = extract(cfg, run_dir, dataset=dataset, resume=again, progress=False)
     return SkillSet.from_state(cfg, state), summary, time.perf_counter() - t0
+
+
+def extract_apart(args, methods: list, work: Path, jobs: int) -> list:
+    """The unfinished extractions of `methods`, `jobs` at once, each by this script in a
+    process of its own (--methods <m> --extract-only --resume, so none clears the others'
+    folders); returns {method: its process's seconds} of those it ran. One extraction's small programs leave a
+    GPU idle between kernels, and processes sharing a GPU fill those gaps (three cells at
+    once ran at 1.5x the cells per hour, docs/benchmarks.md). The results are those of
+    the serial path (the same run folders and programs); the row then loads them."""
+    import subprocess
+    todo = [m for m in methods if not (work / "extract" / m / "summary.json").exists()]
+    base = [sys.executable, str(Path(__file__).resolve()), "--task", args.task,
+            "--agent", args.agent, "--out", str(args.out), "--work", str(args.work),
+            "--extract-steps", str(args.extract_steps), "--extract-only", "--resume",
+            "--extract-jobs", "1",
+            *[a for k, v in args.extract_set for a in ("--extract-set", f"{k}={v!r}")],
+            *(["--generator-backend", args.generator_backend] if args.generator_backend
+              else [])]
+    running, seconds, failed = {}, {}, []
+    for m in todo + [None]:
+        while running and (m is None or len(running) >= jobs):
+            for name, (proc, t0) in list(running.items()):
+                if proc.poll() is not None:
+                    running.pop(name)
+                    seconds[name] = time.perf_counter() - t0
+                    if proc.returncode:
+                        failed.append(f"{name} (exit {proc.returncode})")
+            time.sleep(0.5)
+        if m is not None:
+            running[m] = (subprocess.Popen([*base, "--methods", m]), time.perf_counter())
+    if failed:
+        raise SystemExit(f"error: extraction failed: {', '.join(failed)}")
+    return seconds
 
 
 def populations(task: str, methods: list, settings: dict) -> list:
@@ -177,6 +217,10 @@ def main(argv=None) -> int:
     import skill_usage
 
     args = parser().parse_args(argv)
+    if args.gpu or (args.extract_jobs or 1) > 1:
+        # processes side by side on one GPU: none may take 75 % of its memory up front
+        # (set before this process's first device call; its children inherit it)
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     t_start = time.perf_counter()
     methods = [m for m in (args.methods or ",".join(ROW_METHODS[args.agent])).split(",")
                if m]
@@ -199,12 +243,21 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     dataset = load_dataset(None, cfgs[methods[0]], data_dir=args.work / "data", progress=False)
     data_s = time.perf_counter() - t0
+    jobs = args.extract_jobs or (len(methods) if args.gpu else 1)
+    t0 = time.perf_counter()
+    apart = extract_apart(args, methods, work, jobs) if jobs > 1 else {}
     skills, extracted, extract_s = {}, {}, {}
     for m in methods:
         skills[m], extracted[m], extract_s[m] = extract_method(
             cfgs[m], work / "extract" / m, dataset, args.resume)
-        export_skills(skills[m], extracted[m], args.out, f"{args.task}-{m}", work)
+        if m in apart:          # its process wrote the archive
+            extract_s[m] = apart[m]
+        else:
+            export_skills(skills[m], extracted[m], args.out, f"{args.task}-{m}", work)
+    extractions_s = time.perf_counter() - t0
     del dataset
+    if args.extract_only:
+        return 0
 
     cut = False
     for dcfg, members in groups:
@@ -243,6 +296,7 @@ def main(argv=None) -> int:
                 "date": datetime.date.today().isoformat(), "jax": jax.__version__,
                 "row": {"methods": members, "downstream_run": str(run)},
                 "timings": {"data_s": data_s, "extract_s": extract_s[m],
+                            "extractions_s": extractions_s, "extract_jobs": jobs,
                             "downstream_s": downstream_s,
                             "total_s": time.perf_counter() - t_start},
                 "extract_config": json.loads(cfgs[m].to_json()),

@@ -150,3 +150,23 @@ def test_a_cut_then_killed_row_resumes_to_the_same_end(row, tmp_path):
     a, b = _final_state(_population(work)), _final_state(_population(cut))
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_extractions_in_processes_of_their_own_are_the_rows(row, tmp_path):
+    """--extract-jobs 2 --extract-only: both methods extracted at once, each by a process
+    of its own, end in the same checkpoints as the row's serial extractions, and each
+    process writes its method's skills archive."""
+    work, _ = row
+    apart, out = tmp_path / "work", tmp_path / "out"
+    shutil.copytree(work / "data", apart / "data")
+    argv = [ROOT / "experiments" / "paper_row.py", *_argv(apart, out), "--resume",
+            "--extract-jobs", 2, "--extract-only"]
+    assert _python(*argv).wait() == 0
+    assert not (apart / f"{TASK}-sac" / "downstream").exists()
+    for m in METHODS:
+        assert (out / f"{TASK}-{m}-skills.tgz").stat().st_size > 1_000
+        a = ckpt.load_tree(work / f"{TASK}-sac" / "extract" / m / "checkpoints")
+        b = ckpt.load_tree(apart / f"{TASK}-sac" / "extract" / m / "checkpoints")
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
