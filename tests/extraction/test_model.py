@@ -1,142 +1,36 @@
-"""The skill model against values saved from the Flax modules that defined it before the
-model became pure functions of its parameter dict: for each skill / state encoder, the
-same parameter tree from the same key (names, shapes, values), the same output of every
-method and the same gradient.
-
-The fixture (`model_fixture.npz` beside this file) was written by `python -m
-tests.extraction.test_model --write` with the Flax module implementation; rewrite it only
-when the model is meant to change."""
-import json
-import sys
-from pathlib import Path
-
+"""The skill model against the values saved from the Flax modules that first defined it
+(tests/extraction/model_fixture.py): for each skill / state encoder, the same parameter
+tree from the same key (names, shapes, values), the same output of every method and the
+same gradient."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcsl_jax.extraction.dcsl.model import apply, encoder_input_shape, init_params
-from tests.extraction.method_configs import method_config
+from tests.extraction import model_fixture as fx
 
-FIXTURE = Path(__file__).with_name("model_fixture.npz")
-# small enough for a fixture of a few tens of kB, every depth as the presets have it
-SIZES = dict(hidden=8, rep_hidden=4, rep_dim=4, state_latent=4, skill_dim=2)
-# name -> (method row, overrides): every skill encoder, both state encoders
-CONFIGS = {"dcsl": ("dcsl", {}),
-           "mlp": ("dcsl", dict(skill_encoder="mlp", state_encoder="mlp")),
-           "spirl": ("spirl", {}),
-           "skimo": ("skimo", {}),
-           "bc": ("bc", {})}
-METHODS = ("skill_encoder", "skill_decoder", "skill_prior", "skill_state_rep", "state_rep",
-           "state_encoder", "obs_decoder", "target_predictor", "similarity", "target_heads",
-           "contrastive_reps")
-BATCH = 3
-# The fixture holds float32 values that the code here reproduced bit for bit on the
-# machine that wrote them; another CPU or jax version may round a matmul or the orthogonal
-# init's QR in the last bits, hence a few float32 ulps rather than equality.
+# The fixture's float32 values are reproduced bit for bit on the machine that wrote them;
+# another CPU or jax version may round a matmul or the orthogonal init's QR in the last
+# bits, hence a few float32 ulps rather than equality.
 RTOL, ATOL = 2e-6, 1e-7
-
-
-def fixture_config(name):
-    method, overrides = CONFIGS[name]
-    return method_config(method, **SIZES, **overrides)
-
-
-def fixture_inputs(cfg, seed=0) -> dict:
-    """Every method's arguments, leading axes as the callers have them (the decoder over a
-    window, E over a stack of states)."""
-    rng = np.random.default_rng(seed)
-    normal = lambda *shape: rng.normal(size=shape).astype(np.float32)
-    b, d, z_dim, h_dim = BATCH, cfg.obs_dim, cfg.skill_dim, cfg.state_latent
-    obs, nxt, h = normal(b, d), normal(b, d), normal(b, h_dim)
-    z = np.tanh(normal(b, z_dim))
-    return {"skill_encoder": (normal(b, *encoder_input_shape(cfg)),),
-            "skill_decoder": (normal(b, 2, d), np.tanh(normal(b, 2, z_dim))),
-            "skill_prior": (obs,), "skill_state_rep": (obs, z), "state_rep": (nxt,),
-            "state_encoder": (normal(2, b, d),), "obs_decoder": (h,),
-            "target_predictor": (h, z), "similarity": (obs, z, nxt),
-            "target_heads": (h, z), "contrastive_reps": (obs, z, nxt)}
-
-
-def method_calls(cfg, inputs) -> dict:
-    """The methods the config has (BC has no skill encoder) with their arguments."""
-    return {m: inputs[m] for m in METHODS
-            if not (m == "skill_encoder" and cfg.skill_encoder == "none")}
-
-
-def outputs_and_grads(cfg, params, inputs):
-    """(every method's output, the gradient of the sum of all outputs w.r.t. params)."""
-    calls = method_calls(cfg, inputs)
-    outputs = lambda p: {m: apply(cfg, p, m, *args) for m, args in calls.items()}
-    total = lambda p: sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(outputs(p)))
-    return jax.jit(lambda p: (outputs(p), jax.grad(total)(p)))(params)
-
-
-def flat(tree, prefix) -> dict:
-    """{prefix/key/path: array} of a pytree of arrays."""
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return {prefix + jax.tree_util.keystr(path): np.asarray(x) for path, x in leaves}
-
-
-def fixture_entries(name) -> dict:
-    cfg = fixture_config(name)
-    params = init_params(jax.random.PRNGKey(0), cfg)
-    out, grads = outputs_and_grads(cfg, params, fixture_inputs(cfg))
-    return {**flat(params, f"{name}/params"), **flat(out, f"{name}/outputs"),
-            **flat(grads, f"{name}/grads")}
-
-
-def pack(entries: dict) -> dict:
-    """One float32 vector and a JSON index of (key, shape): a small file."""
-    index = json.dumps([(k, list(v.shape)) for k, v in entries.items()])
-    values = np.concatenate([v.astype(np.float32).ravel() for v in entries.values()])
-    return {"index": np.array(index), "values": values}
-
-
-def unpack(packed) -> dict:
-    entries, offset = {}, 0
-    for key, shape in json.loads(str(packed["index"])):
-        size = int(np.prod(shape))
-        entries[key] = packed["values"][offset: offset + size].reshape(shape)
-        offset += size
-    return entries
 
 
 @pytest.fixture(scope="module")
 def saved():
-    with np.load(FIXTURE) as f:
-        return unpack(f)
+    return fx.saved()
 
 
-@pytest.mark.parametrize("name", list(CONFIGS))
+@pytest.mark.parametrize("name", list(fx.CONFIGS))
 def test_model_equals_the_saved_flax_values(saved, name):
     """Same parameter tree and init values, same outputs and gradients; the outputs are
     computed from the saved parameters, so they test the forward pass alone."""
-    cfg = fixture_config(name)
     want = {k: v for k, v in saved.items() if k.startswith(name + "/")}
-    params = init_params(jax.random.PRNGKey(0), cfg)
+    params = fx.init(name)
     saved_params = jax.tree_util.tree_map_with_path(
         lambda path, _: jnp.asarray(want[f"{name}/params" + jax.tree_util.keystr(path)]),
         params)
-    out, grads = outputs_and_grads(cfg, saved_params, fixture_inputs(cfg))
-    got = {**flat(params, f"{name}/params"), **flat(out, f"{name}/outputs"),
-           **flat(grads, f"{name}/grads")}
+    got = fx.entries(name, params, at=saved_params)
     assert set(got) == set(want)
     for key in sorted(want):
         assert got[key].shape == want[key].shape and got[key].dtype == want[key].dtype, key
         np.testing.assert_allclose(got[key], want[key], rtol=RTOL, atol=ATOL, err_msg=key)
-
-
-def write_fixture():
-    entries = {}
-    for name in CONFIGS:
-        entries.update(fixture_entries(name))
-    assert all(v.dtype == np.float32 for v in entries.values())
-    np.savez_compressed(FIXTURE, **pack(entries))
-    print(f"{FIXTURE}: {len(entries)} arrays, {FIXTURE.stat().st_size} bytes")
-
-
-if __name__ == "__main__":
-    if sys.argv[1:] != ["--write"]:
-        sys.exit("usage: python -m tests.extraction.test_model --write")
-    write_fixture()
