@@ -18,7 +18,8 @@ seed its own parameters / batch / PRNG stream, as `make_extract`'s sweep). Compo
   contrastive   forward + backward of L_contrastive (q, phi, psi, the B x B logits)
   target        forward + backward of L_target (q, E twice, O, T)
   skill_encoder forward + backward of q alone (the LSTM over the K key states + head)
-  lstm          forward + backward of q's LSTM alone
+  lstm          forward + backward of q's LSTM alone (`model.skill_features`, what q's
+                head reads: the LSTM under the default skill_encoder)
   sgd           params - 1e-6 * grads per leaf: the update the gradient rows above carry
                 (so that XLA cannot hoist their work out of the loop); subtract it
   adam          the optimizer update alone (`make_optimizer(cfg)` + apply_updates)
@@ -45,25 +46,16 @@ import optax
 from common import timed, write_results
 from common import synthetic, variant_overrides
 from hlo import kernel_counts
-from dcsl_jax import nets
 from dcsl_jax.extraction.dcsl import losses
 from dcsl_jax.config import get_config
 from dcsl_jax.data.dataset import sample_batch, start_table, valid_starts
+from dcsl_jax.extraction.dcsl.model import skill_features
 from dcsl_jax.extraction.dcsl.train import init_train_state, make_optimizer, train_chunk
-from dcsl_jax.extraction.dcsl.model import DCSLModel, uses_fast_path
 
 COMPONENTS = ("update", "sample", "start_table", "embedding", "contrastive", "target",
               "skill_encoder", "lstm", "sgd", "adam")
 
 # ---------------------------------------------------------------- kernel counts
-def lstm_features(cfg, params, key_states):
-    """q's LSTM alone (the modules' LSTMEncoder, or nets' fast path under the switches)."""
-    if uses_fast_path(cfg):
-        return nets.lstm_last_hidden(params["params"]["key_state_lstm"]["cell"], key_states,
-                                     cfg.matmul_dtype, hoist=cfg.fused_lstm)
-    return DCSLModel(cfg).apply(params, key_states, method=lambda m, ks: m.key_state_lstm(ks))
-
-
 def _grad_loop(loss):
     """Body of a gradient row: grads of `loss(params, batch, rng)`, then params -= 1e-6 g."""
     def body(carry, _):
@@ -90,7 +82,7 @@ def make_component(name: str, cfg, dataset):
         return (_grad_loop(lambda p, b, k: jnp.sum(losses.encode_skill(p, b, k, cfg).z)),
                 lambda s: (s.params, draw(s), s.rng))
     if name == "lstm":
-        return (_grad_loop(lambda p, b, k: jnp.sum(lstm_features(cfg, p, b.key_states))),
+        return (_grad_loop(lambda p, b, k: jnp.sum(skill_features(cfg, p, b.key_states))),
                 lambda s: (s.params, draw(s), s.rng))
     if name == "sgd":
         def body(carry, _):

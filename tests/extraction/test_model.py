@@ -7,7 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dcsl_jax.extraction.dcsl.model import apply, init_params
 from tests.extraction import model_fixture as fx
+from tests.helpers import leaves_equal
 
 # The fixture's float32 values are reproduced bit for bit on the machine that wrote them;
 # another CPU or jax version may round a matmul or the orthogonal init's QR in the last
@@ -34,3 +36,18 @@ def test_model_equals_the_saved_flax_values(saved, name):
     for key in sorted(want):
         assert got[key].shape == want[key].shape and got[key].dtype == want[key].dtype, key
         np.testing.assert_allclose(got[key], want[key], rtol=RTOL, atol=ATOL, err_msg=key)
+
+
+def test_a_vmapped_init_is_each_keys_init():
+    """A seed sweep's init (vmap over keys) draws exactly what each key draws alone."""
+    cfg = fx.fixture_config("dcsl")
+    keys = jax.random.split(jax.random.PRNGKey(5), 3)
+    swept = jax.jit(jax.vmap(lambda k: init_params(k, cfg)))(keys)
+    for i, key in enumerate(keys):
+        assert leaves_equal(jax.tree_util.tree_map(lambda x: x[i], swept),
+                            init_params(key, cfg))
+
+
+def test_an_unknown_method_is_refused(cfg):
+    with pytest.raises(ValueError, match="unknown model method 'decoder'"):
+        apply(cfg, {"params": {}}, "decoder", jnp.zeros((1, cfg.obs_dim)))

@@ -1,6 +1,7 @@
-"""Speed switches (issue #14): fused_lstm, fused_heads and flat_params are the same math as
-the default path (outputs, losses, metrics, gradients, a train chunk's parameters, to float
-tolerance); matmul_dtype="bfloat16" is opt-in and only close; kernel counts are sane."""
+"""Speed switches, options of the one model definition: fused_lstm, fused_heads and
+flat_params are the same math as the default (every method's output and gradient, losses,
+metrics, a train chunk's parameters, to float tolerance); matmul_dtype="bfloat16" is opt-in
+and only close; kernel counts are sane."""
 import dataclasses
 import functools
 import sys
@@ -14,7 +15,7 @@ import pytest
 from dcsl_jax.extraction.dcsl import losses
 from dcsl_jax.data.dataset import initial_lengths, sample_batch, start_table, valid_starts
 from dcsl_jax.extraction.dcsl.train import init_train_state, train_chunk
-from dcsl_jax.extraction.dcsl.model import _fast_apply, apply, init_params
+from tests.extraction import model_fixture as fx
 from tests.helpers import tiny_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
@@ -37,28 +38,16 @@ def batch(dataset, cfg):
     return sample_batch(jax.random.PRNGKey(3), dataset, lengths, starts, count, cfg)
 
 
-@pytest.mark.parametrize("encoders", [("lstm", "lstm_cell"), ("mlp", "mlp")])
-def test_fast_paths_equal_the_modules(encoders):
-    base = tiny_config(skill_encoder=encoders[0], state_encoder=encoders[1])
-    params = init_params(jax.random.PRNGKey(0), base)
-    k = jax.random.split(jax.random.PRNGKey(1), 5)
-    B, D, Z, L = 7, base.obs_dim, base.skill_dim, base.state_latent
-    ks = jax.random.normal(k[0], (B, base.num_key_states, D))
-    obs, nxt = jax.random.normal(k[1], (B, D)), jax.random.normal(k[2], (B, D))
-    z, h = jnp.tanh(jax.random.normal(k[3], (B, Z))), jax.random.normal(k[4], (B, L))
-    calls = {"skill_encoder": (ks,), "skill_decoder": (obs[:, None].repeat(3, 1),
-                                                       z[:, None].repeat(3, 1)),
-             "skill_prior": (obs,), "skill_state_rep": (obs, z), "state_rep": (obs,),
-             "state_encoder": (jnp.stack([obs, nxt]),), "obs_decoder": (h,),
-             "target_predictor": (h, z), "similarity": (obs, z, nxt),
-             "target_heads": (h, z), "contrastive_reps": (obs, z, nxt)}
-    want = jax.jit(lambda p: {m: apply(base, p, m, *a) for m, a in calls.items()})(params)
-    # {}: the fast path's plain (unfused) form, which matmul_dtype="bfloat16" runs
-    for switches in [{}] + SAME_MATH:
-        c = dataclasses.replace(base, **switches)
-        got = jax.jit(lambda p: {m: _fast_apply(c, p["params"], m, *a)
-                                 for m, a in calls.items()})(params)
-        _close(want, got)
+@pytest.mark.parametrize("name", list(fx.CONFIGS))
+def test_same_math_switches_equal_the_default_method_by_method(name):
+    """Every method's output and gradient (model_fixture's calls) with each switch, for each
+    skill / state encoder (fused_lstm reaches both LSTMs: q's and E's)."""
+    base, params = fx.fixture_config(name), fx.init(name)
+    inputs = fx.fixture_inputs(base)
+    want = fx.outputs_and_grads(base, params, inputs)
+    for switches in SAME_MATH:
+        _close(want, fx.outputs_and_grads(dataclasses.replace(base, **switches), params,
+                                          inputs))
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
