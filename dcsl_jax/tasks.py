@@ -108,6 +108,15 @@ _META = dict(obs_dim=18, action_dim=4, obs_slice=18, batch_size=128, skill_dim=2
              terminate_on_success=False, goal_dims=(36, 37, 38))
 
 
+# Pick-place RP's SAC temperature held at 3.0 (SACConfig.fixed_alpha): Meta-World's dense
+# reward summed over a skill (~3 per executed skill for the prior on our RP skills) drives
+# KL(pi || prior) over target_kl and the tuned alpha away with it (docs/results.md, "Why
+# SPiRL-SAC collapses"). alpha = the prior's reward per skill balances reward against
+# alpha * KL; chosen by the decision rule in docs/results.md ("Pick-place RP: which
+# change"), where it was the only variant above today's tuned alpha on every seed. ME and
+# MR were not tested, so they keep the tuned alpha.
+_PICKPLACE_RP_SAC = {"fixed_alpha": 3.0}
+
 _KITCHEN_MINARI_KEYS = ("observation[0:9]", "observation[18:39]", "observation[9:18]",
                         "observation[39:59]")
 
@@ -156,7 +165,8 @@ TASKS: dict[str, Task] = {
                     downstream_model={"target_divergence": 5.0, "fixed_alpha": 0.5},
                     num_subtasks=4),
     **{f"{short}-{q}": Task(env=short, generator=_gen("metaworld", task=task, quality=q),
-                            **_META)
+                            downstream_sac=_PICKPLACE_RP_SAC if (short, q) == ("pickplace", "rp")
+                            else {}, **_META)
        for short, task in (("pickplace", "pick-place-v3"), ("peginsert", "peg-insert-side-v3"))
        for q in ("me", "mr", "rp")},
 }

@@ -195,3 +195,22 @@ def test_protocol_study_runs_each_variant_on_one_extraction(tmp_path, monkeypatc
     again = json.loads((root / "study.json").read_text())["rows"]
     assert [r["variant"] for r in again] == ["base", "utd2", "b"]
     assert [r["wall_s"] for r in again[:2]] == [r["wall_s"] for r in study["rows"]]
+
+
+def test_pickplace_data_stats_counts_grasps_moves_and_success(tmp_path):
+    """Two 4-step episodes: in the first the hand holds the object and lifts it 3 cm
+    (a grasp, a move, success at the end); in the second nothing moves."""
+    import h5py
+    import numpy as np
+    import pickplace_data_stats
+    obs = np.zeros((8, 18), np.float32)
+    obs[:, 4:7] = obs[:, 0:3] = [0.001, 0.61, 0.03]
+    obs[2:4, 0:3] = obs[2:4, 4:7] = [0.001, 0.61, 0.07]
+    success = np.array([0, 0, 0, 1, 0, 0, 0, 0], np.float32)
+    with h5py.File(tmp_path / "d.hdf5", "w") as f:
+        f["observations"], f["rewards"], f["infos/success"] = obs, np.ones(8), success
+    stats = pickplace_data_stats.main(str(tmp_path / "d.hdf5"), episode_length=4)["all"]
+    assert stats["episodes"] == 2 and stats["episodes_with_grasp"] == 0.5
+    assert stats["steps_grasped"] == 2 / 8 and stats["episodes_object_moved"] == 0.5
+    assert stats["success_any"] == 0.5 and stats["success_final"] == 0.5
+    assert stats["return_mean"] == 4.0 and stats["object_voxels_2cm"] == 2

@@ -46,6 +46,9 @@ def test_config_defaults_follow_the_task_table():
     assert pick.sac.batch_size == 128 and kitchen.sac.batch_size == 256   # table C.2
     assert kitchen.sac.target_kl == 5.0 and pick.sac.target_kl == 1.0      # SPiRL
     assert pick.episodes == 4000                                           # paper's budget
+    # RP's temperature is held (the variant rule's winner); the other tasks tune it
+    assert pick.sac.fixed_alpha == 3.0 and kitchen.sac.fixed_alpha is None
+    assert DownstreamConfig.for_task("pickplace-mr").sac.fixed_alpha is None
     again = DownstreamConfig.from_json(pick.to_json())
     assert again == pick and hash(again) == hash(pick)
     with pytest.raises(ValueError, match="multiple of num_envs"):
