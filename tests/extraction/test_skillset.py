@@ -1,5 +1,7 @@
 """Observation normalisation (issue #14): statistics, the extraction's view of the states,
 and SkillSet's mapping back to raw units, in memory and through a run directory."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,12 +43,13 @@ def test_extraction_sees_normalised_states_in_the_losses_and_in_relabel(far_data
     state = init_train_state(jax.random.PRNGKey(0), cfg, far_dataset)
     plain, view = state.replace(obs_norm=None), model_view(far_dataset, state.obs_norm)
     assert float(jnp.abs(jnp.mean(view.observations, 0)).max()) < 1e-4
+    plain_cfg = dataclasses.replace(cfg, obs_norm=False)     # the plain run's own Config
     a, _ = train_step(state, far_dataset, cfg)
-    b, _ = train_step(plain, view, cfg)
+    b, _ = train_step(plain, view, plain_cfg)
     for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     np.testing.assert_array_equal(relabel_state(state, far_dataset, cfg).lengths,
-                                  relabel_state(plain, view, cfg).lengths)
+                                  relabel_state(plain, view, plain_cfg).lengths)
 
 
 def test_a_normalised_skillset_maps_targets_back_to_raw_units(far_dataset):

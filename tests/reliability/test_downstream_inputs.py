@@ -5,7 +5,6 @@ skills is refused; SIGINT, then `--resume` with the same skills, finishes the ru
 import json
 import os
 import shutil
-import signal
 
 import pytest
 
@@ -90,9 +89,9 @@ def test_config_json_records_the_skills_and_a_resume_with_others_is_refused(extr
                                                                            tmp_path):
     done, other, run = extractions / "done", extractions / "other", tmp_path / "run"
 
-    def sigint(count, state):
+    def sigint(count, state):   # what Ctrl-C raises; a real SIGINT did not reach the run under xdist
         if count == 4:
-            os.kill(os.getpid(), signal.SIGINT)
+            raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
         downstream(_dcfg(), run, extract_run=done, progress=False, on_chunk=sigint)
     record = json.loads((run / "config.json").read_text())["extraction"]
