@@ -134,14 +134,16 @@ def extract_method(cfg, run_dir: Path, dataset, resume: bool):
     return SkillSet.from_state(cfg, state), summary, time.perf_counter() - t0
 
 
-def extract_apart(args, methods: list, work: Path, jobs: int) -> list:
+def extract_apart(args, methods: list, work: Path, jobs: int) -> dict:
     """The unfinished extractions of `methods`, `jobs` at once, each by this script in a
     process of its own (--methods <m> --extract-only --resume, so none clears the others'
-    folders); returns {method: its process's seconds} of those it ran. One extraction's small programs leave a
-    GPU idle between kernels, and processes sharing a GPU fill those gaps (three cells at
-    once ran at 1.5x the cells per hour, docs/benchmarks.md). The results are those of
-    the serial path (the same run folders and programs); the row then loads them."""
+    folders); returns {method: its process's seconds} of those it ran. One extraction's
+    small programs leave a GPU idle between kernels, and processes sharing a GPU fill
+    those gaps (three cells at once ran at 1.5x the cells per hour, docs/benchmarks.md).
+    The results are those of the serial path (the same run folders and programs); the
+    row then loads them."""
     import subprocess
+    from concurrent.futures import ThreadPoolExecutor
     todo = [m for m in methods if not (work / "extract" / m / "summary.json").exists()]
     base = [sys.executable, str(Path(__file__).resolve()), "--task", args.task,
             "--agent", args.agent, "--out", str(args.out), "--work", str(args.work),
@@ -150,21 +152,17 @@ def extract_apart(args, methods: list, work: Path, jobs: int) -> list:
             *[a for k, v in args.extract_set for a in ("--extract-set", f"{k}={v!r}")],
             *(["--generator-backend", args.generator_backend] if args.generator_backend
               else [])]
-    running, seconds, failed = {}, {}, []
-    for m in todo + [None]:
-        while running and (m is None or len(running) >= jobs):
-            for name, (proc, t0) in list(running.items()):
-                if proc.poll() is not None:
-                    running.pop(name)
-                    seconds[name] = time.perf_counter() - t0
-                    if proc.returncode:
-                        failed.append(f"{name} (exit {proc.returncode})")
-            time.sleep(0.5)
-        if m is not None:
-            running[m] = (subprocess.Popen([*base, "--methods", m]), time.perf_counter())
+
+    def one(m):
+        t0 = time.perf_counter()
+        return m, subprocess.run([*base, "--methods", m]).returncode, time.perf_counter() - t0
+
+    with ThreadPoolExecutor(jobs) as pool:
+        done = list(pool.map(one, todo))
+    failed = [f"{m} (exit {rc})" for m, rc, _ in done if rc]
     if failed:
         raise SystemExit(f"error: extraction failed: {', '.join(failed)}")
-    return seconds
+    return {m: seconds for m, _, seconds in done}
 
 
 def populations(task: str, methods: list, settings: dict) -> list:
@@ -204,6 +202,10 @@ def export_skills(skills, summary, out: Path, name: str, work: Path) -> None:
     with tarfile.open(part, "w:gz") as tar:
         tar.add(folder, arcname=f"{name}-skills")
     part.replace(final)
+
+
+def write_result(out: Path, name: str, result: dict) -> None:
+    (out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
 
 
 def main(argv=None) -> int:
@@ -304,7 +306,7 @@ def main(argv=None) -> int:
                 "extraction": {"summary": extracted[m], "lengths": extracted[m]["lengths"],
                                "last_relabel": relabels[-1] if relabels else None},
                 "summary": mine, "curves": group_rows(rows, m, several)}
-            (args.out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
+            write_result(args.out, name, result)
             results.append((k, m, name, result))
             tag = f"_{m}" if several else ""
             for src, dst in ((run / f"learning_curves{tag}.png", f"{name}-curves.png"),
@@ -325,7 +327,7 @@ def main(argv=None) -> int:
             seed0 = jax.tree_util.tree_map(lambda x: x[k * dcfg.seeds], last["state"].agent)
             result["skill_usage"] = skill_usage.record(dcfg, skills[m], seed0, usage)
             result["timings"]["usage_s"] = time.perf_counter() - t1
-            (args.out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
+            write_result(args.out, name, result)
     return CUT if cut else 0
 
 
