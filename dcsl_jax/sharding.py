@@ -116,12 +116,13 @@ def seed_vmap(fn, mesh: Optional[Mesh] = None, in_axes=0):
                                  out_specs=P(AXIS), check_vma=False))
 
 
-def seed_init(init, keys, mesh: Optional[Mesh] = None, *shared):
+def seed_init(init, keys, mesh: Optional[Mesh] = None, *shared, vmap=None):
     """The initial state of a seed sweep and its checkpoint restore target:
     `(make, target)` with `make()` = `init(key_k, *shared)` stacked over `keys` [S, 2]
     (or any pytree with a leading seed axis, e.g. (keys, per-seed skills)) and `target()`
     its ShapeDtypeStructs carrying the shardings a checkpoint restores into
-    (`runner.Stage.target`). `shared` (e.g. a dataset) has no seed axis.
+    (`runner.Stage.target`). `shared` (e.g. a dataset) has no seed axis. `vmap(fn, mesh=,
+    in_axes=)` maps init over the seeds (default `seed_vmap`; an env batch's `members`).
 
     With a mesh of several devices the state is born sharded over "seeds" (no copy on
     one device first), `shared` replicated, and the target is on this mesh (so a sweep
@@ -129,7 +130,7 @@ def seed_init(init, keys, mesh: Optional[Mesh] = None, *shared):
     device, committed to it like a state restored from a checkpoint, so a resumed run
     hits the same compiled programs (jit keys on committedness: else one more compile).
     Raises on an uneven split."""
-    init_all = seed_vmap(init, mesh, in_axes=(0,) + (None,) * len(shared))
+    init_all = (vmap or seed_vmap)(init, mesh=mesh, in_axes=(0,) + (None,) * len(shared))
     if mesh is not None and mesh.size > 1:
         check_even(_leading(keys), mesh)
         keys, shared = shard_seeds(keys, mesh), replicate(shared, mesh)

@@ -1,9 +1,12 @@
 """A batch of task envs behind one interface, for skill execution and evaluation.
 
-`reset(keys) -> State` and `step(state, action) -> State` over E envs (leaves [E, ...]);
-`host` says where the envs step. MJX envs are vmapped and traceable (`host` False); plain
-MuJoCo envs (kitchen, which MJX cannot load, or any task with backend "mujoco") step on
-the host, in this process or in worker processes, with the same results either way.
+`reset(keys) -> State` and `step(state, action) -> State` over E envs (leaves [E, ...]).
+MJX envs are vmapped and traceable; plain MuJoCo envs (kitchen, which MJX cannot load, or
+any task with backend "mujoco") step on the host, in this process or in worker processes,
+with the same results either way. The batch also says how a program around its steps
+runs, so the training loop has one body for both: `scan` (a `lax.scan`, or a Python loop
+on the host), `piece` (how a traceable part between host steps is compiled), `program`
+(how the whole is), `members` (a population's vmap, or its members one after another).
 """
 from __future__ import annotations
 
@@ -14,8 +17,10 @@ from functools import partial
 from typing import Callable, Optional, Protocol
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from dcsl_jax import sharding
 from dcsl_jax.envs import make_env
 from dcsl_jax.envs.core import Env
 from dcsl_jax.envs.wrappers import (EpisodeWrapper, LoopWrapper, SuccessTermination,
@@ -24,13 +29,38 @@ from dcsl_jax.tasks import ENVS, get_task
 
 
 class EnvBatch(Protocol):
-    host: bool
+    host: bool          # the envs step on the host (not traceable)
+    streams: bool       # streaming collection (agents/stream.py) can run on it
+    label: str          # what a progress bar adds to the stage's name
+    summary: dict       # what a run's summary records of the batch
 
     def reset(self, keys): ...
 
     def step(self, state, action): ...
 
+    def scan(self, body, carry, xs, active=None): ...
+
+    def piece(self, fn, **jit_kwargs): ...
+
+    def program(self, fn): ...
+
+    def members(self, fn, in_axes=0, mesh=None): ...
+
     def close(self) -> None: ...
+
+
+def _masked(body):
+    """`body(carry, x) -> (carry, y)` that leaves the carry as it was where `active` is
+    false: the body of a masked `lax.scan` over (xs, active)."""
+    def masked(c, xa):
+        x, a = xa
+        new, y = body(c, x)
+        return jax.tree_util.tree_map(lambda n, o: jnp.where(a, n, o), new, c), y
+    return masked
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
 def make_task_env(task_name: str, backend: str = "mjx", episode_length: int | None = None,
@@ -53,8 +83,9 @@ def task_backend(task_name: str, backend: str) -> str:
 
 
 class MjxBatch:
-    """E MJX envs: `jax.vmap` of the unbatched env; reset/step are traceable."""
-    host = False
+    """E MJX envs: `jax.vmap` of the unbatched env; reset/step are traceable, so a loop
+    around them is one `lax.scan` and the whole is one jitted program."""
+    host, streams, label, summary = False, True, "", {}
 
     def __init__(self, env: Env):
         self.env, self._batched = env, VmapWrapper(env)
@@ -64,6 +95,30 @@ class MjxBatch:
 
     def step(self, state, action):
         return self._batched.step(state, action)
+
+    def scan(self, body, carry, xs, active=None):
+        """`lax.scan(body, carry, xs)` -> (carry, ys, weights [len(xs)]). `active` [len(xs)]
+        bool: an inactive iteration leaves the carry as it was and weighs 0 (its y is
+        computed and ignored, so a partial loop compiles nothing new)."""
+        xs = jax.tree_util.tree_map(jnp.asarray, xs)
+        if active is None:
+            carry, ys = jax.lax.scan(body, carry, xs)
+            return carry, ys, jnp.ones(jax.tree_util.tree_leaves(xs)[0].shape[0], jnp.float32)
+        carry, ys = jax.lax.scan(_masked(body), carry, (xs, jnp.asarray(active)))
+        return carry, ys, jnp.asarray(active).astype(jnp.float32)
+
+    def piece(self, fn, **jit_kwargs):
+        """A traceable part of the program: traced into the enclosing one as it is."""
+        return fn
+
+    def program(self, fn):
+        """The whole program around the envs: one `jax.jit`."""
+        return jax.jit(fn)
+
+    def members(self, fn, in_axes=0, mesh=None):
+        """A population's members: `jit(vmap(fn, in_axes))`, on a mesh of several devices
+        each device's members (`sharding.seed_vmap`)."""
+        return sharding.seed_vmap(fn, mesh, in_axes)
 
     def close(self) -> None:
         pass
@@ -99,11 +154,21 @@ class HostBatch:
     Decision: an own worker pool rather than `gymnasium.vector.AsyncVectorEnv`: the
     training batch (num_envs) and the evaluation batch (eval_episodes) differ and one pool
     serves both; each env's trajectory is the same C computation from the same snapshot
-    in either process, so W changes no result (tested) and is not part of the config."""
-    host = True
+    in either process, so W changes no result (tested) and is not part of the config.
+
+    A loop around host steps is a Python loop whose traceable parts (`piece`) are each
+    jitted; the whole (`program`) is plain Python over them.
+
+    Decision: no streaming collection (`streams` False; the batch collects synchronous
+    episodes). Streaming restarts some envs mid-batch by a per-env `jnp.where` between
+    fresh and running states (agents/stream.py); a host state's envs are MuJoCo
+    snapshots (in this process, or held by the workers), not arrays, so that select
+    would be a second, host-side implementation of the collection loop."""
+    host, streams, label = True, False, " (host)"
 
     def __init__(self, env: Env, workers: int = 0, env_fn: Optional[Callable[[], Env]] = None):
         self.env, self.workers, self._conns = env, int(workers), []
+        self.summary = {"env_workers": self.workers}
         self._loop = LoopWrapper(env)
         if self.workers:
             if env_fn is None:
@@ -156,6 +221,45 @@ class HostBatch:
             return self._loop.step(state, action)
         parts = self._ask([(c, ("step", action[a:b])) for c, a, b in self._slices(self._n)])
         return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *parts)
+
+    def scan(self, body, carry, xs, active=None):
+        """MjxBatch.scan as a Python loop over the leading axis of xs (host values); with
+        `active`, only the active iterations run (they must come first), each weighing 1."""
+        xs = jax.tree_util.tree_map(np.asarray, xs)
+        n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+        if active is not None:
+            n = int(np.sum(np.asarray(active)))
+        ys = []
+        for i in range(n):
+            carry, y = body(carry, jax.tree_util.tree_map(lambda x: x[i], xs))
+            ys.append(y)
+        return carry, _stack(ys), jnp.ones(n, jnp.float32)
+
+    def piece(self, fn, **jit_kwargs):
+        """A traceable part between host steps: jitted on its own."""
+        return jax.jit(fn, **jit_kwargs)
+
+    def program(self, fn):
+        """The whole: Python around the jitted pieces."""
+        return fn
+
+    def members(self, fn, in_axes=0, mesh=None):
+        """A population's members one after another (the host's envs cannot be vmapped):
+        fn of member k's slice of each argument mapped over (axis 0; None: shared),
+        the outputs stacked as `jax.vmap`'s. On this process's default device."""
+        if mesh is not None and mesh.size > 1:
+            raise ValueError("host envs run their members one after another on one device; "
+                             "several devices need MJX envs")
+
+        def run(*args):
+            axes = in_axes if isinstance(in_axes, (tuple, list)) else (in_axes,) * len(args)
+            mapped = [a for a, ax in zip(args, axes) if ax is not None]
+            count = jax.tree_util.tree_leaves(mapped[0])[0].shape[0]
+            pick = lambda a, ax, k: a if ax is None else jax.tree_util.tree_map(
+                lambda x: x[k], a)
+            return _stack([fn(*(pick(a, ax, k) for a, ax in zip(args, axes)))
+                           for k in range(count)])
+        return run
 
 
 def task_envs(task_name: str, backend: str, episode_length: int, env: Optional[Env] = None,

@@ -5,17 +5,15 @@ where z was chosen until the predicted target s_hat = O(T(E(s0), z)) is reached 
 preset's termination dims, its cap of low-level steps has passed, or the episode
 ends. Per low-level step every env carries its skill's state and `jnp.where` writes the
 skill transition of the envs whose skill ended (never a per-env `lax.cond`). One rollout
-function serves both env batches (agents/env_batch.py): a `lax.scan` for MJX, the same
-two jitted half-steps around host env steps for plain MuJoCo.
+body serves both env batches through their `scan` and `piece` (agents/env_batch.py): a
+`lax.scan` for MJX, the same two jitted half-steps around host env steps for plain MuJoCo.
 """
 from __future__ import annotations
 
-import functools
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from dcsl_jax.agents.env_batch import EnvBatch
@@ -172,24 +170,29 @@ def advance(skills: SkillSet, max_skill_steps: Optional[int], carry: SkillCarry,
     return carry, out
 
 
+def _advance_piece(skills, max_skill_steps, carry, results):
+    """`advance` over a step's results dict (one function for every rollout, so a host
+    batch's jitted piece is compiled once per skills and shapes)."""
+    return advance(skills, max_skill_steps, carry, **results)
+
+
 def scan_steps(envs: EnvBatch, skills: SkillSet, policy: Policy, max_skill_steps: Optional[int],
-               env_state, carry: SkillCarry, keys):
-    """len(keys) low-level steps of a traceable env batch from (env_state, carry), in one
-    `lax.scan`: (env_state, carry, StepOut [len(keys), E])."""
+               env_state, carry: SkillCarry, keys, choose_fn=None):
+    """len(keys) low-level steps of the env batch from (env_state, carry) through
+    `envs.scan` (one `lax.scan` on MJX; on the host a loop whose two half-steps are the
+    batch's jitted pieces): (env_state, carry, StepOut [len(keys), E]). `choose_fn(carry,
+    obs, key)` replaces `choose` with `policy` (a piece built once per policy)."""
+    pick = choose_fn or envs.piece(lambda c, o, k: choose(skills, policy, c, o, k))
+    finish = envs.piece(_advance_piece, static_argnums=(1,))
+
     def body(c, k):
         env_state, carry = c
-        carry, action = choose(skills, policy, carry, env_state.obs, k)
+        carry, action = pick(carry, env_state.obs, k)
         nxt = envs.step(env_state, action)
-        carry, out = advance(skills, max_skill_steps, carry, **step_results(nxt))
+        carry, out = finish(skills, max_skill_steps, carry, step_results(nxt))
         return (nxt, carry), out
-    (env_state, carry), out = jax.lax.scan(body, (env_state, carry), keys)
+    (env_state, carry), out, _ = envs.scan(body, (env_state, carry), keys)
     return env_state, carry, out
-
-
-@functools.partial(jax.jit, static_argnums=(1,))
-def _advance_jit(skills, max_skill_steps, carry, results):
-    """`advance` compiled once for every host rollout of the same skills and shapes."""
-    return advance(skills, max_skill_steps, carry, **results)
 
 
 def make_rollout(envs: EnvBatch, skills: SkillSet, make_policy: Callable[[Any], Policy],
@@ -199,32 +202,19 @@ def make_rollout(envs: EnvBatch, skills: SkillSet, make_policy: Callable[[Any], 
     with the Policy `make_policy(params)` on the high-level view (`goal_dims`:
     `high_level_obs`); step keys `split(rng, num_steps)`.
 
-    MJX (`envs.host` False): a pure function (one `lax.scan`; jit it from outside).
-    Plain MuJoCo: a Python loop over the same two half-steps, each jitted (the policy's
-    half once per `make_policy`), with only the env step on the host."""
-    if not envs.host:
-        def rollout(params, keys, rng, policy_state=()):
-            state = envs.reset(keys)
-            carry = initial_carry(skills, len(keys), policy_state, state.info, goal_dims)
-            _, carry, out = scan_steps(envs, skills, make_policy(params), max_skill_steps,
-                                       state, carry, jax.random.split(rng, num_steps))
-            return carry, out
-        return rollout
+    On MJX a pure function (one `lax.scan`; jit it from outside); on the host a Python
+    loop over the same two half-steps, each jitted (the policy's half once per
+    `make_policy`), with only the env step on the host (`scan_steps`)."""
+    choose_fn = envs.piece(lambda params, c, o, k: choose(skills, make_policy(params), c, o, k))
 
-    choose_jit = jax.jit(lambda params, c, o, k: choose(skills, make_policy(params), c, o, k))
-
-    def host_rollout(params, keys, rng, policy_state=()):
+    def rollout(params, keys, rng, policy_state=()):
         state = envs.reset(keys)
         carry = initial_carry(skills, len(keys), policy_state, state.info, goal_dims)
-        outs = []
-        for k in jax.random.split(rng, num_steps):
-            carry, action = choose_jit(params, carry, state.obs, k)
-            state = envs.step(state, np.asarray(action))
-            results = {key: np.asarray(v) for key, v in step_results(state).items()}
-            carry, out = _advance_jit(skills, max_skill_steps, carry, results)
-            outs.append(out)
-        return carry, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *outs)
-    return host_rollout
+        _, carry, out = scan_steps(envs, skills, None, max_skill_steps, state, carry,
+                                   jax.random.split(rng, num_steps),
+                                   lambda c, o, k: choose_fn(params, c, o, k))
+        return carry, out
+    return rollout
 
 
 def rollout(envs: EnvBatch, skills: SkillSet, policy: Policy, keys, rng, num_steps: int,

@@ -7,6 +7,7 @@ agent; seed k uses `PRNGKey(dcfg.seed + k)`, so it equals the single-seed run wi
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 from typing import Optional
@@ -20,7 +21,7 @@ from dcsl_jax.agents.config import LATENT_AGENTS, DownstreamConfig
 from dcsl_jax.agents.env_batch import task_backend
 from dcsl_jax.agents.skill_env import END_REASONS
 from dcsl_jax.agents.population import SEP, group_rows, make_population, metrics_row
-from dcsl_jax.agents.train import dcfg_envs, make_member, make_train, references
+from dcsl_jax.agents.train import dcfg_envs, make_member
 from dcsl_jax.config import get_config
 from dcsl_jax.extraction.provenance import (check_reusable, load_skills, record_identity,
                                             skills_record)
@@ -35,57 +36,41 @@ EXTRACT_DIR = "extract"      # where downstream runs its own extraction, in its 
 CURVE_KEYS = ("success", "timesteps", "return", "subtasks")
 
 
-def _stack(trees):
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
-
-
 def make_stage(dcfg: DownstreamConfig, skills, env=None, workers: int = 0) -> Stage:
     """The downstream sweep as a runner Stage, on the task's env batch (`env`: another
     unbatched task env; `workers`: processes for plain-MuJoCo envs).
 
     `skills`: one SkillSet (a seed sweep of one method), or {name: SkillSet} of one task
-    (a population: every method x dcfg.seeds seeds, agents/population.py; MJX envs).
+    (a population: every method x dcfg.seeds seeds, agents/population.py).
 
-    MJX envs: the members run as one `jit(vmap(chunk))` over (state, skills)
-    (train.make_member), so a method's seeds and a row's members are the same program;
-    with dcfg.devices asking for more than one device the member axis lives on a 1-D mesh
-    (sharding.seed_vmap: each device runs the vmapped init / chunk on its own members)
-    and a checkpoint restores into the current mesh (Stage.target), so a sweep saved on 4
-    devices resumes on 2 or on one. Host envs (one method): the seeds run one after
-    another in each chunk, the state stacked the same way, so metrics, checkpoints and
-    resume are the same."""
+    The members run as `envs.members` of train.make_member's chunk over (state, skills):
+    on MJX envs one `jit(vmap(chunk))`, so a method's seeds and a row's members are the
+    same program; with dcfg.devices asking for more than one device the member axis lives
+    on a 1-D mesh (sharding.seed_vmap: each device runs the vmapped init / chunk on its
+    own members) and a checkpoint restores into the current mesh (Stage.target), so a
+    sweep saved on 4 devices resumes on 2 or on one. On host envs the members run one
+    after another in each chunk, the state stacked the same way, so metrics, checkpoints
+    and resume are the same."""
     several = isinstance(skills, dict)
     groups = skills if several else {"": skills}
     dcfg = dataclasses.replace(dcfg, backend=task_backend(dcfg.task, dcfg.backend))
     envs = dcfg_envs(dcfg, env, workers)
     pop = make_population(groups, dcfg.seed, dcfg.seeds, dcfg.agent in LATENT_AGENTS)
-    if envs.host:
-        if several:
-            raise ValueError("a population of several methods needs MJX envs; run host "
-                             "envs one method at a time")
-        init, chunk, _ = make_train(dcfg, skills, envs)
-        init_all, target, num_devices = (lambda: _stack([init(k) for k in pop.keys])), None, 1
+    init, chunk, refs = make_member(dcfg, envs)
+    mesh = sharding.seed_mesh(dcfg.devices) if dcfg.devices is not None else None
+    mesh = mesh if mesh is not None and mesh.size > 1 else None
+    members = functools.partial(envs.members, mesh=mesh)
+    init_all, target = sharding.seed_init(lambda ks: init(*ks), (pop.keys, pop.skills), mesh,
+                                          vmap=members)
+    member_skills = sharding.shard_seeds(pop.skills, mesh) if mesh else pop.skills
+    chunk_members = members(chunk, in_axes=(0, None, 0))
+    chunk_all = lambda state, n: chunk_members(state, jnp.int32(n), member_skills)
+    num_devices = mesh.size if mesh is not None else 1
 
-        def chunk_all(state, n):
-            outs = [chunk(jax.tree_util.tree_map(lambda x: x[k], state), n)
-                    for k in range(dcfg.seeds)]
-            return _stack([s for s, _ in outs]), _stack([m for _, m in outs])
-        refs_of = lambda: [references(dcfg, skills, envs)]
-    else:
-        init, chunk, refs = make_member(dcfg, envs)
-        mesh = sharding.seed_mesh(dcfg.devices) if dcfg.devices is not None else None
-        mesh = mesh if mesh is not None and mesh.size > 1 else None
-        init_all, target = sharding.seed_init(lambda ks: init(*ks), (pop.keys, pop.skills),
-                                              mesh)
-        member_skills = sharding.shard_seeds(pop.skills, mesh) if mesh else pop.skills
-        vmapped = sharding.seed_vmap(chunk, mesh, in_axes=(0, None, 0))
-        chunk_all = lambda state, n: vmapped(state, jnp.int32(n), member_skills)
-        num_devices = mesh.size if mesh is not None else 1
-
-        def refs_of():
-            out = jax.device_get(jax.jit(jax.vmap(refs))(pop.groups))
-            return [jax.tree_util.tree_map(lambda x, m=m: float(x[m]), out)
-                    for m in range(len(pop.names))]
+    def refs_of():
+        out = jax.device_get(envs.members(refs)(pop.groups))
+        return [jax.tree_util.tree_map(lambda x, m=m: float(x[m]), out)
+                for m in range(len(pop.names))]
 
     def advance(state, n):
         state, metrics = chunk_all(state, n)
@@ -98,9 +83,7 @@ def make_stage(dcfg: DownstreamConfig, skills, env=None, workers: int = 0) -> St
         for m, (name, refs_m) in enumerate(zip(pop.names, refs_of())):
             summary = summarize(dcfg, group_rows(rows, name, several), refs_m, first_chunk_s,
                                 run_dir)
-            summary["devices"] = num_devices
-            if envs.host:
-                summary["env_workers"] = workers
+            summary.update(devices=num_devices, **envs.summary)
             hist = hist_all[m * dcfg.seeds:(m + 1) * dcfg.seeds]
             summary["skills_ended"] = {reason: int(hist[:, k].sum())
                                        for k, reason in enumerate(END_REASONS)}
@@ -122,7 +105,7 @@ def make_stage(dcfg: DownstreamConfig, skills, env=None, workers: int = 0) -> St
         {**json.loads(dcfg.to_json()), "groups": list(pop.names)}, indent=2, sort_keys=True)
     label = f" x {len(pop.names)} methods" if several else ""
     shown = f"{pop.names[0]}{SEP}eval_success" if several else "eval_success"
-    return Stage(name=f"{dcfg.agent} {dcfg.task}{label}" + (" (host)" if envs.host else ""),
+    return Stage(name=f"{dcfg.agent} {dcfg.task}{label}{envs.label}",
                  config_json=config_json, total=dcfg.episodes, chunk=dcfg.eval_every,
                  init=init_all, advance=advance,
                  count=lambda s: int(np.asarray(s.counted).reshape(-1)[0]), finish=finish,

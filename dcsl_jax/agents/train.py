@@ -12,6 +12,7 @@ skills z ~ U(-1, 1)^Z.
 from __future__ import annotations
 
 import functools
+import hashlib
 from typing import Any
 
 import jax
@@ -108,8 +109,7 @@ def reference_stats(dcfg: DownstreamConfig, envs: EnvBatch):
 
 def references(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch) -> dict:
     """Prior-drawn and random-skill results on the evaluation episodes (host floats)."""
-    stats = reference_stats(dcfg, envs)
-    out = stats(skills) if envs.host else jax.jit(stats)(skills)
+    out = envs.program(reference_stats(dcfg, envs))(skills)
     return jax.tree_util.tree_map(float, jax.device_get(out))
 
 
@@ -155,24 +155,6 @@ def make_learn(dcfg: DownstreamConfig, agent: Agent, hist_steps: int, init_colle
     return init, learn
 
 
-def _iterate(host: bool, iteration, state, active):
-    """Run `iteration` where `active` [iters] is true: a masked `lax.scan` (a masked
-    iteration leaves the state, rng included, as it was) or, on host envs, a Python loop
-    over the active ones. Returns (state, infos stacked [iters'], weights [iters'])."""
-    if not host:
-        def body(s, a):
-            new, info = iteration(s)
-            return jax.tree_util.tree_map(lambda x, y: jnp.where(a, x, y), new, s), info
-        state, infos = jax.lax.scan(body, state, active)
-        return state, infos, active.astype(jnp.float32)
-    infos = []
-    for _ in range(int(np.sum(active))):       # the active iterations come first
-        state, info = iteration(state)
-        infos.append(info)
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *infos)
-    return state, stacked, jnp.ones(len(infos), jnp.float32)
-
-
 def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None = None):
     """(init(rng) -> DownstreamState, chunk(state, n_active) -> (state, metrics),
     train(rng) -> (state, metrics [chunks])).
@@ -184,14 +166,16 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
     the state's key splits into (rng, reset, rollout, updates); the envs reset with
     `split(reset, num_envs)`.
 
-    `dcfg.collect == "stream"` (MJX envs, an agent that streams): the chunk collects
+    `dcfg.collect == "stream"` (a batch that streams, `envs.streams`: MJX; an agent that
+    streams): the chunk collects
     with agents/stream.py instead, episodes back to back and updates after each
     collection chunk's completed episodes.
 
-    With MJX envs (the default batch of the task) all three are pure and jittable, and
-    `train` is what a seed sweep vmaps: `jax.jit(jax.vmap(train))(keys)`. With host envs
-    (plain MuJoCo) they are Python functions over the same maths, jitted piecewise
-    (the two half-steps of skill execution, `learn`), with the same results.
+    One body for every env batch, through its `scan` and `piece`: with MJX envs (the
+    default batch of the task) all three are pure and jittable, and `train` is what a
+    seed sweep vmaps: `jax.jit(jax.vmap(train))(keys)`. With host envs (plain MuJoCo) the
+    same body runs as Python loops over the batch's jitted pieces (the two half-steps of
+    skill execution, `init`, `learn`), with the same results.
     """
     envs = envs if envs is not None else dcfg_envs(dcfg)
     skills = executed_skills(dcfg, skills)
@@ -202,17 +186,15 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
     explore = make_rollout(envs, skills, lambda a: agent.policy(a, True), steps,
                            dcfg.max_skill_steps, dcfg.goal_dims)
     evaluate = make_evaluate(dcfg, skills, envs, lambda a: agent.policy(a, False))
-    streaming = dcfg.collect == "stream" and not envs.host and agent.streams
+    streaming = dcfg.collect == "stream" and envs.streams and agent.streams
     init_envs = (functools.partial(stream.init_collection, envs, skills, dcfg.num_envs,
                                    agent.policy_state(dcfg.num_envs), dcfg.goal_dims)
                  if streaming else None)
-    init, learn = make_learn(dcfg, agent, hist_steps, init_envs)
-    if envs.host:
-        init, learn = jax.jit(init), jax.jit(learn)
+    init, learn = map(envs.piece, make_learn(dcfg, agent, hist_steps, init_envs))
     collect = (stream.make_stream_chunk(dcfg, skills, envs, agent, hist_steps) if streaming
                else None)
 
-    def iteration(state: DownstreamState):
+    def iteration(state: DownstreamState, _=None):
         rng, rng_reset, rng_roll, rng_upd = jax.random.split(state.rng, 4)
         keys = jax.random.split(rng_reset, dcfg.num_envs)
         carry, out = explore(state.agent, keys, rng_roll, agent.policy_state(dcfg.num_envs))
@@ -224,9 +206,8 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
         if streaming:
             state, metrics = collect(state, n_active)
         else:
-            xp = np if envs.host else jnp
-            active = xp.arange(iters) * dcfg.num_envs < n_active
-            state, infos, w = _iterate(envs.host, iteration, state, active)
+            active = jnp.arange(iters) * dcfg.num_envs < n_active
+            state, infos, w = envs.scan(iteration, state, jnp.arange(iters), active)
             metrics = {k: jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0)
                        for k, v in infos.items()}
         stats = evaluate(state.agent, agent.policy_state(dcfg.num_eval))
@@ -239,32 +220,49 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
         state = init(rng)
         ends = np.minimum((np.arange(num_chunks) + 1) * dcfg.eval_every, dcfg.episodes)
         n_active = ends - np.concatenate([np.zeros(1, ends.dtype), ends[:-1]])
-        if envs.host:
-            metrics = []
-            for n in n_active:
-                state, m = chunk(state, int(n))
-                metrics.append(m)
-            return state, jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *metrics)
-        return jax.lax.scan(chunk, state, jnp.asarray(n_active))
+        state, metrics, _ = envs.scan(chunk, state, n_active)
+        return state, metrics
 
     return init, chunk, train
+
+
+def _content_key(tree):
+    """A key of a concrete pytree's structure and values; None for a traced one."""
+    try:
+        digest = hashlib.sha1(str(jax.tree_util.tree_structure(tree)).encode())
+        for leaf in jax.tree_util.tree_leaves(tree):
+            a = np.asarray(leaf)
+            digest.update(f"{a.dtype}{a.shape}".encode())
+            digest.update(a.tobytes())
+        return digest.hexdigest()
+    except jax.errors.TracerArrayConversionError:
+        return None
 
 
 def make_member(dcfg: DownstreamConfig, envs: EnvBatch):
     """make_train's init and chunk, and the references, with the skills an argument
     instead of a program constant: (init(rng, skills) -> DownstreamState,
     chunk(state, n_active, skills) -> (state, metrics), refs(skills) -> the references'
-    stats). A population -- several methods' skills x seeds -- is one vmap of these over
-    its members' (key, skills) (`extraction.skillset.stack`), each member computing
-    exactly what make_train with its skills would. MJX envs (traceable) only."""
-    if envs.host:
-        raise ValueError("a population needs a traceable env batch (MJX); host envs run "
-                         "their seeds one after another (agents/stage.py)")
+    stats). A population -- several methods' skills x seeds -- is `envs.members` of these
+    over its members' (key, skills) (`extraction.skillset.stack`): one vmap on MJX envs,
+    the members one after another on host envs; each member computes exactly what
+    make_train with its skills would. Called with concrete skills (host envs, every chunk)
+    make_train is built once per distinct skills, so its jitted pieces compile once."""
+    built = {}
+
+    def trained(skills):
+        key = _content_key(skills)
+        if key is None:
+            return make_train(dcfg, skills, envs)
+        if key not in built:
+            built[key] = make_train(dcfg, skills, envs)
+        return built[key]
+
     def init(rng, skills):
-        return make_train(dcfg, skills, envs)[0](rng)
+        return trained(skills)[0](rng)
 
     def chunk(state, n_active, skills):
-        return make_train(dcfg, skills, envs)[1](state, n_active)
+        return trained(skills)[1](state, n_active)
     return init, chunk, reference_stats(dcfg, envs)
 
 
