@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from common import write_results
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.data import load_dataset
 from dcsl_jax.extraction.dcsl.train import init_train_state, train_chunk
 

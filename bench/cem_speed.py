@@ -23,7 +23,7 @@ from common import timed, write_results
 def decision_rows(task: str, num_envs: int, need_frac: float, chunk: int | None) -> list:
     from dcsl_jax.agents import cem_agent
     from dcsl_jax.agents.config import DownstreamConfig
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.dcsl.model import init_params
     from dcsl_jax.extraction.skillset import SkillSet
     cfg = get_config(task)

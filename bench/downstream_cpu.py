@@ -27,7 +27,7 @@ from common import write_results  # noqa: E402
 def main():
     from dcsl_jax.agents.config import DownstreamConfig
     from dcsl_jax.agents.stage import downstream, format_summary
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     p = argparse.ArgumentParser()
     p.add_argument("--episodes", type=int, default=1024)
     p.add_argument("--extract-steps", type=int, default=2000)

@@ -42,7 +42,7 @@ def loop_rate(task: str, num_envs: int, seeds: int, updates_per_episode: int,
               collect: str = "sync", stream_steps: int = 50) -> dict:
     from dcsl_jax.agents.config import DownstreamConfig
     from dcsl_jax.agents.train import make_train
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.dcsl.model import init_params
     from dcsl_jax.extraction.skillset import SkillSet
     cfg = get_config(task)

@@ -47,7 +47,7 @@ from common import timed, write_results
 from common import synthetic, variant_overrides
 from hlo import kernel_counts
 from dcsl_jax.extraction.dcsl import losses
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.data.dataset import sample_batch, start_table, valid_starts
 from dcsl_jax.extraction.dcsl.model import skill_features
 from dcsl_jax.extraction.dcsl.train import init_train_state, make_optimizer, train_chunk

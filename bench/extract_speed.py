@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from common import synthetic, timed, variant_overrides, write_results
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from hlo import kernel_counts
 from dcsl_jax.extraction.dcsl.train import init_train_state, train_chunk
 

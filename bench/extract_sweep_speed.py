@@ -41,7 +41,7 @@ import numpy as np
 
 from common import timed, write_results
 from common import synthetic
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.extraction.stage import make_stage, sweep_programs
 from dcsl_jax.runner import run
 

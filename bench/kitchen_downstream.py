@@ -28,7 +28,7 @@ def main():
     from dcsl_jax.agents.config import DownstreamConfig
     from dcsl_jax.agents.env_batch import make_task_env
     from dcsl_jax.agents.train import dcfg_envs, make_train
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.dcsl.model import init_params
     from dcsl_jax.extraction.skillset import SkillSet
     p = argparse.ArgumentParser()

@@ -21,7 +21,7 @@ import numpy as np
 
 from common import timed, write_results
 from common import synthetic
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.data.dataset import initial_lengths
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.extraction.dcsl.reference import relabel_reference

@@ -18,7 +18,6 @@ inference = collect - raw_env; the loop's cost = chunk / raw_env at the same env
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import jax
@@ -29,7 +28,7 @@ from common import write_results
 
 
 def random_skills(task: str, method: str):
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.dcsl.model import init_params
     from dcsl_jax.extraction.skillset import SkillSet
     cfg = get_config(task, method=method)

@@ -45,7 +45,7 @@ TINY_NETS = dict(hidden=32, rep_hidden=16, state_latent=16, batch_size=16, skill
 def extract_rate(preset: str, seeds: int, mesh, steps: int, data_size: int, repeats: int,
                  nets: dict):
     from common import synthetic
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.dcsl.train import make_extract
     cfg = get_config(preset, steps=steps, checkpoint_every=steps, **nets)
     dataset = synthetic(cfg, data_size)
@@ -61,7 +61,7 @@ def downstream_rate(task: str, seeds: int, mesh, num_envs: int, eval_episodes: i
                     episode_length, repeats: int, nets: dict):
     from dcsl_jax.agents.config import DownstreamConfig
     from dcsl_jax.agents.train import make_train
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.dcsl.model import init_params
     from dcsl_jax.extraction.skillset import SkillSet
     cfg = get_config(task, **nets)

@@ -7,7 +7,8 @@ Public API (stable names):
 `make_env` (MJX / plain-MuJoCo environments) is importable from here too; it is loaded
 lazily so that the model side never imports a simulator.
 """
-from dcsl_jax.config import Config, PRESETS, get_config
+from dcsl_jax.config import Config, PRESETS
+from dcsl_jax.presets import get_config
 from dcsl_jax.data import Dataset, load_dataset
 from dcsl_jax.extraction.stage import extract
 from dcsl_jax.extraction.dcsl.train import TrainState, init_train_state, train_chunk, train_step

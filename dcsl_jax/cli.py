@@ -8,46 +8,13 @@ skipped unreadable checkpoint, dropped short episodes) are one line `warning: ..
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
 from pathlib import Path
 
-from dcsl_jax.config import DEFAULT_PRESET, PRESETS, get_config
+from dcsl_jax.config import DEFAULT_PRESET, PRESETS, parse_override
 from dcsl_jax.extraction.methods import DEFAULT_METHOD, METHODS, get_method
+from dcsl_jax.presets import get_config
 from dcsl_jax.tasks import BACKENDS
-
-
-def _override(text: str):
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"--set expects key=value, got {text!r}")
-    key, raw = text.split("=", 1)
-    try:
-        value = ast.literal_eval(raw)
-    except (ValueError, SyntaxError):
-        value = raw
-    if isinstance(value, list):
-        value = tuple(value)
-    return key.strip(), value
-
-
-def parse_variants(text: str) -> dict[str, dict]:
-    """`"base:;ema:target_encoder=ema,obs_norm=True"` -> {"base": {}, "ema": {...}}: named
-    sets of Config overrides (values parsed as by --set), for the experiment scripts. The
-    names become run directories, so they are letters, digits, '.', '_' and '-'."""
-    variants = {}
-    for item in filter(None, (part.strip() for part in text.split(";"))):
-        name, sep, body = item.partition(":")
-        if not sep or not name.strip():
-            raise ValueError(f"variant {item!r}: expected name:key=value,key=value")
-        if not all(c.isalnum() or c in "._-" for c in name.strip()):
-            raise ValueError(f"variant name {name.strip()!r}: use letters, digits, '.', '_', '-'")
-        if name.strip() in variants:
-            raise ValueError(f"variant {name.strip()!r} named twice")
-        try:
-            variants[name.strip()] = dict(_override(kv) for kv in filter(None, body.split(",")))
-        except argparse.ArgumentTypeError as err:
-            raise ValueError(f"variant {name.strip()!r}: {err}") from None
-    return variants
 
 
 def _devices(text: str):
@@ -86,7 +53,7 @@ def _parser() -> argparse.ArgumentParser:
                          "generated dataset, made on first use)")
     ex.add_argument("--data-dir", type=Path, help="cache for generated datasets")
     ex.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
-    ex.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE",
+    ex.add_argument("--set", type=parse_override, action="append", default=[], metavar="KEY=VALUE",
                     help="override any Config field, e.g. --set eps=5.0 --set use_relabel=False")
     ex.add_argument("--no-progress", action="store_true")
 
@@ -119,10 +86,10 @@ def _parser() -> argparse.ArgumentParser:
     dn.add_argument("--dataset", type=Path, help="dataset of that extraction")
     dn.add_argument("--data-dir", type=Path, help="cache for generated datasets")
     dn.add_argument("--resume", action="store_true")
-    dn.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE",
+    dn.add_argument("--set", type=parse_override, action="append", default=[], metavar="KEY=VALUE",
                     help="override a downstream setting, e.g. --set updates_per_episode=4 "
                          "--set sac.target_kl=2.0 --set cem.num_samples=256 --set model.batch_size=128")
-    dn.add_argument("--extract-set", type=_override, action="append", default=[],
+    dn.add_argument("--extract-set", type=parse_override, action="append", default=[],
                     metavar="KEY=VALUE", help="override an extraction Config field")
     dn.add_argument("--no-progress", action="store_true")
 
@@ -168,31 +135,8 @@ def _extract(args) -> int:
     return 0
 
 
-def downstream_config(task: str, overrides: dict):
-    """DownstreamConfig for `task` with `overrides` (`sac.<field>`, `cem.<field>`,
-    `model.<field>` for the SAC, CEM planner and skill-model settings)."""
-    import dataclasses
-
-    from dcsl_jax.agents.config import SUB_CONFIGS, DownstreamConfig
-    from dcsl_jax.config import check_types
-    top = {f.name for f in dataclasses.fields(DownstreamConfig)} - set(SUB_CONFIGS)
-    sub_fields = {name: {f.name for f in dataclasses.fields(c)} for name, c in SUB_CONFIGS.items()}
-    flat, subs = {}, {name: {} for name in SUB_CONFIGS}
-    for key, value in overrides.items():
-        prefix, _, field = key.partition(".")
-        if field and field in sub_fields.get(prefix, ()):
-            subs[prefix][field] = value
-        elif key in top:
-            flat[key] = value
-        else:
-            raise ValueError(f"unknown downstream setting {key!r}")
-    check_types(DownstreamConfig, flat)
-    for name, sub in SUB_CONFIGS.items():
-        check_types(sub, subs[name], prefix=f"{name}.")
-    return DownstreamConfig.for_task(task, **subs, **flat)
-
-
 def _downstream(args) -> int:
+    from dcsl_jax.agents.config import downstream_config
     from dcsl_jax.agents.stage import downstream, format_summary
     overrides = dict(args.set)
     for key, value in (("seeds", args.seeds), ("seed", args.seed), ("agent", args.agent),
@@ -202,10 +146,10 @@ def _downstream(args) -> int:
             overrides.setdefault(key, value)
     overrides.update(get_method(args.method).downstream)   # what the method fixes (BC)
     dcfg = downstream_config(args.env, overrides)
-    extract_overrides = dict(args.extract_set)
+    extractparse_overrides = dict(args.extract_set)
     if args.extract_steps is not None:
-        extract_overrides["steps"] = args.extract_steps
-    extract_cfg = get_config(args.env, method=args.method, seed=args.seed, **extract_overrides)
+        extractparse_overrides["steps"] = args.extract_steps
+    extract_cfg = get_config(args.env, method=args.method, seed=args.seed, **extractparse_overrides)
     run_dir = args.run or Path("runs") / f"{_run_name(args.env, args.method)}-{dcfg.agent}"
     _, summary = downstream(dcfg, run_dir, extract_run=args.extract_run,
                             extract_step=args.extract_step, allow_partial=args.allow_partial,

@@ -9,11 +9,12 @@ that uses a field say why.
 """
 from __future__ import annotations
 
+import argparse
+import ast
 import dataclasses
 import json
 from dataclasses import dataclass
 
-from dcsl_jax.extraction.methods import DEFAULT_METHOD, METHODS, method_fields
 from dcsl_jax.tasks import BACKENDS, DEFAULT_TASK, TASKS, preset_fields
 
 SKILL_ENCODERS = ("lstm", "mlp", "actions", "actions_mlp", "none")
@@ -110,7 +111,7 @@ class Config:
     relabel_probe_horizon: int = 120
 
     # --- baselines (extraction/methods.py sets them per method; docs/baselines.md) ------
-    method: str = DEFAULT_METHOD          # the row of extraction/methods.py it was made
+    method: str = "dcsl"                  # the row of extraction/methods.py it was made
                                           # from (get_config); config.json records it
     # Skill execution downstream (SkillSet): "target" = until O(T(E(s0), z)) is reached or
     # delta_max steps (DCSL, sec. 4.3) | "fixed" = exactly init_length steps (SPiRL, SkiMo:
@@ -220,7 +221,7 @@ class Config:
             raise ValueError("invalid Config: " + "; ".join(problems))
 
     def _baseline_problems(self) -> list[str]:
-        choices = {"method": tuple(METHODS), "execution": ("target", "fixed"),
+        choices = {"execution": ("target", "fixed"),
                    "kl_reduction": ("sum", "mean"), "prior_loss": ("kl", "nll"),
                    "optimizer": ("adam", "radam")}
         problems = [f"{name} must be one of {allowed}" for name, allowed in choices.items()
@@ -321,15 +322,37 @@ def check_types(cls, values: dict, prefix: str = "") -> None:
                              f"{type(value).__name__}")
 
 
-def get_config(preset: str = DEFAULT_PRESET, method: str = DEFAULT_METHOD,
-               **overrides) -> Config:
-    """The preset's Config with the method's row (extraction/methods.py) and then
-    `overrides` applied (`get_config("antmaze-large", method="spirl", steps=500)`)."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
-    fields = {f.name for f in dataclasses.fields(Config)}
-    unknown = sorted(set(overrides) - fields)
-    if unknown:
-        raise ValueError(f"unknown Config fields: {', '.join(unknown)}")
-    check_types(Config, overrides)
-    return Config(**{**PRESETS[preset], **method_fields(method, preset), **overrides})
+def parse_override(text: str):
+    """`"key=value"` -> (key, value): the value a Python literal where it parses as one
+    (a list becomes a tuple), else the string; what `--set` takes (an argparse type: a
+    malformed item raises argparse.ArgumentTypeError)."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--set expects key=value, got {text!r}")
+    key, raw = text.split("=", 1)
+    try:
+        value = ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        value = raw
+    if isinstance(value, list):
+        value = tuple(value)
+    return key.strip(), value
+
+
+def parse_variants(text: str) -> dict[str, dict]:
+    """`"base:;ema:target_encoder=ema,obs_norm=True"` -> {"base": {}, "ema": {...}}: named
+    sets of Config overrides (values parsed as by --set), for the experiment scripts. The
+    names become run directories, so they are letters, digits, '.', '_' and '-'."""
+    variants = {}
+    for item in filter(None, (part.strip() for part in text.split(";"))):
+        name, sep, body = item.partition(":")
+        if not sep or not name.strip():
+            raise ValueError(f"variant {item!r}: expected name:key=value,key=value")
+        if not all(c.isalnum() or c in "._-" for c in name.strip()):
+            raise ValueError(f"variant name {name.strip()!r}: use letters, digits, '.', '_', '-'")
+        if name.strip() in variants:
+            raise ValueError(f"variant {name.strip()!r} named twice")
+        try:
+            variants[name.strip()] = dict(parse_override(kv) for kv in filter(None, body.split(",")))
+        except argparse.ArgumentTypeError as err:
+            raise ValueError(f"variant {name.strip()!r}: {err}") from None
+    return variants

@@ -185,7 +185,7 @@ def get_task(name: str) -> Task:
 
 
 def preset_fields(name: str) -> dict[str, Any]:
-    """The Config fields of task `name` (what `config.get_config(name)` starts from)."""
+    """The Config fields of task `name` (what `presets.get_config(name)` starts from)."""
     task = get_task(name)
     fields = {k: getattr(task, k) for k in PRESET_FIELDS}
     fields["generator"] = name if task.generator is not None else None

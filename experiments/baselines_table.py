@@ -57,7 +57,7 @@ QUICK_DOWNSTREAM = {"episodes": 4, "num_envs": 2, "eval_every": 2, "eval_episode
 
 
 def extraction_config(task: str, method: str, quick: bool):
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     base, batch = (QUICK_EXTRACT, QUICK_BATCH.get(method, 16)) if quick else \
         (EXTRACT, BATCH.get(method, 128))
     return get_config(task, method=method, batch_size=batch, **base)
@@ -91,7 +91,7 @@ def run_wall_s(run: Path):
 
 def run_rows(args) -> list[dict]:
     from dcsl_jax.agents.stage import downstream, format_summary
-    from dcsl_jax.cli import downstream_config
+    from dcsl_jax.agents.config import downstream_config
     from dcsl_jax.extraction.stage import extract
     results = []
     for task in args.tasks.split(","):

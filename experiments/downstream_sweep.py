@@ -31,8 +31,9 @@ cpu_workaround()
 
 def main(argv=None) -> int:
     from dcsl_jax.agents.stage import downstream, format_summary
-    from dcsl_jax.cli import _override, downstream_config, parse_variants
-    from dcsl_jax.config import get_config
+    from dcsl_jax.agents.config import downstream_config
+    from dcsl_jax.config import parse_override, parse_variants
+    from dcsl_jax.presets import get_config
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", default="antmaze-medium,antmaze-large,pickplace-me,"
@@ -44,8 +45,8 @@ def main(argv=None) -> int:
     p.add_argument("--generator-backend", choices=("mujoco", "mjx"),
                    help="simulator of the generated datasets (mjx: antmaze on the GPU)")
     p.add_argument("--out", type=Path, default=Path("runs/results"))
-    p.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--extract-set", type=_override, action="append", default=[],
+    p.add_argument("--set", type=parse_override, action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--extract-set", type=parse_override, action="append", default=[],
                    metavar="KEY=VALUE", help="extraction Config override for every run")
     p.add_argument("--variants", type=parse_variants, default={"": {}},
                    help='named extraction overrides, "name:key=value,key=value;name2:..."')

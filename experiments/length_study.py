@@ -223,7 +223,7 @@ def summarize_variant(name: str, overrides: dict, cfg, run_dir: Path, dataset,
 
 
 def run_variant(name, overrides, args, common, dataset, log) -> dict:
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.stage import extract
     cfg = get_config(args.task, **{**common, **overrides})
     run_dir = args.out / name
@@ -326,15 +326,15 @@ def plot_study(results: list[dict], header: dict, path: Path) -> None:
 
 
 def main(argv=None) -> int:
-    from dcsl_jax.cli import _override, parse_variants
-    from dcsl_jax.config import get_config
+    from dcsl_jax.config import parse_override, parse_variants
+    from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="pointmaze-medium")
     p.add_argument("--steps", type=int, help="training steps per variant (preset: 100000)")
     p.add_argument("--variants", default=DEFAULT_VARIANTS)
-    p.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--set", type=parse_override, action="append", default=[], metavar="KEY=VALUE",
                    help="Config override for every variant (e.g. relabel_every=1000)")
     p.add_argument("--out", type=Path, default=Path("runs/length_study"))
     p.add_argument("--dataset", type=Path, help="a D4RL / Minari file (default: generated)")

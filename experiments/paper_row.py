@@ -83,7 +83,7 @@ def read_csv(path: Path) -> list[dict]:
 
 
 def parser(doc: str = __doc__) -> argparse.ArgumentParser:
-    from dcsl_jax.cli import _override
+    from dcsl_jax.config import parse_override
     p = argparse.ArgumentParser(description=doc.splitlines()[0])
     p.add_argument("--task", default="antmaze-medium")
     p.add_argument("--methods", default=None,
@@ -98,8 +98,8 @@ def parser(doc: str = __doc__) -> argparse.ArgumentParser:
                         "generator offers it and a GPU runs)")
     p.add_argument("--gpu", action="store_true",
                    help="the task's GPU budget settings (GPU_SETTINGS; --set wins)")
-    p.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--extract-set", type=_override, action="append", default=[],
+    p.add_argument("--set", type=parse_override, action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--extract-set", type=parse_override, action="append", default=[],
                    metavar="KEY=VALUE")
     p.add_argument("--work", type=Path, default=Path("/tmp/paper_task"),
                    help="run directories and data (checkpoints stay here)")
@@ -172,8 +172,8 @@ def populations(task: str, methods: list, settings: dict) -> list:
     MuJoCo: kitchen) every method alone."""
     from dcsl_jax.agents.config import LATENT_AGENTS
     from dcsl_jax.agents.env_batch import task_backend
-    from dcsl_jax.cli import downstream_config
-    from dcsl_jax.config import get_config
+    from dcsl_jax.agents.config import downstream_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.methods import get_method
     out = []
     for m in methods:
@@ -213,7 +213,7 @@ def main(argv=None) -> int:
 
     from dcsl_jax.agents.stage import downstream
     from dcsl_jax.agents.population import group_rows
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
 
     import skill_usage

@@ -41,7 +41,7 @@ NEAR = (0.02, 0.05, 0.1, 0.2)
 def _dcfg(task: str, run, sets: dict):
     """A downstream run's DownstreamConfig, or the task's with `sets` (plain MuJoCo)."""
     from dcsl_jax.agents.config import DownstreamConfig
-    from dcsl_jax.cli import downstream_config
+    from dcsl_jax.agents.config import downstream_config
     if run is not None:
         if sets:
             raise ValueError("--set applies without --run (a run has its own settings)")
@@ -159,7 +159,7 @@ def policy_probe(dcfg, skills, run: Path, states, steps) -> dict:
 
 def main(argv=None) -> int:
     import numpy as np
-    from dcsl_jax.cli import _override
+    from dcsl_jax.config import parse_override
     from dcsl_jax.agents.sac_agent import make_sac_agent
     from dcsl_jax.agents.train import prior_policy, executed_skills
     from dcsl_jax.extraction.skillset import SkillSet
@@ -172,7 +172,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="which seed's policy of --run")
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--key", type=int, default=1, help="episodes' key (evaluation: 2025)")
-    p.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--set", type=parse_override, action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     skills = SkillSet.load(args.skills)

@@ -45,8 +45,9 @@ def main(argv=None) -> int:
     import jax
 
     from dcsl_jax.agents.stage import downstream
-    from dcsl_jax.cli import _override, downstream_config, parse_variants
-    from dcsl_jax.config import get_config
+    from dcsl_jax.agents.config import downstream_config
+    from dcsl_jax.config import parse_override, parse_variants
+    from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.skillset import SkillSet
     from dcsl_jax.extraction.stage import extract
 
@@ -56,8 +57,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--episodes", type=int, default=1024)
     p.add_argument("--extract-steps", type=int, default=2000)
-    p.add_argument("--extract-set", type=_override, action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--extract-set", type=parse_override, action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--set", type=parse_override, action="append", default=[], metavar="KEY=VALUE",
                    help="downstream setting for every variant")
     p.add_argument("--variants", type=parse_variants, required=True,
                    help='named downstream settings, "name:key=value,key=value;name2:..."')

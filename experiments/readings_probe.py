@@ -25,7 +25,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.data import load_dataset
 from dcsl_jax.data.dataset import sample_batch, start_table, valid_starts
 from dcsl_jax.data.normalize import normalize

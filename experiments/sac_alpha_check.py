@@ -33,17 +33,18 @@ KEYS = ("episode", "alpha", "prior_divergence", "q", "q_target", "critic_loss",
 
 
 def _variant(text: str):
-    from dcsl_jax.cli import _override
+    from dcsl_jax.config import parse_override
     name, _, rest = text.partition(":")
-    return name, dict(_override(kv) for kv in rest.split(",") if kv)
+    return name, dict(parse_override(kv) for kv in rest.split(",") if kv)
 
 
 def main(argv=None) -> int:
     import jax
 
     from dcsl_jax.agents.stage import downstream
-    from dcsl_jax.cli import _override, downstream_config
-    from dcsl_jax.config import get_config
+    from dcsl_jax.agents.config import downstream_config
+    from dcsl_jax.config import parse_override
+    from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
     from dcsl_jax.extraction.skillset import SkillSet
     from dcsl_jax.extraction.stage import extract
@@ -52,10 +53,10 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="pickplace-rp")
     p.add_argument("--method", default="spirl")
     p.add_argument("--extract-steps", type=int, default=2000)
-    p.add_argument("--extract-set", type=_override, action="append",
+    p.add_argument("--extract-set", type=parse_override, action="append",
                    default=[("hidden", 64)], metavar="KEY=VALUE")
     p.add_argument("--episodes", type=int, default=512)
-    p.add_argument("--set", type=_override, action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--set", type=parse_override, action="append", default=[], metavar="KEY=VALUE",
                    help="downstream settings shared by every variant")
     p.add_argument("--variant", type=_variant, action="append", required=True)
     p.add_argument("--out", type=Path, required=True)

@@ -2,7 +2,7 @@
 import jax
 import numpy as np
 
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 
 TINY = dict(hidden=32, rep_hidden=16, state_latent=16, batch_size=16, init_length=6,
             delta_min=4, delta_max=12, skill_dim=3, scan_steps=5, relabel_every=10,

@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from dcsl_jax.config import PRESETS, get_config
+from dcsl_jax.config import PRESETS
+from dcsl_jax.presets import get_config
 from dcsl_jax.data.d4rl import write_d4rl
 from tests.helpers import TINY, random_arrays
 

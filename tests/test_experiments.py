@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from dcsl_jax.cli import parse_variants
+from dcsl_jax.config import parse_variants
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import make_results  # noqa: E402

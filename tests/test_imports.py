@@ -93,3 +93,15 @@ def test_no_private_name_is_imported_from_another_module():
                  for path in modules.values() for dep, names in _imports(path, modules)
                  for name in names if name.startswith("_")]
     assert crossings == []
+
+
+def test_config_reads_no_method_table():
+    """The Config class sits at the bottom of the house: config.py imports only the task
+    table; the method table is read where configs are made (presets.get_config), and the
+    Config's default method is that table's default."""
+    from dcsl_jax.config import Config
+    from dcsl_jax.extraction.methods import DEFAULT_METHOD
+    modules = _modules("dcsl_jax", True)
+    deps = {dep for dep, _ in _imports(ROOT / "dcsl_jax/config.py", modules)}
+    assert deps == {"dcsl_jax.tasks"}
+    assert Config().method == DEFAULT_METHOD

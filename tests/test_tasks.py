@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from dcsl_jax import tasks
-from dcsl_jax.config import PRESETS, get_config
+from dcsl_jax.config import PRESETS
+from dcsl_jax.presets import get_config
 
 
 def test_presets_generators_and_envs_derive_from_the_table():

@@ -14,6 +14,7 @@ from dcsl_jax.agents.cem_agent import make_cem_agent
 from dcsl_jax.agents.sac import SACConfig
 from dcsl_jax.agents.sac_agent import make_sac_agent
 from dcsl_jax.agents.skill_model import SkillModelConfig
+from dcsl_jax.config import check_types
 from dcsl_jax.sharding import check_devices
 from dcsl_jax.tasks import get_task
 
@@ -151,5 +152,25 @@ class DownstreamConfig:
 
 
 SUB_CONFIGS = {"sac": SACConfig, "cem": CEMConfig, "model": SkillModelConfig}
+
+def downstream_config(task: str, overrides: dict):
+    """DownstreamConfig for `task` with `overrides` (`sac.<field>`, `cem.<field>`,
+    `model.<field>` for the SAC, CEM planner and skill-model settings)."""
+    top = {f.name for f in dataclasses.fields(DownstreamConfig)} - set(SUB_CONFIGS)
+    sub_fields = {name: {f.name for f in dataclasses.fields(c)} for name, c in SUB_CONFIGS.items()}
+    flat, subs = {}, {name: {} for name in SUB_CONFIGS}
+    for key, value in overrides.items():
+        prefix, _, field = key.partition(".")
+        if field and field in sub_fields.get(prefix, ()):
+            subs[prefix][field] = value
+        elif key in top:
+            flat[key] = value
+        else:
+            raise ValueError(f"unknown downstream setting {key!r}")
+    check_types(DownstreamConfig, flat)
+    for name, sub in SUB_CONFIGS.items():
+        check_types(sub, subs[name], prefix=f"{name}.")
+    return DownstreamConfig.for_task(task, **subs, **flat)
+
 
 __all__ = ["DownstreamConfig", "SUB_CONFIGS", "AGENTS", "LATENT_AGENTS"]

@@ -22,7 +22,7 @@ from dcsl_jax.agents.env_batch import task_backend
 from dcsl_jax.agents.skill_env import END_REASONS
 from dcsl_jax.agents.population import SEP, group_rows, make_population, metrics_row
 from dcsl_jax.agents.train import dcfg_envs, make_member
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.extraction.provenance import (check_reusable, load_skills, record_identity,
                                             skills_record)
 from dcsl_jax.extraction.skillset import SkillSet

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from dcsl_jax.config import get_config
+from dcsl_jax.config import DEFAULT_PRESET, PRESETS, Config
 from dcsl_jax.data.dataset import Dataset, from_arrays
 from dcsl_jax.data.errors import DatasetError
 from dcsl_jax.data.generate import ensure_dataset
@@ -46,7 +46,7 @@ def load_dataset(path=None, cfg=None, data_dir=None, progress: bool = True) -> D
     """
     if cfg is None and path is not None:
         return from_arrays(load_arrays(Path(path)))
-    cfg = cfg or get_config()
+    cfg = cfg or Config(**PRESETS[DEFAULT_PRESET])   # the preset's data fields
     file = resolve_dataset_path(path, cfg, data_dir, progress)
     arrays = load_arrays(file, obs_dim=cfg.obs_dim, action_dim=cfg.action_dim,
                          obs_slice=cfg.obs_slice, obs_keys=cfg.minari_obs_keys,

@@ -1,9 +1,9 @@
 """THE method table: DCSL, its ablations and the paper's baselines, one row each.
 
 A row names its skill model, skill length rule and execution rule, and the Config fields
-(and, for BC, the downstream settings) that make it; `config.get_config(preset,
-method=name)` applies it. A leaf like tasks.py (imports only the task table), so the
-Config may read it. Where each value comes from: the comments, and docs/baselines.md.
+(and, for BC, the downstream settings) that make it; `presets.get_config(preset,
+method=name)` applies it, the one place configs are made; the Config class does not read
+it. A leaf like tasks.py (imports only the task table). Where each value comes from: the comments, and docs/baselines.md.
 """
 from __future__ import annotations
 

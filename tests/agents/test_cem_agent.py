@@ -213,7 +213,7 @@ def test_no_update_in_warmup_then_distillation_and_burst_once():
 
 
 def test_config_round_trip_and_cli_settings():
-    from dcsl_jax.cli import downstream_config
+    from dcsl_jax.agents.config import downstream_config
     d = downstream_config("pointmaze-medium", {"agent": "cem", "cem.num_samples": 64,
                                                "model.batch_size": 32, "sac.target_kl": 2.0})
     assert (d.agent, d.cem.num_samples, d.model.batch_size, d.sac.target_kl) == ("cem", 64, 32, 2.0)

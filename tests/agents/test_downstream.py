@@ -12,7 +12,7 @@ from dcsl_jax.agents.config import DownstreamConfig
 from dcsl_jax.agents.env_batch import make_task_env
 from dcsl_jax.agents.stage import downstream
 from dcsl_jax.agents.train import dcfg_envs, executed_skills, make_train, references
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.extraction.stage import extract
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.runner import RunDirError

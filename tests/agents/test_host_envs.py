@@ -13,7 +13,7 @@ from dcsl_jax.agents.env_batch import HostBatch
 from dcsl_jax.agents.skill_env import episode_stats, make_rollout
 from dcsl_jax.agents.stage import downstream
 from dcsl_jax.agents.train import dcfg_envs, make_train, random_policy
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import TINY, TINY_DOWNSTREAM, leaves_equal, tiny_config

@@ -14,7 +14,7 @@ from dcsl_jax.agents.env_batch import make_task_env
 from dcsl_jax.agents.sac_agent import make_sac_agent, network_input
 from dcsl_jax.agents.skill_env import high_level_obs, rollout, stateless
 from dcsl_jax.agents.train import dcfg_envs, make_train
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.data.generate.metaworld import scripted_policy
 from dcsl_jax.data.normalize import ObsNorm
 from dcsl_jax.envs.wrappers import EpisodeWrapper, SuccessTermination

@@ -299,7 +299,7 @@ def test_dataset_error_forms():
 
 def test_load_dataset_without_a_preset_takes_the_file_as_it_is(tmp_path):
     # no cfg: dims come from the file (7-dim obs, 3-dim actions; pointmaze would expect 4/2)
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
     path = write_h5(tmp_path / "d.hdf5", d4rl_arrays((10, 10), obs_dim=7, act_dim=3))
     dataset = load_dataset(path)

@@ -1,5 +1,5 @@
 """Tiny Configs of every method (extraction/methods.py rows at test sizes)."""
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from tests.helpers import TINY
 
 # TINY without its skill lengths: each method keeps its own length rule (H = 10)

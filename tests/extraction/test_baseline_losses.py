@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.data.dataset import initial_lengths, sample_batch, sample_starts
 from dcsl_jax.extraction.dcsl import losses
 from dcsl_jax.extraction.dcsl.model import apply, init_params

@@ -286,7 +286,7 @@ def test_vmapped_init_runs_every_qr_unbatched():
     """The LSTMs' orthogonal inits under vmap (a sweep's init) lower to unbatched LAPACK
     QRs in a loop: a batched one can deadlock XLA:CPU's intra-op pool (nets.py)."""
     import jax.numpy as jnp
-    from dcsl_jax.config import get_config
+    from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.dcsl.model import init_params
     cfg = get_config("pointmaze-medium")            # the preset's network sizes
     keys = jnp.stack([jax.random.PRNGKey(k) for k in range(2)])

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dcsl_jax.config import get_config
+from dcsl_jax.presets import get_config
 from dcsl_jax.extraction.dcsl.relabel import relabel
 from dcsl_jax.extraction.dcsl.train import init_train_state, train_step
 from tests.helpers import tiny_config
