@@ -1,4 +1,5 @@
-"""The README's "Baselines and ablations" commands: every method has one, and each runs
+"""The "Baselines and ablations" commands of docs/usage.md (the README's full version):
+every method has one, and each runs
 (`make -n` gives the command line the Makefile builds; the test runs it through the CLI
 with its budget shrunk to seconds: the later flags win)."""
 import json
@@ -25,8 +26,8 @@ SHRINK_EXTRACT = {k: v for k, v in baselines_table.QUICK_EXTRACT.items() if k !=
 
 
 def readme_commands() -> list[str]:
-    text = (ROOT / "README.md").read_text()
-    section = text.split("### Baselines and ablations", 1)[1].split("\n## ", 1)[0]
+    text = (ROOT / "docs" / "usage.md").read_text()
+    section = text.split("## Baselines and ablations", 1)[1].split("\n## ", 1)[0]
     block = section.split("```bash", 1)[1].split("```", 1)[0]
     return [line.split("#")[0].strip() for line in block.splitlines() if line.startswith("make ")]
 

@@ -1,0 +1,78 @@
+"""The README's quickstart commands, run as written and timed: every `make` line of the
+README's bash blocks but `make test` (continuation lines joined), each from the repo root
+in a fresh run folder (the command's own, removed first so that it runs whole), its wall
+time and the summary lines it printed. Prints a table and writes JSON (bench/common.py).
+    python bench/readme_demos.py [--only extract,downstream] [--keep-runs]
+`make test` is timed by CI itself (.ci/run); a demo's claim (relabels, beats both
+references on every seed, learns above them) is read off the summary it prints.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from common import write_results  # noqa: E402
+
+SUMMARY = re.compile(r"(relabel|mean H|H mean|eval \(|reference|beats both|success|"
+                     r"skill length)", re.I)
+
+
+def readme_commands(text: str) -> list[str]:
+    """Every `make ...` command of the README's ```bash blocks, continuation lines
+    joined, comments dropped; `make test` left out."""
+    out = []
+    for block in re.findall(r"```bash\n(.*?)```", text, re.S):
+        joined = re.sub(r"\\\n\s*", " ", block)
+        for line in joined.splitlines():
+            line = line.split(" # ")[0].split("  #")[0].strip()
+            if line.startswith("make ") and not line.startswith("make test"):
+                out.append(line)
+    return out
+
+
+def run_folder(command: str) -> Path:
+    """The run directory the Makefile gives the command (`make -n`, its --run)."""
+    dry = subprocess.run(["make", "-n", "--no-print-directory", *shlex.split(command)[1:]],
+                         cwd=ROOT, text=True, capture_output=True, check=True).stdout
+    line = next(l for l in dry.replace("\\\n", " ").splitlines() if "-m dcsl_jax" in l)
+    args = shlex.split(line)
+    return ROOT / args[args.index("--run") + 1]
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--only", default="", help="comma-separated words a command must contain")
+    p.add_argument("--keep-runs", action="store_true", help="do not remove the run folders first")
+    args = p.parse_args()
+    words = [w for w in args.only.split(",") if w]
+    rows = []
+    for command in readme_commands((ROOT / "README.md").read_text()):
+        if words and not any(w in command for w in words):
+            continue
+        run = run_folder(command)
+        if run.exists() and not args.keep_runs:
+            shutil.rmtree(run)
+        print(f"$ {command}", flush=True)
+        t0 = time.perf_counter()
+        proc = subprocess.run(command, shell=True, cwd=ROOT, text=True, capture_output=True)
+        wall = time.perf_counter() - t0
+        said = [l.strip() for l in proc.stdout.splitlines() if SUMMARY.search(l)]
+        print("\n".join(said[-12:]), flush=True)
+        rows.append({"command": command, "wall_s": round(wall, 1), "rc": proc.returncode,
+                     "run": str(run.relative_to(ROOT)), "summary": said[-12:],
+                     "stderr_tail": proc.stderr[-1500:] if proc.returncode else ""})
+    write_results("readme_demos_cpu", [{k: r[k] for k in ("command", "wall_s", "rc")}
+                                       for r in rows], {"runs": rows})
+
+
+if __name__ == "__main__":
+    main()
