@@ -16,7 +16,10 @@
 # (SkillSet.load reads its folder; sent once its extraction finished, from a running or
 # cut cell too), at most 6 files a call (the tool returns 8), the rest at the next; plus
 # partial.tgz (the running cells' metrics, summaries and result JSONs so far) and queue.log.
-# Settings: QUEUE_PARALLEL cells at once (default 1), CELL_ARGS extra arguments of every
+# Skills archives an earlier lease sent back, committed under QUEUE_SKILLS (default
+# docs/bench_results/paper/skills), stand for those methods' extractions (paper_row.py
+# --skills), so a fresh machine goes on to the downstream; one made with another config is
+# refused. Settings: QUEUE_PARALLEL cells at once (default 1), CELL_ARGS extra arguments of every
 # cell (default --gpu: each task's GPU budget, paper_row.GPU_SETTINGS), QUEUE_PYTHON,
 # QUEUE_SETUP (a script sourced before the cells; default bench/gpu_env.sh where .whl is).
 set -uo pipefail
@@ -43,9 +46,11 @@ run_cell() {   # in the tree copy; results in $Q/results/<name>/, done mark $Q/d
   [ -e "$work/started" ] && resume="--resume"
   touch "$work/started"
   echo "$(date -u +%T) start $cell $resume" >> "$Q/log"
+  local skills=${QUEUE_SKILLS:-docs/bench_results/paper/skills} from=()
+  [ -d "$skills" ] && from=(--skills "$skills")
   # shellcheck disable=SC2086  # CELL_ARGS is a list of arguments
   PYTHONUNBUFFERED=1 ${QUEUE_PYTHON:-python3} experiments/paper_row.py --task "$task" --methods "$methods" \
-    --agent "$agent" --out "$res" --work "$work" $resume \
+    --agent "$agent" --out "$res" --work "$work" $resume "${from[@]}" \
     ${CELL_ARGS:---gpu} >> "$Q/log.$name" 2>&1
   local rc=$?
   echo "$(date -u +%T) end $cell rc=$rc" >> "$Q/log"
@@ -74,6 +79,12 @@ start() {
   if running; then echo "queue already running (pid $(cat "$Q/pid")): collecting"; return; fi
   if [ -z "${1:-}" ] && [ ! -f "$Q/cells" ]; then
     echo "usage: $0 start \"task:methods:agent ...\"" >&2; exit 2
+  fi
+  if [ -z "${QUEUE_SETUP:-}" ] && [ ! -d .whl ] \
+      && ! ${QUEUE_PYTHON:-python3} -c "import distrax, flax, optax, orbax.checkpoint, mujoco.mjx" 2>/dev/null; then
+    echo "error: this machine lacks the project's packages and the tree has no .whl:" \
+         "run bash bench/gpu_wheels.sh here and carry [\".whl\"]; nothing started" >&2
+    exit 2
   fi
   mkdir -p "$Q/done" "$Q/sent" "$Q/results" "$Q/work"
   rm -rf "$Q/tree" && mkdir -p "$Q/tree"

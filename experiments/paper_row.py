@@ -113,6 +113,10 @@ def parser(doc: str = __doc__) -> argparse.ArgumentParser:
     p.add_argument("--extract-jobs", type=int, default=None,
                    help="extract this many methods at once, each in a process of its own "
                         "(default: all of them with --gpu, else 1)")
+    p.add_argument("--skills", type=Path, default=None, metavar="DIR",
+                   help="skills archives (<task>-<method>-skills.tgz, an earlier row's) "
+                        "that stand for those methods' extractions; each must hold the "
+                        "config this row would extract with")
     p.add_argument("--extract-only", action="store_true",
                    help="stop after the extractions (and their skills archives)")
     p.add_argument("--usage-episodes", type=int, default=None,
@@ -132,6 +136,37 @@ def extract_method(cfg, run_dir: Path, dataset, resume: bool):
     again = resume and (run_dir / "config.json").exists()
     state, summary = extract(cfg, run_dir, dataset=dataset, resume=again, progress=False)
     return SkillSet.from_state(cfg, state), summary, time.perf_counter() - t0
+
+
+def seed_extractions(archives: Path, task: str, cfgs: dict, work: Path) -> dict:
+    """Unpack `<archives>/<task>-<method>-skills.tgz` as method's finished extraction
+    (work/extract/<method>: config.json, the skills' checkpoint, summary.json), for each
+    method whose extraction has not finished; returns {method: archive} of those used.
+    An archive made with another config than the row's is refused before anything is
+    unpacked, since its skills would stand for a run this row does not describe."""
+    found = {m: archives / f"{task}-{m}-skills.tgz" for m in cfgs}
+    found = {m: a for m, a in found.items()
+             if a.exists() and not (work / "extract" / m / "summary.json").exists()}
+    for m, archive in found.items():
+        with tarfile.open(archive) as tar:
+            member = tar.getmember(f"{task}-{m}-skills/config.json")
+            theirs = json.loads(tar.extractfile(member).read())
+        mine = json.loads(cfgs[m].to_json())
+        differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        if differ:
+            raise SystemExit(f"error: {archive} was extracted with another config: "
+                             + ", ".join(f"{k}={theirs.get(k)!r} (row: {mine.get(k)!r})"
+                                         for k in differ))
+    for m, archive in found.items():
+        dest = work / "extract" / m
+        shutil.rmtree(dest, ignore_errors=True)           # a cut run of the same config
+        part = dest.with_name(dest.name + ".part")
+        shutil.rmtree(part, ignore_errors=True)
+        with tarfile.open(archive) as tar:
+            tar.extractall(part, filter="data")
+        (part / f"{task}-{m}-skills").rename(dest)
+        shutil.rmtree(part)
+    return found
 
 
 def extract_apart(args, methods: list, work: Path, jobs: int) -> dict:
@@ -242,8 +277,11 @@ def main(argv=None) -> int:
         shutil.rmtree(work, ignore_errors=True)
     args.out.mkdir(parents=True, exist_ok=True)
 
+    seeded = seed_extractions(args.skills, args.task, cfgs, work) if args.skills else {}
     t0 = time.perf_counter()
-    dataset = load_dataset(None, cfgs[methods[0]], data_dir=args.work / "data", progress=False)
+    # the data only where some extraction still has to run
+    dataset = None if all((work / "extract" / m / "summary.json").exists() for m in methods) \
+        else load_dataset(None, cfgs[methods[0]], data_dir=args.work / "data", progress=False)
     data_s = time.perf_counter() - t0
     jobs = args.extract_jobs or (len(methods) if args.gpu else 1)
     t0 = time.perf_counter()
@@ -297,6 +335,7 @@ def main(argv=None) -> int:
                 "device_kind": getattr(jax.devices()[0], "device_kind", ""),
                 "date": datetime.date.today().isoformat(), "jax": jax.__version__,
                 "row": {"methods": members, "downstream_run": str(run)},
+                "skills_from": str(seeded[m]) if m in seeded else None,
                 "timings": {"data_s": data_s, "extract_s": extract_s[m],
                             "extractions_s": extractions_s, "extract_jobs": jobs,
                             "downstream_s": downstream_s,

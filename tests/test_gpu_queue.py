@@ -124,3 +124,30 @@ def test_collect_without_a_queue_does_nothing(setup):
     said, files = _queue(_tree(tmp / "repo"), env, "collect", out=tmp / "out")
     assert "no queue on this machine" in said and files == []
     assert not (tmp / "q").exists()
+
+
+def test_committed_skills_archives_reach_every_cell(setup):
+    """A tree holding docs/bench_results/paper/skills (archives an earlier lease sent back)
+    runs each cell with --skills on that folder; a tree without it, without."""
+    tmp, env = setup
+    repo = _tree(tmp / "repo")
+    (repo / "docs" / "bench_results" / "paper" / "skills").mkdir(parents=True)
+    _queue(repo, env, "start", "rowA:m1:sac", out=tmp / "out0")
+    shutil.rmtree(tmp / "q")
+    shutil.rmtree(repo / "docs")
+    _queue(repo, env, "start", "rowB:m1:sac", out=tmp / "out1")
+    assert [c["rest"] for c in _calls(tmp)] == [
+        ["--skills", "docs/bench_results/paper/skills", "--gpu"], ["--gpu"]]
+
+
+def test_start_refuses_a_machine_without_the_packages(setup):
+    """No QUEUE_SETUP, no .whl in the tree, and a python that cannot import the packages:
+    the start says what to carry and starts nothing (no queue, no cell run)."""
+    tmp, env = setup
+    repo = _tree(tmp / "repo")
+    env = {k: v for k, v in env.items() if k != "QUEUE_SETUP"}
+    done = subprocess.run(["bash", "bench/gpu_queue.sh", "start", "rowA:m1:sac"], cwd=repo,
+                          env={**env, "QUEUE_PYTHON": "false", "OUT": str(tmp / "out")},
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and ".whl" in done.stderr
+    assert not (tmp / "q").exists() and not (tmp / "calls.jsonl").exists()

@@ -170,3 +170,27 @@ def test_extractions_in_processes_of_their_own_are_the_rows(row, tmp_path):
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
+
+
+def test_skills_archives_stand_for_their_extractions(row, tmp_path):
+    """--skills <an earlier row's --out>: each method's archive is unpacked as its finished
+    extraction on a fresh --work (no dataset made, no training step run) and loads as the
+    same skills; an archive made with another config is refused with nothing unpacked."""
+    work, out = row
+    fresh, again = tmp_path / "work", tmp_path / "out"
+    assert paper_row.main([*map(str, _argv(fresh, again)), "--skills", str(out),
+                           "--extract-only"]) == 0
+    assert not (fresh / "data").exists()
+    obs = np.linspace(-1, 1, 8, dtype=np.float32).reshape(2, 4)
+    for m in METHODS:
+        seeded = fresh / f"{TASK}-sac" / "extract" / m
+        assert not (seeded / "metrics.csv").exists()
+        ran = SkillSet.load(work / f"{TASK}-sac" / "extract" / m)
+        np.testing.assert_array_equal(SkillSet.load(seeded).prior(obs)[0], ran.prior(obs)[0])
+        assert (again / f"{TASK}-{m}-skills.tgz").stat().st_size > 1_000
+    other = tmp_path / "other"
+    argv = [*map(str, _argv(other, tmp_path / "out2")), "--skills", str(out)]
+    argv[argv.index("--extract-steps") + 1] = "30"
+    with pytest.raises(SystemExit, match=r"another config: steps=20 \(row: 30\)"):
+        paper_row.main(argv)
+    assert not (other / f"{TASK}-sac" / "extract").exists()
