@@ -83,7 +83,7 @@ def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_ski
                                                             collect):
     """Both env batches (MJX: the seeds vmapped; plain MuJoCo on the host: one after
     another): killed after the first chunk and resumed, a 2-seed run ends bit-equal to the
-    uninterrupted one, and its seed 1 is the single-seed run with seed + 1. Streaming
+    uninterrupted one, and on the host its seed 1 is the single-seed run with seed + 1. Streaming
     collection (the envs' states carried across a kill) is killed and resumed as a
     population in tests/test_paper_row.py, the same Stage."""
     dcfg = _tiny(episodes=8, seeds=2, backend=backend, collect=collect, stream_steps=10)
@@ -107,16 +107,15 @@ def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_ski
     assert "eval_success/s1" in rows[0]
     for name in ("learning_curves.png", "summary.json", "summary.txt", "config.json"):
         assert (tmp_path / "cut" / name).exists(), name
-    # seed 1 of the sweep is the single-seed run with seed + 1 (exactly on the host; the
-    # vmapped MJX sweep to float tolerance: batched matmuls reduce in another order).
-    # Streaming episodes run on past an evaluation, within the whole budget: same budget.
-    downstream(dataclasses.replace(dcfg, seeds=1, seed=1,
-                                   episodes=4 if collect == "sync" else 8),
+    if backend == "mjx":
+        return   # the vmapped sweep's seed k = the single run: test_seed_k_of_a_vmapped_sweep_...
+    # seed 1 of the host sweep (the members one after another) is exactly the single-seed
+    # run with seed + 1
+    downstream(dataclasses.replace(dcfg, seeds=1, seed=1, episodes=4),
                tmp_path / "one", skills=random_skills, progress=False)
     one, swept = _rows(tmp_path / "one")[0], _rows(tmp_path / "full")[0]
-    tol = 0.0 if backend == "mujoco" else 1e-4
     for key in ("critic_loss", "eval_return", "eval_skills", "train_skills", "q"):
-        assert abs(float(swept[f"{key}/s1"]) - float(one[key])) <= tol * (1 + abs(float(one[key]))), key
+        assert float(swept[f"{key}/s1"]) == float(one[key]), key
     assert float(swept["q/s0"]) != float(swept["q/s1"])
 
 

@@ -334,7 +334,11 @@ def test_c_box_box_equals_mujoco_on_peg_grasp():
 
 def test_mjx_moves_the_hole_block_with_the_mocap_box():
     """The hole block's geoms/sites follow the mocap box in MJX as in C (MJX 3.3.0 does not
-    move a mocap body's child bodies, so they are flattened into the box body)."""
+    move a mocap body's child bodies, so they are flattened into the box body). Without
+    this the scripted policy fails every MJX peg-insert task (the hole stays at the default
+    pose); the closed loop itself -- one CPU compile of peg-insert's box-box collisions,
+    ~5 min -- is measured on the GPU (`bash bench/gpu_bench.sh mwsuccess`: 39 / 50 tasks
+    succeed in MJX, docs/benchmarks.md), not in the suite."""
     import mujoco
     from mujoco import mjx
 
@@ -354,24 +358,6 @@ def test_mjx_moves_the_hole_block_with_the_mocap_box():
     np.testing.assert_allclose(np.asarray(dx.geom_xpos)[geoms], d.geom_xpos[geoms], atol=1e-5)
     np.testing.assert_allclose(np.asarray(dx.site_xpos)[sites], d.site_xpos[sites], atol=1e-5)
     assert np.abs(d.geom_xpos[geoms] - m.geom_pos[geoms] - m.body_pos[box]).max() > 0.01
-
-
-@pytest.mark.slow
-def test_mjx_peg_insert_scripted_succeeds():
-    """MJX (float32) peg-insert task 0, metaworld's scripted policy on MJX's obs: succeeds
-    within 200 steps as in metaworld (step 94 there; 92 measured here). Failed before the
-    mocap-children fix (hole left at the default pose) -- one CPU compile (~2-3 min)."""
-    env = mw.MetaWorld("peg-insert-side-v3", backend="mjx")
-    pol = scripted_policy(env.task)
-    step = jax.jit(lambda s: env.step(s, pol(s.obs)))
-    s = jax.jit(env.reset_to_task)(jnp.asarray(env.rand_vecs[0], jnp.float32))
-    won = 0.0
-    for _ in range(EPISODE_LENGTH):
-        s = step(s)
-        won = max(won, float(s.info["success"]))
-        if won:
-            break
-    assert won == 1.0
 
 
 def test_hand_hull_switch_limits_the_collision_hull():
