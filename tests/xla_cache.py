@@ -1,5 +1,5 @@
 """The suite's XLA settings, applied by conftest.py before any test runs: MJX's CPU
-workaround, LLVM -O0, and one persistent compilation cache shared by the xdist workers."""
+workaround, LLVM -O1, and one persistent compilation cache shared by the xdist workers."""
 import os
 import tempfile
 
@@ -10,12 +10,12 @@ from dcsl_jax.xla_flags import cpu_workaround, library_has_flag, xla_libraries  
 
 cpu_workaround()  # before jax starts: MJX Meta-World on XLA:CPU (dcsl_jax/xla_flags.py)
 
-# The suite only (not the package): LLVM at -O0 instead of XLA:CPU's default -O2. Most of
+# The suite only (not the package): LLVM at -O1 instead of XLA:CPU's default -O2. Most of
 # the suite's time is compiling (docs/ARCHITECTURE.md, "The test suite", has the
-# measurements). Added only where jaxlib registers the flag (an unknown XLA flag aborts);
-# DCSL_TEST_XLA_OPT=<level> picks another level, 2 leaves XLA's default.
+# measurements, and why not -O0). Added only where jaxlib registers the flag (an unknown
+# XLA flag aborts); DCSL_TEST_XLA_OPT=<level> picks another level, 2 leaves XLA's default.
 _OPT, _LIBS = "xla_backend_optimization_level", xla_libraries()
-_LEVEL = os.environ.get("DCSL_TEST_XLA_OPT", "0")
+_LEVEL = os.environ.get("DCSL_TEST_XLA_OPT", "1")
 if _LEVEL not in ("0", "1", "2", "3"):
     raise ValueError(f"DCSL_TEST_XLA_OPT={_LEVEL!r}: an LLVM level 0-3")
 if (_OPT not in os.environ.get("XLA_FLAGS", "") and _LEVEL != "2"
