@@ -1,6 +1,7 @@
 """The README's quickstart commands, run as written and timed: every `make` line of the
-README's bash blocks but `make test` (continuation lines joined), each from the repo root
-in a fresh run folder (the command's own, removed first so that it runs whole), its wall
+Quickstart's bash blocks but `make test` (continuation lines joined), each from the repo root
+in a fresh run folder (the command's own --run, removed first so that it runs whole; a
+command on the CLI's default folder: remove it by hand first, or it resumes or refuses), its wall
 time and the summary lines it printed. Prints a table and writes JSON (bench/common.py).
     python bench/readme_demos.py [--only extract,downstream] [--keep-runs]
 `make test` is timed by CI itself (.ci/run); a demo's claim (relabels, beats both
@@ -27,10 +28,12 @@ SUMMARY = re.compile(r"(relabel|mean H|H mean|eval \(|reference|beats both|succe
 
 
 def readme_commands(text: str) -> list[str]:
-    """Every `make ...` command of the README's ```bash blocks, continuation lines
-    joined, comments dropped; `make test` left out."""
+    """Every `make ...` command of the ```bash blocks of the README's Quickstart section
+    (the demos; "Your own data" names files of the reader's), continuation lines joined,
+    comments dropped; `make test` left out."""
     out = []
-    for block in re.findall(r"```bash\n(.*?)```", text, re.S):
+    quickstart = text.split("## Quickstart", 1)[-1].split("\n## ", 1)[0]
+    for block in re.findall(r"```bash\n(.*?)```", quickstart, re.S):
         joined = re.sub(r"\\\n\s*", " ", block)
         for line in joined.splitlines():
             line = line.split(" # ")[0].split("  #")[0].strip()
@@ -39,13 +42,17 @@ def readme_commands(text: str) -> list[str]:
     return out
 
 
-def run_folder(command: str) -> Path:
-    """The run directory the Makefile gives the command (`make -n`, its --run)."""
+def run_folder(command: str) -> Path | None:
+    """The run directory the command's --run names (`make -n`), or None where it takes the
+    CLI's default (then read back from the `run directory:` line it prints)."""
     dry = subprocess.run(["make", "-n", "--no-print-directory", *shlex.split(command)[1:]],
                          cwd=ROOT, text=True, capture_output=True, check=True).stdout
     line = next(l for l in dry.replace("\\\n", " ").splitlines() if "-m dcsl_jax" in l)
     args = shlex.split(line)
-    return ROOT / args[args.index("--run") + 1]
+    return ROOT / args[args.index("--run") + 1] if "--run" in args else None
+
+
+RUN_LINE = re.compile(r"run directory: (\S+)")
 
 
 def main():
@@ -59,16 +66,18 @@ def main():
         if words and not any(w in command for w in words):
             continue
         run = run_folder(command)
-        if run.exists() and not args.keep_runs:
+        if run is not None and run.exists() and not args.keep_runs:
             shutil.rmtree(run)
         print(f"$ {command}", flush=True)
         t0 = time.perf_counter()
         proc = subprocess.run(command, shell=True, cwd=ROOT, text=True, capture_output=True)
         wall = time.perf_counter() - t0
         said = [l.strip() for l in proc.stdout.splitlines() if SUMMARY.search(l)]
+        printed = RUN_LINE.findall(proc.stdout)
+        run = run or (ROOT / printed[-1] if printed else None)
         print("\n".join(said[-12:]), flush=True)
         rows.append({"command": command, "wall_s": round(wall, 1), "rc": proc.returncode,
-                     "run": str(run.relative_to(ROOT)), "summary": said[-12:],
+                     "run": str(run.relative_to(ROOT)) if run else None, "summary": said[-12:],
                      "stderr_tail": proc.stderr[-1500:] if proc.returncode else ""})
     write_results("readme_demos_cpu", [{k: r[k] for k in ("command", "wall_s", "rc")}
                                        for r in rows], {"runs": rows})

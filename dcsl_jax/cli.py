@@ -146,10 +146,10 @@ def _downstream(args) -> int:
             overrides.setdefault(key, value)
     overrides.update(get_method(args.method).downstream)   # what the method fixes (BC)
     dcfg = downstream_config(args.env, overrides)
-    extractparse_overrides = dict(args.extract_set)
+    extract_overrides = dict(args.extract_set)
     if args.extract_steps is not None:
-        extractparse_overrides["steps"] = args.extract_steps
-    extract_cfg = get_config(args.env, method=args.method, seed=args.seed, **extractparse_overrides)
+        extract_overrides["steps"] = args.extract_steps
+    extract_cfg = get_config(args.env, method=args.method, seed=args.seed, **extract_overrides)
     run_dir = args.run or Path("runs") / f"{_run_name(args.env, args.method)}-{dcfg.agent}"
     _, summary = downstream(dcfg, run_dir, extract_run=args.extract_run,
                             extract_step=args.extract_step, allow_partial=args.allow_partial,
