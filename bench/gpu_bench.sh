@@ -63,6 +63,8 @@
 #              this call (a row outlasts one: prefer bench/gpu_queue.sh, which runs rows
 #              detached); the population stops at PAPER_DEADLINE s after its own start
 #              (default 480; set BENCH_TIMEOUT=590), its checkpoint kept under /tmp/paper_row
+#   variants   bench/extract_variants_speed.py: DCSL + DCSL w/o relabel as one vmapped
+#              extraction vs each alone (paper_row's default), pickplace-rp, 5000 steps (~3 min)
 #   rowprofile bench/row_profile.py: the row's downstream program by phase (compile, env,
 #              inference, SAC updates, evaluation, chunk) on $PROFILE_TASK (default
 #              pickplace-rp), 4 methods x 5 seeds x 256 envs                     (~5 min)
@@ -121,6 +123,8 @@ for s in "${sections[@]}"; do
                    XLA_FLAGS=--xla_gpu_enable_triton_gemm=false \
                      run bench/extract_speed.py --presets antmaze-large --variants flat,$levers --tag notriton ;;
       sweep)       run bench/extract_sweep_speed.py --seeds 1,5,32,8,4 --repeats 2 ;;
+      variants)    run bench/extract_variants_speed.py --preset pickplace-rp --steps 5000 \
+                     --methods dcsl,dcsl-norelabel ;;
       mwvector)    run bench/env_speed.py --tag mwvector --envs pickplace,peginsert --cpu-only ;;
       antmedium)   run bench/env_speed.py --tag antmedium --envs antmaze-medium --batches 1,128,1024,4096 ;;
       pickspeed)   run bench/env_speed.py --tag pickspeed --envs pickplace --batches 1024,4096 --steps 20 ;;

@@ -184,6 +184,20 @@ def seed_row(metrics: dict) -> dict:
     return row
 
 
+SEP = ":"   # between a group's name and its metrics column (a row's methods, variants)
+
+
+def group_rows(rows: list, name: str, several: bool) -> list:
+    """The metrics rows of group `name` under its columns' plain names, from rows whose
+    groups' columns are `<name>:<key>` (shared columns without a group, e.g. the count and
+    the wall clock, kept); `several` False: the rows are one group's already."""
+    if not several:
+        return rows
+    prefix = f"{name}{SEP}"
+    return [{(k[len(prefix):] if k.startswith(prefix) else k): v for k, v in r.items()
+             if k.startswith(prefix) or SEP not in k} for r in rows]
+
+
 def seed_slice(row: dict, k: int, shared: tuple[str, ...] = ()) -> dict:
     """Seed k's own row out of a `seed_row` (a metrics.csv row, values maybe strings):
     its `<key>/s<k>` columns under their plain names, plus the `shared` columns (those
@@ -339,4 +353,4 @@ def _run(stage: Stage, run_dir: Optional[Path], resume: bool, progress: bool, on
 
 __all__ = ["Stage", "RunDirError", "MetricsLog", "run", "chunk_plan", "prepare_run_dir",
            "check_fresh", "RUNNER_FILES", "write_atomic", "write_csv", "seed_row",
-           "seed_slice"]
+           "seed_slice", "group_rows", "SEP"]

@@ -16,8 +16,11 @@ each population one run directory checkpointed at every evaluation, so with --re
 row killed at any point goes on where it stopped; without it the row's folders under
 --work are made anew. --deadline-s cuts a population that many seconds after its own
 start (the extractions do not count), leaving its checkpoint for --resume; the row then
-exits with status 3. --extract-jobs N (default: every method at once with --gpu) runs the
-extractions in N processes side by side, each writing its skills archive when it ends.
+exits with status 3. --extract-jobs N (default: every extraction at once with --gpu) runs
+the extractions in N processes side by side, each writing its skills archives when it ends.
+Methods whose configs differ only in the skill-length rule (DCSL, DCSL w/o relabel, the eps
+ablation: extraction/dcsl/variants.py) extract as one vmapped program, in
+work/extract/<m1>+<m2>/ with a folder per method; --separate-extractions runs each alone.
 
 Writes into --out, per method (name = `<task>-<method>-<agent>`): `<name>.json` (configs,
 summary with per-seed values and the references, curves, the extraction's lengths, phase
@@ -117,6 +120,9 @@ def parser(doc: str = __doc__) -> argparse.ArgumentParser:
                    help="skills archives (<task>-<method>-skills.tgz, an earlier row's) "
                         "that stand for those methods' extractions; each must hold the "
                         "config this row would extract with")
+    p.add_argument("--separate-extractions", action="store_true",
+                   help="extract every method alone (default: methods that differ only in "
+                        "the skill-length rule share one vmapped program)")
     p.add_argument("--extract-only", action="store_true",
                    help="stop after the extractions (and their skills archives)")
     p.add_argument("--usage-episodes", type=int, default=None,
@@ -125,17 +131,54 @@ def parser(doc: str = __doc__) -> argparse.ArgumentParser:
     return p
 
 
-def extract_method(cfg, run_dir: Path, dataset, resume: bool):
-    """(SkillSet, the extraction's summary, seconds): a finished run loaded, a cut one
-    continued (with resume), else run."""
-    from dcsl_jax.extraction.skillset import SkillSet
+def finished_dir(work: Path, method: str):
+    """The folder of `method`'s finished extraction (summary.json written): its own run
+    work/extract/<method>, or its member folder in a shared program's run
+    work/extract/<group>/<method>; None when it has not finished."""
+    root = work / "extract"
+    for folder in [root / method, *sorted(root.glob(f"*/{method}"))]:
+        if (folder / "summary.json").exists():
+            return folder
+    return None
+
+
+def extract_groups(cfgs: dict, methods: list, share: bool = True) -> list:
+    """`methods` in groups that extract as one program: with `share`, those whose configs
+    differ only in the length rule and the seed (variants.program_differences), in
+    method order; else each alone."""
+    from dcsl_jax.extraction.dcsl.variants import program_differences
+    groups = []
+    for m in methods:
+        for group in groups if share else ():
+            if not program_differences([cfgs[group[0]], cfgs[m]]):
+                group.append(m)
+                break
+        else:
+            groups.append([m])
+    return groups
+
+
+def extract_group(cfgs: dict, group: list, work: Path, dataset, resume: bool) -> float:
+    """Run (or, with resume, continue) the extraction of `group`: one method's run in
+    work/extract/<m>, or several as one variants run in work/extract/<m1>+<m2>+...;
+    returns its seconds."""
     from dcsl_jax.extraction.stage import extract
     t0 = time.perf_counter()
-    if (run_dir / "summary.json").exists():
-        return SkillSet.load(run_dir), json.loads((run_dir / "summary.json").read_text()), 0.0
-    again = resume and (run_dir / "config.json").exists()
-    state, summary = extract(cfg, run_dir, dataset=dataset, resume=again, progress=False)
-    return SkillSet.from_state(cfg, state), summary, time.perf_counter() - t0
+    run = work / "extract" / "+".join(group)
+    again = resume and (run / "config.json").exists()
+    if len(group) == 1:
+        extract(cfgs[group[0]], run, dataset=dataset, resume=again, progress=False)
+    else:
+        extract(None, run, variants={m: cfgs[m] for m in group}, dataset=dataset,
+                resume=again, progress=False)
+    return time.perf_counter() - t0
+
+
+def load_extraction(work: Path, method: str):
+    """(SkillSet, the extraction's summary) of `method`'s finished extraction."""
+    from dcsl_jax.extraction.skillset import SkillSet
+    folder = finished_dir(work, method)
+    return SkillSet.load(folder), json.loads((folder / "summary.json").read_text())
 
 
 def seed_extractions(archives: Path, task: str, cfgs: dict, work: Path) -> dict:
@@ -145,8 +188,7 @@ def seed_extractions(archives: Path, task: str, cfgs: dict, work: Path) -> dict:
     An archive made with another config than the row's is refused before anything is
     unpacked, since its skills would stand for a run this row does not describe."""
     found = {m: archives / f"{task}-{m}-skills.tgz" for m in cfgs}
-    found = {m: a for m, a in found.items()
-             if a.exists() and not (work / "extract" / m / "summary.json").exists()}
+    found = {m: a for m, a in found.items() if a.exists() and finished_dir(work, m) is None}
     for m, archive in found.items():
         with tarfile.open(archive) as tar:
             member = tar.getmember(f"{task}-{m}-skills/config.json")
@@ -169,35 +211,36 @@ def seed_extractions(archives: Path, task: str, cfgs: dict, work: Path) -> dict:
     return found
 
 
-def extract_apart(args, methods: list, work: Path, jobs: int) -> dict:
-    """The unfinished extractions of `methods`, `jobs` at once, each by this script in a
-    process of its own (--methods <m> --extract-only --resume, so none clears the others'
-    folders); returns {method: its process's seconds} of those it ran. One extraction's
+def extract_apart(args, groups: list, jobs: int) -> dict:
+    """The extractions of `groups` (extract_groups), `jobs` at once, each by this script in
+    a process of its own (--methods <its methods> --extract-only --resume, so none clears
+    the others' folders); returns {method: its process's seconds}. One extraction's
     small programs leave a GPU idle between kernels, and processes sharing a GPU fill
     those gaps (three cells at once ran at 1.5x the cells per hour, docs/benchmarks.md).
     The results are those of the serial path (the same run folders and programs); the
     row then loads them."""
     import subprocess
     from concurrent.futures import ThreadPoolExecutor
-    todo = [m for m in methods if not (work / "extract" / m / "summary.json").exists()]
     base = [sys.executable, str(Path(__file__).resolve()), "--task", args.task,
             "--agent", args.agent, "--out", str(args.out), "--work", str(args.work),
             "--extract-steps", str(args.extract_steps), "--extract-only", "--resume",
             "--extract-jobs", "1",
+            *(["--separate-extractions"] if args.separate_extractions else []),
             *[a for k, v in args.extract_set for a in ("--extract-set", f"{k}={v!r}")],
             *(["--generator-backend", args.generator_backend] if args.generator_backend
               else [])]
 
-    def one(m):
+    def one(group):
         t0 = time.perf_counter()
-        return m, subprocess.run([*base, "--methods", m]).returncode, time.perf_counter() - t0
+        rc = subprocess.run([*base, "--methods", ",".join(group)]).returncode
+        return group, rc, time.perf_counter() - t0
 
     with ThreadPoolExecutor(jobs) as pool:
-        done = list(pool.map(one, todo))
-    failed = [f"{m} (exit {rc})" for m, rc, _ in done if rc]
+        done = list(pool.map(one, groups))
+    failed = [f"{'+'.join(g)} (exit {rc})" for g, rc, _ in done if rc]
     if failed:
         raise SystemExit(f"error: extraction failed: {', '.join(failed)}")
-    return {m: seconds for m, _, seconds in done}
+    return {m: seconds for group, _, seconds in done for m in group}
 
 
 def populations(task: str, methods: list, settings: dict) -> list:
@@ -247,7 +290,7 @@ def main(argv=None) -> int:
     import jax
 
     from dcsl_jax.agents.stage import downstream
-    from dcsl_jax.agents.population import group_rows
+    from dcsl_jax.runner import group_rows
     from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
 
@@ -278,21 +321,26 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
 
     seeded = seed_extractions(args.skills, args.task, cfgs, work) if args.skills else {}
+    todo = [m for m in methods if finished_dir(work, m) is None]
+    programs = extract_groups(cfgs, todo, share=not args.separate_extractions)
     t0 = time.perf_counter()
     # the data only where some extraction still has to run
-    dataset = None if all((work / "extract" / m / "summary.json").exists() for m in methods) \
-        else load_dataset(None, cfgs[methods[0]], data_dir=args.work / "data", progress=False)
+    dataset = None if not todo else load_dataset(None, cfgs[methods[0]],
+                                                 data_dir=args.work / "data", progress=False)
     data_s = time.perf_counter() - t0
-    jobs = args.extract_jobs or (len(methods) if args.gpu else 1)
+    jobs = args.extract_jobs or (len(programs) if args.gpu else 1)
     t0 = time.perf_counter()
-    apart = extract_apart(args, methods, work, jobs) if jobs > 1 else {}
-    skills, extracted, extract_s = {}, {}, {}
+    apart = extract_apart(args, programs, jobs) if jobs > 1 and todo else {}
+    extract_s = {m: 0.0 for m in methods}
+    for group in programs if not apart else ():
+        seconds = extract_group(cfgs, group, work, dataset, args.resume)
+        extract_s.update({m: seconds for m in group})
+    extract_s.update(apart)
+    program_of = {m: group for group in programs for m in group}
+    skills, extracted = {}, {}
     for m in methods:
-        skills[m], extracted[m], extract_s[m] = extract_method(
-            cfgs[m], work / "extract" / m, dataset, args.resume)
-        if m in apart:          # its process wrote the archive
-            extract_s[m] = apart[m]
-        else:
+        skills[m], extracted[m] = load_extraction(work, m)
+        if m not in apart:      # else its process wrote the archive
             export_skills(skills[m], extracted[m], args.out, f"{args.task}-{m}", work)
     extractions_s = time.perf_counter() - t0
     del dataset
@@ -323,7 +371,7 @@ def main(argv=None) -> int:
         results = []
         for k, m in enumerate(members):
             name = f"{args.task}-{m}-{args.agent}"
-            ex = work / "extract" / m
+            ex = finished_dir(work, m)
             relabels = [json.loads(line) for line in
                         (ex / "relabels.jsonl").read_text().splitlines()] \
                 if (ex / "relabels.jsonl").exists() else []
@@ -337,6 +385,7 @@ def main(argv=None) -> int:
                 "row": {"methods": members, "downstream_run": str(run)},
                 "skills_from": str(seeded[m]) if m in seeded else None,
                 "timings": {"data_s": data_s, "extract_s": extract_s[m],
+                            "extract_program": program_of.get(m, [m]),
                             "extractions_s": extractions_s, "extract_jobs": jobs,
                             "downstream_s": downstream_s,
                             "total_s": time.perf_counter() - t_start},

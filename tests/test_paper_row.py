@@ -172,6 +172,34 @@ def test_extractions_in_processes_of_their_own_are_the_rows(row, tmp_path):
 
 
 
+def test_methods_that_differ_in_the_length_rule_extract_as_one_program(row, tmp_path):
+    """DCSL and DCSL w/o relabel: one variants run (extract/dcsl+dcsl-norelabel/, a folder
+    per method, extraction/dcsl/variants.py), each method's skills archived; its DCSL
+    member ends where the row's own DCSL extraction does. --separate-extractions and
+    methods of other models keep their own runs."""
+    from dcsl_jax.presets import get_config
+    cfgs = {m: get_config("pickplace-rp", method=m) for m in paper_row.ROW_METHODS["sac"]}
+    assert paper_row.extract_groups(cfgs, list(cfgs)) == [
+        ["dcsl", "dcsl-norelabel"], ["spirl"], ["skimo"], ["bc"]]
+    assert paper_row.extract_groups(cfgs, list(cfgs), share=False) == [[m] for m in cfgs]
+    work, _ = row
+    shared, out = tmp_path / "work", tmp_path / "out"
+    shutil.copytree(work / "data", shared / "data")
+    argv = list(map(str, _argv(shared, out)))
+    argv[argv.index("--methods") + 1] = "dcsl,dcsl-norelabel"
+    assert paper_row.main([*argv, "--resume", "--extract-only"]) == 0
+    extract = shared / f"{TASK}-sac" / "extract"
+    assert sorted(p.name for p in extract.iterdir()) == ["dcsl+dcsl-norelabel"]
+    for m in ("dcsl", "dcsl-norelabel"):
+        assert paper_row.finished_dir(shared / f"{TASK}-sac", m) == \
+            extract / "dcsl+dcsl-norelabel" / m
+        assert (out / f"{TASK}-{m}-skills.tgz").stat().st_size > 1_000
+    mine = ckpt.load_tree(extract / "dcsl+dcsl-norelabel" / "checkpoints")
+    theirs = ckpt.load_tree(work / f"{TASK}-sac" / "extract" / "dcsl" / "checkpoints")
+    np.testing.assert_array_equal(np.asarray(mine["lengths"])[0], theirs["lengths"])
+    assert (np.asarray(mine["lengths"])[1][np.asarray(mine["lengths"])[1] <= 10] == 10).all()
+
+
 def test_skills_archives_stand_for_their_extractions(row, tmp_path):
     """--skills <an earlier row's --out>: each method's archive is unpacked as its finished
     extraction on a fresh --work (no dataset made, no training step run) and loads as the

@@ -43,8 +43,10 @@ def test_paper_task_writes_one_whole_task(paper):
     _, _, out = paper
     result = json.loads((out / f"{TASK}-dcsl-sac.json").read_text())
     assert result["method"] == "dcsl" and result["complete"] is True and result["data"].startswith("generated")
-    assert set(result["timings"]) == {"data_s", "extract_s", "extractions_s", "extract_jobs",
-                                      "downstream_s", "total_s", "usage_s"}
+    assert set(result["timings"]) == {"data_s", "extract_s", "extract_program",
+                                      "extractions_s", "extract_jobs", "downstream_s",
+                                      "total_s", "usage_s"}
+    assert result["timings"]["extract_program"] == ["dcsl"]   # one method: its own program
     assert result["timings"]["extract_jobs"] == 1         # no --gpu: one after another
     assert result["timings"]["total_s"] >= result["timings"]["extract_s"] > 0
     assert result["extract_config"]["steps"] == int(STEPS)

@@ -19,9 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from dcsl_jax.extraction.skillset import SkillSet, member, stack
-from dcsl_jax.runner import seed_row
-
-SEP = ":"   # between a group's name and its metrics column
+from dcsl_jax.runner import SEP, seed_row
 
 
 class Population(NamedTuple):
@@ -66,15 +64,4 @@ def metrics_row(metrics: dict, pop: Population) -> dict:
     return row
 
 
-def group_rows(rows: list, name: str, several: bool) -> list:
-    """The metrics rows of one group under its columns' plain names (shared columns, e.g.
-    the episode count and the wall clock, kept)."""
-    if not several:
-        return rows
-    prefix = f"{name}{SEP}"
-    return [{(k[len(prefix):] if k.startswith(prefix) else k): v for k, v in r.items()
-             if k.startswith(prefix) or SEP not in k} for r in rows]
-
-
-__all__ = ["Population", "make_population", "group_slice", "group_skills", "metrics_row",
-           "group_rows", "SEP"]
+__all__ = ["Population", "make_population", "group_slice", "group_skills", "metrics_row"]

@@ -20,7 +20,7 @@ from dcsl_jax import sharding, tasks
 from dcsl_jax.agents.config import LATENT_AGENTS, DownstreamConfig
 from dcsl_jax.agents.env_batch import task_backend
 from dcsl_jax.agents.skill_env import END_REASONS
-from dcsl_jax.agents.population import SEP, group_rows, make_population, metrics_row
+from dcsl_jax.agents.population import make_population, metrics_row
 from dcsl_jax.agents.train import dcfg_envs, make_member
 from dcsl_jax.presets import get_config
 from dcsl_jax.extraction.provenance import (check_reusable, load_skills, record_identity,
@@ -28,7 +28,7 @@ from dcsl_jax.extraction.provenance import (check_reusable, load_skills, record_
 from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.extraction.stage import extract
 from dcsl_jax.plots import plot_learning_curves, plot_skill_durations
-from dcsl_jax.runner import RunDirError, Stage, check_fresh, run, write_atomic
+from dcsl_jax.runner import SEP, RunDirError, Stage, check_fresh, group_rows, run, write_atomic
 
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.json", "learning_curves.png",
              "skill_durations.png", "skill_durations.json", "summary.txt")

@@ -66,16 +66,18 @@ def steps_left(dataset: Dataset) -> jax.Array:
     return dataset.episode_end - jnp.arange(dataset.size, dtype=jnp.int32)
 
 
-def initial_lengths(dataset: Dataset, cfg) -> jax.Array:
+def initial_lengths(dataset: Dataset, cfg, delta_min=None) -> jax.Array:
     """H_t = init_length everywhere it fits, else the longest that fits (>= delta_min).
 
     The paper sets every initial length to the same H. Near episode ends that H would not
     fit; keeping it would make the last H - delta_min starts of every episode unusable
     until the first relabel, so we shorten those (never below delta_min; starts with
-    fewer than delta_min steps left are simply invalid).
+    fewer than delta_min steps left are simply invalid). `delta_min`: default cfg's (a
+    traced value where one program serves several length rules).
     """
     left = steps_left(dataset)
-    return jnp.clip(jnp.minimum(cfg.init_length, left), cfg.delta_min).astype(jnp.int32)
+    lo = cfg.delta_min if delta_min is None else delta_min
+    return jnp.clip(jnp.minimum(cfg.init_length, left), lo).astype(jnp.int32)
 
 
 def valid_starts(dataset: Dataset, lengths: jax.Array) -> jax.Array:

@@ -83,6 +83,12 @@ def _write_artifacts(run_dir: Path, cfg, state, dataset, rows, summary, relabels
 def format_summary(summary: dict) -> str:
     if "seeds" in summary:
         return _format_sweep(summary)
+    if "variants" in summary:
+        return "\n".join([f"DCSL variants sharing one program — {summary['env']}, "
+                          f"{len(summary['variants'])} members, run directory "
+                          f"{summary['run_dir']}"]
+                         + [f"[{name}]\n{format_summary(one)}"
+                            for name, one in summary["variants"].items()])
     L = summary["lengths"]
     lines = [f"DCSL skill extraction — {summary['env']}  ({summary['device']})",
              f"  steps {summary['steps']}, dataset {summary['dataset_size']} transitions, "
@@ -95,7 +101,7 @@ def format_summary(summary: dict) -> str:
     sweep = summary.get("sweep")
     if summary.get("run_dir") and sweep:
         lines.append(f"  run directory: {summary['run_dir']} (position {sweep['index']} in the "
-                     f"sweep {sweep['run_dir']}, whose checkpoints/ hold every seed)")
+                     f"sweep {sweep['run_dir']}, whose checkpoints/ hold every member)")
     elif summary.get("run_dir"):
         lines.append(f"  run directory: {summary['run_dir']} (config.json, metrics.csv, "
                      "checkpoints/, skill_lengths.png, training_curves.png, summary.txt)")

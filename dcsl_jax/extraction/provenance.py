@@ -16,7 +16,7 @@ from typing import NamedTuple, Optional
 
 from dcsl_jax.config import Config
 from dcsl_jax.data.provenance import fingerprint, json_fingerprint
-from dcsl_jax.extraction.skillset import SkillSet
+from dcsl_jax.extraction.skillset import SkillSet, member_of, variant_names
 from dcsl_jax.runner import RunDirError
 
 
@@ -27,27 +27,31 @@ class Extraction(NamedTuple):
     cfg: Config              # the root's Config (steps: what it asks for)
     steps: list              # the checkpointed steps, ascending
     finished: bool
+    member: Optional[Path] = None   # a sweep's or variants run's member folder (`run`)
 
 
 def read_extraction(run) -> Extraction:
-    """The run folder `run` (a single run, or `<sweep>/seed_<s>`), read without loading
-    anything: its config, checkpointed steps and whether it finished."""
+    """The run folder `run` (a single run, `<sweep>/seed_<s>` or `<variants>/<name>`), read
+    without loading anything: its config, checkpointed steps and whether it finished."""
     from dcsl_jax import checkpoint as ckpt   # here: importing Orbax costs ~2 s
     run = Path(run)
     if not (run / "config.json").exists():
         raise FileNotFoundError(f"{run}: not an extraction run (no config.json)")
-    root, seed, parent = run, None, run.parent / "config.json"
-    if not (run / "checkpoints").exists() and parent.exists() \
-            and "seeds" in json.loads(parent.read_text()):
-        root, seed = run.parent, Config.from_json((run / "config.json").read_text()).seed
+    root, seed, member = run, None, None
+    if member_of(run) is not None:
+        root, member = run.parent, run
+        seed = Config.from_json((run / "config.json").read_text()).seed
     raw = json.loads((root / "config.json").read_text())
     if raw.get("seeds", 1) > 1 and seed is None:
         raise ValueError(f"{run} is a sweep of {raw['seeds']} seeds: name one seed's folder, "
                          f"{run}/seed_<s>")
+    if "variants" in raw and member is None:
+        raise ValueError(f"{run} holds {len(raw['variants'])} variants: name one member's "
+                         f"folder, {run}/<{'|'.join(variant_names(raw))}>")
     cfg = Config.from_json(json.dumps(raw))
     steps = ckpt.saved_steps(root / "checkpoints")
     finished = bool(steps) and steps[-1] == cfg.steps and (root / "summary.json").exists()
-    return Extraction(root, seed, cfg, steps, finished)
+    return Extraction(root, seed, cfg, steps, finished, member)
 
 
 def load_skills(run, step: Optional[int] = None, allow_partial: bool = False):
@@ -70,7 +74,7 @@ def load_skills(run, step: Optional[int] = None, allow_partial: bool = False):
     step = ex.steps[-1] if step is None else step
     with ckpt.quiet():
         try:
-            skills, failure = SkillSet.load(ex.root, step=step, seed=ex.seed), None
+            skills, failure = SkillSet.load(ex.member or ex.root, step=step, seed=ex.seed), None
         except Exception as err:    # a damaged checkpoint: Orbax raises bare Exception
             failure = ckpt.read_failure(err)
     if failure:

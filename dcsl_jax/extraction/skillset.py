@@ -91,7 +91,8 @@ class SkillSet(struct.PyTreeNode):
         A seed sweep (`extract --seeds n`: config.json has "seeds", the checkpoint a
         leading seed axis) needs `seed=` (one of the sweep's seeds, cfg.seed ..
         cfg.seed + n - 1), or is named by one seed's folder `<run>/seed_<s>`; a single
-        run takes `seed=` only as its own seed."""
+        run takes `seed=` only as its own seed. A variants run (`extract(variants=...)`:
+        config.json has "variants") is named by one member's folder `<run>/<name>`."""
         from dcsl_jax import checkpoint as ckpt   # here: importing Orbax costs ~2 s
         run_dir = Path(run_dir)
         config_file = run_dir / "config.json"
@@ -99,8 +100,18 @@ class SkillSet(struct.PyTreeNode):
             raise FileNotFoundError(f"{run_dir}: not an extraction run (no config.json)")
         raw = json.loads(config_file.read_text())
         cfg = Config.from_json(config_file.read_text())
-        if not (run_dir / "checkpoints").exists() and (run_dir.parent / "checkpoints").exists() \
-                and "seeds" in json.loads((run_dir.parent / "config.json").read_text()):
+        if "variants" in raw:
+            raise ValueError(f"{run_dir} holds {len(raw['variants'])} variants: load one "
+                             f"member's folder, {run_dir}/<{'|'.join(variant_names(raw))}>")
+        parent = member_of(run_dir)
+        if parent is not None and "variants" in parent:     # <run>/<name>: one variant
+            if seed is not None and seed != cfg.seed:
+                raise ValueError(f"{run_dir} holds seed {cfg.seed}, not seed {seed}")
+            index = variant_names(parent).index(run_dir.name)
+            saved = ckpt.load_tree(run_dir.parent / "checkpoints", step)
+            return cls._from_saved(jax.tree_util.tree_map(lambda x: np.asarray(x)[index],
+                                                          saved), cfg, decoder)
+        if parent is not None:
             if seed is not None and seed != cfg.seed:   # <run>/seed_<s>: seed s of the sweep
                 raise ValueError(f"{run_dir} holds seed {cfg.seed}, not seed {seed}")
             return cls.load(run_dir.parent, step, decoder, seed=cfg.seed)
@@ -115,6 +126,11 @@ class SkillSet(struct.PyTreeNode):
         if seeds > 1:   # every leaf of a sweep's state has the seed axis first
             saved = jax.tree_util.tree_map(lambda x: np.asarray(x)[seed - first], saved)
             cfg = dataclasses.replace(cfg, seed=seed)
+        return cls._from_saved(saved, cfg, decoder)
+
+    @classmethod
+    def _from_saved(cls, saved: dict, cfg: Config, decoder: str) -> "SkillSet":
+        """From one member's checkpointed train state (its params and obs_norm)."""
         params = jax.tree_util.tree_map(jnp.asarray, saved["params"])
         norm = saved.get("obs_norm")
         shift, scale = (None, None) if not norm else (jnp.asarray(norm["mean"]),
@@ -343,6 +359,23 @@ def member(stacked: SkillSet, k: int) -> SkillSet:
     return jax.tree_util.tree_map(lambda x: x[k], stacked)
 
 
+def member_of(run_dir: Path) -> Optional[dict]:
+    """The config.json (as a dict) of the seed sweep or variants run whose member folder
+    `run_dir` is (`<run>/seed_<s>`, `<run>/<name>`: no checkpoints of its own, its
+    parent's config.json has "seeds" or "variants"), else None."""
+    parent = run_dir.parent / "config.json"
+    if (run_dir / "checkpoints").exists() or not (run_dir.parent / "checkpoints").exists() \
+            or not parent.exists():
+        return None
+    raw = json.loads(parent.read_text())
+    return raw if "seeds" in raw or "variants" in raw else None
+
+
+def variant_names(raw: dict) -> list:
+    """A variants run's member names, in member order (its config.json as a dict)."""
+    return [v["name"] for v in raw["variants"]]
+
+
 def _check_decoder(decoder: str, cfg: Config) -> str:
     """With cfg.bc_loss="mse" the decoder's log-std gets no gradient (only its mean is
     trained), so `decoder="sample"` is refused for such skills."""
@@ -355,5 +388,5 @@ def _check_decoder(decoder: str, cfg: Config) -> str:
     return decoder
 
 
-__all__ = ["SkillSet", "Execution", "stack", "member", "encode", "dynamics",
+__all__ = ["SkillSet", "Execution", "stack", "member", "member_of", "variant_names", "encode", "dynamics",
            "DOWNSTREAM_NETS", "STACK_FIELDS"]

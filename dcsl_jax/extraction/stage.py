@@ -1,9 +1,11 @@
-"""DCSL extraction under the shared runner: the Stage for one seed or a seed sweep, and
-`extract`, the entry point behind `make extract` and the Python API.
+"""DCSL extraction under the shared runner: the Stage for one seed, a seed sweep or DCSL
+variants that share one program, and `extract`, the entry point behind `make extract` and
+the Python API.
 
 The Stage's programs are dcsl/train.py's single-seed chunk, relabel and length summary, jitted
-as they are (one seed) or vmapped over a leading seed axis (`sweep_programs`); the run
-directory's per-seed artifacts are extraction/artifacts.py's.
+as they are (one seed) or vmapped over a leading member axis (`sweep_programs`: a sweep's
+seeds, or variants.py's members with their length rules as data); the run directory's
+per-member artifacts are extraction/artifacts.py's.
 """
 from __future__ import annotations
 
@@ -27,11 +29,13 @@ from dcsl_jax.extraction.dcsl.relabel import make_probe, relabel_stats
 from dcsl_jax.extraction.dcsl.relabel_log import RelabelLog
 from dcsl_jax.extraction.dcsl.train import (TrainState, init_train_state, lengths_summary,
                                             relabel_state, train_chunk)
-from dcsl_jax.runner import Stage, check_fresh, run, seed_row, seed_slice
+from dcsl_jax.extraction.dcsl.variants import (MEMBER_FIELDS, member_keys, member_rules,
+                                               shared_config)
+from dcsl_jax.runner import SEP, Stage, check_fresh, group_rows, run, seed_row, seed_slice
 
 RUN_FILES = ("skill_lengths.png", "training_curves.png", "skill_lengths.npy", "summary.txt",
              "relabels.jsonl", "skill_lengths_history.png", "lengths_along_trajectories.png")
-SWEEP_FILES = ("summary.txt",)      # and seed_<s>/ per seed (make_stage)
+SWEEP_FILES = ("summary.txt",)      # and seed_<s>/ per seed, <name>/ per variant (make_stage)
 SHARED_COLUMNS = ("step", "steps_per_s", "wall_s")   # metrics.csv columns without a seed axis
 
 
@@ -40,21 +44,54 @@ def seed_config(cfg: Config, k: int) -> Config:
     return dataclasses.replace(cfg, seed=cfg.seed + k)
 
 
-def run_json(cfg: Config, data: dict, seeds: int = 1, devices=None) -> str:
+class Members(NamedTuple):
+    """Whom a Stage's program runs: one run (names ()), a sweep's seeds (names seed_<s>)
+    or named variants (variants.py; names their folders and metrics prefixes)."""
+    cfgs: tuple           # each member's own Config: what its single run would be
+    names: tuple          # the members' folders in the run directory
+    variants: bool        # metrics columns `<name>:<key>` (else a sweep's `<key>/s<k>`)
+
+
+def stage_members(cfg: Config, seeds: int = 1, variants: Optional[dict] = None) -> Members:
+    """The Stage's members: `variants` ({name: Config}, one program: variants.py), else
+    `seeds` seeds from cfg.seed on. Raises when the variants cannot share a program or
+    are given with seeds > 1 (a variant's seed is its Config's)."""
+    if variants:
+        if seeds != 1:
+            raise ValueError("variants take their seeds from their configs: give seeds=1 "
+                             "and one variant per (config, seed)")
+        if len(variants) < 2:
+            raise ValueError(f"variants need two members or more, got {list(variants)}: "
+                             "run one config as extract(cfg, ...)")
+        shared_config(list(variants.values()))     # raises on fields outside the rule
+        return Members(tuple(variants.values()), tuple(variants), True)
+    if seeds == 1:
+        return Members((cfg,), (), False)
+    return Members(tuple(seed_config(cfg, k) for k in range(seeds)),
+                   tuple(f"seed_{cfg.seed + k}" for k in range(seeds)), False)
+
+
+def run_json(cfg: Config, data: dict, seeds: int = 1, devices=None,
+             members: Optional[Members] = None) -> str:
     """config.json of an extraction: its Config, the record of its dataset
-    (`data.provenance.dataset_record`) under "dataset", and for a sweep `seeds` and
-    `devices` (Config.from_json ignores these keys, so a sweep's file reads back as its
-    first seed's Config)."""
-    sweep = {"seeds": seeds, "devices": devices} if seeds > 1 else {}
-    return json.dumps({**json.loads(cfg.to_json()), **sweep, "dataset": data},
+    (`data.provenance.dataset_record`) under "dataset", for a sweep `seeds` and
+    `devices`, and for variants `variants` (in member order, each its name, seed, method
+    and rule fields: variants.MEMBER_FIELDS) and `devices`. Config.from_json ignores
+    these keys, so a sweep's file reads back as its first seed's Config, a variants
+    run's as the shared program's."""
+    extra = {"seeds": seeds, "devices": devices} if seeds > 1 else {}
+    if members is not None and members.variants:
+        extra = {"variants": [{"name": n, **{k: getattr(m, k) for k in MEMBER_FIELDS}}
+                              for n, m in zip(members.names, members.cfgs)],
+                 "devices": devices}
+    return json.dumps({**json.loads(cfg.to_json()), **extra, "dataset": data},
                       indent=2, sort_keys=True)
 
 
-def stage_files(cfg: Config, seeds: int) -> tuple[str, ...]:
+def stage_files(cfg: Config, seeds: int, variants: Optional[dict] = None) -> tuple[str, ...]:
     """What an extraction writes into its run directory besides the runner's files."""
-    if seeds == 1:
-        return RUN_FILES
-    return SWEEP_FILES + tuple(f"seed_{cfg.seed + k}" for k in range(seeds))
+    names = stage_members(cfg, seeds, variants).names
+    return SWEEP_FILES + names if names else RUN_FILES
 
 
 def read_run_config(text: str) -> dict:
@@ -62,10 +99,11 @@ def read_run_config(text: str) -> dict:
     file lacks take their defaults (every switch's default is the behaviour without it),
     renamed ones are mapped (Config.from_json), a sweep's `seeds` / `devices` kept, and of
     the dataset record what identifies the data (`dataset_identity`: not its path). So a
-    run directory whose config.json lacks a switch resumes instead of being refused."""
+    run directory whose config.json lacks a switch resumes instead of being refused. A
+    variants run's `variants` are compared as written."""
     raw = json.loads(text)
     data = {"dataset": dataset_identity(raw["dataset"])} if "dataset" in raw else {}
-    return {**{k: raw[k] for k in ("seeds", "devices") if k in raw}, **data,
+    return {**{k: raw[k] for k in ("seeds", "devices", "variants") if k in raw}, **data,
             **json.loads(Config.from_json(text).to_json())}
 
 
@@ -83,8 +121,8 @@ def sweep_mesh(seeds: int, devices=None):
 
 
 class SweepPrograms(NamedTuple):
-    """The jitted programs of an extraction Stage of `seeds` seeds (sweep_programs)."""
-    seeds: int
+    """The jitted programs of an extraction Stage of `seeds` members (sweep_programs)."""
+    seeds: int                # the number of members (a sweep's seeds, or the variants)
     mesh: Any                 # the seed mesh, None on one device
     data: Dataset             # the dataset as the programs take it (replicated on a mesh)
     init: Callable            # () -> the initial state
@@ -94,55 +132,97 @@ class SweepPrograms(NamedTuple):
     stats: Callable           # (lengths, data) -> length summary
 
 
-def sweep_programs(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None) -> SweepPrograms:
+def sweep_programs(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
+                   variants: Optional[dict] = None) -> SweepPrograms:
     """The Stage's programs: dcsl/train.py's `train_chunk`, `relabel_state` and
     `lengths_summary` with the static `step_config(cfg)` -- as they are for one seed, and
-    for n seeds the same three functions vmapped over a leading seed axis
-    (sharding.seed_vmap: one `jit(vmap(...))`, on a mesh `shard_map`ped), seed k keyed
-    `PRNGKey(cfg.seed + k)`, the dataset shared (an argument, not a program constant).
-    Raises on an uneven split of the seeds over `devices`."""
-    mesh = sweep_mesh(seeds, devices)
+    for n members the same three functions vmapped over a leading member axis
+    (sharding.seed_vmap: one `jit(vmap(...))`, on a mesh `shard_map`ped), member k keyed
+    `PRNGKey(its seed)` (a sweep's seed k: cfg.seed + k) with its length rule as data
+    (relabel.LengthRule: what variants differ in), the dataset shared (an argument, not a
+    program constant). With `variants` cfg is their shared_config. Raises on an uneven
+    split of the members over `devices`."""
+    members = stage_members(cfg, seeds, variants).cfgs
+    mesh = sweep_mesh(len(members), devices)
     step_cfg = step_config(cfg)   # the programs' static cfg: no host-only field (config.py)
     chunk = lambda state, d, n: train_chunk(state, d, step_cfg, n)
-    relabel = lambda state, d: relabel_state(state, d, step_cfg)
-    stats = lambda lengths, d: lengths_summary(lengths, d, step_cfg)
-    if seeds == 1:
+    if len(members) == 1:
         init = lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset)
-        return SweepPrograms(1, None, dataset, init, None, chunk, relabel, stats)
+        return SweepPrograms(1, None, dataset, init, None, chunk,
+                             lambda state, d: relabel_state(state, d, step_cfg),
+                             lambda lengths, d: lengths_summary(lengths, d, step_cfg))
     data = sharding.replicate(dataset, mesh) if mesh is not None else dataset
-    keys = jnp.stack([jax.random.PRNGKey(cfg.seed + k) for k in range(seeds)])
-    init, target = sharding.seed_init(lambda key, d: init_train_state(key, cfg, d),
-                                      keys, mesh, data)
+    keys, rules = member_keys(members), member_rules(members)
+    init, target = sharding.seed_init(
+        lambda key_rule, d: init_train_state(key_rule[0], cfg, d, key_rule[1]),
+        (keys, rules), mesh, data)
+    if mesh is not None and mesh.size > 1:
+        rules = sharding.shard_seeds(rules, mesh)
+    relabel = sharding.seed_vmap(lambda state, d, r: relabel_state(state, d, step_cfg, r),
+                                 mesh, in_axes=(0, None, 0))
+    stats = sharding.seed_vmap(lambda lengths, d, r: lengths_summary(lengths, d, step_cfg, r),
+                               mesh, in_axes=(0, None, 0))
     return SweepPrograms(
-        seeds, mesh, data, init, target,
+        len(members), mesh, data, init, target,
         sharding.seed_vmap(chunk, mesh, in_axes=(0, None, None)),
-        sharding.seed_vmap(relabel, mesh, in_axes=(0, None)),
-        sharding.seed_vmap(stats, mesh, in_axes=(0, None)))
+        lambda state, d: relabel(state, d, rules), lambda lengths, d: stats(lengths, d, rules))
 
 
-def relabel_records(state, before, dataset: Dataset, probe, logs: list, cfg: Config) -> dict:
-    """After a relabel (`before` -> state.lengths): relabel.relabel_stats of every seed on
-    the fixed `probe`, on the states the model sees (normalised when cfg.obs_norm),
-    recorded in that seed's log (relabel_log.RelabelLog); returns the metrics.csv scalars
-    (runner.seed_row over the seeds)."""
+def member_row(per_member: list, members: Members) -> dict:
+    """One metrics row from each member's scalars (None: nothing of that member): a
+    single run's or a sweep's columns (runner.seed_row over the seeds), or for variants
+    every member's under `<name>:` (the downstream population's convention)."""
+    if not members.variants:
+        return seed_row({k: np.array([m[k] for m in per_member]) for k in per_member[0]})
+    return {f"{name}{SEP}{k}": v for name, m in zip(members.names, per_member) if m
+            for k, v in seed_row(m).items()}
+
+
+def stacked_row(metrics: dict, members: Members) -> dict:
+    """member_row of a dict of member-stacked arrays (a chunk's metrics, a length
+    summary): a sweep's seed_row of the arrays as they are, the variants' per member."""
+    if not members.variants:
+        return seed_row(metrics)
+    host = jax.device_get(metrics)
+    return member_row([{k: v[i] for k, v in host.items()} for i in range(len(members.cfgs))],
+                      members)
+
+
+def split_members(tree, count: int) -> list:
+    """Member k's part of a member-stacked tree, for k < count (the tree itself for 1)."""
+    if count == 1:
+        return [tree]
+    return [jax.tree_util.tree_map(lambda x: x[k], tree) for k in range(count)]
+
+
+def relabel_records(state, before, dataset: Dataset, probes, logs: list,
+                    members: Members) -> dict:
+    """After a relabel (`before` -> state.lengths): relabel.relabel_stats of every member
+    whose rule relabels, on its fixed probe, on the states the model sees (normalised when
+    cfg.obs_norm), recorded in that member's log (relabel_log.RelabelLog); returns the
+    metrics.csv scalars (member_row)."""
     step = int(np.asarray(state.step).reshape(-1)[0])
-    pick = (lambda x, k: x) if len(logs) == 1 else (lambda x, k: x[k])
+    count = len(members.cfgs)
     scalars = []
-    for k, log in enumerate(logs):
-        one = jax.tree_util.tree_map(lambda x: pick(x, k), state)
+    for cfg, one, old, probe, log in zip(members.cfgs, split_members(state, count),
+                                         split_members(before, count), probes, logs):
+        if not cfg.use_relabel:
+            scalars.append(None)
+            continue
         view = model_view(dataset, one.obs_norm)
-        stats = relabel_stats(one.params, view, pick(before, k), one.lengths, probe, cfg)
+        stats = relabel_stats(one.params, view, old, one.lengths, probe, step_config(cfg))
         scalars.append(log.record(step, stats, cfg))
-    return seed_row({key: np.array([s[key] for s in scalars]) for key in scalars[0]})
+    return member_row(scalars, members)
 
 
 def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
                programs: Optional[SweepPrograms] = None, run_dir=None,
-               data_record: Optional[dict] = None) -> Stage:
+               data_record: Optional[dict] = None, variants: Optional[dict] = None) -> Stage:
     """Skill extraction as a runner Stage: chunks of cfg.chunk_steps updates, a relabel
     after every chunk that ends on a multiple of cfg.relabel_every, its statistics
-    (relabel.relabel_stats on a fixed probe of starts) in relabels.jsonl of every seed's
-    run directory (`run_dir` or `run_dir/seed_<s>`; kept in memory without a run_dir).
+    (relabel.relabel_stats on a fixed probe of starts) in relabels.jsonl of every member's
+    run directory (`run_dir`, `run_dir/seed_<s>` or `run_dir/<variant>`; kept in memory
+    without a run_dir).
 
     seeds = 1: the state is one TrainState (a single run's files and numbers). seeds = n:
     seed k (k = 0..n-1) is the single-seed run with `seed = cfg.seed + k`; the state is a
@@ -154,6 +234,12 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
     over a device mesh (sharding.seed_vmap / seed_init: dataset replicated, a checkpoint
     restores into the current mesh, so `devices` may change on resume).
 
+    `variants` ({name: Config}, cfg their variants.shared_config): the members are those
+    configs, one program as a sweep's seeds are, each with its length rule as data; a
+    member whose rule does not relabel keeps its lengths (and logs nothing) at the shared
+    relabels; metrics columns are `<name>:<key>`, and `run_dir/<name>` holds each
+    member's files as `seed_<s>` does a seed's (SkillSet.load reads it).
+
     Host work between chunks: the lengths only change at
     a relabel, so their summary (mean, percentiles over valid starts: a sort of all N
     lengths) is computed after a relabel and at a run's first chunk (start or resume) and
@@ -161,25 +247,26 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
     (0 or the last multiple of relabel_every), which fixes them for this stage's
     deterministic run, so it is never stale, even when the stage runs twice.
 
-    `programs`: `sweep_programs(cfg, dataset, seeds, devices)` built already (of these
-    same arguments), so a caller that also runs them directly (bench/) compiles once.
+    `programs`: `sweep_programs(cfg, dataset, seeds, devices, variants)` built already (of
+    these same arguments), so a caller that also runs them directly (bench/) compiles once.
     `data_record`: the dataset's record for config.json (`dataset_record`; default: arrays in
     memory), which a resume must match.
     """
-    progs = programs or sweep_programs(cfg, dataset, seeds, devices)
-    seeds, mesh, data = progs.seeds, progs.mesh, progs.data
+    members = stage_members(cfg, seeds, variants)
+    progs = programs or sweep_programs(cfg, dataset, seeds, devices, variants)
+    size, mesh, data = progs.seeds, progs.mesh, progs.data
     count = lambda state: int(np.asarray(state.step).reshape(-1)[0])
     cache = {}
-    seed_dirs = ([Path(run_dir)] if seeds == 1 else
-                 [Path(run_dir) / f"seed_{cfg.seed + k}" for k in range(seeds)]) \
-        if run_dir is not None else [None] * seeds
-    logs = [RelabelLog(d / "relabels.jsonl" if d is not None else None) for d in seed_dirs]
-    probe = make_probe(dataset, cfg)
+    dirs = ([Path(run_dir) / n for n in members.names] or [Path(run_dir)]) \
+        if run_dir is not None else [None] * size
+    logs = [RelabelLog(d / "relabels.jsonl" if d is not None else None) for d in dirs]
+    probes = [make_probe(dataset, m) for m in members.cfgs]
+    relabels = any(m.use_relabel for m in members.cfgs)
 
     def lengths_row(state, step):
-        changed = step // cfg.relabel_every * cfg.relabel_every if cfg.use_relabel else 0
+        changed = step // cfg.relabel_every * cfg.relabel_every if relabels else 0
         if cache.get("at") != changed:
-            cache.update(at=changed, row=seed_row(progs.stats(state.lengths, data)))
+            cache.update(at=changed, row=stacked_row(progs.stats(state.lengths, data), members))
         return cache["row"]
 
     def advance(state, n):
@@ -187,49 +274,65 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
             log.start(count(state))
         state, metrics = progs.chunk(state, data, jnp.int32(n))
         step = count(state)
-        row = seed_row(metrics)
-        if cfg.use_relabel and step % cfg.relabel_every == 0:
+        row = stacked_row(metrics, members)
+        if relabels and step % cfg.relabel_every == 0:
             before = state.lengths
             state = progs.relabel(state, data)
-            row.update(relabel_records(state, before, data, probe, logs, cfg))
+            row.update(relabel_records(state, before, data, probes, logs, members))
         return state, {**row, **lengths_row(state, step)}
 
+    def member_rows(rows, k):
+        if members.variants:
+            return group_rows(rows, members.names[k], True)
+        return [seed_slice(r, k, SHARED_COLUMNS) for r in rows]
+
     def finish(state, rows, run_dir, first_chunk_s):
-        if seeds == 1:
+        if size == 1:
             return finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s,
                               relabels=logs[0].records)
-        host = jax.device_get(state)
-        per_seed = []
-        for k in range(seeds):
-            seed_dir = run_dir / f"seed_{cfg.seed + k}" if run_dir else None
-            if seed_dir:
-                seed_dir.mkdir(exist_ok=True)
-            per_seed.append(finish_one(
-                seed_config(cfg, k), jax.tree_util.tree_map(lambda x: x[k], host), dataset,
-                [seed_slice(r, k, SHARED_COLUMNS) for r in rows], seed_dir, first_chunk_s,
+        per_member = []
+        for k, one in enumerate(split_members(jax.device_get(state), size)):
+            own_dir = run_dir / members.names[k] if run_dir else None
+            if own_dir:
+                own_dir.mkdir(exist_ok=True)
+            per_member.append(finish_one(
+                members.cfgs[k], one, dataset, member_rows(rows, k), own_dir, first_chunk_s,
                 sweep=(run_dir, k), relabels=logs[k].records))
-        summary = sweep_summary(cfg, per_seed, mesh.size if mesh else 1, run_dir)
+        if members.variants:
+            summary = variants_summary(cfg, members, per_member, run_dir)
+        else:
+            summary = sweep_summary(cfg, per_member, mesh.size if mesh else 1, run_dir)
         if run_dir:
             (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
         return summary
 
-    sweep = seeds > 1
-    return Stage(name=f"extract {cfg.env}" + (f" x{seeds} seeds" if sweep else ""),
-                 config_json=run_json(cfg, data_record or dataset_record(dataset), seeds, devices),
+    first = f"{members.names[0]}{SEP}" if members.variants else ""
+    label = (f" x{size} variants" if members.variants else f" x{size} seeds") if size > 1 else ""
+    return Stage(name=f"extract {cfg.env}{label}",
+                 config_json=run_json(cfg, data_record or dataset_record(dataset), seeds,
+                                      devices, members),
                  total=cfg.steps, chunk=cfg.chunk_steps, init=progs.init, advance=advance,
                  count=count, finish=finish, checkpoint_every=cfg.checkpoint_every,
                  keep_checkpoints=cfg.keep_checkpoints, unit="step", target=progs.target,
-                 may_change=("steps", "devices") if sweep else ("steps",),
+                 may_change=("steps", "devices") if size > 1 else ("steps",),
                  read_config=read_run_config, recorded=("dataset",),
-                 run_files=stage_files(cfg, seeds),
-                 postfix=lambda row: {"loss": f"{row['loss_total']:.3f}",
-                                      "H": f"{row['H_mean']:.1f}"})
+                 run_files=stage_files(cfg, seeds, variants),
+                 postfix=lambda row: {"loss": f"{row[first + 'loss_total']:.3f}",
+                                      "H": f"{row[first + 'H_mean']:.1f}"})
 
 
-def extract(cfg: Config, run_dir=None, *, seeds: int = 1, devices=None,
+def variants_summary(cfg: Config, members: Members, per_member: list, run_dir) -> dict:
+    """A variants run's summary: each member's (as its own run's), by name."""
+    return {"env": cfg.env, "variants": dict(zip(members.names, per_member)),
+            "steps": per_member[0]["steps"], "device": per_member[0]["device"],
+            "run_dir": str(run_dir) if run_dir else None}
+
+
+def extract(cfg: Optional[Config], run_dir=None, *, seeds: int = 1, devices=None,
             dataset: Optional[Dataset] = None, dataset_path=None, data_dir=None,
             resume: bool = False, progress: bool = True,
-            on_chunk: Optional[Callable[[int, TrainState], None]] = None):
+            on_chunk: Optional[Callable[[int, TrainState], None]] = None,
+            variants: Optional[dict] = None):
     """Run skill extraction for cfg.steps updates; returns (final TrainState, summary dict).
 
     The host side is the shared runner (dcsl_jax/runner.py). With `run_dir`, writes
@@ -249,10 +352,22 @@ def extract(cfg: Config, run_dir=None, *, seeds: int = 1, devices=None,
     training_curves.png, summary.txt/.json (`SkillSet.load(run_dir / "seed_<s>")`).
     `devices` ("all" or N) splits the seeds over local devices; an uneven split is
     refused before the dataset is loaded.
+
+    `variants` ({name: Config}, cfg None): DCSL variants that share one program
+    (extraction/dcsl/variants.py: configs that differ only in the length rule and the
+    seed) as one vmapped run; `run_dir/<name>` holds each one's files
+    (`SkillSet.load(run_dir / name)`), the state has a leading member axis in variants'
+    order. Configs that cannot share a program are refused, naming the fields.
     """
-    sweep_mesh(seeds, devices)     # fail before loading (or generating) the dataset
+    if variants:
+        if cfg is not None:
+            raise ValueError("extract(variants=...) takes cfg=None: the program's config "
+                             "is the variants' shared_config")
+        cfg = shared_config(list(variants.values()))
+    members = stage_members(cfg, seeds, variants)
+    sweep_mesh(len(members.cfgs), devices)   # fail before loading (or generating) the data
     if run_dir is not None and not resume:
-        check_fresh(Path(run_dir), stage_files(cfg, seeds))   # before the data is read
+        check_fresh(Path(run_dir), stage_files(cfg, seeds, variants))   # before the data
     if dataset is None:
         file = resolve_dataset_path(dataset_path, cfg, data_dir, progress)
         dataset = load_dataset(file, cfg, progress=progress)
@@ -260,6 +375,7 @@ def extract(cfg: Config, run_dir=None, *, seeds: int = 1, devices=None,
                                 None if dataset_path else generator_settings(cfg))
     else:
         record = dataset_record(dataset)
-    return run(make_stage(cfg, dataset, seeds, devices, run_dir=run_dir, data_record=record),
+    return run(make_stage(cfg, dataset, seeds, devices, run_dir=run_dir, data_record=record,
+                          variants=variants),
                run_dir,
                resume=resume, progress=progress, on_chunk=on_chunk)

@@ -4,7 +4,8 @@
 
 clipped to [delta_min, delta_max] and to what t's episode has left (s_{t+H'} must exist).
 `relabel` is the program; `relabel_stats` describes one relabel on a fixed probe of starts
-(relabels.jsonl). The readings (Algorithm 2's count, z_t, what eps is compared with) are in
+(relabels.jsonl). `LengthRule` holds the Config fields of the length rule as data, so DCSL
+variants that differ only there share one program (extraction/dcsl/variants.py). The readings (Algorithm 2's count, z_t, what eps is compared with) are in
 the docstrings below; the argument for each: docs/extraction.md.
 """
 from __future__ import annotations
@@ -20,6 +21,23 @@ from dcsl_jax.data.dataset import Dataset, even_key_offsets, steps_left
 from dcsl_jax.extraction.dcsl.checks import check_dataset, check_lengths, check_params
 from dcsl_jax.extraction.dcsl.losses import phi_logit_rep, psi_logit_rep
 from dcsl_jax.extraction.dcsl.model import apply
+
+
+class LengthRule(NamedTuple):
+    """The skill-length rule's Config fields as data (scalars, or [M] on a member axis):
+    whether lengths are relabeled at all (use_relabel: DCSL; False: fixed H, the "w/o
+    relabel" ablation), the threshold eps, and delta_min (the initial lengths' and the
+    relabel's floor). Every program reads these fields through it, so configs that differ
+    only here are one program's members (variants.py)."""
+    relabel: jax.Array      # bool
+    eps: jax.Array          # f32
+    delta_min: jax.Array    # i32
+
+
+def length_rule(cfg) -> LengthRule:
+    """cfg's length rule (constants under jit: the same program as reading cfg)."""
+    return LengthRule(jnp.asarray(cfg.use_relabel), jnp.asarray(cfg.eps, jnp.float32),
+                      jnp.asarray(cfg.delta_min, jnp.int32))
 
 
 def _chunked(fn, n: int, chunk: int):
@@ -54,7 +72,7 @@ def relabel_skill(params, dataset: Dataset, lengths: jax.Array, left: jax.Array,
 
 
 def similarity_run_lengths(params, dataset: Dataset, lengths: jax.Array, left: jax.Array,
-                           psi: jax.Array, index: jax.Array, cfg) -> jax.Array:
+                           psi: jax.Array, index: jax.Array, cfg, eps=None) -> jax.Array:
     """[C] number of consecutive alpha >= 1 with f(s_t, z_t, s_{t+alpha}) > eps.
 
     The count stops at the first alpha with f <= eps: the paper's equation ("1 + max{alpha
@@ -62,7 +80,7 @@ def similarity_run_lengths(params, dataset: Dataset, lengths: jax.Array, left: j
     Algorithm 2's "H' = alpha + 1" after the break, one more than the equation gives.
     "f" is the NCE logit the loss trains (losses.phi_logit_rep / psi_logit_rep), so eps is
     a threshold on its log-odds. Only alpha <= delta_max - 1 can matter (H' <= delta_max),
-    and alpha never leaves the episode.
+    and alpha never leaves the episode. `eps`: the threshold (default cfg.eps).
     """
     n = dataset.size
     z = relabel_skill(params, dataset, lengths, left, index, cfg)
@@ -71,20 +89,22 @@ def similarity_run_lengths(params, dataset: Dataset, lengths: jax.Array, left: j
     future = jnp.minimum(index[:, None] + alpha[None, :], n - 1)
     sims = jnp.einsum("cr,cwr->cw", phi, psi[future])
     in_episode = alpha[None, :] <= left[index][:, None]
-    above = (sims > cfg.eps) & in_episode
+    above = (sims > (cfg.eps if eps is None else eps)) & in_episode
     return jnp.sum(jnp.cumprod(above.astype(jnp.int32), axis=1), axis=1)
 
 
-def clip_lengths(run: jax.Array, left: jax.Array, cfg) -> jax.Array:
+def clip_lengths(run: jax.Array, left: jax.Array, cfg, delta_min=None) -> jax.Array:
     """H' = 1 + run, clipped to [delta_min, delta_max] and to the steps left in the episode.
     Starts with fewer than delta_min states left cannot hold a skill: they are set to
-    delta_min and stay invalid (data.dataset.valid_starts)."""
-    h = jnp.clip(1 + run, cfg.delta_min, cfg.delta_max)
-    return jnp.where(left >= cfg.delta_min, jnp.minimum(h, left), cfg.delta_min).astype(jnp.int32)
+    delta_min and stay invalid (data.dataset.valid_starts). `delta_min` default cfg's."""
+    lo = cfg.delta_min if delta_min is None else delta_min
+    h = jnp.clip(1 + run, lo, cfg.delta_max)
+    return jnp.where(left >= lo, jnp.minimum(h, left), lo).astype(jnp.int32)
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
-def relabel(params, dataset: Dataset, lengths: jax.Array, cfg) -> jax.Array:
+def relabel(params, dataset: Dataset, lengths: jax.Array, cfg,
+            rule: LengthRule | None = None) -> jax.Array:
     """New skill lengths [N] i32 from the learned similarity f (section 4.2).
 
     Every start is relabeled (Algorithm 2 samples N_sample states; all is the limit).
@@ -95,18 +115,21 @@ def relabel(params, dataset: Dataset, lengths: jax.Array, cfg) -> jax.Array:
     `jax.vmap(lambda p: relabel(p, dataset, lengths, cfg))(stacked_params)`.
     Arguments that do not fit cfg (parameters of another model, a dataset of other dims,
     lengths of another size or dtype) raise a ValueError naming them, while tracing
-    (checks.py).
+    (checks.py). `rule`: eps and delta_min as data (default cfg's; its `relabel` flag is
+    the caller's, relabel_state's).
     """
     check_dataset(dataset, cfg)
     check_lengths(lengths, dataset)
     check_params(params, cfg)
+    rule = length_rule(cfg) if rule is None else rule
     psi = state_reps(params, dataset.observations, cfg)
     left = steps_left(dataset)
     chunk = min(cfg.relabel_chunk, dataset.size)
     run = _chunked(
-        lambda idx: similarity_run_lengths(params, dataset, lengths, left, psi, idx, cfg),
+        lambda idx: similarity_run_lengths(params, dataset, lengths, left, psi, idx, cfg,
+                                           rule.eps),
         dataset.size, chunk)
-    return clip_lengths(run, left, cfg)
+    return clip_lengths(run, left, cfg, rule.delta_min)
 
 
 def masked_quantiles(x: jax.Array, mask: jax.Array, qs) -> jax.Array:
@@ -119,9 +142,9 @@ def masked_quantiles(x: jax.Array, mask: jax.Array, qs) -> jax.Array:
     return jnp.where(count > 0, ordered[jnp.clip(at, 0)], jnp.nan)
 
 
-def length_stats(lengths: jax.Array, valid: jax.Array, cfg=None) -> dict:
+def length_stats(lengths: jax.Array, valid: jax.Array, cfg=None, delta_min=None) -> dict:
     """Mean and percentiles of H over valid starts (for metrics.csv); with cfg also the
-    fractions of valid starts at delta_max and at delta_min."""
+    fractions of valid starts at delta_max and at delta_min (default cfg's)."""
     h = lengths.astype(jnp.float32)
     w = valid.astype(jnp.float32)
     count = jnp.maximum(jnp.sum(w), 1.0)
@@ -130,7 +153,8 @@ def length_stats(lengths: jax.Array, valid: jax.Array, cfg=None) -> dict:
            "H_p95": p95, "H_min": lo, "H_max": hi, "valid_starts": jnp.sum(w)}
     if cfg is not None:
         out["frac_at_max"] = jnp.sum(w * (lengths == cfg.delta_max)) / count
-        out["frac_at_min"] = jnp.sum(w * (lengths == cfg.delta_min)) / count
+        lo = cfg.delta_min if delta_min is None else delta_min
+        out["frac_at_min"] = jnp.sum(w * (lengths == lo)) / count
     return out
 
 

@@ -25,7 +25,7 @@ from dcsl_jax.data.normalize import ObsNorm, dataset_obs_norm, model_view
 from dcsl_jax.extraction.dcsl.checks import check_dataset, check_state
 from dcsl_jax.extraction.dcsl.losses import state_encoder_params, total_loss
 from dcsl_jax.extraction.dcsl.model import init_params
-from dcsl_jax.extraction.dcsl.relabel import length_stats, relabel
+from dcsl_jax.extraction.dcsl.relabel import LengthRule, length_rule, length_stats, relabel
 from dcsl_jax.runner import chunk_plan
 
 
@@ -60,15 +60,19 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     return optax.flatten(opt) if cfg.flat_optimizer else opt
 
 
-def init_train_state(rng: jax.Array, cfg: Config, dataset: Dataset) -> TrainState:
-    """Fresh parameters, Adam state, initial lengths H_t = cfg.init_length (where it fits)."""
+def init_train_state(rng: jax.Array, cfg: Config, dataset: Dataset,
+                     rule: Optional[LengthRule] = None) -> TrainState:
+    """Fresh parameters, Adam state, initial lengths H_t = cfg.init_length (where it fits;
+    floor: `rule`'s delta_min, default cfg's)."""
     check_dataset(dataset, cfg)
     rng_params, rng = jax.random.split(rng)
     params = init_params(rng_params, cfg)
     # The EMA target starts as a copy of E (SkiMo: copy_network(model_target, model)).
     target = state_encoder_params(params) if cfg.target_encoder == "ema" else None
     return TrainState(params=params, opt_state=make_optimizer(cfg).init(params),
-                      lengths=initial_lengths(dataset, cfg), step=jnp.zeros((), jnp.int32),
+                      lengths=initial_lengths(dataset, cfg,
+                                              None if rule is None else rule.delta_min),
+                      step=jnp.zeros((), jnp.int32),
                       rng=rng, target_params=target, obs_norm=dataset_obs_norm(dataset, cfg))
 
 
@@ -148,22 +152,31 @@ def train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
-def relabel_state(state: TrainState, dataset: Dataset, cfg: Config) -> TrainState:
+def relabel_state(state: TrainState, dataset: Dataset, cfg: Config,
+                  rule: Optional[LengthRule] = None) -> TrainState:
     """The state with its lengths relabeled by the current similarity function, on the
-    states the losses see (normalised when cfg.obs_norm)."""
+    states the losses see (normalised when cfg.obs_norm), as its length rule says (`rule`,
+    default cfg's): unchanged under a fixed-length rule (use_relabel False)."""
+    rule = length_rule(cfg) if rule is None else rule
     data = model_view(dataset, state.obs_norm)
-    return state.replace(lengths=relabel(state.params, data, state.lengths, cfg))
+    new = relabel(state.params, data, state.lengths, cfg, rule)
+    return state.replace(lengths=jnp.where(rule.relabel, new, state.lengths))
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
-def lengths_summary(lengths, dataset: Dataset, cfg: Config) -> dict:
-    """Mean, percentiles and range of the lengths over the valid starts."""
-    return length_stats(lengths, valid_starts(dataset, lengths), cfg)
+def lengths_summary(lengths, dataset: Dataset, cfg: Config,
+                    rule: Optional[LengthRule] = None) -> dict:
+    """Mean, percentiles and range of the lengths over the valid starts (the fraction at
+    delta_min: `rule`'s, default cfg's)."""
+    return length_stats(lengths, valid_starts(dataset, lengths), cfg,
+                        None if rule is None else rule.delta_min)
 
 
 def make_extract(cfg: Config, dataset: Dataset):
-    """The whole extraction as one pure function: `train(rng) -> (TrainState, metrics
-    per chunk)`, cfg.steps updates in lax.scan chunks with the relabels of Algorithm 1.
+    """The whole extraction as one pure function: `train(rng, rule=None) -> (TrainState,
+    metrics per chunk)`, cfg.steps updates in lax.scan chunks with the relabels of
+    Algorithm 1; `rule` (relabel.LengthRule, default cfg's) makes the length rule data, so
+    DCSL variants are `vmap(train)(keys, rules)` (variants.py).
 
     A seed sweep is `jax.jit(jax.vmap(train))(keys)`: one program, one dataset on the
     device, each seed its own params, optimizer state, lengths and PRNG stream. Relabels
@@ -174,13 +187,13 @@ def make_extract(cfg: Config, dataset: Dataset):
     plan = np.array(chunk_plan(0, cfg.steps, cfg.chunk_steps, cfg.checkpoint_every), np.int32)
     relabel_after = cfg.use_relabel & (np.cumsum(plan) % cfg.relabel_every == 0)
 
-    def train(rng):
-        state = init_train_state(rng, cfg, dataset)
+    def train(rng, rule=None):
+        state = init_train_state(rng, cfg, dataset, rule)
 
         def body(state, xs):
             n, again = xs
             state, metrics = train_chunk(state, dataset, cfg, n)
-            state = jax.lax.cond(again, lambda s: relabel_state(s, dataset, cfg),
+            state = jax.lax.cond(again, lambda s: relabel_state(s, dataset, cfg, rule),
                                  lambda s: s, state)
             return state, metrics
         return jax.lax.scan(body, state, (jnp.asarray(plan), jnp.asarray(relabel_after)))
