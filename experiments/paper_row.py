@@ -282,6 +282,17 @@ def export_skills(skills, summary, out: Path, name: str, work: Path) -> None:
     part.replace(final)
 
 
+def copy_archive(archive: Path, out: Path) -> None:
+    """`archive` into `out` under its name (nothing to do when it lies there), written
+    under a temporary name and renamed like export_skills' archives."""
+    final = out / archive.name
+    if final.exists() and final.samefile(archive):
+        return
+    part = final.with_name(final.name + ".part")
+    shutil.copyfile(archive, part)
+    part.replace(final)
+
+
 def write_result(out: Path, name: str, result: dict) -> None:
     (out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
 
@@ -340,7 +351,9 @@ def main(argv=None) -> int:
     skills, extracted = {}, {}
     for m in methods:
         skills[m], extracted[m] = load_extraction(work, m)
-        if m not in apart:      # else its process wrote the archive
+        if m in seeded:         # the archive it came from, as it is
+            copy_archive(seeded[m], args.out)
+        elif m not in apart:    # else its process wrote the archive
             export_skills(skills[m], extracted[m], args.out, f"{args.task}-{m}", work)
     extractions_s = time.perf_counter() - t0
     del dataset

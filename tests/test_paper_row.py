@@ -215,7 +215,8 @@ def test_skills_archives_stand_for_their_extractions(row, tmp_path):
         assert not (seeded / "metrics.csv").exists()
         ran = SkillSet.load(work / f"{TASK}-sac" / "extract" / m)
         np.testing.assert_array_equal(SkillSet.load(seeded).prior(obs)[0], ran.prior(obs)[0])
-        assert (again / f"{TASK}-{m}-skills.tgz").stat().st_size > 1_000
+        name = f"{TASK}-{m}-skills.tgz"     # the archive passed on as it came
+        assert (again / name).read_bytes() == (out / name).read_bytes()
     other = tmp_path / "other"
     argv = [*map(str, _argv(other, tmp_path / "out2")), "--skills", str(out)]
     argv[argv.index("--extract-steps") + 1] = "30"
