@@ -42,7 +42,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: setup
-	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile --durations=15
+	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15
 
 extract: setup
 	$(PY) -m dcsl_jax extract --env $(ENV) --seed $(SEED) $(call opt,--method,$(METHOD)) \

@@ -1,4 +1,5 @@
-"""Session fixtures: a tiny config, a random-walk dataset and parameters."""
+"""Session fixtures: a tiny config, a random-walk dataset and parameters; the files' order
+for the xdist workers."""
 from tests import xla_cache  # noqa: F401  (first: XLA settings before any compile)
 
 import jax  # noqa: E402
@@ -27,3 +28,30 @@ def dataset(arrays):
 def params(cfg):
     from dcsl_jax.extraction.dcsl.model import init_params
     return init_params(jax.random.PRNGKey(1), cfg)
+
+
+# The files whose tests take the longest, longest first (from the slowest tests of full
+# 2-worker runs; docs/ARCHITECTURE.md, "The test suite"). `make test` hands whole
+# files to its 2 workers (--dist loadfile) in collection order (--no-loadscope-reorder;
+# xdist's own order, most tests first, sent these few-test files last, so one worker ran
+# them alone at the end while the other idled). Longest first, the short files fill in.
+LONGEST_FIRST = (
+    "tests/test_paper_row.py",
+    "tests/agents/test_downstream.py",
+    "tests/agents/test_downstream_learning.py",
+    "tests/agents/test_cem_agent.py",
+    "tests/extraction/test_baseline_training.py",
+    "tests/envs/test_metaworld.py",
+    "tests/extraction/test_baseline_experiments.py",
+    "tests/test_sharding.py",
+    "tests/extraction/test_sweep.py",
+    "tests/agents/test_host_envs.py",
+    "tests/envs/test_mjx_fixes.py",
+    "tests/envs/test_antmaze.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {path: i for i, path in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable
+

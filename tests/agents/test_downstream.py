@@ -1,5 +1,6 @@
-"""Downstream RL: skill-prior SAC learns on an easy PointMaze goal and beats the prior-drawn
-and random-skill references; seeds, resume, evaluation episodes, CLI (agents/)."""
+"""Downstream RL's mechanics at tiny sizes: seeds, resume, evaluation episodes, the
+termination threshold, the CLI (agents/). The learning tests (SAC and CEM beat the
+references) are in test_downstream_learning.py."""
 import dataclasses
 import json
 
@@ -9,11 +10,8 @@ import numpy as np
 import pytest
 
 from dcsl_jax.agents.config import DownstreamConfig
-from dcsl_jax.agents.env_batch import make_task_env
 from dcsl_jax.agents.stage import downstream
 from dcsl_jax.agents.train import dcfg_envs, executed_skills, make_train, references
-from dcsl_jax.presets import get_config
-from dcsl_jax.extraction.stage import extract
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.runner import RunDirError
 from dcsl_jax.extraction.skillset import SkillSet
@@ -153,48 +151,6 @@ def test_termination_threshold_override_reaches_training_evaluation_and_referenc
         _tiny(termination_threshold=0.0)
 
 
-# ------------------------------------------------------------------ learning (CPU, ~2 min)
-@pytest.fixture(scope="module")
-def pointmaze_skills(tmp_path_factory):
-    """Skills from a short extraction on the generated pointmaze-medium data."""
-    cfg = get_config("pointmaze-medium", steps=2000, hidden=64, rep_hidden=32,
-                     state_latent=32, batch_size=128, scan_steps=250, checkpoint_every=2000)
-    run = tmp_path_factory.mktemp("extract")
-    state, _ = extract(cfg, run, progress=False)
-    return cfg, state, run
-
-
-def test_skillset_loads_from_an_extraction_run(pointmaze_skills):
-    cfg, state, run = pointmaze_skills
-    loaded = SkillSet.load(run)
-    assert loaded.cfg == cfg
-    _leaves_close(loaded.params, state.params, rtol=0, atol=0)
-    obs = jnp.ones((3, 4))
-    z = jnp.zeros((3, cfg.skill_dim))
-    np.testing.assert_array_equal(loaded.target(obs, z), SkillSet.from_state(cfg, state).target(obs, z))
-    with pytest.raises(FileNotFoundError, match="not an extraction run"):
-        SkillSet.load(run / "nowhere")
-
-
-@pytest.mark.slow
-def test_sac_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_path):
-    """Easy goal (the cell right of the fixed start), 100-step episodes, 256 episodes.
-    Measured 2026-12-15 on the 2-core CPU: SAC 0.69 vs prior 0.06 / random 0.44."""
-    cfg, state, _ = pointmaze_skills
-    skills = SkillSet.from_state(cfg, state)
-    dcfg = DownstreamConfig.for_task("pointmaze-medium", episodes=256, num_envs=16,
-                                        eval_every=64, updates_per_episode=4,
-                                        episode_length=100)
-    env = make_task_env("pointmaze-medium", "mjx", 100, goal_cell=(1, 2))
-    _, summary = downstream(dcfg, tmp_path / "sac", skills=skills, env=env, progress=False)
-    learned = summary["final"]["success"]["mean"]
-    refs = summary["references"]
-    assert learned >= max(refs["prior"]["success"], refs["random"]["success"]) + 0.15, summary
-    assert summary["beats_references"]
-    rows = (tmp_path / "sac" / "metrics.csv").read_text().splitlines()
-    assert len(rows) == 1 + 256 // 64
-
-
 def test_downstream_cli_end_to_end(tmp_path):
     """`downstream` on a fresh run directory runs the extraction first, then SAC."""
     run = tmp_path / "run"
@@ -222,23 +178,3 @@ def test_downstream_cli_end_to_end(tmp_path):
     assert again.returncode == 2 and "already holds a run" in again.stderr
     bad = _cli("downstream", "--run", str(tmp_path / "r2"), "--set", "nonsense=1")
     assert bad.returncode == 2 and "unknown downstream setting" in bad.stderr
-
-
-@pytest.mark.slow
-def test_cem_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_path):
-    """The CEM agent (SkiMo's planner, shrunk: 64 + 8 sequences x 3 iterations, horizon 3)
-    on the same easy goal; 64 episodes (32 of them warm-up with pi). Measured 2026-12-15 on
-    the 2-core CPU: 0.97 after 64 episodes (0.81 after 256) vs prior 0.06 / random 0.44."""
-    cfg, state, _ = pointmaze_skills
-    dcfg = DownstreamConfig.for_task(
-        "pointmaze-medium", agent="cem", episodes=64, num_envs=16, eval_every=64,
-        updates_per_episode=4, episode_length=100,
-        cem=dict(iterations=3, num_samples=64, num_policy=8, num_elites=8, horizon=3,
-                 warmup_episodes=32),
-        model=dict(horizon=3, distill_steps=200, batch_size=64))
-    env = make_task_env("pointmaze-medium", "mjx", 100, goal_cell=(1, 2))
-    _, summary = downstream(dcfg, tmp_path / "cem", skills=SkillSet.from_state(cfg, state),
-                            env=env, progress=False)
-    refs = summary["references"]
-    learned = summary["final"]["success"]["mean"]
-    assert learned >= max(refs["prior"]["success"], refs["random"]["success"]) + 0.15, summary
