@@ -1,6 +1,8 @@
-"""Session fixtures: a tiny config, a random-walk dataset and parameters; the files' order
-for the xdist workers."""
+"""Session fixtures: a tiny config, a random-walk dataset and parameters; the `optimized`
+mark; the files' order for the xdist workers."""
 from tests import xla_cache  # noqa: F401  (first: XLA settings before any compile)
+
+import contextlib  # noqa: E402
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -55,3 +57,22 @@ def pytest_collection_modifyitems(config, items):
     rank = {path: i for i, path in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable
 
+
+def _compiled_as_marked(item):
+    """The item's setup (its fixtures built there included) and call compile at the
+    suite's LLVM level when it is marked `optimized`, else quick (tests/xla_cache.py)."""
+    if item.get_closest_marker("optimized"):
+        return xla_cache.optimized()
+    return contextlib.nullcontext()
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_setup(item):
+    with _compiled_as_marked(item):
+        return (yield)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item):
+    with _compiled_as_marked(item):
+        return (yield)

@@ -10,14 +10,17 @@ from dcsl_jax.config import PRESETS
 from dcsl_jax.presets import get_config
 from dcsl_jax.data.d4rl import write_d4rl
 from tests.helpers import TINY, random_arrays
+from tests.xla_cache import SUBPROCESS_ENV
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _cli(*args, cwd=ROOT):
+    """The CLI in a clean env, but for the suite's XLA cache and LLVM level (SUBPROCESS_ENV)."""
     return subprocess.run([sys.executable, "-m", "dcsl_jax", *args], cwd=cwd, text=True,
                           capture_output=True, env={"JAX_PLATFORMS": "cpu", "MPLBACKEND": "Agg",
-                                                    "PATH": "/usr/bin:/bin", "HOME": "/tmp"},
+                                                    "PATH": "/usr/bin:/bin", "HOME": "/tmp",
+                                                    **SUBPROCESS_ENV},
                           timeout=600)
 
 

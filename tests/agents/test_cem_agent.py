@@ -99,6 +99,7 @@ class Killed(Exception):
     pass
 
 
+@pytest.mark.optimized   # the CEM agent's -O0 code turns NaN (tests/xla_cache.py)
 def test_vmapped_sweep_killed_and_resumed_equals_single_seed_runs(tmp_path, singles):
     """The downstream stage (agents/stage.py: jit(vmap(chunk)) over seeds 0, 1, checkpoints
     through the runner) killed after its first chunk and resumed ends where the single-seed
@@ -223,6 +224,7 @@ def test_config_round_trip_and_cli_settings():
     assert cem_agent.warmup_episodes(dcfg_for(cem=CEMConfig())) == 125    # 5000 / 40 steps
 
 
+@pytest.mark.optimized   # the CEM agent's -O0 code turns NaN (tests/xla_cache.py)
 def test_the_plan_sees_the_episodes_goal():
     """A task with goal dims (pick-place: 3, after the skills' view): at init R and Q are
     blind to the goal, so the same key plans the same skill for any goal, exactly; after

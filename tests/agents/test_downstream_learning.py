@@ -13,6 +13,7 @@ from dcsl_jax.agents.stage import downstream
 from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.extraction.stage import extract
 from dcsl_jax.presets import get_config
+from tests.xla_cache import optimized
 
 
 def _leaves_close(a, b, **tol):
@@ -26,7 +27,8 @@ def pointmaze_skills(tmp_path_factory):
     cfg = get_config("pointmaze-medium", steps=2000, hidden=64, rep_hidden=32,
                      state_latent=32, batch_size=128, scan_steps=250, checkpoint_every=2000)
     run = tmp_path_factory.mktemp("extract")
-    state, _ = extract(cfg, run, progress=False)
+    with optimized():   # run-bound: 2000 steps
+        state, _ = extract(cfg, run, progress=False)
     return cfg, state, run
 
 
@@ -42,6 +44,7 @@ def test_skillset_loads_from_an_extraction_run(pointmaze_skills):
         SkillSet.load(run / "nowhere")
 
 
+@pytest.mark.optimized   # run-bound: 256 episodes
 @pytest.mark.slow
 def test_sac_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_path):
     """Easy goal (the cell right of the fixed start), 100-step episodes, 256 episodes.
@@ -61,6 +64,7 @@ def test_sac_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_p
     assert len(rows) == 1 + 256 // 64
 
 
+@pytest.mark.optimized   # run-bound; and the CEM agent's -O0 code turns NaN
 @pytest.mark.slow
 def test_cem_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_path):
     """The CEM agent (SkiMo's planner, shrunk: 64 + 8 sequences x 3 iterations, horizon 3)

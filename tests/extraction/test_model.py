@@ -22,6 +22,7 @@ def saved():
     return fx.saved()
 
 
+@pytest.mark.optimized   # -O0 moves a saved value by 1.5e-7
 @pytest.mark.parametrize("name", list(fx.CONFIGS))
 def test_model_equals_the_saved_flax_values(saved, name):
     """Same parameter tree and init values, same outputs and gradients; the outputs are
@@ -38,6 +39,7 @@ def test_model_equals_the_saved_flax_values(saved, name):
         np.testing.assert_allclose(got[key], want[key], rtol=RTOL, atol=ATOL, err_msg=key)
 
 
+@pytest.mark.optimized   # quick compiles: the batched and the lone draws differ in bits
 def test_a_vmapped_init_is_each_keys_init():
     """A seed sweep's init (vmap over keys) draws exactly what each key draws alone."""
     cfg = fx.fixture_config("dcsl")

@@ -20,7 +20,7 @@ from dcsl_jax.data.dataset import valid_starts
 from dcsl_jax.runner import RunDirError
 from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import TINY, random_arrays, tiny_config
-from tests.xla_cache import CACHE_ENV
+from tests.xla_cache import SUBPROCESS_ENV
 
 ROOT = Path(__file__).resolve().parents[2]
 RUN_CFG = dict(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)   # relabels at 10, 20
@@ -193,11 +193,11 @@ def test_changing_the_seed_count_on_resume_is_refused(runs, dataset):
 
 # ------------------------------------------------------------------ CLI, Makefile, devices
 def _env(**extra):
-    """The subprocess environment: CPU, and this session's XLA cache (the CLI sweep below
-    compiles the fixture's programs again: loads instead of compiles)."""
+    """The subprocess environment: CPU, and this session's XLA cache and LLVM level (the CLI
+    sweep below compiles the fixture's programs again: loads instead of compiles)."""
     return {"JAX_PLATFORMS": "cpu", "MPLBACKEND": "Agg", "PATH": "/usr/bin:/bin",
             "HOME": "/tmp", "PYTHONPATH": str(ROOT),
-            **CACHE_ENV, **extra}
+            **SUBPROCESS_ENV, **extra}
 
 
 def _cli(*args, timeout=900, **env):
