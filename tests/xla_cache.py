@@ -73,9 +73,14 @@ jax.config.update("jax_disable_most_optimizations", QUICK)
 @contextlib.contextmanager
 def optimized():
     """Compile at the suite's LLVM level (above) inside, not quick: for a run-bound module
-    fixture (a test is marked `optimized` instead)."""
+    fixture (a test is marked `optimized` instead). jax's in-memory caches do not key on the
+    setting, so they are cleared on the way in and out: inside, the ops run eagerly and the
+    module-level jitted functions that earlier tests compiled quick compile again, and
+    after it, nothing compiled inside runs quick tests."""
+    jax.clear_caches()
     jax.config.update("jax_disable_most_optimizations", False)
     try:
         yield
     finally:
         jax.config.update("jax_disable_most_optimizations", QUICK)
+        jax.clear_caches()
