@@ -103,18 +103,16 @@ class SkillSet(struct.PyTreeNode):
         if "variants" in raw:
             raise ValueError(f"{run_dir} holds {len(raw['variants'])} variants: load one "
                              f"member's folder, {run_dir}/<{'|'.join(variant_names(raw))}>")
-        parent = member_of(run_dir)
-        if parent is not None and "variants" in parent:     # <run>/<name>: one variant
+        parent = member_of(run_dir)    # <run>/seed_<s> of a sweep, <run>/<name> of variants
+        if parent is not None:
             if seed is not None and seed != cfg.seed:
                 raise ValueError(f"{run_dir} holds seed {cfg.seed}, not seed {seed}")
+            if "seeds" in parent:
+                return cls.load(run_dir.parent, step, decoder, seed=cfg.seed)
             index = variant_names(parent).index(run_dir.name)
             saved = ckpt.load_tree(run_dir.parent / "checkpoints", step)
             return cls._from_saved(jax.tree_util.tree_map(lambda x: np.asarray(x)[index],
                                                           saved), cfg, decoder)
-        if parent is not None:
-            if seed is not None and seed != cfg.seed:   # <run>/seed_<s>: seed s of the sweep
-                raise ValueError(f"{run_dir} holds seed {cfg.seed}, not seed {seed}")
-            return cls.load(run_dir.parent, step, decoder, seed=cfg.seed)
         seeds = raw.get("seeds", 1)
         first = cfg.seed
         if seeds > 1 and seed is None:

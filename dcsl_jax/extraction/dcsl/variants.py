@@ -46,8 +46,7 @@ def shared_config(members: Sequence[Config]) -> Config:
         raise ValueError("these configs cannot share one extraction program; they differ in "
                          + "; ".join(f"{k} ({', '.join(map(repr, v))})" for k, v in differ)
                          + f" (only {', '.join(MEMBER_FIELDS)} may differ)")
-    base = next((m for m in members if m.use_relabel), members[0])
-    return base
+    return next((m for m in members if m.use_relabel), members[0])
 
 
 def member_rules(members: Sequence[Config]) -> LengthRule:
