@@ -13,6 +13,7 @@ import contextlib
 import gc
 import io
 import json
+import logging
 import sys
 from pathlib import Path
 from typing import Optional
@@ -56,9 +57,38 @@ def restore(mngr: ocp.CheckpointManager, abstract_state, step: Optional[int] = N
     if step is None:
         raise FileNotFoundError(f"{mngr.directory}: no checkpoint to restore")
     out = mngr.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(_without_empty(abstract_state)),
+        state=ocp.args.StandardRestore(on_this_host(_without_empty(abstract_state))),
         config=ocp.args.JsonRestore()))
     return _with_empty(out.state, abstract_state), out.config
+
+
+def on_this_host(abstract):
+    """`abstract` with every array leaf that names no sharding placed on this process's
+    first device. Without a sharding Orbax restores onto the sharding the checkpoint was
+    saved with, which fails with "Topology mismatch" wherever the saving host's devices
+    are absent (a GPU's archive read on a CPU, a 2-device sweep read by one device)."""
+    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+
+    def place(leaf):
+        if not hasattr(leaf, "shape") or not hasattr(leaf, "dtype"):
+            return leaf
+        sharding = getattr(leaf, "sharding", None)     # metadata carries no jax Sharding
+        if not isinstance(sharding, jax.sharding.Sharding):
+            sharding = here
+        return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)
+    return jax.tree.map(place, abstract)
+
+
+@contextlib.contextmanager
+def _absl_quiet():
+    """absl's warnings off while inside (the logger's level put back on leaving)."""
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 @contextlib.contextmanager
@@ -154,9 +184,10 @@ def load_stage(directory, init_fn, step: Optional[int] = None):
 
 
 def load_tree(directory, step: Optional[int] = None) -> dict:
-    """The saved state at `step` (default: latest) as nested dicts of arrays, without a
-    target: what a later stage needs when it only reads parts (e.g. the skills read
-    `params` and never need the dataset-sized `lengths`)."""
+    """The saved state at `step` (default: latest) as nested dicts of arrays, shaped by
+    the checkpoint's own metadata and placed on this host (`on_this_host`): what a later
+    stage needs when it only reads parts (e.g. the skills read `params` and never need the
+    dataset-sized `lengths`)."""
     if not Path(directory).is_dir():
         raise FileNotFoundError(f"{directory}: no checkpoints folder")
     mngr = manager(directory, async_save=False)
@@ -164,7 +195,12 @@ def load_tree(directory, step: Optional[int] = None) -> dict:
         step = mngr.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"{mngr.directory}: no checkpoint to restore")
-        out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+        with _absl_quiet():     # "no _CHECKPOINT_METADATA" in an item folder: by design
+            saved = ocp.StandardCheckpointer().metadata(
+                Path(mngr.directory) / str(step) / "state").item_metadata
+        saved = getattr(saved, "tree", saved)
+        out = mngr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(on_this_host(saved))))
         return out.state
     finally:
         mngr.close()

@@ -65,6 +65,9 @@ class Task:
     target_kl: float = 1.0                  # SPiRL's target divergence (mazes 1, kitchen 5)
     eval_episodes: int = 32
     downstream_reward: str = "sparse: 1 at the goal"   # what the env's reward is (docs)
+    # [r_min, r_max] of one low-level step's downstream reward: the learner's value bound
+    # (agents/sac.py value_bounds) and its health rule (agents/health.py) follow from it
+    reward_range: tuple[float, float] = (0.0, 1.0)
     # Downstream episodes end at the first success (sparse-reward tasks: D4RL AntMaze's
     # eval semantics) or run to the time limit (dense-reward tasks, whose reward would
     # otherwise pay more for hovering near the goal than for reaching it); either way
@@ -105,6 +108,7 @@ _ANT = dict(obs_dim=29, action_dim=8, batch_size=256, skill_dim=5,
 _META = dict(obs_dim=18, action_dim=4, obs_slice=18, batch_size=128, skill_dim=2,
              termination_dims=(0, 1, 2, 3), termination_threshold=0.02,
              downstream_reward="metaworld's v3 reward; success = metaworld's",
+             reward_range=(0.0, 10.0),   # envs/metaworld.py: 10 at the goal, below elsewhere
              terminate_on_success=False, goal_dims=(36, 37, 38))
 
 
@@ -160,6 +164,7 @@ TASKS: dict[str, Task] = {
                     target_kl=5.0, minari_obs_keys=_KITCHEN_MINARI_KEYS,
                     downstream_env_kwargs={"enforce_task_order": True},
                     downstream_reward="subtasks newly completed, in kitchen-mixed's order",
+                    reward_range=(0.0, 4.0),   # at most every subtask in one step
                     downstream_sac={"critic_layers": 7},
                     downstream_cem={"min_std_end": 0.01},
                     downstream_model={"target_divergence": 5.0, "fixed_alpha": 0.5},

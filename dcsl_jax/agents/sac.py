@@ -57,7 +57,14 @@ class SACConfig:
     grad_clip: float | None = None     # agent.py gradient_clip (None = off)
     reward_scale: float = 1.0      # ac_agent.py reward_scale: r in the critic's target is
                                    # reward_scale * r (critic_target)
-    clip_q_target: bool = False    # base_conf.py clip_q_target; True clips y to +-1/(1-gamma)
+    clip_q_target: bool = False    # ours: y clipped to `q_bounds` (SPiRL's base_conf.py
+                                   # clip_q_target clips to +-1/(1-gamma), a bound only for
+                                   # rewards in [-1, 1] per skill; ours is the task's)
+    # the interval every return lies in (value_bounds): set by the agent from the task's
+    # reward range, the skills' cap and the temperature's ceiling; None: unknown
+    q_bounds: tuple[float, float] | None = None
+    critic_norm: str = "none"      # "none": SPiRL's critic | "layer": LayerNorm after every
+                                   # hidden Dense (RLPD, Ball et al. 2023)
 
     def __post_init__(self):
         if self.discount not in ("per_skill", "duration"):
@@ -66,6 +73,8 @@ class SACConfig:
             raise ValueError("alpha_loss must be 'spirl' or 'log_alpha'")
         if self.kl_reduction not in ("mean", "sum"):
             raise ValueError("kl_reduction must be 'mean' or 'sum'")
+        if self.critic_norm not in ("none", "layer"):
+            raise ValueError("critic_norm must be 'none' or 'layer'")
         for name in ("alpha_min", "alpha_max", "fixed_alpha"):
             if getattr(self, name) is not None and getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0 (or None)")
@@ -80,10 +89,12 @@ class QNetwork(nn.Module):
     LeakyReLU(0.2), Xavier-normal weights, zero biases, no normalisation. SPiRL's
     `n_layers` counts the middle layers only (input + n_layers + head Linear layers);
     `layers` counts all Dense layers like nets.MLP: maze n_layers=2 -> 4 (the default),
-    kitchen n_layers=5 -> 7."""
+    kitchen n_layers=5 -> 7. `norm` "layer": LayerNorm between every hidden Dense and its
+    activation (RLPD's critic), which bounds what the hidden features can grow to."""
     hidden: int
     layers: int
     activation: str = "leaky_relu"
+    norm: str = "none"
 
     @nn.compact
     def __call__(self, obs, z):
@@ -93,7 +104,10 @@ class QNetwork(nn.Module):
         dense = lambda n, name: nn.Dense(n, kernel_init=nn.initializers.xavier_normal(),
                                          name=name)
         for i in range(self.layers - 1):
-            x = act(dense(self.hidden, f"dense_{i}")(x))
+            x = dense(self.hidden, f"dense_{i}")(x)
+            if self.norm == "layer":
+                x = nn.LayerNorm(name=f"norm_{i}")(x)
+            x = act(x)
         return dense(1, f"dense_{self.layers - 1}")(x)[..., 0]
 
 
@@ -114,7 +128,8 @@ def _policy_net(scfg: SACConfig, skill_dim: int) -> GaussianHead:
 
 
 def _q_net(scfg: SACConfig) -> QNetwork:
-    return QNetwork(scfg.critic_hidden, scfg.critic_layers, scfg.critic_activation)
+    return QNetwork(scfg.critic_hidden, scfg.critic_layers, scfg.critic_activation,
+                    scfg.critic_norm)
 
 
 def _adam(scfg: SACConfig, lr: float) -> optax.GradientTransformation:
@@ -260,8 +275,33 @@ def critic_target(scfg: SACConfig, state: SACState, batch: SkillTransition, prio
          else scfg.gamma ** batch.duration)
     y = scfg.reward_scale * batch.reward + g * (1.0 - batch.terminal) * value_next
     if scfg.clip_q_target:
-        y = jnp.clip(y, -1.0 / (1.0 - scfg.gamma), 1.0 / (1.0 - scfg.gamma))
+        if scfg.q_bounds is None:
+            raise ValueError("clip_q_target needs q_bounds (the SAC agent sets them from "
+                             "the task: make_sac_agent)")
+        y = jnp.clip(y, *scfg.q_bounds)
     return jax.lax.stop_gradient(y)
+
+
+def value_bounds(scfg: SACConfig, reward_range, cap: int) -> tuple[float, float]:
+    """The interval [lo, hi] every soft return lies in, so every exact Q and target does.
+
+    A skill of at most `cap` low-level steps earns R in [cap * r_min, cap * r_max]
+    (reward_scale applied; r_min is taken <= 0 and r_max >= 0, so a skill shorter than the
+    cap stays inside); its successor is discounted by g = gamma ("per_skill") or by
+    gamma**d >= gamma**cap ("duration", where d / (1 - gamma**d) grows with d, so skills of
+    the full cap earn the most). The KL term -alpha * KL(pi || p) of each later skill
+    lies in [-alpha_top * max_divergence, 0] with alpha_top the temperature's ceiling
+    (fixed_alpha, else alpha_max; unbounded without one: lo = -inf). So
+        hi = cap * r_max / (1 - g),   lo = (cap * r_min - g * alpha_top * max_div) / (1 - g).
+    A truncated episode (the time limit) bootstraps past its end, which the bound allows."""
+    r_lo = min(float(reward_range[0]), 0.0) * scfg.reward_scale
+    r_hi = max(float(reward_range[1]), 0.0) * scfg.reward_scale
+    g = scfg.gamma if scfg.discount == "per_skill" else scfg.gamma ** cap
+    alpha_top = scfg.fixed_alpha if scfg.fixed_alpha is not None else scfg.alpha_max
+    hi = cap * r_hi / (1.0 - g)
+    if alpha_top is None:
+        return (-float("inf"), hi)
+    return ((cap * r_lo - g * alpha_top * scfg.max_divergence) / (1.0 - g), hi)
 
 
 def update(scfg: SACConfig, state: SACState, batch: SkillTransition, prior_fn, rng):
@@ -328,5 +368,18 @@ def update(scfg: SACConfig, state: SACState, batch: SkillTransition, prior_fn, r
         policy_opt=policy_opt, q_opt=q_opt, step=state.step + 1)
     metrics = {"critic_loss": q_loss, "policy_loss": pi_loss, "alpha_loss": alpha_loss,
                "alpha": alpha, "prior_divergence": jnp.mean(kl), "q": jnp.mean(q),
-               "q_target": jnp.mean(y), "policy_log_std": jnp.mean(log_std)}
+               "q_target": jnp.mean(y), "policy_log_std": jnp.mean(log_std),
+               **critic_health(q, y, q_grad, pi_grad)}
     return new_state, metrics
+
+
+def critic_health(q, y, q_grad, pi_grad) -> dict:
+    """The update's health readings (agents/health.py reads them): |Q|'s largest value on
+    the batch, the TD error relative to the values' scale (mean (Q - y)^2 over the larger
+    of mean Q^2 and mean y^2, both critics: 1 at a critic of zeros, so a fresh critic
+    reads <= 1), and the global gradient norms of the critics and the actor."""
+    scale = jnp.maximum(jnp.maximum(jnp.mean(q ** 2), jnp.mean(y ** 2)), 1e-8)
+    return {"q_abs_max": jnp.max(jnp.abs(q)),
+            "td_rel": jnp.mean((q - y) ** 2) / scale,
+            "critic_grad_norm": optax.global_norm(q_grad),
+            "policy_grad_norm": optax.global_norm(pi_grad)}

@@ -11,6 +11,7 @@ from dcsl_jax.agents.agent import Agent
 from dcsl_jax.agents.skill_env import stateless
 from dcsl_jax.data.normalize import normalize
 from dcsl_jax.extraction.skillset import SkillSet
+from dcsl_jax.tasks import get_task
 
 
 def network_input(skills: SkillSet, obs):
@@ -27,10 +28,12 @@ def network_input(skills: SkillSet, obs):
 def make_sac_agent(dcfg, skills: SkillSet) -> Agent:
     """The SAC agent of a DownstreamConfig `dcfg` (its `sac` settings, `buffer_capacity`,
     the task's goal dims); pi gets the prior head's architecture, so it starts as a copy
-    of the prior (plus zero weights on the goal dims)."""
+    of the prior (plus zero weights on the goal dims), and the value bounds are the task's
+    reward range over the longest skill executed (sac_bounds)."""
     c = skills.cfg
     scfg = dataclasses.replace(dcfg.sac, policy_hidden=c.hidden, policy_layers=c.mlp_layers,
                                log_std_min=c.log_std_min, log_std_max=c.log_std_max)
+    scfg = dataclasses.replace(scfg, q_bounds=sac_bounds(dcfg, skills))
     goal_dim, obs_dim = len(dcfg.goal_dims), skills.obs_dim
     frozen = skills.replace(params=jax.lax.stop_gradient(skills.params))
     prior_fn = lambda x: frozen.model_prior(x[..., :obs_dim])   # x: network_input
@@ -59,4 +62,11 @@ def make_sac_agent(dcfg, skills: SkillSet) -> Agent:
         streams=True)
 
 
-__all__ = ["make_sac_agent", "network_input"]
+def sac_bounds(dcfg, skills: SkillSet) -> tuple[float, float]:
+    """sac.value_bounds of dcfg's SAC on its task, for skills of at most the executed cap
+    (dcfg.max_skill_steps, else the skills' longest)."""
+    cap = dcfg.max_skill_steps or skills.max_skill_steps
+    return sac.value_bounds(dcfg.sac, get_task(dcfg.task).reward_range, cap)
+
+
+__all__ = ["make_sac_agent", "network_input", "sac_bounds"]

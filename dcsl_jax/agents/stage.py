@@ -17,10 +17,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from dcsl_jax import sharding, tasks
+from dcsl_jax.agents import health
 from dcsl_jax.agents.config import LATENT_AGENTS, DownstreamConfig
 from dcsl_jax.agents.env_batch import task_backend
 from dcsl_jax.agents.skill_env import END_REASONS
 from dcsl_jax.agents.population import make_population, metrics_row
+from dcsl_jax.agents.sac_agent import sac_bounds
 from dcsl_jax.agents.train import dcfg_envs, make_member
 from dcsl_jax.presets import get_config
 from dcsl_jax.extraction.provenance import (check_reusable, load_skills, record_identity,
@@ -84,6 +86,10 @@ def make_stage(dcfg: DownstreamConfig, skills, env=None, workers: int = 0) -> St
             summary = summarize(dcfg, group_rows(rows, name, several), refs_m, first_chunk_s,
                                 run_dir)
             summary.update(devices=num_devices, **envs.summary)
+            summary["health"] = health.run_health(
+                group_rows(rows, name, several), dcfg.seeds,
+                health.health_bound(value_bound(dcfg, pop.skills)),
+                tasks.get_task(dcfg.task).reward_range[1])
             hist = hist_all[m * dcfg.seeds:(m + 1) * dcfg.seeds]
             summary["skills_ended"] = {reason: int(hist[:, k].sum())
                                        for k, reason in enumerate(END_REASONS)}
@@ -112,6 +118,14 @@ def make_stage(dcfg: DownstreamConfig, skills, env=None, workers: int = 0) -> St
                  checkpoint_every=dcfg.checkpoint_every or dcfg.eval_every, unit="episode",
                  target=target, may_change=("episodes", "devices"), run_files=RUN_FILES,
                  postfix=lambda row: {shown: f"{row[shown]:.2f}"})
+
+
+def value_bound(dcfg: DownstreamConfig, skills: SkillSet) -> tuple[float, float]:
+    """The (lo, hi) interval of every return of dcfg's learner on these skills: SAC's
+    value_bounds (agents/sac.py) with the longest skill executed; for other agents the
+    same reward bound with SAC's discount settings and no KL term."""
+    bounds = sac_bounds(dcfg, skills)
+    return bounds if dcfg.agent == "sac" else (-float("inf"), bounds[1])
 
 
 BEATS_RULE = ("every seed's success exceeds the better reference's by more than 2 standard "

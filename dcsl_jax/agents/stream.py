@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from dcsl_jax.agents import health
 from dcsl_jax.agents.skill_env import (END_REASONS, SkillCarry, duration_histogram,
                                        episode_stats, initial_carry, scan_steps,
                                        skill_end_stats)
@@ -89,9 +90,11 @@ def make_stream_chunk(dcfg, skills, envs, agent, hist_steps: int):
     offsets = start_offsets(num_envs, dcfg.steps_per_episode, steps, dcfg.stream_stagger)
     probe = jax.eval_shape(lambda k: agent.update(agent.init(k), agent.init_buffer(), k)[1],
                            jax.random.PRNGKey(0))
+    step = health.guarded_update(agent.update)
 
     def body(carry):
         state, sums = carry
+        before = sums["updates"]
         rng, k_collect, k_upd = jax.random.split(state.rng, 3)
         col, out, finished, stats = collect(
             envs, skills, agent.policy(state.agent, True), agent.policy_state(num_envs),
@@ -99,24 +102,27 @@ def make_stream_chunk(dcfg, skills, envs, agent, hist_steps: int):
             dcfg.steps_per_episode, offsets, state.collection, k_collect)
         buffer = agent.remember(state.buffer, out)
         done = jnp.sum(finished).astype(jnp.int32)
-        todo = jnp.where(agent.ready(buffer), done * upe, 0)
+        todo = jnp.where(agent.ready(buffer) & (state.halted < 0), done * upe, 0)
 
         def one_update(i, c):
-            agent_state, acc = c
-            new, m = agent.update(agent_state, buffer, jax.random.fold_in(k_upd, i))
-            return new, jax.tree_util.tree_map(jnp.add, acc, m)
-        zero = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), probe)
-        agent_state, upd = jax.lax.fori_loop(0, todo, one_update, (state.agent, zero))
+            agent_state, acc, kept, broken = c
+            agent_state, m, ok, broke = step(agent_state, buffer, jax.random.fold_in(k_upd, i),
+                                             ~broken)
+            return agent_state, health.accumulate(acc, m, ok), kept + ok, broken | broke
+        agent_state, upd, kept, broken = jax.lax.fori_loop(
+            0, todo, one_update, (state.agent, sums["upd"], sums["updates"], jnp.bool_(False)))
         w = finished.astype(jnp.float32)
         ended = skill_end_stats(out)
-        sums = {"updates": sums["updates"] + todo, "episodes": sums["episodes"] + done,
-                "skills": sums["skills"] + jnp.sum(out.valid),
-                "upd": jax.tree_util.tree_map(jnp.add, sums["upd"], upd),
+        sums = {"updates": kept, "episodes": sums["episodes"] + done,
+                "skills": sums["skills"] + jnp.sum(out.valid), "upd": upd,
                 "train": {k: sums["train"][k] + jnp.sum(w * v) for k, v in stats.items()},
                 "ended": {k: sums["ended"][k] + v * jnp.sum(out.valid)
                           for k, v in ended.items()}}
+        episodes = state.episodes + done
         state = state.replace(agent=agent_state, buffer=buffer, rng=rng, collection=col,
-                              episodes=state.episodes + done, updates=state.updates + todo,
+                              episodes=episodes,
+                              updates=state.updates + kept - before,
+                              halted=health.halt(state.halted, broken, episodes),
                               skill_hist=state.skill_hist + duration_histogram(out, hist_steps))
         return state, sums
 
@@ -129,7 +135,7 @@ def make_stream_chunk(dcfg, skills, envs, agent, hist_steps: int):
                 "ended": {k: jnp.zeros(()) for k in ENDED_KEYS}}
         state, sums = jax.lax.while_loop(lambda c: c[0].episodes < target, body, (state, sums))
         per = lambda total, n: total / jnp.maximum(n.astype(jnp.float32), 1.0)
-        metrics = {k: per(v, sums["updates"]) for k, v in sums["upd"].items()}
+        metrics = health.finish_accumulated(sums["upd"], sums["updates"])
         metrics["skill_transitions"] = sums["skills"].astype(jnp.float32)
         metrics.update({f"train_{k}": per(v, sums["episodes"]) for k, v in sums["train"].items()})
         metrics.update({f"train_{k}": per(v, sums["skills"]) for k, v in sums["ended"].items()})

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dcsl_jax.agents import stream
+from dcsl_jax.agents import health, stream
 from dcsl_jax.agents.agent import Agent
 from dcsl_jax.agents.config import AGENTS, DownstreamConfig
 from dcsl_jax.agents.env_batch import EnvBatch, task_envs
@@ -40,6 +40,9 @@ class DownstreamState(struct.PyTreeNode):
     # and their duration (skill_env.duration_histogram), over the whole run
     skill_hist: jax.Array
     counted: jax.Array       # i32 episodes the runner's schedule has counted (<= episodes)
+    # i32 the episode count at which an update first came out non-finite (-1: never);
+    # from then on the member takes no update (agents/health.py)
+    halted: jax.Array
     collection: Any = None   # streaming envs between chunks (agents/stream.py), else None
 
 
@@ -117,8 +120,10 @@ def make_learn(dcfg: DownstreamConfig, agent: Agent, hist_steps: int, init_colle
     """(init(rng) -> DownstreamState, learn(state, out, rng, rng_upd) -> (state, metrics)):
     what follows a rollout of num_envs episodes (`out`: its [T, E] StepOut): remember
     them, then num_envs * updates_per_episode updates (kept only once the buffer is
-    `ready`). `hist_steps` sizes the skill-duration histogram."""
+    `ready`, while the member has not halted, and where finite: health.guarded_update).
+    `hist_steps` sizes the skill-duration histogram."""
     num_updates = dcfg.num_envs * dcfg.updates_per_episode
+    step = health.guarded_update(agent.update)
 
     def init(rng):
         rng_agent, rng = jax.random.split(rng)
@@ -131,24 +136,27 @@ def make_learn(dcfg: DownstreamConfig, agent: Agent, hist_steps: int, init_colle
                                rng=rng, episodes=zero, updates=zero,
                                skill_hist=jnp.zeros((len(END_REASONS), hist_steps + 1),
                                                     jnp.int32),
-                               counted=zero, collection=collection)
+                               counted=zero, halted=jnp.full((), -1, jnp.int32),
+                               collection=collection)
 
     def learn(state: DownstreamState, out, rng, rng_upd):
         buffer = agent.remember(state.buffer, out)
         ready = agent.ready(buffer)
 
-        def one_update(agent_state, k):
-            new, metrics = agent.update(agent_state, buffer, k)
-            keep = jax.tree_util.tree_map(lambda a, b: jnp.where(ready, a, b), new, agent_state)
-            return keep, metrics
-        agent_state, metrics = jax.lax.scan(one_update, state.agent,
-                                            jax.random.split(rng_upd, num_updates))
-        new = state.replace(agent=agent_state, buffer=buffer, rng=rng,
-                            episodes=state.episodes + dcfg.num_envs,
+        def one_update(carry, k):
+            agent_state, broken = carry
+            agent_state, metrics, ok, broke = step(agent_state, buffer, k,
+                                                   ready & (state.halted < 0) & ~broken)
+            return (agent_state, broken | broke), (metrics, ok)
+        (agent_state, broken), (metrics, kept) = jax.lax.scan(
+            one_update, (state.agent, jnp.bool_(False)), jax.random.split(rng_upd, num_updates))
+        episodes = state.episodes + dcfg.num_envs
+        new = state.replace(agent=agent_state, buffer=buffer, rng=rng, episodes=episodes,
                             counted=state.counted + dcfg.num_envs,
-                            updates=state.updates + jnp.where(ready, num_updates, 0),
+                            updates=state.updates + jnp.sum(kept).astype(jnp.int32),
+                            halted=health.halt(state.halted, broken, episodes),
                             skill_hist=state.skill_hist + duration_histogram(out, hist_steps))
-        info = {k: jnp.mean(v) for k, v in metrics.items()}
+        info = health.reduce_metrics(metrics, kept)
         info["skill_transitions"] = jnp.sum(out.valid).astype(jnp.float32)
         info.update({f"train_{k}": v for k, v in skill_end_stats(out).items()})
         return new, info
@@ -212,6 +220,7 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
                        for k, v in infos.items()}
         stats = evaluate(state.agent, agent.policy_state(dcfg.num_eval))
         metrics.update({f"eval_{k}": v for k, v in stats.items()})
+        metrics["halted"] = state.halted.astype(jnp.float32)
         return state, metrics
 
     num_chunks = -(-dcfg.episodes // dcfg.eval_every)
