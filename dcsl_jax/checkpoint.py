@@ -67,7 +67,7 @@ def on_this_host(abstract):
     first device. Without a sharding Orbax restores onto the sharding the checkpoint was
     saved with, which fails with "Topology mismatch" wherever the saving host's devices
     are absent (a GPU's archive read on a CPU, a 2-device sweep read by one device)."""
-    here = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
 
     def place(leaf):
         if not hasattr(leaf, "shape") or not hasattr(leaf, "dtype"):

@@ -46,6 +46,7 @@ LONGEST_FIRST = (
     "tests/envs/test_metaworld.py",
     "tests/extraction/test_baseline_experiments.py",
     "tests/test_sharding.py",
+    "tests/test_checkpoint_portable.py",
     "tests/extraction/test_sweep.py",
     "tests/agents/test_host_envs.py",
     "tests/envs/test_mjx_fixes.py",
