@@ -52,7 +52,7 @@ def loop_rate(task: str, num_envs: int, seeds: int, updates_per_episode: int,
                                      updates_per_episode=updates_per_episode,
                                      episode_length=episode_length, buffer_capacity=200_000,
                                      collect=collect, stream_steps=stream_steps,
-                                     episodes=4000 * 100)
+                                     episodes=num_envs * 400)   # far past the timed chunks
     init, chunk, _ = make_train(dcfg, skills)
     keys = jnp.stack([jax.random.PRNGKey(k) for k in range(seeds)])
     state = jax.jit(jax.vmap(init))(keys)

@@ -48,7 +48,7 @@ def main():
     rows = []
     for workers in (int(w) for w in args.workers.split(",")):
         dcfg = DownstreamConfig.for_task("kitchen", num_envs=args.envs, eval_every=args.envs,
-                                         eval_episodes=args.envs, episodes=10**6)
+                                         eval_episodes=args.envs, episodes=args.envs * 10**5)
         envs = dcfg_envs(dcfg, workers=workers)
         init, chunk, _ = make_train(dcfg, skills, envs)
         s = init(jax.random.PRNGKey(0))

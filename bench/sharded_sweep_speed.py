@@ -69,6 +69,7 @@ def downstream_rate(task: str, seeds: int, mesh, num_envs: int, eval_episodes: i
     dcfg = DownstreamConfig.for_task(task, num_envs=num_envs, eval_every=num_envs,
                                      eval_episodes=eval_episodes, buffer_capacity=2_000 if nets else 100_000,
                                      episode_length=episode_length,
+                                     episodes=num_envs * 400,   # far past the timed chunks
                                      sac=dict(batch_size=8, critic_hidden=16) if nets else None)
     init, chunk, _ = make_train(dcfg, skills)
     keys = jnp.stack([jax.random.PRNGKey(k) for k in range(seeds)])

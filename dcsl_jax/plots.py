@@ -54,23 +54,53 @@ def plot_training_curves(rows: list[dict], cfg, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_learning_curves(rows: list[dict], refs: dict, dcfg, path: Path) -> None:
+def _series(rows: list[dict], key: str) -> np.ndarray:
+    return np.array([float(r.get(key, np.nan)) for r in rows])
+
+
+def plot_learning_curves(rows: list[dict], refs: dict, dcfg, path: Path,
+                         bound: float | None = None) -> None:
     """Evaluation success / timesteps / return against episodes: mean ± std over seeds,
-    with the prior-drawn and random-skill references on the same evaluation episodes."""
+    with the prior-drawn and random-skill references on the same evaluation episodes;
+    below, the learner's health where the rows carry it: Q (mean and the largest |Q|,
+    with the task's value `bound`), the temperature alpha and KL(pi || p), on log axes."""
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), dpi=110)
-    x = np.array([float(r["episode"]) for r in rows]) if rows else np.zeros(0)
-    for ax, key in zip(axes, ("success", "timesteps", "return")):
-        mean = np.array([float(r[f"eval_{key}"]) for r in rows]) if rows else np.zeros(0)
-        std = np.array([float(r.get(f"eval_{key}_std", 0.0)) for r in rows]) if rows else mean
-        ax.plot(x, mean, marker="." if len(x) < 30 else None, label=f"{dcfg.agent} (mean)")
+    health = bool(rows) and "q" in rows[0]
+    fig, grid = plt.subplots(2 if health else 1, 3, figsize=(13, 7.0 if health else 3.6),
+                             dpi=110, squeeze=False)
+    x = _series(rows, "episode") if rows else np.zeros(0)
+    mark = "." if len(x) < 30 else None
+    for ax, key in zip(grid[0], ("success", "timesteps", "return")):
+        mean = _series(rows, f"eval_{key}")
+        std = np.nan_to_num(_series(rows, f"eval_{key}_std"))
+        ax.plot(x, mean, marker=mark, label=f"{dcfg.agent} (mean)")
         ax.fill_between(x, mean - std, mean + std, alpha=0.25)
         for (name, ref), color in zip(refs.items(), ("tab:green", "tab:gray")):
             ax.axhline(ref[key], color=color, ls="--", lw=1, label=f"{name} skills")
-        ax.set_xlabel("episodes", fontsize=8)
         ax.set_title(f"eval {key}", fontsize=9)
+    grid[0][0].legend(fontsize=7, loc="best")
+    if health:
+        ax = grid[1][0]
+        ax.plot(x, np.abs(_series(rows, "q")), marker=mark, label="|mean Q|")
+        seed_cols = [k for k in rows[0] if k.startswith("q_abs_max/s")]
+        top = (np.max([_series(rows, k) for k in seed_cols], axis=0) if seed_cols
+               else _series(rows, "q_abs_max"))
+        ax.plot(x, top, marker=mark, label="max |Q| (largest seed)")
+        if bound is not None and np.isfinite(bound):
+            ax.axhline(bound, color="tab:red", ls="--", lw=1, label="value bound")
+        ax.set_yscale("log")
+        ax.set_title("critic", fontsize=9)
+        ax.legend(fontsize=7, loc="best")
+        for ax, key, title in ((grid[1][1], "alpha", "temperature alpha"),
+                               (grid[1][2], "prior_divergence", "KL(pi || prior), nats")):
+            y = _series(rows, key)
+            ax.plot(x, y, marker=mark)
+            if np.all(np.isfinite(y) & (y > 0)) and len(y):
+                ax.set_yscale("log")
+            ax.set_title(title, fontsize=9)
+    for ax in grid.ravel():
+        ax.set_xlabel("episodes", fontsize=8)
         ax.tick_params(labelsize=7)
-    axes[0].legend(fontsize=7, loc="best")
     fig.suptitle(f"{dcfg.task}: {dcfg.agent} in skill space, {dcfg.seeds} seed(s), "
                  f"{dcfg.num_eval} fixed eval episodes", fontsize=10)
     fig.tight_layout()

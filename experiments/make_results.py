@@ -65,13 +65,31 @@ def table(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot_curves(lines, references, path: Path, title: str) -> None:
+def _largest(rows, key):
+    """Per row, the largest |value| of `key`'s per-seed columns (`key/s<k>`), else of `key`."""
+    cols = [k for k in rows[0] if k.startswith(f"{key}/s")] or [key]
+    return np.array([max(abs(float(r.get(c) or "nan")) for c in cols) for r in rows])
+
+
+def _q_key(rows) -> str | None:
+    """The critic's scale the rows log: max |Q| per update where they have it, else the
+    mean Q (older runs); None without either."""
+    keys = set(rows[0]) if rows else set()
+    return next((k for k in ("q_abs_max", "q") if k in keys or f"{k}/s0" in keys), None)
+
+
+def plot_curves(lines, references, path: Path, title: str, bound: float | None = None) -> None:
     """Eval success against episodes: one line per (label, metrics.csv rows), mean ± std
-    over seeds shaded; each (label, success) of `references` a dashed level."""
+    over seeds shaded; each (label, success) of `references` a dashed level. Where the
+    rows carry the learner's health, two panels beside it: the largest seed's max |Q|
+    (with the task's value `bound`) and the temperature alpha, both on log axes."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(5.6, 3.6), dpi=120)
+    health = any(_q_key(rows) for _, rows in lines)
+    fig, axes = plt.subplots(1, 3 if health else 1, figsize=(15 if health else 5.6, 3.6),
+                             dpi=120, squeeze=False)
+    ax = axes[0][0]
     for label, rows in lines:
         rows = [r for r in rows if r.get("eval_success")]
         x = np.array([float(r["episode"]) for r in rows])
@@ -79,6 +97,11 @@ def plot_curves(lines, references, path: Path, title: str) -> None:
         std = np.array([float(r.get("eval_success_std") or 0.0) for r in rows])
         ax.plot(x, mean, marker="o" if len(x) == 1 else None, label=label)
         ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.2)
+        if health and _q_key(rows):
+            q = _q_key(rows)
+            axes[0][1].plot(x, _largest(rows, q),
+                            label=label + ("" if q == "q_abs_max" else " (|mean Q|)"))
+            axes[0][2].plot(x, _largest(rows, "alpha"), label=label)
     for (label, level), color in zip(references, ("k", "tab:gray")):
         ax.axhline(level, color=color, ls="--", lw=1, label=label)
     ax.set_xlabel("episodes")
@@ -86,6 +109,14 @@ def plot_curves(lines, references, path: Path, title: str) -> None:
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
+    if health:
+        if bound is not None and np.isfinite(bound):
+            axes[0][1].axhline(bound, color="tab:red", ls="--", lw=1, label="value bound")
+        for a, name in ((axes[0][1], "max |Q|, largest seed"), (axes[0][2], "alpha, largest seed")):
+            a.set_yscale("log")
+            a.set_xlabel("episodes")
+            a.set_title(name, fontsize=9)
+        axes[0][1].legend(fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)

@@ -55,20 +55,26 @@ ROW_METHODS = {"sac": ("dcsl", "dcsl-norelabel", "spirl", "skimo", "bc"),
                "cem": ("dcsl", "skimo")}
 
 # --gpu: the paper's budget on one GPU per task. MJX tasks stream (agents/stream.py) with
-# 256 envs per seed. Kitchen has no MJX model: its envs step plain MuJoCo on the GPU host's
-# 16 cores, one method at a time, and the physics bounds the budget: 5 seeds x 4,000
-# episodes x 280 steps = 5.6 M steps at <= 16 cores x ~477 steps/s (one env per core,
-# docs/benchmarks.md) is >= 12 min per method, so its cells run 400 episodes per seed (a
-# tenth of the paper's, stated in every kitchen cell), 5 evaluations (every 80 episodes:
-# a multiple of the 16 envs), ~0.78 M steps with evaluation.
-GPU_SETTINGS = {"kitchen": {"episodes": 400, "eval_every": 80, "num_envs": 16}}
-GPU_DEFAULT = {"collect": "stream", "num_envs": 256}
+# 256 envs per seed. Agents that do not stream (CEM: make_train refuses collect=stream)
+# collect whole episodes over 200 envs, the most up to 256 that divide the 400-episode
+# evaluation interval and the 4,000 episodes. Kitchen has no MJX model: its envs step
+# plain MuJoCo on the GPU host's 16 cores (whole episodes: host envs do not stream), one
+# method at a time, and the physics bounds the budget: 5 seeds x 4,000 episodes x 280
+# steps = 5.6 M steps at <= 16 cores x ~477 steps/s (one env per core, docs/benchmarks.md)
+# is >= 12 min per method, so its cells run 400 episodes per seed (a tenth of the
+# paper's, stated in every kitchen cell), 5 evaluations (every 80 episodes: a multiple of
+# the 16 envs), ~0.78 M steps with evaluation.
+GPU_SETTINGS = {"kitchen": {"collect": "sync", "episodes": 400, "eval_every": 80,
+                            "num_envs": 16}}
+GPU_DEFAULT = {"sac": {"collect": "stream", "num_envs": 256},
+               "cem": {"collect": "sync", "num_envs": 200}}
 GPU_WORKERS = {"kitchen": 16}
 
 
-def gpu_settings(task: str) -> dict:
-    """The downstream settings --gpu gives `task` (GPU_SETTINGS, else GPU_DEFAULT)."""
-    return GPU_SETTINGS.get(task, GPU_DEFAULT)
+def gpu_settings(task: str, agent: str) -> dict:
+    """The downstream settings --gpu gives `agent` on `task` (GPU_SETTINGS, else the
+    agent's GPU_DEFAULT)."""
+    return GPU_SETTINGS.get(task, GPU_DEFAULT[agent])
 
 
 class Deadline(Exception):
@@ -324,7 +330,7 @@ def main(argv=None) -> int:
         overrides["generator_backend"] = backend
     cfgs = {m: get_config(args.task, method=m, **overrides) for m in methods}
     settings = {"seeds": args.seeds, "agent": args.agent, "episodes": args.episodes,
-                **(gpu_settings(args.task) if args.gpu else {}), **dict(args.set)}
+                **(gpu_settings(args.task, args.agent) if args.gpu else {}), **dict(args.set)}
     groups = populations(args.task, methods, settings)   # settings checked before any run
     work = args.work / f"{args.task}-{args.agent}"
     if not args.resume:

@@ -158,7 +158,7 @@ def test_every_rows_gpu_settings_make_a_valid_downstream_config():
         task, agent = row.split(":")
         groups = paper_row.populations(task, list(paper_row.ROW_METHODS[agent]),
                                        {"seeds": 5, "agent": agent, "episodes": 4000,
-                                        **paper_row.gpu_settings(task)})
+                                        **paper_row.gpu_settings(task, agent)})
         assert sorted(m for _, ms in groups for m in ms) == sorted(paper_row.ROW_METHODS[agent])
         sizes = [len(ms) for _, ms in groups]
         if task == "kitchen":                                  # host envs: one at a time
@@ -167,9 +167,12 @@ def test_every_rows_gpu_settings_make_a_valid_downstream_config():
             assert sizes == [4, 1]
         else:                        # CEM fine-tunes E: DCSL's LSTM cell, SkiMo's MLP apart
             assert sizes == [1, 1]
-    kitchen = paper_row.gpu_settings("kitchen")
+        for dcfg, _ in groups:       # streaming only where make_train takes it (MJX, SAC)
+            assert (dcfg.collect == "stream") == (agent == "sac" and task != "kitchen")
+    kitchen = paper_row.gpu_settings("kitchen", "sac")
     assert kitchen["episodes"] == 400 and kitchen["num_envs"] == paper_row.GPU_WORKERS["kitchen"]
-    assert paper_row.gpu_settings("antmaze-large") == {"collect": "stream", "num_envs": 256}
+    assert paper_row.gpu_settings("antmaze-large", "sac") == {"collect": "stream", "num_envs": 256}
+    assert paper_row.gpu_settings("antmaze-large", "cem") == {"collect": "sync", "num_envs": 200}
 
 
 def test_protocol_study_runs_each_variant_on_one_extraction(tmp_path, monkeypatch):

@@ -1,7 +1,7 @@
 """The interface every skill-level agent implements: pure functions of pytrees."""
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 
@@ -26,6 +26,9 @@ class Agent(NamedTuple):
     # `remember` takes chunks of streaming collection (partial episodes), not only whole
     # synchronous episodes (agents/stream.py)
     streams: bool = False
+    # readings(state, out) -> {name: []} of the agent's own estimates on a greedy
+    # evaluation rollout (SAC: Q(s0, z0) against the discounted return earned); None: none
+    readings: Optional[Callable[[Any, StepOut], dict]] = None
 
 
 __all__ = ["Agent"]

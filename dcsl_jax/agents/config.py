@@ -68,7 +68,8 @@ class DownstreamConfig:
     observe_goal: bool = True             # pi and Q see the task's goal dims (Task.goal_dims)
     # "sync": each iteration rolls out num_envs whole episodes, then their updates;
     # "stream": envs run episodes back to back and updates follow completed episodes
-    # (agents/stream.py; MJX envs and agents that stream, i.e. SAC; else "sync")
+    # (agents/stream.py; MJX envs and agents that stream, i.e. SAC: make_train refuses
+    # other envs and agents)
     collect: str = "sync"
     stream_steps: int = 50                # low-level steps per streaming collection chunk
     stream_stagger: bool = True           # env e starts its first episode e / E episodes late
@@ -94,9 +95,15 @@ class DownstreamConfig:
             problems.append("stream_steps must be > 0")
         if self.checkpoint_every is not None and self.checkpoint_every <= 0:
             problems.append("checkpoint_every must be > 0 (or None: every evaluation)")
-        counts_ok = self.num_envs > 0 and self.eval_every > 0   # else reported above
+        counts_ok = min(self.num_envs, self.eval_every, self.episodes) > 0  # else reported
+        # sync iterations roll out num_envs whole episodes each: a count between multiples
+        # would run past itself (episodes 100 over 16 envs: 112)
         if counts_ok and self.collect == "sync" and self.eval_every % self.num_envs:
             problems.append("eval_every must be a multiple of num_envs")
+        if counts_ok and self.collect == "sync" and self.episodes % self.num_envs:
+            problems.append(f"episodes must be a multiple of num_envs with collect=sync "
+                            f"({self.episodes} over {self.num_envs} envs would roll out "
+                            f"{-(-self.episodes // self.num_envs) * self.num_envs})")
         if counts_ok and (self.checkpoint_every or self.eval_every) % self.eval_every:
             problems.append("checkpoint_every must be a multiple of eval_every")
         try:

@@ -61,7 +61,8 @@ def reduce_metrics(stacked: dict, weight) -> dict:
     out = {}
     for k, v in stacked.items():
         if k in MAX_KEYS:
-            out[k] = jnp.where(jnp.sum(w) > 0, jnp.max(jnp.where(w > 0, v, -jnp.inf)), 0.0)
+            kept = jnp.max(jnp.where(w > 0, v, -jnp.inf), initial=-jnp.inf)  # U may be 0
+            out[k] = jnp.where(jnp.sum(w) > 0, kept, 0.0)
         else:
             out[k] = jnp.sum(jnp.where(w > 0, v, 0.0)) / n
     return out

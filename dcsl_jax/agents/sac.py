@@ -291,8 +291,11 @@ def value_bounds(scfg: SACConfig, reward_range, cap: int) -> tuple[float, float]
     gamma**d >= gamma**cap ("duration", where d / (1 - gamma**d) grows with d, so skills of
     the full cap earn the most). The KL term -alpha * KL(pi || p) of each later skill
     lies in [-alpha_top * max_divergence, 0] with alpha_top the temperature's ceiling
-    (fixed_alpha, else alpha_max; unbounded without one: lo = -inf). So
-        hi = cap * r_max / (1 - g),   lo = (cap * r_min - g * alpha_top * max_div) / (1 - g).
+    (fixed_alpha, else alpha_max; unbounded without one: lo = -inf); there is one per
+    skill, so under "duration" the most of them come with 1-step skills, discounted by
+    gamma each. So
+        hi = cap * r_max / (1 - g),
+        lo = cap * r_min / (1 - g) - gamma * alpha_top * max_div / (1 - gamma).
     A truncated episode (the time limit) bootstraps past its end, which the bound allows."""
     r_lo = min(float(reward_range[0]), 0.0) * scfg.reward_scale
     r_hi = max(float(reward_range[1]), 0.0) * scfg.reward_scale
@@ -301,7 +304,9 @@ def value_bounds(scfg: SACConfig, reward_range, cap: int) -> tuple[float, float]
     hi = cap * r_hi / (1.0 - g)
     if alpha_top is None:
         return (-float("inf"), hi)
-    return ((cap * r_lo - g * alpha_top * scfg.max_divergence) / (1.0 - g), hi)
+    g_kl = scfg.gamma     # one KL term per skill: the most of them where skills last 1 step
+    return (cap * r_lo / (1.0 - g) - g_kl * alpha_top * scfg.max_divergence / (1.0 - g_kl),
+            hi)
 
 
 def update(scfg: SACConfig, state: SACState, batch: SkillTransition, prior_fn, rng):

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 
 from dcsl_jax.agents import replay, sac
 from dcsl_jax.agents.agent import Agent
-from dcsl_jax.agents.skill_env import stateless
+from dcsl_jax.agents.skill_env import discounted_return, first_skill, stateless
 from dcsl_jax.data.normalize import normalize
 from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.tasks import get_task
@@ -52,6 +52,21 @@ def make_sac_agent(dcfg, skills: SkillSet) -> Agent:
         batch = batch.replace(obs=view(batch.obs), next_obs=view(batch.next_obs))
         return sac.update(scfg, state, batch, prior_fn, k_update)
 
+    def readings(state, out):
+        """Q's overestimation on a greedy rollout: the critics' (min, as the target
+        takes) Q(s0, z0) of each episode's first skill against the discounted return
+        the policy then earned, means over the episodes. Exact where the episode ended
+        by termination; where it was truncated the return stops at the time limit while
+        Q bootstraps past it, so there the difference is an upper bound. The return is
+        the task's reward alone: the soft Q also carries -alpha KL(pi || p) of the later
+        skills, which only lowers it, so a runaway upward still shows in full."""
+        obs0, z0 = first_skill(out)
+        q0 = jnp.min(sac.q_values(scfg, state.q_params, view(obs0), z0), axis=0)
+        ret = scfg.reward_scale * discounted_return(out, scfg.gamma,
+                                                    scfg.discount == "per_skill")
+        return {"q0": jnp.mean(q0), "discounted_return": jnp.mean(ret),
+                "q_overestimation": jnp.mean(q0 - ret)}
+
     return Agent(
         init=lambda rng: sac.init_sac(rng, scfg, skills.prior_head, obs_dim, skills.skill_dim,
                                       goal_dim),
@@ -59,7 +74,7 @@ def make_sac_agent(dcfg, skills: SkillSet) -> Agent:
         init_buffer=lambda: replay.init_buffer(dcfg.buffer_capacity, obs_dim + goal_dim,
                                                skills.skill_dim),
         remember=replay.add, ready=lambda buffer: buffer.size >= scfg.batch_size,
-        streams=True)
+        streams=True, readings=readings)
 
 
 def sac_bounds(dcfg, skills: SkillSet) -> tuple[float, float]:

@@ -250,6 +250,28 @@ def skill_end_stats(out: StepOut) -> dict:
     return stats
 
 
+def first_skill(out: StepOut):
+    """Per env of a rollout [T, E], the episode's first executed skill: (obs [E, ...],
+    z [E, Z]) where it started."""
+    first = jnp.argmax(out.valid, axis=0)
+    take = lambda x: jnp.take_along_axis(
+        x, first.reshape((1, -1) + (1,) * (x.ndim - 2)), axis=0)[0]
+    return take(out.transition.obs), take(out.transition.z)
+
+
+def discounted_return(out: StepOut, gamma: float, per_skill: bool) -> jax.Array:
+    """[E] the discounted return each env earned over its rollout's executed skills, in
+    the critic's units: skill k (0-based) of an episode weighted gamma**k ("per_skill"),
+    or gamma**(steps before it) (by duration)."""
+    valid = out.valid.astype(jnp.float32)
+    if per_skill:
+        before = jnp.cumsum(valid, axis=0) - valid
+    else:
+        steps = valid * out.transition.duration
+        before = jnp.cumsum(steps, axis=0) - steps
+    return jnp.sum(valid * gamma ** before * out.transition.reward, axis=0)
+
+
 def duration_histogram(out: StepOut, max_steps: int) -> jax.Array:
     """[len(END_REASONS), max_steps + 1] i32 counts of the ended skills by reason and
     duration (a duration past max_steps, e.g. a larger cap, is counted in the last bin)."""
@@ -262,6 +284,6 @@ def duration_histogram(out: StepOut, max_steps: int) -> jax.Array:
 
 __all__ = ["Policy", "stateless", "SkillTransition", "StepOut", "SkillCarry",
            "END_REASONS", "high_level_obs", "skill_cap", "initial_carry", "skill_end_stats",
-           "duration_histogram", "choose", "step_results", "advance", "scan_steps",
+           "duration_histogram", "first_skill", "discounted_return", "choose", "step_results", "advance", "scan_steps",
            "make_rollout", "rollout",
            "episode_stats"]

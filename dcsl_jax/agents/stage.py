@@ -86,9 +86,9 @@ def make_stage(dcfg: DownstreamConfig, skills, env=None, workers: int = 0) -> St
             summary = summarize(dcfg, group_rows(rows, name, several), refs_m, first_chunk_s,
                                 run_dir)
             summary.update(devices=num_devices, **envs.summary)
+            bound = health.health_bound(value_bound(dcfg, pop.skills))
             summary["health"] = health.run_health(
-                group_rows(rows, name, several), dcfg.seeds,
-                health.health_bound(value_bound(dcfg, pop.skills)),
+                group_rows(rows, name, several), dcfg.seeds, bound,
                 tasks.get_task(dcfg.task).reward_range[1])
             hist = hist_all[m * dcfg.seeds:(m + 1) * dcfg.seeds]
             summary["skills_ended"] = {reason: int(hist[:, k].sum())
@@ -96,7 +96,7 @@ def make_stage(dcfg: DownstreamConfig, skills, env=None, workers: int = 0) -> St
             if run_dir:
                 tag = f"_{name}" if several else ""
                 plot_learning_curves(group_rows(rows, name, several), refs_m, dcfg,
-                                     run_dir / f"learning_curves{tag}.png")
+                                     run_dir / f"learning_curves{tag}.png", bound)
                 plot_skill_durations(hist.sum(0), END_REASONS, dcfg,
                                      run_dir / f"skill_durations{tag}.png")
                 write_atomic(run_dir / f"skill_durations{tag}.json", json.dumps(
@@ -147,11 +147,18 @@ def summarize(dcfg: DownstreamConfig, rows: list, refs: dict, first_chunk_s, run
     last = rows[-1] if rows else {}
     per_seed = lambda key: ([float(last[f"{key}/s{k}"]) for k in range(dcfg.seeds)]
                             if dcfg.seeds > 1 else [float(last.get(key, np.nan))])
+    # a member whose update turned non-finite (halted) counts as a failure: success and
+    # subtasks 0, the episode cap's timesteps; `flagged` names it with its episode
+    halted = per_seed("halted") if {"halted", "halted/s0"} & set(last) else [-1.0] * dcfg.seeds
+    flagged = {k: int(h) for k, h in enumerate(halted) if h >= 0}
+    failed = {"success": 0.0, "subtasks": 0.0, "timesteps": float(dcfg.steps_per_episode)}
     final = {}
     for key in CURVE_KEYS:
         if key == "subtasks" and not {"eval_subtasks", "eval_subtasks/s0"} & set(last):
             continue                 # (a sweep's columns are per seed: eval_subtasks/s<k>)
         values = per_seed(f"eval_{key}")
+        if key in failed:
+            values = [failed[key] if k in flagged else v for k, v in enumerate(values)]
         final[key] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
                       "per_seed": values}
     # the paper's kitchen number reads as subtasks completed out of the task's 4: n x the
@@ -165,7 +172,7 @@ def summarize(dcfg: DownstreamConfig, rows: list, refs: dict, first_chunk_s, run
 
     return {"task": dcfg.task, "agent": dcfg.agent, "seeds": dcfg.seeds,
             "episodes": int(float(last.get("episode", 0))), "eval_episodes": dcfg.num_eval,
-            "final": final, "references": refs,
+            "final": final, "references": refs, "flagged": flagged,
             "beats_references": beats_references(final["success"]["per_seed"], refs,
                                                  dcfg.num_eval),
             "beats_rule": BEATS_RULE,
@@ -190,6 +197,13 @@ def format_summary(summary: dict) -> str:
                for name, v in r.items()),
              f"  beats both references: {summary['beats_references']} "
              f"({summary.get('beats_rule', 'mean above both')})"]
+    if summary.get("flagged"):
+        lines.append("  non-finite, halted and counted as failures: " + ", ".join(
+            f"seed {k} at episode {e}" for k, e in summary["flagged"].items()))
+    bad = [k for k, s in enumerate(summary.get("health", {}).get("per_seed", []))
+           if not s["healthy"]]
+    if bad:
+        lines.append(f"  unhealthy (agents/health.py): seeds {bad}")
     if summary.get("run_dir"):
         lines.append(f"  run directory: {summary['run_dir']} (config.json, metrics.csv, "
                      "checkpoints/, learning_curves.png, summary.json)")

@@ -27,6 +27,7 @@ from dcsl_jax.agents.env_batch import EnvBatch, task_envs
 from dcsl_jax.agents.skill_env import (END_REASONS, Policy, duration_histogram,
                                        episode_stats, make_rollout, skill_end_stats, stateless)
 from dcsl_jax.extraction.skillset import SkillSet
+from dcsl_jax.tasks import get_task
 
 
 class DownstreamState(struct.PyTreeNode):
@@ -80,10 +81,16 @@ def dcfg_envs(dcfg: DownstreamConfig, env=None, workers: int = 0) -> EnvBatch:
     return task_envs(dcfg.task, dcfg.backend, dcfg.steps_per_episode, env, workers)
 
 
-def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch, make_policy):
+def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch, make_policy,
+                  readings=None):
     """evaluate(params, policy_state=()) -> {success, timesteps, return, skills[,
     subtasks]} means over the fixed evaluation episodes of the Policy
-    `make_policy(params)` (resets and its sampling keys from dcfg.eval_seed)."""
+    `make_policy(params)` (resets and its sampling keys from dcfg.eval_seed); with an
+    agent's `readings(params, out)`, also those, on tasks whose episodes end at success
+    (`Task.terminate_on_success`: there a successful episode's return is exact; on tasks
+    that only truncate, Q's value past the time limit has no measured counterpart)."""
+    if not get_task(dcfg.task).terminate_on_success:
+        readings = None
     skills = executed_skills(dcfg, skills)
     rollout = make_rollout(envs, skills, make_policy, dcfg.steps_per_episode,
                            dcfg.max_skill_steps, dcfg.goal_dims)
@@ -93,7 +100,8 @@ def make_evaluate(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch, make
     def evaluate(params, policy_state=()):
         carry, out = rollout(params, keys, key_run, policy_state)
         stats = {k: jnp.mean(v) for k, v in episode_stats(carry, dcfg.steps_per_episode).items()}
-        return {**stats, **skill_end_stats(out)}
+        extra = readings(params, out) if readings is not None else {}
+        return {**stats, **skill_end_stats(out), **extra}
     return evaluate
 
 
@@ -163,6 +171,27 @@ def make_learn(dcfg: DownstreamConfig, agent: Agent, hist_steps: int, init_colle
     return init, learn
 
 
+def check_collect(dcfg: DownstreamConfig, envs: EnvBatch, agent: Agent) -> None:
+    """Refuse `collect="stream"` where the envs or the agent cannot stream (host envs:
+    env_batch.HostBatch; agents whose `remember` takes only whole episodes: CEM), with one
+    line naming them. Decision: an error, not a quiet fall-back to sync: the fall-back ran
+    another schedule than the config records, and sync needs eval_every and episodes in
+    multiples of num_envs, which a streaming config need not keep (256 envs with
+    eval_every 400 rolled out 256 episodes per 400-episode chunk)."""
+    if dcfg.collect != "stream":
+        return
+    lacking = []
+    if not envs.streams:
+        lacking.append(f"{dcfg.task}'s plain-MuJoCo host envs" if envs.host
+                       else f"{dcfg.task}'s envs")
+    if not agent.streams:
+        lacking.append(f"agent {dcfg.agent!r}")
+    if lacking:
+        raise ValueError(f"collect=stream is not supported by {' or '.join(lacking)} "
+                         "(streaming needs MJX envs and an agent that streams, e.g. sac); "
+                         "use collect=sync")
+
+
 def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None = None):
     """(init(rng) -> DownstreamState, chunk(state, n_active) -> (state, metrics),
     train(rng) -> (state, metrics [chunks])).
@@ -174,10 +203,10 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
     the state's key splits into (rng, reset, rollout, updates); the envs reset with
     `split(reset, num_envs)`.
 
-    `dcfg.collect == "stream"` (a batch that streams, `envs.streams`: MJX; an agent that
-    streams): the chunk collects
-    with agents/stream.py instead, episodes back to back and updates after each
-    collection chunk's completed episodes.
+    `dcfg.collect == "stream"`: the chunk collects with agents/stream.py instead, episodes
+    back to back and updates after each collection chunk's completed episodes. It needs a
+    batch that streams (`envs.streams`: MJX) and an agent that streams (SAC); otherwise
+    make_train raises ValueError (check_collect) rather than collecting some other way.
 
     One body for every env batch, through its `scan` and `piece`: with MJX envs (the
     default batch of the task) all three are pure and jittable, and `train` is what a
@@ -188,13 +217,15 @@ def make_train(dcfg: DownstreamConfig, skills: SkillSet, envs: EnvBatch | None =
     envs = envs if envs is not None else dcfg_envs(dcfg)
     skills = executed_skills(dcfg, skills)
     agent = AGENTS[dcfg.agent](dcfg, skills)
+    check_collect(dcfg, envs, agent)
     hist_steps = dcfg.max_skill_steps or skills.max_skill_steps
     steps = dcfg.steps_per_episode
     iters = dcfg.eval_every // dcfg.num_envs
     explore = make_rollout(envs, skills, lambda a: agent.policy(a, True), steps,
                            dcfg.max_skill_steps, dcfg.goal_dims)
-    evaluate = make_evaluate(dcfg, skills, envs, lambda a: agent.policy(a, False))
-    streaming = dcfg.collect == "stream" and envs.streams and agent.streams
+    evaluate = make_evaluate(dcfg, skills, envs, lambda a: agent.policy(a, False),
+                             agent.readings)
+    streaming = dcfg.collect == "stream"
     init_envs = (functools.partial(stream.init_collection, envs, skills, dcfg.num_envs,
                                    agent.policy_state(dcfg.num_envs), dcfg.goal_dims)
                  if streaming else None)
@@ -275,7 +306,7 @@ def make_member(dcfg: DownstreamConfig, envs: EnvBatch):
     return init, chunk, reference_stats(dcfg, envs)
 
 
-__all__ = ["DownstreamState", "make_learn", "make_train", "make_member", "make_evaluate",
-           "executed_skills",
+__all__ = ["DownstreamState", "make_learn", "make_train", "check_collect", "make_member",
+           "make_evaluate", "executed_skills",
            "references", "reference_stats", "REFERENCES", "prior_policy", "random_policy",
            "dcfg_envs"]

@@ -191,3 +191,37 @@ def test_why_each_skill_ended_is_logged_with_its_duration():
     _, out = se.rollout(_env(60), HandSkills.make(offset=[0.15, 0, 0, 0]), PUSH_X, keys[:1],
                         jax.random.PRNGKey(0), 60, 30)
     assert se.skill_end_stats(out)["ended_target"] > 0.5
+
+
+def _hand_out(valid, reward, duration, z):
+    """A StepOut [T, E] built by hand: obs = the step index t in every dim."""
+    valid = jnp.asarray(valid, bool)
+    t_steps, e = valid.shape
+    obs = jnp.broadcast_to(jnp.arange(t_steps, dtype=jnp.float32)[:, None, None], (t_steps, e, 3))
+    tr = se.SkillTransition(obs=obs, z=jnp.asarray(z, jnp.float32), next_obs=obs + 1.0,
+                            reward=jnp.asarray(reward, jnp.float32),
+                            terminal=jnp.zeros(valid.shape),
+                            duration=jnp.asarray(duration, jnp.float32))
+    return se.StepOut(transition=tr, valid=valid, reason=jnp.zeros(valid.shape, jnp.int32))
+
+
+def test_discounted_return_weights_each_executed_skill_by_its_place():
+    # env 0: skills end at t = 1, 2, 4 (rewards 1, 2, 4; durations 2, 1, 2);
+    # env 1: one skill at t = 3 (reward 5, duration 4); rows where valid is 0 carry noise
+    valid = [[0, 0], [1, 0], [1, 0], [0, 1], [1, 0]]
+    reward = [[9, 9], [1, 9], [2, 9], [9, 5], [4, 9]]
+    duration = [[7, 7], [2, 7], [1, 7], [7, 4], [2, 7]]
+    out = _hand_out(valid, reward, duration, np.zeros((5, 2, 2)))
+    g = 0.5
+    per_skill = se.discounted_return(out, g, per_skill=True)
+    by_steps = se.discounted_return(out, g, per_skill=False)
+    np.testing.assert_allclose(per_skill, [1 + g * 2 + g ** 2 * 4, 5.0], rtol=1e-6)
+    np.testing.assert_allclose(by_steps, [1 + g ** 2 * 2 + g ** 3 * 4, 5.0], rtol=1e-6)
+
+
+def test_first_skill_is_each_episodes_first_executed_one():
+    valid = [[0, 1], [1, 0], [1, 1]]
+    z = np.arange(12, dtype=np.float32).reshape(3, 2, 2)
+    obs0, z0 = se.first_skill(_hand_out(valid, np.zeros((3, 2)), np.ones((3, 2)), z))
+    np.testing.assert_array_equal(obs0[:, 0], [1.0, 0.0])      # the step index t
+    np.testing.assert_array_equal(z0, [z[1, 0], z[0, 1]])
