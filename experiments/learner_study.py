@@ -8,6 +8,8 @@ reported 2025), so that the choice made here does not touch the episodes a row r
 
     python experiments/learner_study.py run --skills DIR --out OUT [--arms a,b] [--parallel 4]
     python experiments/learner_study.py select --out OUT      # the rule -> OUT/study.json
+    python experiments/learner_study.py select --out OUT --at 800 --skills DIR
+                                       # cut arms, judged on their rows up to episode 800
 
 `run` runs each arm as `python -m dcsl_jax downstream` in OUT/<arm>/ (arms side by side
 with --parallel; an arm with a summary.json is skipped, a cut one resumed). `select`
@@ -111,20 +113,48 @@ def se(p: float, n: int) -> float:
     return math.sqrt(max(p * (1.0 - p), 1.0 / n) / n)
 
 
-def arm_result(folder: Path) -> dict:
-    summary = json.loads((folder / "summary.json").read_text())
+def arm_bound(folder: Path, skills: Path) -> tuple[float, float]:
+    """(|Q| bound, r_max) of an arm: its SAC's value bound on its task for the skills'
+    longest skill (agents/stage.value_bound), as its summary.json's health records it."""
+    from dcsl_jax.agents import health
+    from dcsl_jax.agents.config import DownstreamConfig
+    from dcsl_jax.agents.stage import value_bound
+    from dcsl_jax.extraction.skillset import SkillSet
+    from dcsl_jax.tasks import get_task
+    dcfg = DownstreamConfig.from_json((folder / "config.json").read_text())
+    return (health.health_bound(value_bound(dcfg, SkillSet.load(skills))),
+            get_task(dcfg.task).reward_range[1])
+
+
+def arm_result(folder: Path, at: int | None = None, skills: Path | None = None) -> dict:
+    """One arm's record from its summary.json, or -- `at` an episode count -- from its
+    metrics.csv rows up to `at` (a cut arm: health by the same rule, over the skills'
+    value bound; no references, which only a finished run computes)."""
     rows = read_rows(folder / "metrics.csv")
-    seeds, n = summary["seeds"], summary["eval_episodes"]
+    if at is None:
+        summary = json.loads((folder / "summary.json").read_text())
+        seeds, n, refs = summary["seeds"], summary["eval_episodes"], summary["references"]
+        health_per_seed = summary["health"]["per_seed"]
+    else:
+        from dcsl_jax.agents import health
+        from dcsl_jax.agents.config import DownstreamConfig
+        rows = [r for r in rows if r["episode"] <= at]
+        if not rows or rows[-1]["episode"] < at:
+            raise ValueError(f"{folder.name} has not reached episode {at}")
+        dcfg = DownstreamConfig.from_json((folder / "config.json").read_text())
+        seeds, n, refs = dcfg.seeds, dcfg.num_eval, {}
+        bound, r_max = arm_bound(folder, skills)
+        health_per_seed = health.run_health(rows, seeds, bound, r_max)["per_seed"]
     key = lambda k: f"eval_success/s{k}" if seeds > 1 else "eval_success"
     per_seed = []
     for k in range(seeds):
         curve = [r[key(k)] for r in rows]
         best, final = max(curve), curve[-1]
-        health = summary["health"]["per_seed"][k]
+        health_k = health_per_seed[k]
         per_seed.append({"final": final, "best": best, "curve": curve,
                          "unlearned": final < best - 2.0 * se(best, n),
-                         "healthy": health["healthy"],
-                         "first_unhealthy": health["first_unhealthy"],
+                         "healthy": health_k["healthy"],
+                         "first_unhealthy": health_k["first_unhealthy"],
                          "q_abs_max": max(r.get(f"q_abs_max/s{k}", float("nan"))
                                           for r in rows)})
     finals = [s["final"] for s in per_seed]
@@ -133,8 +163,8 @@ def arm_result(folder: Path) -> dict:
         if len(finals) > 1 else 0.0
     return {"per_seed": per_seed, "mean_final": mean, "sd_final": sd,
             "sem_final": sd / math.sqrt(len(finals)),
-            "episodes": summary["episodes"], "eval_episodes": n,
-            "references": {r: v["success"] for r, v in summary["references"].items()},
+            "episodes": int(rows[-1]["episode"]), "eval_episodes": n,
+            "references": {r: v["success"] for r, v in refs.items()},
             "eligible": all(s["healthy"] and not s["unlearned"] for s in per_seed)}
 
 
@@ -151,17 +181,36 @@ def choose(results: dict) -> str | None:
     return top
 
 
+def first_unhealthy(seed: dict) -> str:
+    bad = seed["first_unhealthy"]
+    return "–" if bad is None else str(bad["episode"])
+
+
+def reached(folder: Path, at: int) -> bool:
+    return (folder / "metrics.csv").exists() and any(
+        r["episode"] >= at for r in read_rows(folder / "metrics.csv"))
+
+
 def select(args) -> int:
-    results = {a: arm_result(args.out / a) for a in ARMS
-               if (args.out / a / "summary.json").exists()}
+    if args.at is None:
+        results = {a: arm_result(args.out / a) for a in ARMS
+                   if (args.out / a / "summary.json").exists()}
+    else:
+        if args.skills is None:
+            raise SystemExit("error: select --at needs --skills (the value bound)")
+        results = {a: arm_result(args.out / a, args.at, args.skills) for a in ARMS
+                   if reached(args.out / a, args.at)}
     winner = choose(results)
-    record = {"task": TASK, "select_seed": SELECT_SEED, "rule": RULE,
+    record = {"task": TASK, "select_seed": SELECT_SEED, "rule": RULE, "at_episode": args.at,
+              "arms_short_of_it": [a for a in ARMS if a not in results],
               "arms": {a: {"question": ARMS[a][0], "settings": ARMS[a][1], **r}
                        for a, r in results.items()},
               "winner": winner, "winner_settings": ARMS[winner][1] if winner else None}
-    (args.out / "study.json").write_text(json.dumps(record, indent=2))
+    name = "study" if args.at is None else f"study_at_{args.at}"
+    (args.out / f"{name}.json").write_text(json.dumps(record, indent=2))
     lines = ["| arm | question | success per seed (final) | mean ± sd | best per seed | "
-             "unlearned | healthy | max \\|Q\\| |", "|---|---|---|---|---|---|---|---|"]
+             "unlearned | healthy | first unhealthy (episode) | max \\|Q\\| |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for a, r in results.items():
         ps = r["per_seed"]
         pct = lambda xs: " / ".join(f"{100 * x:.0f}" for x in xs)
@@ -170,8 +219,9 @@ def select(args) -> int:
                      f"{pct([s['best'] for s in ps])} % | "
                      f"{sum(s['unlearned'] for s in ps)}/{len(ps)} | "
                      f"{sum(s['healthy'] for s in ps)}/{len(ps)} | "
+                     f"{' / '.join(first_unhealthy(s) for s in ps)} | "
                      f"{max(s['q_abs_max'] for s in ps):.3g} |")
-    (args.out / "study.md").write_text("\n".join(lines) + f"\n\nwinner: {winner}\n")
+    (args.out / f"{name}.md").write_text("\n".join(lines) + f"\n\nwinner: {winner}\n")
     print("\n".join(lines))
     print(f"winner: {winner}")
     if winner:
@@ -192,6 +242,11 @@ def main(argv=None) -> int:
     r.add_argument("--parallel", type=int, default=1)
     s = sub.add_parser("select")
     s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--at", type=int, default=None,
+                   help="judge every arm that reached this episode on its rows up to it "
+                        "(cut arms); default: the finished arms at their end")
+    s.add_argument("--skills", type=Path, default=None,
+                   help="the skills folder (for --at: the value bound)")
     args = p.parse_args(argv)
     return run(args) if args.command == "run" else select(args)
 

@@ -27,6 +27,7 @@ from make_results import plot_curves, plot_violins  # noqa: E402
 from paper_numbers import PICKPLACE, TABLES, Table  # noqa: E402
 from paper_row import ROW_METHODS  # noqa: E402  (a row's methods per agent)
 import skill_usage  # noqa: E402
+from dcsl_jax.agents.config import LEARNER_DEFAULTS  # noqa: E402
 
 METHOD_OF = {label: (method, agent) for label, method, agent in ROWS}
 
@@ -62,6 +63,25 @@ def measure(result: dict, metric: str):
     return final["timesteps"], {k: v["timesteps"] for k, v in refs.items()}, ""
 
 
+def diverging_learner(result: dict) -> bool:
+    """A SAC cell run before the learner's defaults (LEARNER_DEFAULTS: LayerNorm critics,
+    the clipped target), i.e. with SPiRL's critic, which runs past its value bound in
+    these rows (docs/results.md, "The learner study")."""
+    if result["agent"] != "sac":
+        return False
+    sac = result["downstream_config"].get("sac", {})
+    return any(sac.get(k) != v for k, v in LEARNER_DEFAULTS.items())
+
+
+def seed_mark(summary: dict, k: int) -> str:
+    """"†": seed k went non-finite and halted (counted as a failure); "*": it broke the
+    health rule at some evaluation (agents/health.py); both can apply."""
+    flagged = {int(s) for s in summary.get("flagged", {})}
+    per_seed = summary.get("health", {}).get("per_seed", [])
+    unhealthy = k < len(per_seed) and not per_seed[k]["healthy"]
+    return ("†" if k in flagged else "") + ("*" if unhealthy else "")
+
+
 def cell_row(table: Table, task: str, label: str, results: dict) -> str:
     paper = table.paper.get(task, {}).get(label, "—")
     r = results.get((task, *METHOD_OF[label]))
@@ -74,8 +94,10 @@ def cell_row(table: Table, task: str, label: str, results: dict) -> str:
     budget = (f"{ex['steps']:,} extraction steps; {r['summary']['episodes']:,} episodes × "
               f"{dcfg['seeds']} seeds, {dcfg['num_envs']} envs"
               + ("" if r["complete"] else " (cut at its deadline)"))
-    seeds = ", ".join(f"{v:.1f}" for v in f["per_seed"])
-    return (f"| {task} | {label} | {f['mean']:.1f} ± {f['std']:.1f}{unit} | {seeds} | "
+    seeds = ", ".join(f"{v:.1f}{seed_mark(r['summary'], k)}"
+                      for k, v in enumerate(f["per_seed"]))
+    old = " ‡" if diverging_learner(r) else ""
+    return (f"| {task} | {label} | {f['mean']:.1f} ± {f['std']:.1f}{unit}{old} | {seeds} | "
             f"{refs['prior']:.1f}{unit} | {refs['random']:.1f}{unit} | "
             f"{r['summary'].get('beats_references')} | {budget} | "
             f"{r.get('device_kind') or r['device']}, {r['date']} | {paper} |")
@@ -89,7 +111,11 @@ def markdown(results: dict, source: Path) -> str:
              "hand). Ours: mean ± std over seeds of the last evaluation on the "
              "fixed episodes, on our generated datasets (not D4RL); the paper's numbers are "
              "D4RL's, for orientation only. Success in %, kitchen's as subtasks completed of "
-             "4; timesteps to complete count a failure as the episode cap."]
+             "4; timesteps to complete count a failure as the episode cap. Per seed, † marks a "
+             "seed that went non-finite and halted (counted as a failure), * one that broke "
+             "the learner-health rule (`dcsl_jax/agents/health.py`) at some evaluation. ‡ "
+             "marks a run of the diverging learner: SPiRL's unnormalised critic, before the "
+             "defaults the learner study chose (docs/results.md, \"The learner study\")."]
     for table in TABLES:
         lines = [f"### {table.title}", "", head, "|" + "---|" * 10]
         lines += [cell_row(table, task, label, results)
@@ -149,10 +175,12 @@ def figures(results: dict, out: Path) -> list[Path]:
             continue
         level = max(v["success"] for _, r in found
                     for v in r["summary"]["references"].values())
+        bound = next((r["summary"]["health"]["bound"] for _, r in found
+                      if "health" in r["summary"]), None)
         paths.append(out / f"paper_{task}-curves.png")
         plot_curves([(label, r["curves"]) for label, r in found],
                     [("best reference (prior-drawn / random skills)", level)], paths[-1],
-                    f"{task} (generated data)")
+                    f"{task} (generated data)", bound)
     lengths = {}
     for (task, method, _), r in results.items():
         relabel = r["extraction"].get("last_relabel")

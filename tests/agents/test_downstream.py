@@ -178,3 +178,48 @@ def test_downstream_cli_end_to_end(tmp_path):
     assert again.returncode == 2 and "already holds a run" in again.stderr
     bad = _cli("downstream", "--run", str(tmp_path / "r2"), "--set", "nonsense=1")
     assert bad.returncode == 2 and "unknown downstream setting" in bad.stderr
+
+
+def test_evaluation_reads_q_against_the_discounted_return_on_terminating_tasks(random_skills):
+    """pointmaze ends at success, so every evaluation carries SAC's readings; their
+    overestimation is Q(s0, z0) minus the discounted return, and the health rule reads
+    them."""
+    from dcsl_jax.agents import health
+    _, _, train = make_train(_tiny(), random_skills)
+    _, metrics = jax.jit(train)(jax.random.PRNGKey(0))
+    q0, ret, over = (np.asarray(metrics[f"eval_{k}"])
+                     for k in ("q0", "discounted_return", "q_overestimation"))
+    assert np.all(np.isfinite(q0)) and np.all(ret >= 0.0)
+    np.testing.assert_allclose(over, q0 - ret, rtol=1e-5, atol=1e-5)
+    row = {k: float(np.asarray(v)[-1]) for k, v in metrics.items()}
+    row["td_rel"] = 0.0     # a critic a few updates old need not fit yet; not read here
+    assert health.member_health(row, bound=1e9, r_max=1.0)["healthy"]
+    row["eval_q_overestimation"] = 10.0 * (abs(row["eval_discounted_return"]) + 1.0)
+    assert not health.member_health(row, bound=1e9, r_max=1.0)["healthy"]
+
+
+def test_a_halted_seed_counts_as_a_failure_with_a_mark():
+    """Seed 1 went non-finite at episode 800 and was still evaluated at 0.9: the summary
+    counts it as 0 % at the episode cap, names it, and the paper tables mark it."""
+    import sys
+    from pathlib import Path
+    from dcsl_jax.agents.stage import format_summary, summarize
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
+    import paper_tables
+    dcfg = DownstreamConfig.for_task("pointmaze-medium", seeds=2)
+    row = {"episode": 1600, "halted/s0": -1.0, "halted/s1": 800.0,
+           **{f"eval_{k}/s{i}": v for i, vals in enumerate(
+               [dict(success=0.5, timesteps=300.0, **{"return": 1.0}),
+                dict(success=0.9, timesteps=100.0, **{"return": 2.0})])
+              for k, v in vals.items()}}
+    refs = {name: {"success": 0.0, "timesteps": 600.0, "return": 0.0}
+            for name in ("prior", "random")}
+    summary = summarize(dcfg, [row], refs, 1.0, None)
+    assert summary["flagged"] == {1: 800}
+    assert summary["final"]["success"]["per_seed"] == [0.5, 0.0]
+    assert summary["final"]["timesteps"]["per_seed"] == [300.0, dcfg.steps_per_episode]
+    assert summary["final"]["return"]["per_seed"] == [1.0, 2.0]      # as evaluated
+    assert "seed 1 at episode 800" in format_summary(summary)
+    summary["health"] = {"per_seed": [{"healthy": True}, {"healthy": False}]}
+    loaded = json.loads(json.dumps(summary))            # as a cell's JSON holds it
+    assert [paper_tables.seed_mark(loaded, k) for k in (0, 1)] == ["", "†*"]
