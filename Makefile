@@ -33,13 +33,18 @@ opt = $(if $(2),$(1) $(2))
 PAPER_OUT  ?= docs/bench_results/paper
 PAPER_WORK ?= runs/paper
 
-.PHONY: setup test extract downstream data paper bench-cpu clean-runs
+.PHONY: setup test extract downstream data paper bench-cpu clean-runs provenance
 setup: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
+
+# .provenance_commit: this checkout's commit for a copy of the tree without .git (the
+# device tool's): carry it there with .whl (dcsl_jax/provenance.py)
+provenance: setup
+	$(PY) -c "from dcsl_jax.provenance import stamp; print(stamp())"
 
 test: setup
 	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15

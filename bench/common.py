@@ -33,14 +33,16 @@ def timed(fn, *args, repeats: int = 5):
     return first, statistics.median(times), out
 
 
-def write_results(name: str, rows: list[dict], extra: dict | None = None) -> Path:
-    """Print a table and write JSON to $OUT (device tool) or bench/results/."""
+def write_results(name: str, rows: list[dict], extra: dict | None = None,
+                  out_dir: Path | None = None) -> Path:
+    """Print a table and write JSON to `out_dir`, else $OUT (device tool), else
+    bench/results/."""
     keys = list(dict.fromkeys(k for r in rows for k in r))
     widths = {k: max(len(k), *(len(_fmt(r.get(k))) for r in rows)) for k in keys}
     print("  ".join(k.ljust(widths[k]) for k in keys))
     for r in rows:
         print("  ".join(_fmt(r.get(k)).ljust(widths[k]) for k in keys))
-    out_dir = Path(os.environ.get("OUT") or Path(__file__).parent / "results")
+    out_dir = Path(out_dir or os.environ.get("OUT") or Path(__file__).parent / "results")
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{name}.json"
     meta = {"benchmark": name, "device": device_name(), "jax": jax.__version__,

@@ -22,6 +22,10 @@
 # refused. Settings: QUEUE_PARALLEL cells at once (default 1), CELL_ARGS extra arguments of every
 # cell (default --gpu: each task's GPU budget, paper_row.GPU_SETTINGS), QUEUE_PYTHON,
 # QUEUE_SETUP (a script sourced before the cells; default bench/gpu_env.sh where .whl is).
+# Provenance: the copy has no .git, so its result files take their commit from DCSL_COMMIT
+# / DCSL_DIRTY, set here from git where this tree is a checkout, else from the stamp file:
+# on the device tool run `make provenance` in the checkout first and carry
+# [".whl", ".provenance_commit"] (without either, the results say they name no commit).
 set -uo pipefail
 Q=${QUEUE_DIR:-/tmp/dcsl_queue}
 OUT=${OUT:-/tmp/dcsl_queue_out}
@@ -29,6 +33,14 @@ mode=${1:-collect}
 MAX_FILES=6
 
 running() { [ -f "$Q/pid" ] && kill -0 "$(cat "$Q/pid")" 2>/dev/null; }
+
+commit_env() {   # the commit of this tree for its copy, which has no .git (dcsl_jax/provenance.py)
+  if [ -e .git ] && DCSL_COMMIT=$(git rev-parse HEAD 2>/dev/null); then
+    DCSL_DIRTY=0
+    [ -n "$(git status --porcelain 2>/dev/null)" ] && DCSL_DIRTY=1
+    export DCSL_COMMIT DCSL_DIRTY
+  fi
+}
 
 cell_name() {   # pickplace-rp:dcsl,spirl:sac -> pickplace-rp-sac-dcsl.spirl
   local task methods agent
@@ -88,6 +100,7 @@ start() {
   fi
   mkdir -p "$Q/done" "$Q/sent" "$Q/results" "$Q/work"
   rm -rf "$Q/tree" && mkdir -p "$Q/tree"
+  commit_env
   tar cf - --exclude=./.git --exclude=./.venv --exclude=./runs --exclude=./.data . \
     | tar xf - -C "$Q/tree"
   cp "$0" "$Q/gpu_queue.sh"

@@ -9,12 +9,22 @@
 # and study.md, the worker's log; and, once the row runs, the queue's own files
 # (bench/gpu_queue.sh collect). STUDY_ARMS (default all), STUDY_SEEDS (3),
 # STUDY_EPISODES (2400), STUDY_PARALLEL (arms at once, default 9), STUDY_ROW=0: no row.
+# Provenance as bench/gpu_queue.sh's: DCSL_COMMIT from git where this tree is a checkout,
+# else carry the stamp file too (`make provenance` in the checkout first).
 set -uo pipefail
 S=${STUDY_DIR:-/tmp/dcsl_study}
 OUT=${OUT:-/tmp/dcsl_study_out}
 mode=${1:-collect}
 
 running() { [ -f "$S/pid" ] && kill -0 "$(cat "$S/pid")" 2>/dev/null; }
+
+commit_env() {   # the commit of this tree for its copy, which has no .git (dcsl_jax/provenance.py)
+  if [ -e .git ] && DCSL_COMMIT=$(git rev-parse HEAD 2>/dev/null); then
+    DCSL_DIRTY=0
+    [ -n "$(git status --porcelain 2>/dev/null)" ] && DCSL_DIRTY=1
+    export DCSL_COMMIT DCSL_DIRTY
+  fi
+}
 
 worker() {   # detached, in the tree copy
   cd "$S/tree" || exit 1
@@ -66,6 +76,7 @@ case "$mode" in
   start)
     if running || [ -d "$S/out" ]; then collect; exit 0; fi
     mkdir -p "$S" && rm -rf "$S/tree" && mkdir "$S/tree"
+    commit_env
     tar --exclude=./.git --exclude=./runs -cf - . | tar -xf - -C "$S/tree"
     setsid bash -c "$(declare -f worker); S='$S'; worker" \
       > /dev/null 2>&1 < /dev/null &

@@ -2,7 +2,8 @@
 Quickstart's bash blocks but `make test` (continuation lines joined), each from the repo root
 in a fresh run folder (the command's own --run, removed first so that it runs whole; a
 command on the CLI's default folder: remove it by hand first, or it resumes or refuses), its wall
-time and the summary lines it printed. Prints a table and writes JSON (bench/common.py).
+time and the summary lines it printed. Prints a table and writes docs/bench_results/readme_demos_cpu.json,
+the file the README's measured claims cite.
     python bench/readme_demos.py [--only extract,downstream] [--keep-runs]
 `make test` is timed by CI itself (.ci/run); a demo's claim (relabels, beats both
 references on every seed, learns above them) is read off the summary it prints.
@@ -53,6 +54,7 @@ def run_folder(command: str) -> Path | None:
 
 
 RUN_LINE = re.compile(r"run directory: (\S+)")
+OUT = ROOT / "docs" / "bench_results"      # the README's measured claims cite this file
 
 
 def main():
@@ -77,10 +79,22 @@ def main():
         run = run or (ROOT / printed[-1] if printed else None)
         print("\n".join(said[-12:]), flush=True)
         rows.append({"command": command, "wall_s": round(wall, 1), "rc": proc.returncode,
+                     "date": time.strftime("%Y-%m-%d", time.gmtime()),
                      "run": str(run.relative_to(ROOT)) if run else None, "summary": said[-12:],
                      "stderr_tail": proc.stderr[-1500:] if proc.returncode else ""})
-    write_results("readme_demos_cpu", [{k: r[k] for k in ("command", "wall_s", "rc")}
-                                       for r in rows], {"runs": rows})
+    runs = merged(OUT / "readme_demos_cpu.json", rows)
+    write_results("readme_demos_cpu", [{k: r.get(k) for k in ("command", "wall_s", "rc", "date")}
+                                       for r in runs], {"runs": runs}, out_dir=OUT)
+
+
+def merged(path: Path, rows: list[dict]) -> list[dict]:
+    """The file's earlier runs with this call's in place of those of the same command (a
+    `--only` call re-measures some demos and keeps the others' records, each dated)."""
+    import json
+    meta = json.loads(path.read_text()).get("meta", {}) if path.exists() else {}
+    old = [{"date": meta.get("date"), **r} for r in meta.get("runs", [])]
+    mine = {r["command"] for r in rows}
+    return [r for r in old if r["command"] not in mine] + rows
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
-"""The one host loop every stage runs under: run directory, config.json, metrics CSV,
-Orbax checkpoints with exact resume, tqdm progress, checkpoint on Ctrl-C, summary.
+"""The one host loop every stage runs under: run directory, config.json, metrics CSV (and
+the same rows as TensorBoard event files), Orbax checkpoints with exact resume, tqdm progress, checkpoint on Ctrl-C, summary.
 
 A stage (skill extraction, SAC, CEM, a seed sweep of any of them) hands the runner a
 :class:`Stage`: how to build its state, how to advance it by one jitted chunk, and how to
@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import time
 import warnings
@@ -46,6 +47,10 @@ class Stage:
     `recorded` lists the config.json keys that record the run's inputs (the dataset's
     fingerprint, the skills'), `run_files` the files the stage writes besides the
     runner's (RUNNER_FILES), which the fresh-run guard names when it finds one.
+    `inputs` are the keyword arguments of dcsl_jax/provenance.provenance (the configs,
+    the dataset's and the skills' fingerprints) for the "provenance" block the runner
+    adds to the summary with the code and the machine; default: config.json as the
+    only config.
     """
     name: str
     config_json: str
@@ -64,11 +69,12 @@ class Stage:
     target: Optional[Callable[[], Any]] = None
     read_config: Callable[[str], dict] = json.loads
     recorded: tuple[str, ...] = ()
+    inputs: Optional[dict] = None
 
 
 # what the runner itself writes into a run directory (a stage's own files: Stage.run_files)
 RUNNER_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.json",
-                "checkpoints_unreadable")
+                "checkpoints_unreadable", "tb")
 
 
 def check_fresh(run_dir: Path, run_files=(), keep=()) -> None:
@@ -132,7 +138,11 @@ class MetricsLog:
 
     Rows read back hold only the cells that were written: a column that only some chunks
     report (e.g. the relabel statistics) is absent from the others' rows, as it was in
-    memory, not an empty string."""
+    memory, not an empty string.
+
+    The same rows go to TensorBoard event files in `tb/` beside the CSV (:class:`Events`).
+    The first append rewrites them from the kept rows, as it rewrites the CSV, so a resumed
+    run's events hold every step once; reading a log without appending changes nothing."""
 
     def __init__(self, path: Optional[Path], keep_until: Optional[int], key: str):
         self.path, self.key = path, key
@@ -141,11 +151,131 @@ class MetricsLog:
             with path.open() as f:
                 self.rows = [{k: v for k, v in r.items() if v != ""}
                              for r in csv.DictReader(f) if int(float(r[key])) <= keep_until]
+        self.events = Events(path.parent / TB_DIR, key) if path is not None else None
+        self._events_rewritten = False
 
     def append(self, row: dict) -> None:
         self.rows.append(row)
         if self.path is not None:
             write_csv(self.path, self.rows)
+            if self._events_rewritten:
+                self.events.write([row])
+            else:
+                self.events.rewrite(self.rows)
+                self._events_rewritten = True
+
+    def close(self) -> None:
+        if self.events is not None:
+            self.events.close()
+
+
+TB_DIR = "tb"   # a run's TensorBoard event files, beside its metrics.csv
+_SEED_COLUMN = re.compile(r"(.+)/(s\d+)")
+
+
+def tb_place(column: str) -> tuple[str, str]:
+    """(TensorBoard run, tag) of a metrics.csv column: a population's `<name>:<key>` goes to
+    run `<name>`, a sweep's `<key>/s<k>` to run `s<k>` (both: `<name>/s<k>`), under tag
+    `<key>`; every other column to the run's own folder (run "") under its own name.
+    TensorBoard draws one chart per tag and overlays its runs on it, so `tensorboard
+    --logdir runs/` puts every seed and method of a metric on one chart (tags of one name
+    would each get a chart of their own). The inverse is :func:`tb_column`."""
+    group, sep, key = column.partition(SEP)
+    if not sep or not group or not key:
+        group, key = "", column
+    seed = _SEED_COLUMN.fullmatch(key)
+    if seed:
+        key = seed.group(1)
+    group = group.replace("/", "_").replace("\\", "_")
+    if group in (".", ".."):
+        group = "_" + group
+    return "/".join(p for p in (group, seed and seed.group(2)) if p), key
+
+
+def tb_column(run: str, tag: str) -> str:
+    """The metrics.csv column of TensorBoard (run, tag): the inverse of :func:`tb_place`."""
+    *group, last = run.split("/") if run else [""]
+    if not re.fullmatch(r"s\d+", last):
+        group, last = [*group, last], ""
+    group = "/".join(g for g in group if g)
+    return (f"{group}{SEP}" if group else "") + tag + (f"/{last}" if last else "")
+
+
+class Events:
+    """The metrics rows as TensorBoard event files under `folder`: one event per row and
+    run (:func:`tb_place`) at step = the row's `key` column (the unit count), each
+    numeric cell a float32 scalar. Written with tensorboardX's synchronous EventsWriter
+    (no TensorFlow, no background thread; tensorboardX's SummaryWriter queues events on a
+    thread, so a flush would not mean they are on disk) and flushed at every row.
+
+    A rewrite (:meth:`rewrite`, on resume) stamps the rows it writes again with its own
+    wall time. The event files are a view of metrics.csv and never stop a run: when anything fails
+    (tensorboardX missing, a full disk) one warning says so and the events stop there,
+    while the CSV goes on."""
+
+    def __init__(self, folder: Path, key: str):
+        self.folder, self.key = Path(folder), key
+        self.writers: dict = {}
+        self.failed = False
+
+    def rewrite(self, rows: list) -> None:
+        """Start the event files anew from `rows` (what the CSV holds on resume)."""
+        self.close()
+        self._guard(lambda: shutil.rmtree(self.folder) if self.folder.exists() else None)
+        self.write(rows)
+
+    def write(self, rows: list) -> None:
+        self._guard(lambda: self._write(rows))
+
+    def _write(self, rows: list) -> None:
+        from tensorboardX.proto.event_pb2 import Event     # here: importing it costs ~0.5 s
+        from tensorboardX.proto.summary_pb2 import Summary
+        for row in rows:
+            step, by_run = int(float(row[self.key])), {}
+            for column, value in row.items():
+                try:
+                    value = float(value)
+                except (TypeError, ValueError):
+                    continue
+                if column != self.key:
+                    run, tag = tb_place(column)
+                    by_run.setdefault(run, []).append(Summary.Value(tag=tag,
+                                                                    simple_value=value))
+            now = time.time()
+            for run, values in by_run.items():
+                writer = self._writer(run)
+                writer.write_event(Event(wall_time=now, step=step,
+                                         summary=Summary(value=values)))
+                writer.flush()
+
+    def _writer(self, run: str):
+        if run not in self.writers:
+            from tensorboardX.event_file_writer import EventsWriter
+            folder = self.folder / run
+            folder.mkdir(parents=True, exist_ok=True)
+            self.writers[run] = EventsWriter(str(folder / "events"))
+        return self.writers[run]
+
+    def close(self) -> None:
+        writers, self.writers = self.writers, {}
+        for writer in writers.values():
+            if self.failed:       # already warned: only let go of the files
+                try:
+                    writer.close()
+                except Exception:
+                    pass
+            else:
+                self._guard(writer.close)
+
+    def _guard(self, fn) -> None:
+        if self.failed:
+            return
+        try:
+            fn()
+        except Exception as err:
+            self.failed = True
+            warnings.warn(f"{self.folder}: TensorBoard event files stopped "
+                          f"({type(err).__name__}: {err}); metrics.csv goes on", stacklevel=4)
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
@@ -172,14 +302,15 @@ def chunk_plan(start: int, total: int, chunk: int, boundary: int) -> list[int]:
 
 def seed_row(metrics: dict) -> dict:
     """One metrics row of a seed sweep: `<key>` the mean over seeds, and with more than
-    one seed `<key>_std` and per-seed columns `<key>/s<k>` (k = position in the sweep).
+    one seed `<key>_std` (the sample std, ddof 1) and per-seed columns `<key>/s<k>`
+    (k = position in the sweep).
     A single value (no seed axis) gives just `<key>`."""
     row = {}
     for key, values in jax.device_get(metrics).items():
         values = np.atleast_1d(np.asarray(values, np.float64))
         row[key] = float(values.mean())
         if values.size > 1:
-            row[f"{key}_std"] = float(values.std())
+            row[f"{key}_std"] = float(values.std(ddof=1))      # the sample std over seeds
             row.update({f"{key}/s{k}": float(v) for k, v in enumerate(values)})
     return row
 
@@ -299,7 +430,9 @@ def _run(stage: Stage, run_dir: Optional[Path], resume: bool, progress: bool, on
     from tqdm.auto import tqdm
 
     from dcsl_jax import checkpoint as ckpt   # here: importing Orbax costs ~2 s
+    from dcsl_jax.provenance import code_version, provenance
 
+    code_version()       # the code as this run starts (read once per process)
     state, start, skipped = (_restore(stage, run_dir) if resume and run_dir is not None
                              else (None, 0, {}))
     if start > stage.total:
@@ -342,10 +475,13 @@ def _run(stage: Stage, run_dir: Optional[Path], resume: bool, progress: bool, on
         raise
     finally:
         bar.close()
+        log.close()
         if mngr:
             mngr.wait_until_finished()
             mngr.close()
     summary = stage.finish(state, log.rows, run_dir, first_chunk_s)
+    inputs = stage.inputs or {"configs": {"run": json.loads(stage.config_json)}}
+    summary = {**summary, "provenance": provenance(**inputs)}
     if run_dir:
         write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
     return state, summary
@@ -353,4 +489,4 @@ def _run(stage: Stage, run_dir: Optional[Path], resume: bool, progress: bool, on
 
 __all__ = ["Stage", "RunDirError", "MetricsLog", "run", "chunk_plan", "prepare_run_dir",
            "check_fresh", "RUNNER_FILES", "write_atomic", "write_csv", "seed_row",
-           "seed_slice", "group_rows", "SEP"]
+           "seed_slice", "group_rows", "SEP", "TB_DIR", "Events", "tb_place", "tb_column"]

@@ -122,13 +122,15 @@ def run_rows(args) -> list[dict]:
                             "seeds": summary["seeds"], "episodes": summary["episodes"],
                             "final": summary["final"], "references": summary["references"],
                             "extraction": extractions[method], "device": summary["device"],
-                            "downstream_wall_s": run_wall_s(run), "run_dir": str(run)})
+                            "downstream_wall_s": run_wall_s(run), "run_dir": str(run),
+                            # the run's own block (runner.py); None: a run from before it
+                            "provenance": summary.get("provenance")})
     return results
 
 
 def figures(results: list[dict], out: Path) -> list[Path]:
     """<out>/<task>-curves.png (the paper's Fig. 4: every row's eval success over episodes,
-    mean ± std over seeds, the best of the rows' prior-drawn / random references dashed;
+    mean ± sample std over seeds, the best of the rows' prior-drawn / random references dashed;
     BC has no skills and is left out of that level) and <out>/lengths.png (Fig. 7: the
     relabeled lengths of each task's DCSL extraction, as violins; every start of the
     dataset, the ~1 % too close to an episode's end to be sampled included)."""
@@ -158,7 +160,13 @@ def figures(results: list[dict], out: Path) -> list[Path]:
 
 
 def markdown(results: list[dict]) -> str:
-    pm = lambda d, scale=1.0: f"{d['mean'] * scale:.1f} ± {d['std'] * scale:.1f}"
+    from dcsl_jax.stats import seed_spread
+
+    def pm(d, scale=1.0):          # the sample std and bootstrap CI, from the seeds' values
+        d = seed_spread(d)
+        ci = " (95 % CI {:.1f}–{:.1f})".format(*(v * scale for v in d["ci95"])) \
+            if "ci95" in d else ""
+        return f"{d['mean'] * scale:.1f} ± {d['std'] * scale:.1f}{ci}"
     seeds = lambda d, scale=1.0: ", ".join(f"{v * scale:.0f}" for v in d["per_seed"])
     wall = lambda s: "—" if s is None else f"{s / 60:.1f}"
     lines = ["| task | method | seeds | episodes | success % | per-seed success % | timesteps | "
@@ -175,7 +183,9 @@ def markdown(results: list[dict]) -> str:
                      f"{refs[0]} | {refs[1]} | {ex['steps_per_s']:.0f} | "
                      f"{ex['lengths']['H_mean']:.1f} | {wall(ex.get('wall_s'))} / "
                      f"{wall(r.get('downstream_wall_s'))} |")
-    lines += ["", "BC ignores the skill, so its references are BC itself; its row's episodes "
+    lines += ["", "± is the sample standard deviation over seeds (ddof 1), the 95 % CI a "
+              "percentile bootstrap of the mean over seeds (10,000 resamples, fixed seed).",
+              "", "BC ignores the skill, so its references are BC itself; its row's episodes "
               "are one chunk without updates before the evaluation (extraction/methods.py). "
               f"Device: {results[0]['device'] if results else '-'}."]
     return "\n".join(lines)

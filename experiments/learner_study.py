@@ -3,8 +3,9 @@ which bounded learner learns. Its design and rule are in docs/results.md ("The l
 study"), written before it ran.
 
 Every arm trains the committed pick-place RP DCSL skills (3 seeds, 2,400 episodes by
-default) and is evaluated on SELECTION episodes (`eval_seed` = SELECT_SEED, never the
-reported 2025), so that the choice made here does not touch the episodes a row reports.
+default) and is evaluated on SELECTION episodes (`eval_seed` = SELECT_SEED, the config's
+`select_seed`, never the reported `eval_seed`), so that the choice made here does not
+touch the episodes a row reports.
 
     python experiments/learner_study.py run --skills DIR --out OUT [--arms a,b] [--parallel 4]
     python experiments/learner_study.py select --out OUT      # the rule -> OUT/study.json
@@ -30,7 +31,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-SELECT_SEED = 777      # the selection episodes; rows report eval_seed 2025
+from dcsl_jax.agents.config import DownstreamConfig  # noqa: E402
+
+SELECT_SEED = DownstreamConfig().select_seed   # the selection episodes; rows report eval_seed
 TASK = "pickplace-rp"
 
 # arm -> (the question it answers, its downstream settings). Order = preference on a tie
@@ -117,7 +120,6 @@ def arm_bound(folder: Path, skills: Path) -> tuple[float, float]:
     """(|Q| bound, r_max) of an arm: its SAC's value bound on its task for the skills'
     longest skill (agents/stage.value_bound), as its summary.json's health records it."""
     from dcsl_jax.agents import health
-    from dcsl_jax.agents.config import DownstreamConfig
     from dcsl_jax.agents.stage import value_bound
     from dcsl_jax.extraction.skillset import SkillSet
     from dcsl_jax.tasks import get_task
@@ -137,7 +139,6 @@ def arm_result(folder: Path, at: int | None = None, skills: Path | None = None) 
         health_per_seed = summary["health"]["per_seed"]
     else:
         from dcsl_jax.agents import health
-        from dcsl_jax.agents.config import DownstreamConfig
         rows = [r for r in rows if r["episode"] <= at]
         if not rows or rows[-1]["episode"] < at:
             raise ValueError(f"{folder.name} has not reached episode {at}")
@@ -200,8 +201,13 @@ def select(args) -> int:
             raise SystemExit("error: select --at needs --skills (the value bound)")
         results = {a: arm_result(args.out / a, args.at, args.skills) for a in ARMS
                    if reached(args.out / a, args.at)}
+    from dcsl_jax.provenance import provenance
     winner = choose(results)
+    configs = {a: json.loads((args.out / a / "config.json").read_text()) for a in results}
     record = {"task": TASK, "select_seed": SELECT_SEED, "rule": RULE, "at_episode": args.at,
+              "picked_on_reported_episodes": any(
+                  c["eval_seed"] == DownstreamConfig().eval_seed for c in configs.values()),
+              "provenance": provenance({"downstream": configs}),
               "arms_short_of_it": [a for a in ARMS if a not in results],
               "arms": {a: {"question": ARMS[a][0], "settings": ARMS[a][1], **r}
                        for a, r in results.items()},

@@ -329,6 +329,8 @@ def main(argv=None) -> int:
     from dcsl_jax.config import parse_override, parse_variants
     from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
+    from dcsl_jax.data.provenance import dataset_fingerprint
+    from dcsl_jax.provenance import code_version, provenance
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="pointmaze-medium")
@@ -347,6 +349,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     import jax
+    code_version()       # the code as the study starts (read once per process)
     common = dict(args.set)
     if args.steps is not None:
         common["steps"] = args.steps
@@ -359,6 +362,7 @@ def main(argv=None) -> int:
         f"({', '.join(n for n, _ in variants)}), device {jax.devices()[0]}")
     dataset = load_dataset(args.dataset, base, data_dir=args.data_dir,
                            progress=not args.no_progress)
+    data = dataset_fingerprint(dataset)
     args.out.mkdir(parents=True, exist_ok=True)
     header = {"task": args.task, "steps": base.steps, "common": common,
               "device": str(jax.devices()[0]), "dataset_size": int(dataset.size)}
@@ -369,8 +373,10 @@ def main(argv=None) -> int:
         log(f"[{name}] H mean {r['lengths']['H_mean']:.2f}, at δmax "
             f"{r['lengths']['frac_at_max']:.2f}, at δmin {r['lengths']['frac_at_min']:.2f}; "
             f"alignment {r['alignment']}")
-        (args.out / "study.json").write_text(json.dumps({"header": header, "variants": results},
-                                                        indent=1))
+        origin = provenance({"extract": {v["name"]: json.loads(
+            (Path(v["run_dir"]) / "config.json").read_text()) for v in results}}, dataset=data)
+        (args.out / "study.json").write_text(json.dumps(
+            {"header": header, "variants": results, "provenance": origin}, indent=1))
     (args.out / "study.md").write_text(markdown(results, header))
     plot_study(results, header, args.out / "length_study.png")
     log(f"wrote {args.out / 'study.md'}, study.json, length_study.png")

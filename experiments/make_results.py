@@ -4,7 +4,7 @@ experiments/downstream_sweep.py (their summary.json and metrics.csv).
     python experiments/make_results.py runs/results [--docs docs]
 
 Writes <docs>/results_tables.md (included by docs/results.md), one success-curve figure
-per task under <docs>/figures/ (mean ± std over seeds, the references dashed) and
+per task under <docs>/figures/ (mean ± sample std over seeds, the references dashed) and
 <docs>/bench_results/results_<date>.json with the device and date of every run.
 """
 from __future__ import annotations
@@ -17,6 +17,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from dcsl_jax.stats import sample_std, seed_spread
+
 
 def load_runs(root: Path) -> list[dict]:
     runs = []
@@ -43,10 +46,13 @@ def paper_ours_sac(task: str) -> tuple[str, str]:
 
 
 def table(runs: list[dict]) -> str:
-    pm = lambda d, scale=1.0, fmt="{:.1f}": (f"{fmt.format(d['mean'] * scale)} ± "
-                                            f"{fmt.format(d['std'] * scale)}")
+    """The runs' table: ± the sample std over seeds (from the per-seed values where the
+    summary has them, stats.seed_spread)."""
+    def pm(d, scale=1.0):
+        d = seed_spread(d)
+        return f"{d['mean'] * scale:.1f} ± {d['std'] * scale:.1f}"
     lines = ["| task | agent | variant | seeds | episodes | skill lengths H: mean (p5/p50/p95) | "
-             "success (ours, generated data) | "
+             "success (ours, generated data; ± the sample std over seeds) | "
              "timesteps | prior-drawn | random | paper success | paper timesteps | device |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
@@ -65,10 +71,28 @@ def table(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _value(v) -> float:
+    """A metrics value as a float, nan where the row has none (missing or ""); 0 is 0."""
+    return float("nan") if v in (None, "") else float(v)
+
+
 def _largest(rows, key):
-    """Per row, the largest |value| of `key`'s per-seed columns (`key/s<k>`), else of `key`."""
+    """Per row, the largest |value| of `key`'s per-seed columns (`key/s<k>`), else of `key`;
+    nan where the row has none of them."""
     cols = [k for k in rows[0] if k.startswith(f"{key}/s")] or [key]
-    return np.array([max(abs(float(r.get(c) or "nan")) for c in cols) for r in rows])
+
+    def largest(row):
+        values = [abs(_value(row.get(c))) for c in cols]
+        return max((v for v in values if not np.isnan(v)), default=float("nan"))
+    return np.array([largest(r) for r in rows])
+
+
+def seed_std(row: dict, key: str) -> float:
+    """The sample std over seeds of `key` in one metrics row: from its per-seed columns
+    `key/s<k>` where it has them (rows written before the sample std carry the population
+    std in `key_std`), else `key_std`, else 0 (one seed)."""
+    seeds = [row[k] for k in row if k.startswith(f"{key}/s") and row[k] not in (None, "")]
+    return sample_std([float(v) for v in seeds]) if seeds else float(row.get(f"{key}_std") or 0.0)
 
 
 def _q_key(rows) -> str | None:
@@ -78,11 +102,19 @@ def _q_key(rows) -> str | None:
     return next((k for k in ("q_abs_max", "q") if k in keys or f"{k}/s0" in keys), None)
 
 
-def plot_curves(lines, references, path: Path, title: str, bound: float | None = None) -> None:
+def evaluated(rows: list[dict]) -> list[dict]:
+    """The rows that hold an evaluation: an `eval_success` value, 0 included (a CSV row
+    without one has it missing or as the empty string)."""
+    return [r for r in rows if r.get("eval_success") not in (None, "")]
+
+
+def plot_curves(lines, references, path: Path, title: str,
+                bound: float | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Eval success against episodes: one line per (label, metrics.csv rows), mean ± std
     over seeds shaded; each (label, success) of `references` a dashed level. Where the
     rows carry the learner's health, two panels beside it: the largest seed's max |Q|
-    (with the task's value `bound`) and the temperature alpha, both on log axes."""
+    (with the task's value `bound`) and the temperature alpha, both on log axes.
+    Returns what the success panel drew: {label: (episodes, mean success)}."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -90,12 +122,14 @@ def plot_curves(lines, references, path: Path, title: str, bound: float | None =
     fig, axes = plt.subplots(1, 3 if health else 1, figsize=(15 if health else 5.6, 3.6),
                              dpi=120, squeeze=False)
     ax = axes[0][0]
+    drawn = {}
     for label, rows in lines:
-        rows = [r for r in rows if r.get("eval_success")]
+        rows = evaluated(rows)
         x = np.array([float(r["episode"]) for r in rows])
         mean = np.array([float(r["eval_success"]) for r in rows])
-        std = np.array([float(r.get("eval_success_std") or 0.0) for r in rows])
+        std = np.array([seed_std(r, "eval_success") for r in rows])
         ax.plot(x, mean, marker="o" if len(x) == 1 else None, label=label)
+        drawn[label] = (x, mean)
         ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.2)
         if health and _q_key(rows):
             q = _q_key(rows)
@@ -121,6 +155,7 @@ def plot_curves(lines, references, path: Path, title: str, bound: float | None =
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
+    return drawn
 
 
 def plot_violins(samples: dict, path: Path, title: str) -> None:

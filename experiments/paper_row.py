@@ -27,7 +27,10 @@ summary with per-seed values and the references, curves, the extraction's length
 timings, device, date; "complete": false if the deadline cut it; "skill_usage" on
 pick-place), `<name>-curves.png`, `<task>-<method>-lengths.png`, `<name>-durations.png`,
 and `<task>-<method>-skills.tgz` (the skills alone: `SkillSet.load` of its folder runs
-downstream anywhere). Results are on our generated data.
+downstream anywhere). Every result file holds a "provenance" block (dcsl_jax/provenance.py:
+the commit and whether the tree was dirty, the card and library versions, both configs,
+the dataset's and the skills' fingerprints), without which paper_tables.py refuses it.
+Results are on our generated data.
 """
 from __future__ import annotations
 
@@ -307,12 +310,15 @@ def main(argv=None) -> int:
     import jax
 
     from dcsl_jax.agents.stage import downstream
+    from dcsl_jax.extraction.provenance import recorded_dataset, skills_record
+    from dcsl_jax.provenance import code_version, provenance, skills_fingerprint
     from dcsl_jax.runner import group_rows
     from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
 
     import skill_usage
 
+    code_version()       # the code as the row starts (read once per process)
     args = parser().parse_args(argv)
     if args.gpu or (args.extract_jobs or 1) > 1:
         # processes side by side on one GPU: none may take 75 % of its memory up front
@@ -395,6 +401,12 @@ def main(argv=None) -> int:
                         (ex / "relabels.jsonl").read_text().splitlines()] \
                 if (ex / "relabels.jsonl").exists() else []
             mine = (summary or {}).get("groups", {}).get(m) if several else summary
+            data = recorded_dataset(ex)
+            origin = provenance(
+                {"extract": json.loads(cfgs[m].to_json()),
+                 "downstream": json.loads(dcfg.to_json())}, dataset=data,
+                skills=skills_fingerprint(skills_record(skills[m])),
+                missing=None if data else {"dataset_fingerprint": f"{ex} records none"})
             result = {
                 "task": args.task, "method": m, "agent": args.agent, "complete": complete,
                 "data": "generated (ours), not D4RL",
@@ -412,7 +424,8 @@ def main(argv=None) -> int:
                 "downstream_config": json.loads(dcfg.to_json()),
                 "extraction": {"summary": extracted[m], "lengths": extracted[m]["lengths"],
                                "last_relabel": relabels[-1] if relabels else None},
-                "summary": mine, "curves": group_rows(rows, m, several)}
+                "summary": mine, "curves": group_rows(rows, m, several),
+                "provenance": origin}
             write_result(args.out, name, result)
             results.append((k, m, name, result))
             tag = f"_{m}" if several else ""

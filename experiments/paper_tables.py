@@ -4,14 +4,19 @@ experiments/paper_row.py (one `<task>-<method>-<agent>.json` per method of a row
     python experiments/paper_tables.py docs/bench_results/paper --out docs/paper_tables.md
     # figures: docs/figures/paper_*.png
 
-Every cell the paper has gets a row: ours (mean ± std over seeds, per seed), the
-prior-drawn and random references of the same run, whether it beats both, its budget,
-card and date, and the paper's number (D4RL data) for orientation; a cell without its
-result file says "not run" with the GPU command that makes it. Figures in --figures:
+Every cell the paper has gets a row: ours (mean ± sample std over seeds, a bootstrap 95 %
+CI over seeds, per seed), the prior-drawn and random references of the same run, whether
+it beats both, its budget, card and date, and the paper's number (D4RL data) for
+orientation; a cell without its result file says "not run" with the GPU command that
+makes it. Figures in --figures:
 `paper_<task>-curves.png` (Fig. 4: every method found for the task) and
 `paper_lengths.png` (Fig. 7: the relabeled lengths of DCSL's extraction per task, from its
 last relabel's histogram), `paper_<task>-skill-usage.png` (Fig. 6: the skills seed 0's
 policy picks along episodes, one panel per method; skill_usage.py).
+
+A result file without a traceable provenance block (`provenance_problem`: none, or no
+commit) is refused with one line naming it, except the cells from before the block that
+ran the diverging learner: those are listed apart, under SUPERSEDED, not in the tables.
 """
 from __future__ import annotations
 
@@ -27,7 +32,8 @@ from make_results import plot_curves, plot_violins  # noqa: E402
 from paper_numbers import PICKPLACE, TABLES, Table  # noqa: E402
 from paper_row import ROW_METHODS  # noqa: E402  (a row's methods per agent)
 import skill_usage  # noqa: E402
-from dcsl_jax.agents.config import LEARNER_DEFAULTS  # noqa: E402
+from dcsl_jax.agents.config import LEARNER_DEFAULTS, learner_label  # noqa: E402
+from dcsl_jax.stats import seed_spread  # noqa: E402
 
 METHOD_OF = {label: (method, agent) for label, method, agent in ROWS}
 
@@ -39,28 +45,66 @@ def command(task: str, label: str) -> str:
     return f'bash bench/gpu_queue.sh start "{task}:{",".join(ROW_METHODS[agent])}:{agent}"'
 
 
-def load_results(folder: Path) -> dict:
-    """{(task, method, agent): paper_row.py's result} of every JSON in folder."""
-    out = {}
+SUPERSEDED = "Superseded (no provenance, diverging learner)"
+SUPERSEDED_PREFIX = "paper_superseded_"     # the superseded cells' figures
+
+
+class Refused(ValueError):
+    """A result file the tables will not show: one line naming the file and why."""
+
+
+def provenance_problem(result: dict):
+    """Why `result` cannot be traced to the code, machine and inputs that made it (its
+    "provenance" block, dcsl_jax/provenance.py: absent, incomplete, or without a commit),
+    or None when it can."""
+    block = result.get("provenance")
+    if not isinstance(block, dict):
+        return "no provenance block (written before result files recorded one)"
+    lacking = [k for k in ("code", "machine", "configs") if not block.get(k)]
+    if lacking:
+        return f"its provenance block lacks {', '.join(lacking)}"
+    if not block["code"].get("commit"):
+        return f"its provenance names no commit ({block['code'].get('reason', 'no reason')})"
+    return None
+
+
+def load_results(folder: Path) -> tuple[dict, dict]:
+    """({(task, method, agent): paper_row.py's result}, the same of the superseded cells:
+    {key: (file name, result)}) of the result JSONs in folder. A result whose provenance
+    has a problem (provenance_problem) and that ran the diverging learner is superseded
+    (the cells from before both were recorded): shown apart, in the SUPERSEDED section,
+    not in the tables. Any other result with a problem is Refused."""
+    out, superseded = {}, {}
     for file in sorted(folder.glob("*.json")):
         r = json.loads(file.read_text())
-        if {"task", "method", "agent", "summary"} <= set(r):
-            out[r["task"], r["method"], r["agent"]] = r
-    return out
+        if not {"task", "method", "agent", "summary"} <= set(r):
+            continue
+        key, problem = (r["task"], r["method"], r["agent"]), provenance_problem(r)
+        if problem is None:
+            out[key] = r
+        elif diverging_learner(r):
+            superseded[key] = (file.name, r)
+        else:
+            raise Refused(f"{file}: {problem}; rerun its cell (paper_row.py records the "
+                          "block): the tables show no result they cannot trace")
+    return out, superseded
 
 
 def measure(result: dict, metric: str):
-    """(final {mean, std, per_seed}, {reference: value}, unit) of the table's metric:
-    success in %, kitchen's subtasks completed of 4, or timesteps."""
+    """(final {mean, std, ci95, per_seed}, {reference: value}, unit) of the table's metric:
+    success in %, kitchen's subtasks completed of 4, or timesteps. std (sample) and ci95
+    (bootstrap over seeds) come from the per-seed values, so results written before either
+    read alike (stats.seed_spread)."""
     final, refs = result["summary"]["final"], result["summary"]["references"]
     if metric == "success" and "subtasks_completed" in final:
-        f = final["subtasks_completed"]
+        f = seed_spread(final["subtasks_completed"])
         return f, {k: v["subtasks_completed"] for k, v in refs.items()}, f" of {f['of']}"
     if metric == "success":
-        f = {"mean": 100 * final["success"]["mean"], "std": 100 * final["success"]["std"],
-             "per_seed": [100 * v for v in final["success"]["per_seed"]]}
+        f = seed_spread({"mean": 100 * final["success"]["mean"],
+                         "std": 100 * final["success"]["std"],
+                         "per_seed": [100 * v for v in final["success"]["per_seed"]]})
         return f, {k: 100 * v["success"] for k, v in refs.items()}, " %"
-    return final["timesteps"], {k: v["timesteps"] for k, v in refs.items()}, ""
+    return seed_spread(final["timesteps"]), {k: v["timesteps"] for k, v in refs.items()}, ""
 
 
 def diverging_learner(result: dict) -> bool:
@@ -92,24 +136,28 @@ def cell_row(table: Table, task: str, label: str, results: dict) -> str:
     f, refs, unit = measure(r, table.metric)
     ex, dcfg = r["extract_config"], r["downstream_config"]
     budget = (f"{ex['steps']:,} extraction steps; {r['summary']['episodes']:,} episodes × "
-              f"{dcfg['seeds']} seeds, {dcfg['num_envs']} envs"
+              f"{dcfg['seeds']} seeds, {dcfg['num_envs']} envs; {learner_label(dcfg)}"
               + ("" if r["complete"] else " (cut at its deadline)"))
     seeds = ", ".join(f"{v:.1f}{seed_mark(r['summary'], k)}"
                       for k, v in enumerate(f["per_seed"]))
     old = " ‡" if diverging_learner(r) else ""
-    return (f"| {task} | {label} | {f['mean']:.1f} ± {f['std']:.1f}{unit}{old} | {seeds} | "
+    ci = " (95 % CI {:.1f}–{:.1f})".format(*f["ci95"]) if "ci95" in f else ""
+    return (f"| {task} | {label} | {f['mean']:.1f} ± {f['std']:.1f}{unit}{ci}{old} | {seeds} | "
             f"{refs['prior']:.1f}{unit} | {refs['random']:.1f}{unit} | "
             f"{r['summary'].get('beats_references')} | {budget} | "
             f"{r.get('device_kind') or r['device']}, {r['date']} | {paper} |")
 
 
-def markdown(results: dict, source: Path) -> str:
+def markdown(results: dict, source: Path, superseded: dict | None = None) -> str:
     head = ("| task | method | ours (generated data) | per seed | prior-drawn | random | "
             "beats both | budget | card, date | paper (D4RL data) |")
     parts = ["# The paper's Tables 1–3 on our generated data\n\n"
              f"Written by `experiments/paper_tables.py` from `{source}/` (do not edit by "
              "hand). Ours: mean ± std over seeds of the last evaluation on the "
-             "fixed episodes, on our generated datasets (not D4RL); the paper's numbers are "
+             "fixed episodes, on our generated datasets (not D4RL); ± is the sample standard "
+             "deviation over seeds (ddof 1), the 95 % CI a percentile bootstrap of the mean "
+             "over seeds (10,000 resamples of the per-seed values, fixed seed; with few seeds "
+             "it is narrow, never reaching past the seeds' extremes). The paper's numbers are "
              "D4RL's, for orientation only. Success in %, kitchen's as subtasks completed of "
              "4; timesteps to complete count a failure as the episode cap. Per seed, † marks a "
              "seed that went non-finite and halted (counted as a failure), * one that broke "
@@ -121,8 +169,33 @@ def markdown(results: dict, source: Path) -> str:
         lines += [cell_row(table, task, label, results)
                   for task in table.tasks for label in table.rows]
         parts.append("\n".join(lines))
+    if superseded:
+        parts.append(superseded_markdown(superseded, head))
     parts.append(usage_markdown(results))
     return "\n\n".join(parts)
+
+
+def superseded_markdown(superseded: dict, head: str) -> str:
+    """The SUPERSEDED section: each such file with why, then its cells as the tables
+    would show them (cell_row), under the tables' `head`."""
+    cells = {key: r for key, (_, r) in superseded.items()}
+    lines = [f"### {SUPERSEDED}", "",
+             "Cells run before result files recorded their provenance (the commit, the "
+             "card, the configs and the inputs' fingerprints: `dcsl_jax/provenance.py`) and "
+             "by the diverging learner (‡). No number of theirs can be traced to the code "
+             "that made it, so they are kept here only, not in the tables above, where "
+             "their cells read \"not run\". Their figures: "
+             f"`figures/{SUPERSEDED_PREFIX}<task>-curves.png` (with max |Q| and alpha), "
+             f"`{SUPERSEDED_PREFIX}lengths.png`, `{SUPERSEDED_PREFIX}<task>-skill-usage.png`.",
+             ""]
+    lines += [f"- `{name}`: {provenance_problem(r)}" for name, r in superseded.values()]
+    for table in TABLES:
+        rows = [cell_row(table, task, label, cells) for task in table.tasks
+                for label in table.rows if (task, *METHOD_OF[label]) in cells]
+        if rows:
+            lines += ["", f"{table.title}:", "", head, "|" + "---|" * (head.count("|") - 1),
+                      *rows]
+    return "\n".join(lines)
 
 
 # Fig. 6's panels (the paper: SPiRL and DCSL on pick-place), in this order
@@ -161,10 +234,12 @@ def usage_markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
-def figures(results: dict, out: Path) -> list[Path]:
-    """`paper_<task>-curves.png` per task with results (every method's eval success, the best of
-    their references dashed; BC left out) and `lengths.png` (DCSL's relabeled lengths per
-    task, from the histogram of the extraction's last relabel), into `out`."""
+def figures(results: dict, out: Path, prefix: str = "paper_", note: str = "") -> list[Path]:
+    """`<prefix><task>-curves.png` per task with results (every method's eval success, the best
+    of their references dashed; BC left out; max |Q| and alpha beside), `<prefix>lengths.png`
+    (DCSL's relabeled lengths per task, from the histogram of the extraction's last
+    relabel) and `<prefix><task>-skill-usage.png`, into `out`; `note` ends every title (the
+    superseded cells' figures say so)."""
     import numpy as np
     label_of = {ma: label for label, ma in METHOD_OF.items()}
     paths = []
@@ -177,23 +252,23 @@ def figures(results: dict, out: Path) -> list[Path]:
                     for v in r["summary"]["references"].values())
         bound = next((r["summary"]["health"]["bound"] for _, r in found
                       if "health" in r["summary"]), None)
-        paths.append(out / f"paper_{task}-curves.png")
+        paths.append(out / f"{prefix}{task}-curves.png")
         plot_curves([(label, r["curves"]) for label, r in found],
                     [("best reference (prior-drawn / random skills)", level)], paths[-1],
-                    f"{task} (generated data)", bound)
+                    f"{task} (generated data{note})", bound)
     lengths = {}
     for (task, method, _), r in results.items():
         relabel = r["extraction"].get("last_relabel")
         if method == "dcsl" and relabel and task not in lengths:
             lengths[task] = np.repeat(relabel["hist"]["H"], relabel["hist"]["count"])
     if lengths:
-        paths.append(out / "paper_lengths.png")
-        plot_violins(lengths, paths[-1], "DCSL's relabeled lengths (generated data)")
+        paths.append(out / f"{prefix}lengths.png")
+        plot_violins(lengths, paths[-1], f"DCSL's relabeled lengths (generated data{note})")
     for task in dict.fromkeys(t for t, _, _ in results):
         panels = usage_panels(results, task)
         if panels:
-            paths.append(out / f"paper_{task}-skill-usage.png")
-            skill_usage.draw(panels, paths[-1], f"{task}, skills chosen (generated data)")
+            paths.append(out / f"{prefix}{task}-skill-usage.png")
+            skill_usage.draw(panels, paths[-1], f"{task}, skills chosen (generated data{note})")
     return paths
 
 
@@ -221,12 +296,20 @@ def main(argv=None) -> int:
     if not args.results.is_dir():
         print(f"{args.results}: not a folder of paper_row.py results", file=sys.stderr)
         return 2
-    results = load_results(args.results)
+    try:
+        results, superseded = load_results(args.results)
+    except Refused as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    text = markdown(results, args.results)
+    text = markdown(results, args.results, superseded)
     args.out.write_text(text + "\n")
     print(text)
-    print("figures:", *map(str, figures(results, args.figures or args.out.parent / "figures")))
+    where = args.figures or args.out.parent / "figures"
+    print("figures:", *map(str, figures(results, where)))
+    old = {key: r for key, (_, r) in superseded.items()}
+    print("superseded figures:", *map(str, figures(old, where, SUPERSEDED_PREFIX,
+                                                    "; superseded: diverging learner")))
     return 0
 
 

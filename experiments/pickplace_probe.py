@@ -199,6 +199,11 @@ def main(argv=None) -> int:
                       if c.name.isdigit())
         result.update(states=int(len(states)), by_episode=policy_probe(
             dcfg, skills, args.run, np.asarray(states), kept))
+    from dcsl_jax.extraction.provenance import recorded_dataset, skills_record
+    from dcsl_jax.provenance import provenance, skills_fingerprint
+    result["provenance"] = provenance({"downstream": json.loads(dcfg.to_json())},
+                                      dataset=recorded_dataset(args.skills),
+                                      skills=skills_fingerprint(skills_record(skills)))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
     print(json.dumps(result, indent=1)[:3000])

@@ -7,7 +7,10 @@ temperature, KL to the prior and Q per seed, how its skills ended, and -- where
         --probes runs/probe --out docs/bench_results/<name>.json
 
 `--probes DIR` reads DIR/policy_<variant>.json. Writes the JSON and prints the markdown
-rows. Results are on our generated data.
+rows. The JSON says `"picked_on_reported_episodes"`: whether any variant was evaluated on
+the reported episodes (`eval_seed` 2025, the default) rather than the selection episodes
+(`select_seed`), and holds the provenance of this table and every variant's run config.
+Results are on our generated data.
 """
 from __future__ import annotations
 
@@ -36,7 +39,7 @@ def variant(root: Path, row: dict, probes: Path | None) -> dict:
     last, before = curves[-1], curves[-2]
     updates = cfg["eval_every"] * cfg["updates_per_episode"]
     full_rate = math.exp(cfg["sac"]["alpha_lr"] * updates)    # Adam's full rate per chunk
-    out = {"variant": row["variant"], "settings": row["settings"],
+    out = {"variant": row["variant"], "settings": row["settings"], "eval_seed": cfg["eval_seed"],
            "final": row["final"], "references": row["references"],
            "beats_references": row["beats_references"], "wall_s": row["wall_s"],
            "last_chunk": {k: per(last, k) for k in LAST if k in last or f"{k}/s0" in last},
@@ -77,13 +80,21 @@ def main(argv=None) -> int:
     p.add_argument("--probes", type=Path, default=None)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
-    rows, meta = [], None
+    from dcsl_jax.agents.config import DownstreamConfig
+    from dcsl_jax.provenance import provenance
+    rows, meta, configs = [], None, {}
     for root in args.roots:
         study = json.loads((root / "study.json").read_text())
-        meta = meta or {k: v for k, v in study.items() if k != "rows"}
+        meta = meta or {k: v for k, v in study.items() if k not in ("rows", "provenance")}
         rows += [variant(root, r, args.probes) for r in study["rows"]]
+        configs.update({r["variant"]: json.loads((root / r["variant"] / "config.json")
+                                                 .read_text()) for r in study["rows"]})
+    reported = DownstreamConfig().eval_seed
+    meta["picked_on_reported_episodes"] = any(r["eval_seed"] == reported for r in rows)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({**meta, "rows": rows}, indent=1))
+    args.out.write_text(json.dumps({**meta, "rows": rows,
+                                    "provenance": provenance({"downstream": configs})},
+                                   indent=1))
     print(markdown(rows))
     return 0
 

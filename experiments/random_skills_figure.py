@@ -153,13 +153,15 @@ def main(argv=None) -> int:
     skill_dim = extraction_config(args.task, "dcsl", args.quick).skill_dim
     z = (jnp.tanh(jax.random.normal(key, (args.skills, skill_dim))) if args.draw == "normal"
          else jax.random.uniform(key, (args.skills, skill_dim), minval=-1.0, maxval=1.0))
-    panels, stats = [], {}
+    from dcsl_jax.provenance import provenance
+    panels, stats, configs = [], {}, {}
     for label, method in METHODS:
         run = args.runs / f"{args.task}-{method}-extract"
         if not (run / "summary.json").exists():
             extract(extraction_config(args.task, method, args.quick), run,
                     data_dir=args.data_dir, resume=(run / "config.json").exists())
         skills = SkillSet.load(run)
+        configs[method] = json.loads((run / "config.json").read_text())
         xy, live = execute(skills, env, state0, z, args.horizon)
         rule = (f"{args.horizon} steps" if args.horizon else
                 f"{skills.max_skill_steps} steps" if skills.cfg.execution == "fixed" else
@@ -172,7 +174,8 @@ def main(argv=None) -> int:
          f"{args.task}{' open floor' if args.arena else ''}, from one start")
     args.out.with_suffix(".json").write_text(json.dumps(
         {"task": args.task, "arena": args.arena, "skills": args.skills, "draw": args.draw,
-         "horizon": args.horizon, "runs": str(args.runs), "per_method": stats}, indent=1))
+         "horizon": args.horizon, "runs": str(args.runs), "per_method": stats,
+         "provenance": provenance({"extract": configs})}, indent=1))
     print(args.out, json.dumps(stats))
     return 0
 

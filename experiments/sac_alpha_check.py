@@ -46,8 +46,12 @@ def main(argv=None) -> int:
     from dcsl_jax.config import parse_override
     from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
+    from dcsl_jax.extraction.provenance import recorded_dataset, skills_record
     from dcsl_jax.extraction.skillset import SkillSet
     from dcsl_jax.extraction.stage import extract
+    from dcsl_jax.provenance import code_version, provenance, skills_fingerprint
+
+    code_version()       # the code as the check starts (read once per process)
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="pickplace-rp")
@@ -94,7 +98,13 @@ def main(argv=None) -> int:
         result["variants"][name] = {"overrides": {k: str(v) for k, v in overrides.items()},
                                     "downstream_config": json.loads(dcfg.to_json()),
                                     "seconds": time.perf_counter() - t0,
-                                    "references": summary["references"], "curves": rows}
+                                    "references": summary["references"], "curves": rows,
+                                    "code": summary["provenance"]["code"]}
+        result["provenance"] = provenance(
+            {"extract": json.loads(cfg.to_json()),
+             "downstream": {n: v["downstream_config"] for n, v in result["variants"].items()}},
+            dataset=recorded_dataset(args.out / "extract"),
+            skills=skills_fingerprint(skills_record(skills)))
         (args.out / "sac_alpha_check.json").write_text(json.dumps(result, indent=1))
     return 0
 

@@ -146,7 +146,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from random_skills_figure import METHODS       # (label, method) of Fig. 5's panels
     labels = {method: label for label, method in METHODS}
-    panels = []
+    from dcsl_jax.provenance import provenance
+    panels, configs = [], {}
     for method in args.methods.split(","):
         run, ex = (args.runs / f"{args.task}-{method}-sac", args.runs / f"{args.task}-{method}-extract")
         if not (run / "summary.json").exists():
@@ -154,6 +155,7 @@ def main(argv=None) -> int:
                   "it)", file=sys.stderr)
             return 2
         usage = record(*load_run(run, ex), episodes=args.episodes, hold=args.hold)
+        configs[method] = json.loads((run / "config.json").read_text())
         pcs, explained = project(usage["z"])
         usage.update(consistency=consistency(pcs), pc1_variance=explained)
         panels.append((labels.get(method, method), usage))
@@ -164,7 +166,8 @@ def main(argv=None) -> int:
         {"task": args.task, "episodes": args.episodes, "hold": args.hold,
          "data": "generated (ours), not D4RL",
          "methods": {label: {k: u[k] for k in ("consistency", "pc1_variance", "success")}
-                     for label, u in panels}}, indent=1))
+                     for label, u in panels},
+         "provenance": provenance({"downstream": configs})}, indent=1))
     print("wrote", args.out, args.out.with_suffix(".json"))
     return 0
 

@@ -3,6 +3,7 @@ paper_tables.py (its results as the paper's tables) and protocol_study.py (downs
 variants on one extraction) at the baselines table's --quick budget: their result files,
 the deadline cut, the method reaching the run, the table cells, skip on rerun."""
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -56,6 +57,12 @@ def test_paper_task_writes_one_whole_task(paper):
     assert set(result["summary"]["references"]) == {"prior", "random"}
     assert result["curves"] and result["curves"][-1]["episode"] == int(EPISODES)
     assert result["extraction"]["lengths"]["H_mean"] > 0
+    origin = result["provenance"]           # what paper_tables.py requires of a cell
+    assert paper_tables.provenance_problem(result) is None
+    assert origin["configs"] == {"extract": result["extract_config"],
+                                 "downstream": result["downstream_config"]}
+    assert origin["dataset_fingerprint"].startswith("blake2b-128:")
+    assert origin["skills_fingerprint"].startswith("blake2b-128:")
     # Fig. 6's record: seed 0's skills, each held 10 steps, along 2 episodes
     usage = result["skill_usage"]
     steps = baselines_table.QUICK_DOWNSTREAM["episode_length"]
@@ -127,13 +134,20 @@ def test_paper_tables_fill_the_cells_they_have_and_name_the_command_of_the_rest(
         for task in table.tasks:
             for label in table.rows:
                 assert cells(task, label)
+    # ours: mean ± the sample std over seeds, then the bootstrap 95 % CI over seeds
     s = real["summary"]["final"]["success"]
     first = cells("antmaze-medium", "DCSL-SAC")[0]
-    assert f"| {100 * s['mean']:.1f} ± {100 * s['std']:.1f} % |" in first
+    assert (f"| {100 * s['mean']:.1f} ± {100 * s['std']:.1f} % (95 % CI "
+            f"{100 * s['ci95'][0]:.1f}–{100 * s['ci95'][1]:.1f}) |") in first
     assert "| 68.0 ± 36.9 |" in first and real["date"] in first
     t = real["summary"]["final"]["timesteps"]
-    assert f"| {t['mean']:.1f} ± {t['std']:.1f} |" in cells("antmaze-medium", "DCSL-SAC")[1]
-    assert "| 2.5 ± 0.5 of 4 | 2.0, 3.0 | 1.0 of 4 | 0.0 of 4 |" in cells("kitchen", "DCSL-SAC")[0]
+    assert (f"| {t['mean']:.1f} ± {t['std']:.1f} (95 % CI {t['ci95'][0]:.1f}–"
+            f"{t['ci95'][1]:.1f}) |") in cells("antmaze-medium", "DCSL-SAC")[1]
+    # an old result's population std (0.5 for [2, 3]) reads as the sample std, with its CI;
+    # the per-seed marks are the real quick run's health (its seed 0 may break the rule)
+    assert re.search(r"\| 2\.5 ± 0\.7 of 4 \(95 % CI 2\.0–3\.0\) \| 2\.0[†*]*, 3\.0[†*]* \| "
+                     r"1\.0 of 4 \| 0\.0 of 4 \|", cells("kitchen", "DCSL-SAC")[0])
+    assert "± is the sample standard deviation over seeds" in lines[2]
     missing = cells("antmaze-large", "SkiMo-CEM")[1]                   # in Table 2
     assert "not run" in missing and "| 993.5 ± 13.9 |" in missing
     assert 'bash bench/gpu_queue.sh start "antmaze-large:dcsl,skimo:cem"' in missing
@@ -187,6 +201,12 @@ def test_protocol_study_runs_each_variant_on_one_extraction(tmp_path, monkeypatc
     assert study["rows"][1]["settings"] == "updates_per_episode=2"
     cfg = lambda v: json.loads((root / v / "config.json").read_text())
     assert cfg("base")["updates_per_episode"] == 1 and cfg("utd2")["updates_per_episode"] == 2
+    # a study that picks settings evaluates on the selection episodes, and says so
+    select = cfg("base")["select_seed"]
+    assert cfg("base")["eval_seed"] == cfg("utd2")["eval_seed"] == study["eval_seed"] == select
+    assert study["picked_on_reported_episodes"] is False
+    assert set(study["provenance"]["configs"]["downstream"]) == {"base", "utd2"}
+    assert study["provenance"]["dataset_fingerprint"].startswith("blake2b-128:")
     for r in study["rows"]:
         assert len(r["final"]["success"]["per_seed"]) == 2
         assert set(r["references"]) == {"prior", "random"}

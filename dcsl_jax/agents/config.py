@@ -56,6 +56,10 @@ class DownstreamConfig:
     eval_every: int = 400                 # episodes between evaluations (a runner chunk)
     eval_episodes: Optional[int] = None   # None: the task's
     eval_seed: int = 2025                 # fixes the evaluation episodes (all seeds/refs)
+    # the evaluation episodes of every study that picks a setting (experiments/
+    # learner_study.py, protocol_study.py run with eval_seed = select_seed), so that no
+    # choice reads the episodes the reported tables use (eval_seed); a run never reads it
+    select_seed: int = 777
     max_skill_steps: Optional[int] = None  # None: the skills' own caps (delta_max 30; H
                                            # for fixed-length skills); an int: every skill's
     # None: the skills' own target threshold (the task's, appendix C.1: pick-place 0.02 on
@@ -166,6 +170,20 @@ class DownstreamConfig:
 
 SUB_CONFIGS = {"sac": SACConfig, "cem": CEMConfig, "model": SkillModelConfig}
 
+
+def learner_label(dcfg) -> str:
+    """The learner a table row ran, in words: its updates per episode (the update-to-data
+    ratio) and, for SAC, its temperature rule (`sac.fixed_alpha`, else tuned towards
+    `sac.target_kl`). `dcfg`: a DownstreamConfig or its JSON dict (a result file's)."""
+    raw = dataclasses.asdict(dcfg) if dataclasses.is_dataclass(dcfg) else dcfg
+    label = f"{raw['updates_per_episode']} updates/episode"
+    if raw.get("agent", "sac") != "sac":
+        return label
+    sac = raw.get("sac", {})
+    alpha = (f"α fixed at {sac['fixed_alpha']:g}" if sac.get("fixed_alpha") is not None
+             else f"α tuned to target_kl {sac.get('target_kl', SACConfig.target_kl):g}")
+    return f"{label}, {alpha}"
+
 def downstream_config(task: str, overrides: dict):
     """DownstreamConfig for `task` with `overrides` (`sac.<field>`, `cem.<field>`,
     `model.<field>` for the SAC, CEM planner and skill-model settings)."""
@@ -186,4 +204,4 @@ def downstream_config(task: str, overrides: dict):
     return DownstreamConfig.for_task(task, **subs, **flat)
 
 
-__all__ = ["DownstreamConfig", "SUB_CONFIGS", "AGENTS", "LATENT_AGENTS"]
+__all__ = ["DownstreamConfig", "SUB_CONFIGS", "AGENTS", "LATENT_AGENTS", "learner_label"]

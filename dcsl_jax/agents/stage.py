@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dcsl_jax import sharding, tasks
+from dcsl_jax import provenance, sharding, tasks
 from dcsl_jax.agents import health
 from dcsl_jax.agents.config import LATENT_AGENTS, DownstreamConfig
 from dcsl_jax.agents.env_batch import task_backend
@@ -26,11 +26,12 @@ from dcsl_jax.agents.sac_agent import sac_bounds
 from dcsl_jax.agents.train import dcfg_envs, make_member
 from dcsl_jax.presets import get_config
 from dcsl_jax.extraction.provenance import (check_reusable, load_skills, record_identity,
-                                            skills_record)
+                                            recorded_dataset, skills_record)
 from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.extraction.stage import extract
 from dcsl_jax.plots import plot_learning_curves, plot_skill_durations
 from dcsl_jax.runner import SEP, RunDirError, Stage, check_fresh, group_rows, run, write_atomic
+from dcsl_jax.stats import spread
 
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints", "summary.json", "learning_curves.png",
              "skill_durations.png", "skill_durations.json", "summary.txt")
@@ -159,13 +160,13 @@ def summarize(dcfg: DownstreamConfig, rows: list, refs: dict, first_chunk_s, run
         values = per_seed(f"eval_{key}")
         if key in failed:
             values = [failed[key] if k in flagged else v for k, v in enumerate(values)]
-        final[key] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
-                      "per_seed": values}
+        final[key] = spread(values, ci=True)    # sample std, bootstrap 95 % CI over seeds
     # the paper's kitchen number reads as subtasks completed out of the task's 4: n x the
     # fraction the metrics carry, beside it
     n, sub = tasks.get_task(dcfg.task).num_subtasks, final.get("subtasks")
     if sub and n:
         final["subtasks_completed"] = {"mean": n * sub["mean"], "std": n * sub["std"],
+                                       "ci95": [n * v for v in sub["ci95"]],
                                        "per_seed": [n * v for v in sub["per_seed"]], "of": n}
         for ref in refs.values():
             ref["subtasks_completed"] = n * ref["subtasks"]
@@ -253,6 +254,8 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills=None,
     for one in (skills.values() if isinstance(skills, dict) else [skills]):
         check_skills(one, dcfg)
     stage = with_skills_record(make_stage(dcfg, skills, env, env_workers), record)
+    stage = dataclasses.replace(stage, inputs=provenance_inputs(stage.config_json, skills,
+                                                                record))
     state, summary = run(stage, run_dir, resume=resume, progress=progress, on_chunk=on_chunk,
                          keep=(EXTRACT_DIR,))
     if run_dir:
@@ -262,15 +265,36 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills=None,
 
 def with_skills_record(stage: Stage, record: dict) -> Stage:
     """The stage with the skills' record under "extraction" in its config.json, which a
-    resume compares (but for where the extraction run lies)."""
+    resume compares (but for where the extraction run lies, and `select_seed`, which no
+    run reads: a run saved before that field resumes)."""
     def read_config(text):
         raw = json.loads(text)
+        raw.pop("select_seed", None)
         if "extraction" in raw:
             raw["extraction"] = record_identity(raw["extraction"])
         return raw
     config = {**json.loads(stage.config_json), "extraction": record}
     return dataclasses.replace(stage, config_json=json.dumps(config, indent=2, sort_keys=True),
                                read_config=read_config, recorded=("extraction",))
+
+
+def provenance_inputs(config_json: str, skills, record: dict) -> dict:
+    """The provenance inputs (runner.Stage.inputs) of a downstream run on `skills` (a
+    SkillSet, or a population's {method: SkillSet}) with their `record`: its config.json
+    and the skills' extraction Config as the configs, the skills' fingerprint and that of
+    the dataset their run recorded (None for skills handed over in memory); a
+    population's per method."""
+    several = isinstance(skills, dict)
+    groups, records = (skills, record) if several else ({"": skills}, {"": record})
+    extract = {name: json.loads(one.cfg.to_json()) for name, one in groups.items()}
+    data = {name: recorded_dataset(one["run"]) for name, one in records.items()}
+    missing = ({"dataset_fingerprint": "the skills' extraction run records no dataset "
+                "(skills handed over in memory, or a run from before the record)"}
+               if None in data.values() else None)
+    own = (lambda per_method: per_method) if several else (lambda per_method: per_method[""])
+    return {"configs": {"extract": own(extract), "downstream": json.loads(config_json)},
+            "dataset": own(data), "skills": provenance.skills_fingerprint(record),
+            "missing": missing}
 
 
 def check_skills(skills: SkillSet, dcfg) -> None:
@@ -310,5 +334,5 @@ def _skills(dcfg, run_dir, extract_run, extract_step, allow_partial, extract_cfg
     return skills, skills_record(skills, target, cfg.steps if target else None)
 
 
-__all__ = ["make_stage", "downstream", "with_skills_record", "summarize", "format_summary",
-           "check_skills", "beats_references", "BEATS_RULE"]
+__all__ = ["make_stage", "downstream", "with_skills_record", "provenance_inputs", "summarize",
+           "format_summary", "check_skills", "beats_references", "BEATS_RULE"]

@@ -14,13 +14,15 @@ from dcsl_jax.extraction.dcsl.train import lengths_summary
 from dcsl_jax.plots import (plot_length_history, plot_lengths_along_trajectories,
                             plot_skill_lengths, plot_training_curves)
 from dcsl_jax.runner import write_atomic, write_csv
+from dcsl_jax.stats import spread
 
 
 def finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s, sweep=None,
-                relabels=()) -> dict:
+                relabels=(), provenance=None) -> dict:
     """One seed's summary, and with run_dir its artifacts (and, for seed k of a sweep,
     `sweep=(sweep run_dir, k)`: its config.json, metrics.csv and summary.json, which the
-    runner writes for a single run)."""
+    runner writes for a single run; its summary.json holds `provenance`, the member's
+    block, which the runner adds for a single run)."""
     summary = _summarize(cfg, state, dataset, rows, first_chunk_s, run_dir)
     if sweep is not None:
         summary["sweep"] = {"run_dir": str(sweep[0]) if sweep[0] else None, "index": sweep[1]}
@@ -28,16 +30,15 @@ def finish_one(cfg, state, dataset, rows, run_dir, first_chunk_s, sweep=None,
         if sweep is not None:
             write_atomic(run_dir / "config.json", cfg.to_json())
             write_csv(run_dir / "metrics.csv", rows)
-            write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
+            written = {**summary, "provenance": provenance} if provenance else summary
+            write_atomic(run_dir / "summary.json", json.dumps(written, indent=2))
         _write_artifacts(run_dir, cfg, state, dataset, rows, summary, relabels)
     return summary
 
 
 def sweep_summary(cfg, per_seed: list, num_devices: int, run_dir) -> dict:
-    """The sweep's summary: every number of the per-seed summaries as mean / std /
-    per-seed list."""
-    spread = lambda values: {"mean": float(np.mean(values)), "std": float(np.std(values)),
-                             "per_seed": [float(v) for v in values]}
+    """The sweep's summary: every number of the per-seed summaries as mean / sample std /
+    per-seed list (stats.spread)."""
     first = per_seed[0]
     return {"env": cfg.env, "seeds": len(per_seed),
             "seed_list": [cfg.seed + k for k in range(len(per_seed))],

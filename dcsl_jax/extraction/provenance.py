@@ -99,6 +99,23 @@ def skills_fingerprint(skills: SkillSet) -> str:
                         "obs_shift": skills.obs_shift, "obs_scale": skills.obs_scale})
 
 
+def recorded_dataset(run) -> Optional[str]:
+    """The fingerprint of the dataset the extraction run `run` trained on, as it recorded
+    it: its config.json's (a sweep or variants member's: its run's), else its
+    summary.json's provenance (the skills alone, SkillSet.save, keep that); None where
+    neither records one (a run from before these records, or no run: skills in memory)."""
+    if run is None:
+        return None
+    run = Path(run)
+    read = lambda path: json.loads(path.read_text()) if path.exists() else {}
+    configs = [run / "config.json"] + ([run.parent / "config.json"] if member_of(run) else [])
+    for path in configs:
+        found = (read(path).get("dataset") or {}).get("fingerprint")
+        if found:
+            return found
+    return (read(run / "summary.json").get("provenance") or {}).get("dataset_fingerprint")
+
+
 def record_identity(record: Optional[dict]) -> Optional[dict]:
     """What a resume compares of a skills record (or of a population's {method: record}):
     everything but where the run lies."""
@@ -127,4 +144,4 @@ def check_reusable(run, cfg: Config, dataset_path=None) -> None:
 
 
 __all__ = ["Extraction", "read_extraction", "load_skills", "skills_record",
-           "skills_fingerprint", "record_identity", "check_reusable"]
+           "skills_fingerprint", "recorded_dataset", "record_identity", "check_reusable"]

@@ -31,6 +31,7 @@ from dcsl_jax.extraction.dcsl.train import (TrainState, init_train_state, length
                                             relabel_state, train_chunk)
 from dcsl_jax.extraction.dcsl.variants import (MEMBER_FIELDS, member_keys, member_rules,
                                                shared_config)
+from dcsl_jax.provenance import provenance
 from dcsl_jax.runner import SEP, Stage, check_fresh, group_rows, run, seed_row, seed_slice
 
 RUN_FILES = ("skill_lengths.png", "training_curves.png", "skill_lengths.npy", "summary.txt",
@@ -253,6 +254,7 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
     memory), which a resume must match.
     """
     members = stage_members(cfg, seeds, variants)
+    record = data_record or dataset_record(dataset)
     progs = programs or sweep_programs(cfg, dataset, seeds, devices, variants)
     size, mesh, data = progs.seeds, progs.mesh, progs.data
     count = lambda state: int(np.asarray(state.step).reshape(-1)[0])
@@ -297,7 +299,9 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
                 own_dir.mkdir(exist_ok=True)
             per_member.append(finish_one(
                 members.cfgs[k], one, dataset, member_rows(rows, k), own_dir, first_chunk_s,
-                sweep=(run_dir, k), relabels=logs[k].records))
+                sweep=(run_dir, k), relabels=logs[k].records,
+                provenance=provenance(**inputs({**json.loads(members.cfgs[k].to_json()),
+                                                "dataset": record}))))
         if members.variants:
             summary = variants_summary(cfg, members, per_member, run_dir)
         else:
@@ -306,11 +310,16 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
             (run_dir / "summary.txt").write_text(format_summary(summary) + "\n")
         return summary
 
+    def inputs(config: dict) -> dict:
+        """The provenance inputs (runner.Stage.inputs) of a run or member with this
+        config.json: the config, and the dataset's fingerprint."""
+        return {"configs": {"extract": config}, "dataset": record.get("fingerprint")}
+
+    config_json = run_json(cfg, record, seeds, devices, members)
     first = f"{members.names[0]}{SEP}" if members.variants else ""
     label = (f" x{size} variants" if members.variants else f" x{size} seeds") if size > 1 else ""
     return Stage(name=f"extract {cfg.env}{label}",
-                 config_json=run_json(cfg, data_record or dataset_record(dataset), seeds,
-                                      devices, members),
+                 config_json=config_json, inputs=inputs(json.loads(config_json)),
                  total=cfg.steps, chunk=cfg.chunk_steps, init=progs.init, advance=advance,
                  count=count, finish=finish, checkpoint_every=cfg.checkpoint_every,
                  keep_checkpoints=cfg.keep_checkpoints, unit="step", target=progs.target,

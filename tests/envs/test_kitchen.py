@@ -196,8 +196,10 @@ def test_summary_reports_subtasks_completed_out_of_four():
     summary = summarize(dcfg, [row], refs, 1.0, None)
     assert summary["final"]["subtasks"]["per_seed"] == [0.75, 0.5]
     done = summary["final"]["subtasks_completed"]
-    assert done["per_seed"] == [3.0, 2.0] and (done["mean"], done["std"], done["of"]) == (
-        2.5, 0.5, 4)
+    # the sample std over the 2 seeds (ddof 1), the bootstrap CI of their mean
+    assert done["per_seed"] == [3.0, 2.0] and (done["mean"], done["of"]) == (2.5, 4)
+    assert done["std"] == pytest.approx(np.std([3.0, 2.0], ddof=1)) and done["ci95"] == [2.0, 3.0]
+    assert summary["final"]["success"]["ci95"] == [0.0, 0.5]
     assert summary["references"]["prior"]["subtasks_completed"] == 1.0
-    assert ("subtasks completed (of 4): 2.500 ± 0.500; references: prior 1.000, random 1.000"
+    assert ("subtasks completed (of 4): 2.500 ± 0.707; references: prior 1.000, random 1.000"
             in format_summary(summary).splitlines()[2])

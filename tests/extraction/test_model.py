@@ -11,10 +11,30 @@ from dcsl_jax.extraction.dcsl.model import apply, init_params
 from tests.extraction import model_fixture as fx
 from tests.helpers import leaves_equal
 
-# The fixture's float32 values are reproduced bit for bit on the machine that wrote them;
-# another CPU or jax version may round a matmul or the orthogonal init's QR in the last
-# bits, hence a few float32 ulps rather than equality.
-RTOL, ATOL = 2e-6, 1e-7
+# Tolerances from float32 rounding over the computation's depth, not from one machine:
+# another CPU or jaxlib sums a dot product in another order (vector width, FMA) and takes
+# other polynomial paths for tanh / sigmoid / exp, so each operation may differ by about
+# one ulp, eps32 = 2^-23 = 1.19e-7, relative to the size of its operands; over a chain of
+# D operations that adds up, at worst linearly, to D * eps32. The longest chain is a
+# gradient through SPiRL's action LSTM: 10 steps of about 5 roundings (the gate's dot
+# product, sigmoid / tanh, the cell and hidden updates), a head's 4 dense layers (dot,
+# ELU), the sum of the outputs, then the backward pass along the same chain:
+# D = 2 * (10 * 5 + 4 * 2) + a few ~ 120, RTOL = 120 * eps32 = 1.4e-5.
+# The bound is relative to the terms a value sums, not to the value: a gradient entry can
+# cancel to far below its terms (an AMD EPYC host differed from the fixture in single
+# entries by 1.2e-7 to 2.7e-7, 4.6e-6 to 3.6e-5 of their value). So ATOL is the same bound
+# on the array's scale, RTOL * max |saved| (>= 7.3e-7 for every nonzero array here); an
+# array of exact zeros (a gradient no path reaches) must stay zero. A model change (another
+# init, activation or layer) moves values by far more than 1e-5 of their array's scale.
+EPS32 = float(np.finfo(np.float32).eps)
+DEPTH = 120
+RTOL = DEPTH * EPS32
+
+
+def tolerances(want: np.ndarray) -> tuple[float, float]:
+    """(rtol, atol) of one saved array: the depth bound, relative to each value and to
+    the array's largest |value| (the size of the terms a value is a sum of)."""
+    return RTOL, RTOL * float(np.max(np.abs(want), initial=0.0))
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +56,8 @@ def test_model_equals_the_saved_flax_values(saved, name):
     assert set(got) == set(want)
     for key in sorted(want):
         assert got[key].shape == want[key].shape and got[key].dtype == want[key].dtype, key
-        np.testing.assert_allclose(got[key], want[key], rtol=RTOL, atol=ATOL, err_msg=key)
+        rtol, atol = tolerances(want[key])
+        np.testing.assert_allclose(got[key], want[key], rtol=rtol, atol=atol, err_msg=key)
 
 
 @pytest.mark.optimized   # quick compiles: the batched and the lone draws differ in bits

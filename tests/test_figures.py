@@ -1,0 +1,62 @@
+"""The curves figure (experiments/make_results.py plot_curves, which baselines_table.py and
+paper_tables.py draw with): every evaluation is drawn, a success of 0 included, and its
+shaded spread is the sample std over seeds."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import make_results  # noqa: E402
+
+
+def _json_row(episode, success):
+    """A curve row of a paper_row.py result JSON (what paper_tables.py draws): numbers."""
+    return {"episode": episode, "eval_success": success, "eval_success_std": 0.0}
+
+
+def _csv_row(episode, success, std=""):
+    """A metrics.csv row as csv.DictReader gives it: strings, "" where not evaluated."""
+    return {"episode": str(episode), "eval_success": success, "eval_success_std": std}
+
+
+def test_plot_curves_draws_every_evaluation_zeros_included(tmp_path):
+    """A method at 0 % at 9 of its 10 evaluations (SkiMo-SAC on pick-place) is a line of
+    10 points, not one dot, and one that falls back to 0 (SPiRL) does not stop early; a
+    row without an evaluation ("" or no key) is the only one left out."""
+    skimo = [_json_row(100 * k, 0.0) for k in range(1, 10)] + [_json_row(1000, 0.1)]
+    spirl = [_json_row(100 * k, v) for k, v in enumerate([0.0, 0.2, 0.4, 0.0, 0.0], start=1)]
+    gaps = [_csv_row(1, "0"), _csv_row(2, ""), {"episode": "3"}, _csv_row(4, "0.5")]
+    drawn = make_results.plot_curves(
+        [("SkiMo-SAC", skimo), ("SPiRL-SAC", spirl), ("gaps", gaps)],
+        [("best reference", 0.05)], tmp_path / "curves.png", "pick-place")
+    assert (tmp_path / "curves.png").stat().st_size > 5_000
+    x, mean = drawn["SkiMo-SAC"]
+    np.testing.assert_array_equal(x, [100 * k for k in range(1, 11)])
+    np.testing.assert_array_equal(mean, [0.0] * 9 + [0.1])
+    x, mean = drawn["SPiRL-SAC"]
+    np.testing.assert_array_equal(x, [100, 200, 300, 400, 500])
+    np.testing.assert_array_equal(mean, [0.0, 0.2, 0.4, 0.0, 0.0])
+    x, mean = drawn["gaps"]
+    np.testing.assert_array_equal(x, [1, 4])
+    np.testing.assert_array_equal(mean, [0.0, 0.5])
+
+
+def test_curve_spread_is_the_sample_std_of_the_seed_columns():
+    row = {"eval_success": 0.25, "eval_success_std": float(np.std([0.5, 0.0])),
+           "eval_success/s0": "0.5", "eval_success/s1": "0.0"}
+    assert make_results.seed_std(row, "eval_success") == pytest.approx(np.std([0.5, 0.0],
+                                                                             ddof=1))
+    assert make_results.seed_std({"eval_success_std": "0.1"}, "eval_success") == 0.1
+    assert make_results.seed_std({"eval_success": 0.3}, "eval_success") == 0.0
+
+
+def test_the_health_panels_largest_seed_counts_a_zero():
+    """A seed at 0 (no update yet) is a value, not a gap: the largest |value| over the
+    seeds is the other seed's, and a row without any is nan."""
+    rows = [{"alpha/s0": 0.0, "alpha/s1": 0.5}, {"alpha/s0": "", "alpha/s1": "-2"},
+            {"alpha/s0": "", "alpha/s1": ""}]
+    largest = make_results._largest(rows, "alpha")
+    np.testing.assert_array_equal(largest[:2], [0.5, 2.0])
+    assert np.isnan(largest[2])
