@@ -120,6 +120,14 @@ _META = dict(obs_dim=18, action_dim=4, obs_slice=18, batch_size=128, skill_dim=2
 # change"), where it was the only variant above today's tuned alpha on every seed. ME and
 # MR were not tested, so they keep the tuned alpha.
 _PICKPLACE_RP_SAC = {"fixed_alpha": 3.0}
+# Meta-World's SAC critic: LayerNorm after every hidden Dense (RLPD) and the target clipped
+# to the task's value bound. With SPiRL's unnormalised critic the dense reward (up to 10 a
+# step over 30-step skills: values near 1e4) runs Q past the bound in every pick-place RP
+# method, under sync and stream collection alike; these switches kept every seed inside it
+# (the learner study, docs/results.md). Measured on pick-place RP only; the other
+# Meta-World tasks share its reward scale. The mazes keep SPiRL's critic: with these
+# switches pointmaze's policy stayed at the prior (the README's SAC demo 98 -> 0 %).
+_META_SAC = {"critic_norm": "layer", "clip_q_target": True}
 
 _KITCHEN_MINARI_KEYS = ("observation[0:9]", "observation[18:39]", "observation[9:18]",
                         "observation[39:59]")
@@ -170,8 +178,9 @@ TASKS: dict[str, Task] = {
                     downstream_model={"target_divergence": 5.0, "fixed_alpha": 0.5},
                     num_subtasks=4),
     **{f"{short}-{q}": Task(env=short, generator=_gen("metaworld", task=task, quality=q),
-                            downstream_sac=_PICKPLACE_RP_SAC if (short, q) == ("pickplace", "rp")
-                            else {}, **_META)
+                            downstream_sac={**_META_SAC, **(_PICKPLACE_RP_SAC if (short, q)
+                                                           == ("pickplace", "rp") else {})},
+                            **_META)
        for short, task in (("pickplace", "pick-place-v3"), ("peginsert", "peg-insert-side-v3"))
        for q in ("me", "mr", "rp")},
 }

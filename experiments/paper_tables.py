@@ -32,7 +32,8 @@ from make_results import plot_curves, plot_violins  # noqa: E402
 from paper_numbers import PICKPLACE, TABLES, Table  # noqa: E402
 from paper_row import ROW_METHODS  # noqa: E402  (a row's methods per agent)
 import skill_usage  # noqa: E402
-from dcsl_jax.agents.config import LEARNER_DEFAULTS, learner_label  # noqa: E402
+from dcsl_jax.agents.config import learner_label  # noqa: E402
+from dcsl_jax.tasks import get_task  # noqa: E402
 from dcsl_jax.stats import seed_spread  # noqa: E402
 
 METHOD_OF = {label: (method, agent) for label, method, agent in ROWS}
@@ -108,13 +109,14 @@ def measure(result: dict, metric: str):
 
 
 def diverging_learner(result: dict) -> bool:
-    """A SAC cell run before the learner's defaults (LEARNER_DEFAULTS: LayerNorm critics,
-    the clipped target), i.e. with SPiRL's critic, which runs past its value bound in
-    these rows (docs/results.md, "The learner study")."""
+    """A SAC cell run with SPiRL's unnormalised critic on a task whose table entry bounds
+    it (`Task.downstream_sac` critic_norm "layer": Meta-World, where that critic runs past
+    its value bound; docs/results.md, "The learner study")."""
     if result["agent"] != "sac":
         return False
+    bounded = get_task(result["task"]).downstream_sac
     sac = result["downstream_config"].get("sac", {})
-    return any(sac.get(k) != v for k, v in LEARNER_DEFAULTS.items())
+    return bounded.get("critic_norm") == "layer" and sac.get("critic_norm") != "layer"
 
 
 def seed_mark(summary: dict, k: int) -> str:
@@ -162,8 +164,8 @@ def markdown(results: dict, source: Path, superseded: dict | None = None) -> str
              "4; timesteps to complete count a failure as the episode cap. Per seed, † marks a "
              "seed that went non-finite and halted (counted as a failure), * one that broke "
              "the learner-health rule (`dcsl_jax/agents/health.py`) at some evaluation. ‡ "
-             "marks a run of the diverging learner: SPiRL's unnormalised critic, before the "
-             "defaults the learner study chose (docs/results.md, \"The learner study\")."]
+             "marks a run of the diverging learner: SPiRL's unnormalised critic on a task whose "
+             "entry in the task table now bounds it (docs/results.md, \"The learner study\")."]
     for table in TABLES:
         lines = [f"### {table.title}", "", head, "|" + "---|" * 10]
         lines += [cell_row(table, task, label, results)

@@ -151,7 +151,7 @@ def _cell(task="pointmaze-medium", method="dcsl", current=True) -> dict:
     if current:
         r["downstream_config"] = {**r["downstream_config"],
                                   "sac": {**r["downstream_config"]["sac"],
-                                          **paper_tables.LEARNER_DEFAULTS}}
+                                          "critic_norm": "layer", "clip_q_target": True}}
     return r
 
 

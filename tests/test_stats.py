@@ -63,8 +63,8 @@ def test_paper_table_cell_shows_the_sample_std_and_ci_of_an_old_result():
     per_seed = [0.40625, 0.15625, 0.0, 0.03125, 0.40625]
     result = {"task": task, "method": method, "agent": agent, "complete": True,
               "device": "cpu", "date": "d", "extract_config": {"steps": 10},
-              "downstream_config": {"seeds": 5, "num_envs": 2, "agent": agent,
-                                    "sac": dict(paper_tables.LEARNER_DEFAULTS)},
+              "downstream_config": {"seeds": 5, "num_envs": 2, "agent": agent, "updates_per_episode": 22,
+                                    "sac": {"critic_norm": "layer", "clip_q_target": True}},
               "summary": {"episodes": 4, "beats_references": False,
                           "final": {"success": {"mean": 0.2, "std": float(np.std(per_seed)),
                                                 "per_seed": per_seed}},

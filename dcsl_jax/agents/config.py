@@ -20,11 +20,6 @@ from dcsl_jax.tasks import get_task
 
 # agent name -> make_agent(dcfg, skills) -> Agent
 AGENTS: dict[str, Callable[..., Agent]] = {"sac": make_sac_agent, "cem": make_cem_agent}
-# The downstream learner's settings on top of SPiRL's SAC (SACConfig), for every task and
-# method alike: LayerNorm critics and the target clipped to the task's value bound. The
-# learner study chose them (docs/results.md, "The learner study"): without LayerNorm the
-# critic runs past the value bound under sync and stream collection alike.
-LEARNER_DEFAULTS = {"critic_norm": "layer", "clip_q_target": True}
 # agents that fine-tune the skills' E and T as a latent model (CEM): a population of them
 # keeps every member's own E and T, so its members must share their architecture
 LATENT_AGENTS = frozenset({"cem"})
@@ -82,7 +77,7 @@ class DownstreamConfig:
     collect: str = "sync"
     stream_steps: int = 50                # low-level steps per streaming collection chunk
     stream_stagger: bool = True           # env e starts its first episode e / E episodes late
-    sac: SACConfig = field(default_factory=lambda: SACConfig(**LEARNER_DEFAULTS))
+    sac: SACConfig = field(default_factory=SACConfig)
     cem: CEMConfig = field(default_factory=CEMConfig)               # agent "cem": planning
     model: SkillModelConfig = field(default_factory=SkillModelConfig)  # agent "cem": model
 
@@ -129,14 +124,13 @@ class DownstreamConfig:
         batch = the preset's batch (table C.2's "Batch Size (Downstream learning)" row,
         equal to its extraction row: 256 AntMaze / Kitchen, 128 pick-place), SAC's target
         divergence (`Task.target_kl`, SPiRL: 1 mazes, 5 kitchen), and the task's reference
-        settings of each agent (LEARNER_DEFAULTS, then `Task.downstream_sac` / `downstream_cem` /
+        settings of each agent (`Task.downstream_sac` / `downstream_cem` /
         `downstream_model`: SPiRL's kitchen critic, SkiMo's maze / kitchen values); the
         sub-configs' own defaults (SkiMo's config/algo/skimo.yaml, SPiRL's maze) fill
         the rest. `sac` / `cem` / `model` / `overrides` win."""
         t = get_task(task)
         batch = {"batch_size": t.batch_size}
-        sac_fields = {**batch, "target_kl": t.target_kl, **LEARNER_DEFAULTS, **t.downstream_sac,
-                      **(sac or {})}
+        sac_fields = {**batch, "target_kl": t.target_kl, **t.downstream_sac, **(sac or {})}
         model_fields = {**batch, **t.downstream_model, **(model or {})}
         return cls(task=task, sac=SACConfig(**sac_fields),
                    cem=CEMConfig(**{**t.downstream_cem, **(cem or {})}),

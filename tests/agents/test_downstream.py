@@ -47,6 +47,13 @@ def test_config_defaults_follow_the_task_table():
     # RP's temperature is held (the variant rule's winner); the other tasks tune it
     assert pick.sac.fixed_alpha == 3.0 and kitchen.sac.fixed_alpha is None
     assert DownstreamConfig.for_task("pickplace-mr").sac.fixed_alpha is None
+    # Meta-World's critic is bounded (LayerNorm, clipped target); the mazes keep SPiRL's
+    for task in ("pickplace-rp", "pickplace-me", "peginsert-mr"):
+        s = DownstreamConfig.for_task(task).sac
+        assert (s.critic_norm, s.clip_q_target) == ("layer", True)
+    for task in ("pointmaze-medium", "antmaze-large", "kitchen"):
+        s = DownstreamConfig.for_task(task).sac
+        assert (s.critic_norm, s.clip_q_target) == ("none", False)
     again = DownstreamConfig.from_json(pick.to_json())
     assert again == pick and hash(again) == hash(pick)
     with pytest.raises(ValueError, match="multiple of num_envs"):
