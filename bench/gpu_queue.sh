@@ -34,13 +34,7 @@ MAX_FILES=6
 
 running() { [ -f "$Q/pid" ] && kill -0 "$(cat "$Q/pid")" 2>/dev/null; }
 
-commit_env() {   # the commit of this tree for its copy, which has no .git (dcsl_jax/provenance.py)
-  if [ -e .git ] && DCSL_COMMIT=$(git rev-parse HEAD 2>/dev/null); then
-    DCSL_DIRTY=0
-    [ -n "$(git status --porcelain 2>/dev/null)" ] && DCSL_DIRTY=1
-    export DCSL_COMMIT DCSL_DIRTY
-  fi
-}
+source "$(dirname "${BASH_SOURCE[0]}")/commit_env.sh"   # commit_env
 
 cell_name() {   # pickplace-rp:dcsl,spirl:sac -> pickplace-rp-sac-dcsl.spirl
   local task methods agent
@@ -103,7 +97,7 @@ start() {
   commit_env
   tar cf - --exclude=./.git --exclude=./.venv --exclude=./runs --exclude=./.data . \
     | tar xf - -C "$Q/tree"
-  cp "$0" "$Q/gpu_queue.sh"
+  cp "$0" "$Q/gpu_queue.sh" && cp "$(dirname "$0")/commit_env.sh" "$Q/"
   # a new list replaces the old one; cells already done stay done
   [ -n "${1:-}" ] && echo "$1" | tr ' ' '\n' | grep -v '^$' > "$Q/cells"
   echo "$(date -u +%T) queue of $(wc -l < "$Q/cells") cells: $(tr '\n' ' ' < "$Q/cells")" \

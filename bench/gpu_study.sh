@@ -18,13 +18,7 @@ mode=${1:-collect}
 
 running() { [ -f "$S/pid" ] && kill -0 "$(cat "$S/pid")" 2>/dev/null; }
 
-commit_env() {   # the commit of this tree for its copy, which has no .git (dcsl_jax/provenance.py)
-  if [ -e .git ] && DCSL_COMMIT=$(git rev-parse HEAD 2>/dev/null); then
-    DCSL_DIRTY=0
-    [ -n "$(git status --porcelain 2>/dev/null)" ] && DCSL_DIRTY=1
-    export DCSL_COMMIT DCSL_DIRTY
-  fi
-}
+source "$(dirname "${BASH_SOURCE[0]}")/commit_env.sh"   # commit_env
 
 worker() {   # detached, in the tree copy
   cd "$S/tree" || exit 1
