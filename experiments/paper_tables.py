@@ -34,7 +34,7 @@ from paper_row import ROW_METHODS  # noqa: E402  (a row's methods per agent)
 import skill_usage  # noqa: E402
 from dcsl_jax.agents.config import learner_label  # noqa: E402
 from dcsl_jax.tasks import get_task  # noqa: E402
-from dcsl_jax.stats import seed_spread  # noqa: E402
+from dcsl_jax.stats import bootstrap_ci, seed_spread  # noqa: E402
 
 METHOD_OF = {label: (method, agent) for label, method, agent in ROWS}
 
@@ -74,9 +74,10 @@ def load_results(folder: Path) -> tuple[dict, dict]:
     {key: (file name, result)}) of the result JSONs in folder. A result whose provenance
     has a problem (provenance_problem) and that ran the diverging learner is superseded
     (the cells from before both were recorded): shown apart, in the SUPERSEDED section,
-    not in the tables. Any other result with a problem is Refused."""
+    not in the tables. Any other result with a problem is Refused. Cells replaced by a
+    later row sit in folder/superseded/ and are read with the same rule."""
     out, superseded = {}, {}
-    for file in sorted(folder.glob("*.json")):
+    for file in sorted(folder.glob("*.json")) + sorted(folder.glob("superseded/*.json")):
         r = json.loads(file.read_text())
         if not {"task", "method", "agent", "summary"} <= set(r):
             continue
@@ -171,10 +172,69 @@ def markdown(results: dict, source: Path, superseded: dict | None = None) -> str
         lines += [cell_row(table, task, label, results)
                   for task in table.tasks for label in table.rows]
         parts.append("\n".join(lines))
+    parts.append(comparisons_markdown(results))
     if superseded:
         parts.append(superseded_markdown(superseded, head))
     parts.append(usage_markdown(results))
     return "\n\n".join(parts)
+
+
+COMPARISONS = (("DCSL-SAC", "SPiRL-SAC"), ("DCSL-SAC", "DCSL w/o relabel"))
+
+
+def _paper_value(text: str):
+    """The leading number of a paper cell ("64.4 ± 16.3", "94.7 %"), None for "—"."""
+    head = text.split()[0] if text else "—"
+    try:
+        return float(head)
+    except ValueError:
+        return None
+
+
+def comparison(table: Table, task: str, ours: str, other: str, results: dict):
+    """The paper's comparison `ours` − `other` on `task` in `table`'s metric, as per-seed
+    differences (seed k of one method against seed k of the other; both evaluated on the
+    same fixed episodes, their training seeds independent) with a 95 % bootstrap CI of
+    their mean: {paper, diffs, mean, ci95, better, stands}, or None where either cell is
+    missing. `better`: the sign a better `ours` has (timesteps: lower). A claim stands
+    only where the CI excludes 0."""
+    a, b = (results.get((task, *METHOD_OF[label])) for label in (ours, other))
+    if a is None or b is None or not a.get("summary") or not b.get("summary"):
+        return None
+    fa, fb = measure(a, table.metric)[0], measure(b, table.metric)[0]
+    diffs = [x - y for x, y in zip(fa["per_seed"], fb["per_seed"])]
+    lo, hi = bootstrap_ci(diffs)
+    pa, pb = (_paper_value(table.paper.get(task, {}).get(label, "—")) for label in (ours, other))
+    return {"paper": None if pa is None or pb is None else pa - pb, "diffs": diffs,
+            "mean": sum(diffs) / len(diffs), "ci95": [lo, hi],
+            "better": -1 if table.metric == "timesteps" else 1, "stands": lo > 0 or hi < 0}
+
+
+def comparisons_markdown(results: dict) -> str:
+    """The paper's comparisons (COMPARISONS) on every task where both cells ran."""
+    lines = ["### The paper's comparisons", "",
+             "Ours − theirs per seed, with a 95 % bootstrap CI of the mean difference; a "
+             "claim stands only where the CI excludes 0. For timesteps a better DCSL is "
+             "negative, for success positive.", "",
+             "| task | metric | comparison | paper (D4RL data) | ours per seed | ours: mean "
+             "(95 % CI) | claim |", "|---|---|---|---|---|---|---|"]
+    found = {}      # a task in two tables (pick-place: Tables 2 and 3) compared once
+    for table in TABLES:
+        for task in table.tasks:
+            for ours, other in COMPARISONS:
+                c = comparison(table, task, ours, other, results)
+                key = (task, table.metric, ours, other)
+                if c is not None and (key not in found or found[key]["paper"] is None):
+                    found[key] = c
+    for (task, metric, ours, other), c in found.items():
+        paper = "—" if c["paper"] is None else f"{c['paper']:+.1f}"
+        claim = ("not supported (the CI holds 0)" if not c["stands"] else
+                 "DCSL better" if c["mean"] * c["better"] > 0 else "DCSL worse")
+        lines.append(
+            f"| {task} | {metric} | {ours} − {other} | {paper} | "
+            f"{', '.join(f'{d:+.1f}' for d in c['diffs'])} | {c['mean']:+.1f} "
+            f"({c['ci95'][0]:+.1f} to {c['ci95'][1]:+.1f}) | {claim} |")
+    return "\n".join(lines)
 
 
 def superseded_markdown(superseded: dict, head: str) -> str:

@@ -60,3 +60,18 @@ def test_the_health_panels_largest_seed_counts_a_zero():
     largest = make_results._largest(rows, "alpha")
     np.testing.assert_array_equal(largest[:2], [0.5, 2.0])
     assert np.isnan(largest[2])
+
+
+def test_health_panels_use_a_log_axis_only_where_the_values_span_decades():
+    """A fixed alpha (3.0, with float rounding below it) is a flat line on a linear axis;
+    a critic whose max |Q| grows from 1e2 to 1e4 is drawn on a log one."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (flat, growing) = plt.subplots(1, 2)
+    flat.plot([1, 2, 3], [3.0, 3.0, 2.9999998])
+    growing.plot([1, 2, 3], [1e2, 1e3, 1e4])
+    growing.axhline(3e4)
+    assert not make_results._spans_decades(flat)
+    assert make_results._spans_decades(growing)
+    plt.close(fig)

@@ -146,7 +146,7 @@ def test_the_commit_comes_from_git_else_the_environment_else_the_stamp_else_a_re
 
 def _cell(task="pointmaze-medium", method="dcsl", current=True) -> dict:
     """A committed cell's JSON with its learner made current or left as it ran."""
-    r = json.loads((PAPER / "pickplace-rp-dcsl-sac.json").read_text())
+    r = json.loads((PAPER / "superseded" / "pickplace-rp-dcsl-sac.json").read_text())
     r = {**r, "task": task, "method": method}
     if current:
         r["downstream_config"] = {**r["downstream_config"],
@@ -157,7 +157,9 @@ def _cell(task="pointmaze-medium", method="dcsl", current=True) -> dict:
 
 def test_paper_tables_show_the_committed_cells_from_before_provenance_apart(tmp_path):
     results, superseded = paper_tables.load_results(PAPER)
-    assert results == {}
+    rp = {("pickplace-rp", m, "sac") for m in ("dcsl", "dcsl-norelabel", "spirl", "skimo")}
+    assert set(results) == rp                 # the healthy row, with its provenance
+    assert set(superseded) == rp              # the diverging row it replaced, apart
     names = sorted(name for name, _ in superseded.values())
     assert names == ["pickplace-rp-dcsl-norelabel-sac.json", "pickplace-rp-dcsl-sac.json",
                      "pickplace-rp-skimo-sac.json", "pickplace-rp-spirl-sac.json"]
@@ -166,9 +168,9 @@ def test_paper_tables_show_the_committed_cells_from_before_provenance_apart(tmp_
                               str(tmp_path / "figures")]) == 0
     text = md.read_text()
     head, part = text.split(f"### {paper_tables.SUPERSEDED}")
-    for line in head.splitlines():
-        if line.startswith("| pickplace-rp | DCSL-SAC |"):
-            assert "not run" in line                      # not in the tables
+    dcsl = results[("pickplace-rp", "dcsl", "sac")]["summary"]["final"]["timesteps"]
+    rows = [line for line in head.splitlines() if line.startswith("| pickplace-rp | DCSL-SAC |")]
+    assert rows and all(f"| {dcsl['mean']:.1f} ± " in line and "‡" not in line for line in rows)
     assert "- `pickplace-rp-dcsl-sac.json`: no provenance block" in part
     assert [line for line in part.splitlines() if line.startswith("| pickplace-rp | DCSL-SAC |")]
 
@@ -227,6 +229,10 @@ def test_the_learner_label_names_the_update_ratio_and_the_temperature_rule():
     tuned = DownstreamConfig.for_task("pointmaze-medium")
     assert learner_label(tuned) == "22 updates/episode, α tuned to target_kl 1"
     fixed = json.loads(DownstreamConfig.for_task("pickplace-rp").to_json())
-    assert learner_label(fixed) == "22 updates/episode, α fixed at 3"
+    assert learner_label(fixed) == ("22 updates/episode, α fixed at 3, LayerNorm critic, "
+                                    "target clipped to the value bound")
+    spirl_critic = {**fixed, "sac": {**fixed["sac"], "critic_norm": "none",
+                                     "clip_q_target": False}}
+    assert learner_label(spirl_critic) == "22 updates/episode, α fixed at 3"
     cem = DownstreamConfig.for_task("pointmaze-medium", agent="cem", updates_per_episode=10)
     assert learner_label(cem) == "10 updates/episode"

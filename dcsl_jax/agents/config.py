@@ -168,7 +168,9 @@ SUB_CONFIGS = {"sac": SACConfig, "cem": CEMConfig, "model": SkillModelConfig}
 def learner_label(dcfg) -> str:
     """The learner a table row ran, in words: its updates per episode (the update-to-data
     ratio) and, for SAC, its temperature rule (`sac.fixed_alpha`, else tuned towards
-    `sac.target_kl`). `dcfg`: a DownstreamConfig or its JSON dict (a result file's)."""
+    `sac.target_kl`) and its critic (`sac.critic_norm`, `sac.clip_q_target`; an
+    unnormalised, unclipped critic is SPiRL's and goes unnamed). `dcfg`: a
+    DownstreamConfig or its JSON dict (a result file's)."""
     raw = dataclasses.asdict(dcfg) if dataclasses.is_dataclass(dcfg) else dcfg
     label = f"{raw['updates_per_episode']} updates/episode"
     if raw.get("agent", "sac") != "sac":
@@ -176,7 +178,9 @@ def learner_label(dcfg) -> str:
     sac = raw.get("sac", {})
     alpha = (f"α fixed at {sac['fixed_alpha']:g}" if sac.get("fixed_alpha") is not None
              else f"α tuned to target_kl {sac.get('target_kl', SACConfig.target_kl):g}")
-    return f"{label}, {alpha}"
+    critic = ["LayerNorm critic"] if sac.get("critic_norm", "none") != "none" else []
+    critic += ["target clipped to the value bound"] if sac.get("clip_q_target") else []
+    return ", ".join([label, alpha, *critic])
 
 def downstream_config(task: str, overrides: dict):
     """DownstreamConfig for `task` with `overrides` (`sac.<field>`, `cem.<field>`,
