@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from dcsl_jax.agents.config import DownstreamConfig
-from dcsl_jax.agents.stage import downstream
+from dcsl_jax.agents.stage import downstream, make_stage
 from dcsl_jax.agents.train import dcfg_envs, executed_skills, make_train, references
 from dcsl_jax.extraction.dcsl.model import init_params
-from dcsl_jax.runner import RunDirError
+from dcsl_jax.runner import RunDirError, run
 from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import TINY_DOWNSTREAM, tiny_config
 from tests.test_cli import _cli, _tiny_sets
@@ -90,27 +90,29 @@ def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_ski
     another): killed after the first chunk and resumed, a 2-seed run ends bit-equal to the
     uninterrupted one, and on the host its seed 1 is the single-seed run with seed + 1. Streaming
     collection (the envs' states carried across a kill) is killed and resumed as a
-    population in tests/test_paper_row.py, the same Stage."""
+    population in tests/test_paper_row.py, the same Stage. The three runs share one Stage
+    (built once, so its chunk is traced once), as a process that resumes builds its own:
+    the runner's restore, not the Stage's identity, is what is tested."""
     dcfg = _tiny(episodes=8, seeds=2, backend=backend, collect=collect, stream_steps=10)
-    full, full_summary = downstream(dcfg, tmp_path / "full", skills=random_skills,
-                                    progress=False)
+    stage = make_stage(dcfg, random_skills)
+    full, full_summary = run(stage, tmp_path / "full", progress=False)
 
     def kill(count, state):
         if count == 4:
             raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
-        downstream(dcfg, tmp_path / "cut", skills=random_skills, progress=False, on_chunk=kill)
+        run(stage, tmp_path / "cut", progress=False, on_chunk=kill)
     with pytest.raises(RunDirError, match="already holds a run"):
         downstream(dcfg, tmp_path / "cut", skills=random_skills, progress=False)
-    resumed, resumed_summary = downstream(dcfg, tmp_path / "cut", skills=random_skills,
-                                          progress=False, resume=True)
+    resumed, resumed_summary = run(stage, tmp_path / "cut", progress=False, resume=True)
     _leaves_close(full, resumed, rtol=0, atol=0)
     assert int(full.updates[1]) > 0
     assert full_summary["final"] == resumed_summary["final"]
     rows = _rows(tmp_path / "cut")
     assert [int(float(r["episode"])) for r in rows] == [4, 8]
     assert "eval_success/s1" in rows[0]
-    for name in ("learning_curves.png", "summary.json", "summary.txt", "config.json"):
+    # the runner's and the Stage's files (summary.txt is downstream()'s: the CLI tests)
+    for name in ("learning_curves.png", "summary.json", "config.json"):
         assert (tmp_path / "cut" / name).exists(), name
     if backend == "mjx":
         return   # the vmapped sweep's seed k = the single run: test_seed_k_of_a_vmapped_sweep_...
@@ -181,10 +183,8 @@ def test_downstream_cli_end_to_end(tmp_path):
                                  "backend": None}
     skills = json.loads((run / "config.json").read_text())["extraction"]
     assert skills["run"] == str((run / "extract").resolve()) and skills["step"] == 10
-    again = _cli(*args, "--set", "seeds=2")
-    assert again.returncode == 2 and "already holds a run" in again.stderr
-    bad = _cli("downstream", "--run", str(tmp_path / "r2"), "--set", "nonsense=1")
-    assert bad.returncode == 2 and "unknown downstream setting" in bad.stderr
+    # its refusals (an occupied run folder, an unknown setting) are one line each:
+    # tests/reliability/test_bad_input.py and test_run_folders.py
 
 
 def test_evaluation_reads_q_against_the_discounted_return_on_terminating_tasks(random_skills):

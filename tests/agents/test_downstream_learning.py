@@ -68,12 +68,14 @@ def test_sac_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_p
 @pytest.mark.slow
 def test_cem_beats_the_prior_and_random_skill_references(pointmaze_skills, tmp_path):
     """The CEM agent (SkiMo's planner, shrunk: 64 + 8 sequences x 3 iterations, horizon 3)
-    on the same easy goal; 64 episodes (32 of them warm-up with pi). Measured 2026-12-15 on
-    the 2-core CPU: 0.97 after 64 episodes (0.81 after 256) vs prior 0.06 / random 0.44."""
+    on the same easy goal; 64 episodes (32 of them warm-up with pi), scored on 16 fixed
+    episodes (the plan's evaluation costs as much as its training: half of them halves
+    it). Measured on the 2-core CPU, on 32 episodes: 0.97 after 64 episodes
+    (0.81 after 256) vs prior 0.06 / random 0.44."""
     cfg, state, _ = pointmaze_skills
     dcfg = DownstreamConfig.for_task(
         "pointmaze-medium", agent="cem", episodes=64, num_envs=16, eval_every=64,
-        updates_per_episode=4, episode_length=100,
+        eval_episodes=16, updates_per_episode=4, episode_length=100,
         cem=dict(iterations=3, num_samples=64, num_policy=8, num_elites=8, horizon=3,
                  warmup_episodes=32),
         model=dict(horizon=3, distill_steps=200, batch_size=64))

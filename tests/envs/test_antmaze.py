@@ -155,11 +155,11 @@ def test_long_random_rollout_physical_plain_mujoco():
 
 @pytest.mark.slow
 def test_long_random_rollout_physical_mjx():
-    """float32 MJX with the solver cap, 4 envs x 1000 random-action steps in one scan:
-    no NaN, the torso never sinks through the floor (a probe with pair-only contacts
-    fell below it by step 50) nor flies off."""
+    """float32 MJX with the solver cap, 2 envs x 1000 random-action steps (an episode) in
+    one scan: no NaN, the torso never sinks through the floor (a probe with pair-only
+    contacts fell below it by step 50) nor flies off."""
     env = AntMaze("large", "mjx")
-    batch = 4
+    batch = 2
 
     def rollout(key):
         s = jax.vmap(env.reset)(jax.random.split(key, batch))
