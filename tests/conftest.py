@@ -1,8 +1,12 @@
 """Session fixtures: a tiny config, a random-walk dataset and parameters; the `optimized`
-mark; the files' order for the xdist workers."""
+mark; the files' order for the xdist workers; the run's XLA cache removed at its end."""
 from tests import xla_cache  # noqa: F401  (first: XLA settings before any compile)
 
 import contextlib  # noqa: E402
+import os  # noqa: E402
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+import uuid  # noqa: E402
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -38,19 +42,23 @@ def params(cfg):
 # xdist's own order, most tests first, sent these few-test files last, so one worker ran
 # them alone at the end while the other idled). Longest first, the short files fill in.
 LONGEST_FIRST = (
+    "tests/agents/test_downstream_learning.py",
     "tests/test_paper_row.py",
     "tests/agents/test_downstream.py",
-    "tests/agents/test_downstream_learning.py",
     "tests/agents/test_cem_agent.py",
-    "tests/extraction/test_baseline_training.py",
-    "tests/envs/test_metaworld.py",
     "tests/extraction/test_baseline_experiments.py",
-    "tests/test_sharding.py",
-    "tests/test_checkpoint_portable.py",
+    "tests/extraction/test_baselines_readme.py",
     "tests/extraction/test_sweep.py",
+    "tests/test_sharding.py",
     "tests/agents/test_host_envs.py",
+    "tests/envs/test_metaworld.py",
     "tests/envs/test_mjx_fixes.py",
     "tests/envs/test_antmaze.py",
+    "tests/extraction/test_extract.py",
+    "tests/test_task_scripts.py",
+    "tests/extraction/test_variants.py",
+    "tests/extraction/test_baseline_training.py",
+    "tests/test_checkpoint_portable.py",
 )
 
 
@@ -77,3 +85,27 @@ def pytest_runtest_setup(item):
 def pytest_runtest_call(item):
     with _compiled_as_marked(item):
         return (yield)
+
+
+def _controller() -> bool:
+    return "PYTEST_XDIST_WORKER" not in os.environ
+
+
+def pytest_configure(config):
+    """The xdist controller names the run (its workers' XLA cache folder is named by it,
+    tests/xla_cache.py), so that it knows the folder it removes at the end."""
+    if _controller() and getattr(config.option, "testrunuid", "unset") is None:
+        config.option.testrunuid = uuid.uuid4().hex
+
+
+def pytest_sessionfinish(session):
+    """The run's XLA cache (GBs over a suite, a fresh folder per run) goes with the run:
+    the controller removes its workers' folder once they are done, a run without xdist
+    its own."""
+    if not _controller():
+        return
+    shutil.rmtree(xla_cache.CACHE_DIR, ignore_errors=True)
+    uid = getattr(session.config.option, "testrunuid", None)
+    if uid:
+        shutil.rmtree(os.path.join(tempfile.gettempdir(), f"dcsl_xla_cache_{uid}"),
+                      ignore_errors=True)
