@@ -13,6 +13,20 @@ def _pyplot():
     return plt
 
 
+def scale_health_axis(ax) -> None:
+    """A health panel's y axis: log where its positive values span more than a factor of
+    10 (Q growing over decades), else linear from 0, so that a flat line (a fixed alpha)
+    is drawn flat instead of its float rounding as a cliff on a log axis."""
+    ys = np.concatenate([np.asarray(line.get_ydata(), float) for line in ax.get_lines()]
+                        or [np.zeros(0)])
+    ys = ys[np.isfinite(ys)]
+    positive = ys[ys > 0]
+    if positive.size and positive.size == ys.size and positive.max() > 10 * positive.min():
+        ax.set_yscale("log")
+    else:
+        ax.set_ylim(min(0.0, ys.min(initial=0.0)) * 1.2, max(1e-12, ys.max(initial=0.0)) * 1.2)
+
+
 def plot_skill_lengths(lengths: np.ndarray, cfg, path: Path) -> None:
     """Histogram of the relabeled skill lengths H over valid starts (cf. the paper's Fig. 8)."""
     plt = _pyplot()
@@ -63,7 +77,8 @@ def plot_learning_curves(rows: list[dict], refs: dict, dcfg, path: Path,
     """Evaluation success / timesteps / return against episodes: mean ± std over seeds,
     with the prior-drawn and random-skill references on the same evaluation episodes;
     below, the learner's health where the rows carry it: Q (mean and the largest |Q|,
-    with the task's value `bound`), the temperature alpha and KL(pi || p), on log axes."""
+    with the task's value `bound`), the temperature alpha and KL(pi || p), each on a log
+    axis where it spans decades (scale_health_axis)."""
     plt = _pyplot()
     health = bool(rows) and "q" in rows[0]
     fig, grid = plt.subplots(2 if health else 1, 3, figsize=(13, 7.0 if health else 3.6),
@@ -88,15 +103,14 @@ def plot_learning_curves(rows: list[dict], refs: dict, dcfg, path: Path,
         ax.plot(x, top, marker=mark, label="max |Q| (largest seed)")
         if bound is not None and np.isfinite(bound):
             ax.axhline(bound, color="tab:red", ls="--", lw=1, label="value bound")
-        ax.set_yscale("log")
+        scale_health_axis(ax)
         ax.set_title("critic", fontsize=9)
         ax.legend(fontsize=7, loc="best")
         for ax, key, title in ((grid[1][1], "alpha", "temperature alpha"),
                                (grid[1][2], "prior_divergence", "KL(pi || prior), nats")):
             y = _series(rows, key)
             ax.plot(x, y, marker=mark)
-            if np.all(np.isfinite(y) & (y > 0)) and len(y):
-                ax.set_yscale("log")
+            scale_health_axis(ax)
             ax.set_title(title, fontsize=9)
     for ax in grid.ravel():
         ax.set_xlabel("episodes", fontsize=8)

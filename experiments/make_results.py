@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dcsl_jax.plots import scale_health_axis
 from dcsl_jax.stats import sample_std, seed_spread
 
 
@@ -108,15 +109,6 @@ def evaluated(rows: list[dict]) -> list[dict]:
     return [r for r in rows if r.get("eval_success") not in (None, "")]
 
 
-def _spans_decades(ax) -> bool:
-    """Whether the positive values drawn on `ax` span more than a factor of 10: a log axis
-    then; a flat line (a fixed alpha) on a log axis would draw float rounding as a cliff."""
-    ys = np.concatenate([np.asarray(line.get_ydata(), float) for line in ax.get_lines()]
-                        or [np.zeros(0)])
-    ys = ys[np.isfinite(ys) & (ys > 0)]
-    return ys.size > 0 and ys.max() > 10 * ys.min()
-
-
 def plot_curves(lines, references, path: Path, title: str,
                 bound: float | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Eval success against episodes: one line per (label, metrics.csv rows), mean ± std
@@ -157,10 +149,7 @@ def plot_curves(lines, references, path: Path, title: str,
         if bound is not None and np.isfinite(bound):
             axes[0][1].axhline(bound, color="tab:red", ls="--", lw=1, label="value bound")
         for a, name in ((axes[0][1], "max |Q|, largest seed"), (axes[0][2], "alpha, largest seed")):
-            if _spans_decades(a):
-                a.set_yscale("log")
-            else:   # from 0, so that a flat line is drawn flat
-                a.set_ylim(0, 1.2 * max([1e-12] + [np.nanmax(l.get_ydata()) for l in a.get_lines()]))
+            scale_health_axis(a)
             a.set_xlabel("episodes")
             a.set_title(name, fontsize=9)
         axes[0][1].legend(fontsize=7)

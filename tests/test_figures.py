@@ -63,15 +63,23 @@ def test_the_health_panels_largest_seed_counts_a_zero():
 
 
 def test_health_panels_use_a_log_axis_only_where_the_values_span_decades():
-    """A fixed alpha (3.0, with float rounding below it) is a flat line on a linear axis;
-    a critic whose max |Q| grows from 1e2 to 1e4 is drawn on a log one."""
+    """A fixed alpha (3.0, with float rounding below it) is a flat line on a linear axis
+    from 0; a critic whose max |Q| grows from 1e2 to 1e4 is drawn on a log one; a mean Q
+    that crosses 0 stays linear (dcsl_jax/plots.py scale_health_axis, which both the run's
+    learning_curves.png and the tables' curves use)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, (flat, growing) = plt.subplots(1, 2)
+    from dcsl_jax.plots import scale_health_axis
+    fig, (flat, growing, crossing) = plt.subplots(1, 3)
     flat.plot([1, 2, 3], [3.0, 3.0, 2.9999998])
     growing.plot([1, 2, 3], [1e2, 1e3, 1e4])
     growing.axhline(3e4)
-    assert not make_results._spans_decades(flat)
-    assert make_results._spans_decades(growing)
+    crossing.plot([1, 2, 3], [-0.7, 0.2, 0.8])
+    for ax in (flat, growing, crossing):
+        scale_health_axis(ax)
+    assert flat.get_yscale() == "linear" and flat.get_ylim()[0] == 0.0
+    assert flat.get_ylim()[1] > 3.0
+    assert growing.get_yscale() == "log"
+    assert crossing.get_yscale() == "linear" and crossing.get_ylim()[0] < -0.7
     plt.close(fig)
