@@ -82,9 +82,21 @@ def main():
                      "date": time.strftime("%Y-%m-%d", time.gmtime()),
                      "run": str(run.relative_to(ROOT)) if run else None, "summary": said[-12:],
                      "stderr_tail": proc.stderr[-1500:] if proc.returncode else ""})
+    failed, rows = failed_and_kept(rows)
+    for r in failed:
+        print(f"error: `{r['command']}` exited {r['rc']}; its earlier record is kept:\n"
+              f"{r['stderr_tail']}", file=sys.stderr)
     runs = merged(OUT / "readme_demos_cpu.json", rows)
     write_results("readme_demos_cpu", [{k: r.get(k) for k in ("command", "wall_s", "rc", "date")}
                                        for r in runs], {"runs": runs}, out_dir=OUT)
+    return 1 if failed else 0
+
+
+def failed_and_kept(rows: list[dict]) -> tuple[list[dict], list[dict]]:
+    """(the runs that failed, the others): a failed command (an occupied default run
+    folder, say) measured nothing the README could cite, so it is reported and left out
+    of the record, whose earlier entry for it stays."""
+    return [r for r in rows if r["rc"]], [r for r in rows if not r["rc"]]
 
 
 def merged(path: Path, rows: list[dict]) -> list[dict]:
@@ -98,4 +110,4 @@ def merged(path: Path, rows: list[dict]) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
