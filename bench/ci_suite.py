@@ -1,7 +1,7 @@
 """The suite as CI runs it: a fresh clone of HEAD, `CI=true bash .ci/run` (set-up from the
 registries, then the README's test command), timed. Prints a table (the wall time with
 set-up, pytest's own time, passed / skipped / failed, and the slowest tests pytest lists)
-and writes docs/bench_results/ci_suite_cpu_<date>.json with the commit it ran.
+and writes docs/bench_results/ci_suite_cpu_<date>_<commit>.json.
     python bench/ci_suite.py [--clone-dir /tmp/fresh]
     python bench/ci_suite.py --log LOG --wall-s S --commit REV   # record a run made by hand
 The budget (under 30 minutes on CI's 2 cores) is read off the file, never asserted.
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
            "tests_s": result["tests_s"], "setup_s": round(wall - result["tests_s"], 1),
            **{k: result[k] for k in ("passed", "skipped", "failed", "errors")},
            "under_30_min": wall < 30 * 60}
-    name = f"ci_suite_cpu_{datetime.date.today().isoformat()}"
+    name = f"ci_suite_cpu_{datetime.date.today().isoformat()}_{commit[:7]}"
     write_results(name, [row], {"commit": commit, "command": "CI=true bash .ci/run",
                                 "slowest": result["slowest"]}, out_dir=args.out)
     for s in result["slowest"]:
