@@ -24,7 +24,7 @@ def scale_health_axis(ax) -> None:
     if positive.size and positive.size == ys.size and positive.max() > 10 * positive.min():
         ax.set_yscale("log")
     else:
-        ax.set_ylim(min(0.0, ys.min(initial=0.0)) * 1.2, max(1e-12, ys.max(initial=0.0)) * 1.2)
+        ax.set_ylim(1.2 * ys.min(initial=0.0), 1.2 * max(1e-12, ys.max(initial=0.0)))
 
 
 def plot_skill_lengths(lengths: np.ndarray, cfg, path: Path) -> None:

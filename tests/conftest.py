@@ -5,7 +5,6 @@ from tests import xla_cache  # noqa: F401  (first: XLA settings before any compi
 import contextlib  # noqa: E402
 import os  # noqa: E402
 import shutil  # noqa: E402
-import tempfile  # noqa: E402
 import uuid  # noqa: E402
 
 import jax  # noqa: E402
@@ -107,5 +106,4 @@ def pytest_sessionfinish(session):
     shutil.rmtree(xla_cache.CACHE_DIR, ignore_errors=True)
     uid = getattr(session.config.option, "testrunuid", None)
     if uid:
-        shutil.rmtree(os.path.join(tempfile.gettempdir(), f"dcsl_xla_cache_{uid}"),
-                      ignore_errors=True)
+        shutil.rmtree(xla_cache.run_cache_dir(uid), ignore_errors=True)

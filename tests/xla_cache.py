@@ -39,8 +39,14 @@ if (_OPT not in os.environ.get("XLA_FLAGS", "") and _LEVEL != "2"
 # (below): a subprocess compiles as the tests around it do.
 QUICK = os.environ.get("DCSL_TEST_XLA_QUICK", "1") != "0"   # quick compiles (below)
 _RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID")
-CACHE_DIR = (os.path.join(tempfile.gettempdir(), f"dcsl_xla_cache_{_RUN}") if _RUN
-             else tempfile.mkdtemp(prefix="dcsl_xla_cache_"))
+
+
+def run_cache_dir(run_uid: str) -> str:
+    """The XLA cache folder of the xdist run `run_uid`, which its workers share."""
+    return os.path.join(tempfile.gettempdir(), f"dcsl_xla_cache_{run_uid}")
+
+
+CACHE_DIR = run_cache_dir(_RUN) if _RUN else tempfile.mkdtemp(prefix="dcsl_xla_cache_")
 os.makedirs(CACHE_DIR, exist_ok=True)
 CACHE_ENV = {"JAX_COMPILATION_CACHE_DIR": CACHE_DIR,
              "JAX_COMPILATION_CACHE_MAX_SIZE": str(16 << 30),
