@@ -1,5 +1,5 @@
-"""bench/gpu_queue.sh, the GPU machine's queue of paper rows, on the CPU with a fake
-experiments/paper_row.py: it runs detached from its own copy of the tree (the tree laid
+"""tools/gpu/gpu_queue.sh, the GPU machine's queue of paper rows, on the CPU with a fake
+`python -m dcsl_jax paper row`: it runs detached from its own copy of the tree (the tree laid
 anew mid-run does not stop it), collects what finished in bounded calls, resumes a cut
 cell at the next start, and does nothing where no queue was started."""
 import os
@@ -16,11 +16,12 @@ ROOT = Path(__file__).resolve().parents[1]
 # "cut" exits 3 (a deadline cut) unless resumed; every call is logged
 FAKE_ROW = '''
 import argparse, json, os, pathlib, sys, time
+assert sys.argv[1:3] == ["paper", "row"], sys.argv
 p = argparse.ArgumentParser()
 for a in ("--task", "--methods", "--agent", "--out", "--work"):
     p.add_argument(a)
 p.add_argument("--resume", action="store_true")
-args, rest = p.parse_known_args()
+args, rest = p.parse_known_args(sys.argv[3:])
 with open(os.environ["FAKE_LOG"], "a") as f:
     f.write(json.dumps({"task": args.task, "resume": args.resume, "rest": rest}) + "\\n")
 time.sleep(float(os.environ.get("FAKE_SLEEP", "0")))
@@ -33,17 +34,19 @@ sys.exit(3 if args.task.startswith("cut") and not args.resume else 0)
 
 
 def _tree(path: Path) -> Path:
-    """A repo tree as a device call lays it: the queue script and the fake row."""
-    (path / "bench").mkdir(parents=True)
-    (path / "experiments").mkdir()
-    shutil.copy(ROOT / "bench" / "gpu_queue.sh", path / "bench")
-    (path / "experiments" / "paper_row.py").write_text(FAKE_ROW)
+    """A repo tree as a device call lays it: the queue script and a fake package whose
+    `python -m dcsl_jax` is the fake row."""
+    (path / "tools" / "gpu").mkdir(parents=True)
+    (path / "dcsl_jax").mkdir()
+    shutil.copy(ROOT / "tools" / "gpu" / "gpu_queue.sh", path / "tools" / "gpu")
+    (path / "dcsl_jax" / "__init__.py").write_text("")
+    (path / "dcsl_jax" / "__main__.py").write_text(FAKE_ROW)
     return path
 
 
 def _queue(repo: Path, env: dict, *args, out: Path):
     out.mkdir(parents=True, exist_ok=True)
-    done = subprocess.run(["bash", "bench/gpu_queue.sh", *args], cwd=repo, env={**env, "OUT": str(out)},
+    done = subprocess.run(["bash", "tools/gpu/gpu_queue.sh", *args], cwd=repo, env={**env, "OUT": str(out)},
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     return done.stdout, sorted(p.name for p in out.iterdir())
@@ -127,17 +130,17 @@ def test_collect_without_a_queue_does_nothing(setup):
 
 
 def test_committed_skills_archives_reach_every_cell(setup):
-    """A tree holding docs/bench_results/paper/skills (archives an earlier lease sent back)
-    runs each cell with --skills on that folder; a tree without it, without."""
+    """A tree holding artifacts/skills (archives an earlier lease sent back) runs each
+    cell with --skills on that folder; a tree without it, without."""
     tmp, env = setup
     repo = _tree(tmp / "repo")
-    (repo / "docs" / "bench_results" / "paper" / "skills").mkdir(parents=True)
+    (repo / "artifacts" / "skills").mkdir(parents=True)
     _queue(repo, env, "start", "rowA:m1:sac", out=tmp / "out0")
     shutil.rmtree(tmp / "q")
-    shutil.rmtree(repo / "docs")
+    shutil.rmtree(repo / "artifacts")
     _queue(repo, env, "start", "rowB:m1:sac", out=tmp / "out1")
     assert [c["rest"] for c in _calls(tmp)] == [
-        ["--skills", "docs/bench_results/paper/skills", "--gpu"], ["--gpu"]]
+        ["--skills", "artifacts/skills", "--gpu"], ["--gpu"]]
 
 
 def test_start_refuses_a_machine_without_the_packages(setup):
@@ -146,7 +149,7 @@ def test_start_refuses_a_machine_without_the_packages(setup):
     tmp, env = setup
     repo = _tree(tmp / "repo")
     env = {k: v for k, v in env.items() if k != "QUEUE_SETUP"}
-    done = subprocess.run(["bash", "bench/gpu_queue.sh", "start", "rowA:m1:sac"], cwd=repo,
+    done = subprocess.run(["bash", "tools/gpu/gpu_queue.sh", "start", "rowA:m1:sac"], cwd=repo,
                           env={**env, "QUEUE_PYTHON": "false", "OUT": str(tmp / "out")},
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and ".whl" in done.stderr

@@ -3,13 +3,13 @@
 # pickplace-rp confirmation row with the study's winner, both detached (own process
 # session, from a copy of the tree under $STUDY_DIR) so that later device calls collect.
 # From the repo root through the device tool, carry [".whl"], each call within 30 s:
-#   bash bench/gpu_study.sh start      # starts (or, while it runs, collects)
-#   bash bench/gpu_study.sh collect    # waits <= STUDY_WAIT s (default 540), then sends
+#   bash tools/gpu/gpu_study.sh start      # starts (or, while it runs, collects)
+#   bash tools/gpu/gpu_study.sh collect    # waits <= STUDY_WAIT s (default 540), then sends
 # $OUT/study.tgz: every arm's metrics.csv, summary.json, config.json and log, study.json
 # and study.md, the worker's log; and, once the row runs, the queue's own files
-# (bench/gpu_queue.sh collect). STUDY_ARMS (default all), STUDY_SEEDS (3),
+# (tools/gpu/gpu_queue.sh collect). STUDY_ARMS (default all), STUDY_SEEDS (3),
 # STUDY_EPISODES (2400), STUDY_PARALLEL (arms at once, default 9), STUDY_ROW=0: no row.
-# Provenance as bench/gpu_queue.sh's: DCSL_COMMIT from git where this tree is a checkout,
+# Provenance as tools/gpu/gpu_queue.sh's: DCSL_COMMIT from git where this tree is a checkout,
 # else carry the stamp file too (`make provenance` in the checkout first).
 set -uo pipefail
 S=${STUDY_DIR:-/tmp/dcsl_study}
@@ -22,9 +22,9 @@ source "$(dirname "${BASH_SOURCE[0]}")/commit_env.sh"   # commit_env
 
 worker() {   # detached, in the tree copy
   cd "$S/tree" || exit 1
-  source bench/gpu_env.sh >> "$S/log" 2>&1 || { echo "setup failed" >> "$S/log"; exit 1; }
+  source tools/gpu/gpu_env.sh >> "$S/log" 2>&1 || { echo "setup failed" >> "$S/log"; exit 1; }
   mkdir -p "$S/skills"
-  tar -xzf docs/bench_results/paper/skills/pickplace-rp-dcsl-skills.tgz -C "$S/skills"
+  tar -xzf artifacts/skills/pickplace-rp-dcsl-skills.tgz -C "$S/skills"
   echo "$(date -u +%T) study start" >> "$S/log"
   local arms=()
   [ -n "${STUDY_ARMS:-}" ] && arms=(--arms "$STUDY_ARMS")
@@ -37,7 +37,7 @@ worker() {   # detached, in the tree copy
   sets=$(sed -n 's/^settings: //p' "$S/select.txt")
   if [ "${STUDY_ROW:-1}" = 1 ] && [ -n "$sets" ]; then
     echo "$(date -u +%T) row start: $sets" >> "$S/log"
-    CELL_ARGS="--gpu $sets" bash bench/gpu_queue.sh start \
+    CELL_ARGS="--gpu $sets" bash tools/gpu/gpu_queue.sh start \
       "pickplace-rp:dcsl,dcsl-norelabel,spirl,skimo:sac" >> "$S/log" 2>&1
   fi
 }
@@ -48,7 +48,7 @@ pack() {
      log select.txt out 2>/dev/null)
   cp "$S/log" "$OUT/study.log" 2>/dev/null
   if [ -d /tmp/dcsl_queue ]; then
-    QUEUE_WAIT=0 bash "$S/tree/bench/gpu_queue.sh" collect > "$OUT/queue_collect.txt" 2>&1
+    QUEUE_WAIT=0 bash "$S/tree/tools/gpu/gpu_queue.sh" collect > "$OUT/queue_collect.txt" 2>&1
   fi
 }
 
@@ -58,7 +58,7 @@ collect() {
     sleep 10; t=$((t + 10))
   done
   if [ -f /tmp/dcsl_queue/pid ]; then    # the row runs: let its own collect wait
-    QUEUE_WAIT=$((wait > t ? wait - t : 0)) bash "$S/tree/bench/gpu_queue.sh" collect \
+    QUEUE_WAIT=$((wait > t ? wait - t : 0)) bash "$S/tree/tools/gpu/gpu_queue.sh" collect \
       > "$OUT/queue_collect.txt" 2>&1
   fi
   pack

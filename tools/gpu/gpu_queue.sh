@@ -4,9 +4,9 @@
 # working tree anew and would delete a job running from it; every later call on the same
 # warm machine waits and collects. From the repo root through the device tool, carry
 # [".whl"], each call within 30 s of the last:
-#   bash bench/gpu_queue.sh start "pickplace-rp:dcsl,dcsl-norelabel,spirl,skimo:sac pickplace-mr:dcsl,spirl,skimo:sac"
-#   bash bench/gpu_queue.sh collect
-# A cell is task:methods:agent, methods comma-separated: experiments/paper_row.py runs
+#   bash tools/gpu/gpu_queue.sh start "pickplace-rp:dcsl,dcsl-norelabel,spirl,skimo:sac pickplace-mr:dcsl,spirl,skimo:sac"
+#   bash tools/gpu/gpu_queue.sh collect
+# A cell is task:methods:agent, methods comma-separated: dcsl_jax/paper/row.py runs
 # the methods' downstream cells as one population. `start` on a machine whose queue runs
 # only collects; `start` after the queue stopped (a cell killed or cut) runs the unfinished
 # cells again, each resuming from its checkpoints (--resume); `collect` on a machine with
@@ -17,11 +17,11 @@
 # cut cell too), at most 6 files a call (the tool returns 8), the rest at the next; plus
 # partial.tgz (the running cells' metrics, summaries and result JSONs so far) and queue.log.
 # Skills archives an earlier lease sent back, committed under QUEUE_SKILLS (default
-# docs/bench_results/paper/skills), stand for those methods' extractions (paper_row.py
-# --skills), so a fresh machine goes on to the downstream; one made with another config is
+# artifacts/skills), stand for those methods' extractions (paper row --skills), so a
+# fresh machine goes on to the downstream; one made with another config is
 # refused. Settings: QUEUE_PARALLEL cells at once (default 1), CELL_ARGS extra arguments of every
-# cell (default --gpu: each task's GPU budget, paper_row.GPU_SETTINGS), QUEUE_PYTHON,
-# QUEUE_SETUP (a script sourced before the cells; default bench/gpu_env.sh where .whl is).
+# cell (default --gpu: each task's GPU budget, GPU_SETTINGS of dcsl_jax/paper/row.py), QUEUE_PYTHON,
+# QUEUE_SETUP (a script sourced before the cells; default tools/gpu/gpu_env.sh where .whl is).
 # Provenance: the copy has no .git, so its result files take their commit from DCSL_COMMIT
 # / DCSL_DIRTY, set here from git where this tree is a checkout, else from the stamp file:
 # on the device tool run `make provenance` in the checkout first and carry
@@ -52,10 +52,10 @@ run_cell() {   # in the tree copy; results in $Q/results/<name>/, done mark $Q/d
   [ -e "$work/started" ] && resume="--resume"
   touch "$work/started"
   echo "$(date -u +%T) start $cell $resume" >> "$Q/log"
-  local skills=${QUEUE_SKILLS:-docs/bench_results/paper/skills} from=()
+  local skills=${QUEUE_SKILLS:-artifacts/skills} from=()
   [ -d "$skills" ] && from=(--skills "$skills")
   # shellcheck disable=SC2086  # CELL_ARGS is a list of arguments
-  PYTHONUNBUFFERED=1 ${QUEUE_PYTHON:-python3} experiments/paper_row.py --task "$task" --methods "$methods" \
+  PYTHONUNBUFFERED=1 ${QUEUE_PYTHON:-python3} -m dcsl_jax paper row --task "$task" --methods "$methods" \
     --agent "$agent" --out "$res" --work "$work" $resume "${from[@]}" \
     ${CELL_ARGS:---gpu} >> "$Q/log.$name" 2>&1
   local rc=$?
@@ -66,7 +66,7 @@ run_cell() {   # in the tree copy; results in $Q/results/<name>/, done mark $Q/d
 worker() {   # detached, from the tree copy
   cd "$Q/tree" || exit 1
   local setup=${QUEUE_SETUP:-}
-  [ -z "$setup" ] && [ -d .whl ] && setup=bench/gpu_env.sh
+  [ -z "$setup" ] && [ -d .whl ] && setup=tools/gpu/gpu_env.sh
   if [ -n "$setup" ] && [ "$setup" != none ]; then
     # shellcheck disable=SC1090
     source "$setup" >> "$Q/log" 2>&1 || { echo "setup $setup failed" >> "$Q/log"; exit 1; }
@@ -89,7 +89,7 @@ start() {
   if [ -z "${QUEUE_SETUP:-}" ] && [ ! -d .whl ] \
       && ! ${QUEUE_PYTHON:-python3} -c "import distrax, flax, optax, orbax.checkpoint, mujoco.mjx" 2>/dev/null; then
     echo "error: this machine lacks the project's packages and the tree has no .whl:" \
-         "run bash bench/gpu_wheels.sh here and carry [\".whl\"]; nothing started" >&2
+         "run bash tools/gpu/gpu_wheels.sh here and carry [\".whl\"]; nothing started" >&2
     exit 2
   fi
   mkdir -p "$Q/done" "$Q/sent" "$Q/results" "$Q/work"
@@ -132,7 +132,7 @@ collect() {
       --exclude='*-skills.tgz' "$name"
     send "$Q/pack/$name.tgz" || break
   done
-  # a method's skills are final once written (paper_row renames them into place after
+  # a method's skills are final once written (paper row renames them into place after
   # its extraction), so they come back from running and cut cells too
   for s in "$Q"/results/*/*-skills.tgz; do
     [ -e "$s" ] && { send "$s" || break; }
