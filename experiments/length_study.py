@@ -1,8 +1,8 @@
 """Relabeled skill lengths under variants of the contrastive loss / relabel (issue #14).
 
     python experiments/length_study.py --task pointmaze-medium --steps 3000 \
-        --set relabel_every=1000 --out runs/length_study/pointmaze \
-        --variants "baseline:;epneg:episode_negatives=16;eps5:eps=5.0"
+        --set relabel.relabel_every=1000 --out runs/length_study/pointmaze \
+        --variants "baseline:;epneg:loss.episode_negatives=16;eps5:relabel.eps=5.0"
     python experiments/length_study.py --task antmaze-large --steps 100000 \
         --out runs/length_study/antmaze --no-progress                 # GPU, paper budget
 
@@ -58,12 +58,12 @@ cpu_workaround()
 # the CPU study's variants (docs/length_study.md) plus eps = 2 and dot with tau = 2, which
 # it did not train (the eps sweep covers eps = 2 for one relabel)
 DEFAULT_VARIANTS = ("baseline:;"
-                    "epneg64:episode_negatives=64;"
-                    "epneg128:episode_negatives=128;"
-                    "eps2:eps=2.0;"
-                    "epneg64_eps2:episode_negatives=64,eps=2.0;"
-                    "cos_t0.1:similarity='cosine',nce_temperature=0.1;"
-                    "dot_t2:nce_temperature=2.0")
+                    "epneg64:loss.episode_negatives=64;"
+                    "epneg128:loss.episode_negatives=128;"
+                    "eps2:relabel.eps=2.0;"
+                    "epneg64_eps2:loss.episode_negatives=64,relabel.eps=2.0;"
+                    "cos_t0.1:loss.similarity='cosine',loss.nce_temperature=0.1;"
+                    "dot_t2:loss.nce_temperature=2.0")
 
 
 # ---------------------------------------------------------------- alignment (NumPy)
@@ -134,16 +134,16 @@ def manipulation_phases(obs: np.ndarray, episode_end: np.ndarray, ahead: int = 1
 def alignment(cfg, observations: np.ndarray, episode_end: np.ndarray,
               lengths: np.ndarray, valid: np.ndarray) -> dict:
     from dcsl_jax.plots import trajectory_view
-    view = trajectory_view(cfg.env)
+    view = trajectory_view(cfg.data.env)
     h = lengths.astype(float)
     if view == "maze":
-        s = straightness(observations[:, :2], episode_end, cfg.delta_max)
+        s = straightness(observations[:, :2], episode_end, cfg.relabel.delta_max)
         ok = valid & np.isfinite(s)
         if ok.sum() < 8:
             return {"kind": "maze", "starts": int(ok.sum())}
         lo, hi = np.quantile(s[ok], [0.25, 0.75])
-        turn = steps_to_next_turn(observations[:, :2], episode_end, cfg.delta_max)
-        soon, none = ok & (turn <= 10), ok & (turn >= cfg.delta_max)
+        turn = steps_to_next_turn(observations[:, :2], episode_end, cfg.relabel.delta_max)
+        soon, none = ok & (turn <= 10), ok & (turn >= cfg.relabel.delta_max)
         return {"kind": "maze", "starts": int(ok.sum()),
                 "spearman_H_next_turn": _spearman(h[ok], turn[ok]),
                 "H_mean_turn_within_10": float(h[soon].mean()) if soon.any() else float("nan"),
@@ -152,9 +152,9 @@ def alignment(cfg, observations: np.ndarray, episode_end: np.ndarray,
                 # at delta_max although a turn comes within 10 steps (too long) / with no
                 # turn within delta_max (as long as allowed): 0 and 1 for lengths that cut
                 # at every turn
-                "frac_at_max_turn_within_10": float(np.mean(h[soon] == cfg.delta_max))
+                "frac_at_max_turn_within_10": float(np.mean(h[soon] == cfg.relabel.delta_max))
                 if soon.any() else float("nan"),
-                "frac_at_max_no_turn": float(np.mean(h[none] == cfg.delta_max))
+                "frac_at_max_no_turn": float(np.mean(h[none] == cfg.relabel.delta_max))
                 if none.any() else float("nan"),
                 "spearman_H_straightness": _spearman(h[ok], s[ok]),
                 "H_mean_curved_q1": float(h[ok & (s <= lo)].mean()),
@@ -183,10 +183,10 @@ def eps_sweep(cfg, run_dir: Path, dataset, eps_values) -> dict:
     from dcsl_jax.extraction.dcsl.train import init_train_state
     from dcsl_jax.extraction.dcsl.relabel import length_stats, relabel
     state, _ = load_stage(run_dir / "checkpoints",
-                          lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset))
+                          lambda: init_train_state(jax.random.PRNGKey(cfg.train.seed), cfg, dataset))
     out = {}
     for eps in eps_values:
-        c = dataclasses.replace(cfg, eps=float(eps))
+        c = cfg.replace(relabel=dict(eps=float(eps)))
         new = relabel(state.params, dataset, state.lengths, c)
         stats = jax.device_get(length_stats(new, valid_starts(dataset, new), c))
         out[f"{eps:g}"] = {k: float(stats[k]) for k in ("H_mean", "H_p50", "frac_at_max",
@@ -208,8 +208,8 @@ def summarize_variant(name: str, overrides: dict, cfg, run_dir: Path, dataset,
     out = {"name": name, "overrides": overrides, "run_dir": str(run_dir),
            "relabels": len(records), "final": summary["final"],
            "lengths": {**summary["lengths"], "H_std": float(h.std()),
-                       "frac_at_max": float(np.mean(h == cfg.delta_max)),
-                       "frac_at_min": float(np.mean(h == cfg.delta_min))},
+                       "frac_at_max": float(np.mean(h == cfg.relabel.delta_max)),
+                       "frac_at_min": float(np.mean(h == cfg.relabel.delta_min))},
            "alignment": alignment(cfg, np.asarray(dataset.observations),
                                   np.asarray(dataset.episode_end), lengths, valid),
            "steps_per_s": summary.get("steps_per_s")}
@@ -229,7 +229,7 @@ def run_variant(name, overrides, args, common, dataset, log) -> dict:
     run_dir = args.out / name
     if not (run_dir / "summary.json").exists():
         t0 = time.perf_counter()
-        log(f"[{name}] extraction: {cfg.steps} steps, {overrides or 'preset'} -> {run_dir}")
+        log(f"[{name}] extraction: {cfg.train.steps} steps, {overrides or 'preset'} -> {run_dir}")
         extract(cfg, run_dir, dataset=dataset, resume=(run_dir / "config.json").exists(),
                 progress=not args.no_progress)
         log(f"[{name}] done in {time.perf_counter() - t0:.0f} s")
@@ -326,7 +326,7 @@ def plot_study(results: list[dict], header: dict, path: Path) -> None:
 
 
 def main(argv=None) -> int:
-    from dcsl_jax.config import parse_override, parse_variants
+    from dcsl_jax.overrides import parse_override, parse_variants
     from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
     from dcsl_jax.data.provenance import dataset_fingerprint
@@ -337,7 +337,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, help="training steps per variant (preset: 100000)")
     p.add_argument("--variants", default=DEFAULT_VARIANTS)
     p.add_argument("--set", type=parse_override, action="append", default=[], metavar="KEY=VALUE",
-                   help="Config override for every variant (e.g. relabel_every=1000)")
+                   help="Config override for every variant (e.g. relabel.relabel_every=1000)")
     p.add_argument("--out", type=Path, default=Path("runs/length_study"))
     p.add_argument("--dataset", type=Path, help="a D4RL / Minari file (default: generated)")
     p.add_argument("--data-dir", type=Path)
@@ -352,19 +352,19 @@ def main(argv=None) -> int:
     code_version()       # the code as the study starts (read once per process)
     common = dict(args.set)
     if args.steps is not None:
-        common["steps"] = args.steps
+        common["train.steps"] = args.steps
     variants = list(parse_variants(args.variants).items())
     base = get_config(args.task, **common)
     for name, overrides in variants:          # fail on a bad field before any run
         get_config(args.task, **{**common, **overrides})
     log = lambda msg: print(msg, flush=True)
-    log(f"length study: {args.task}, {base.steps} steps, {len(variants)} variants "
+    log(f"length study: {args.task}, {base.train.steps} steps, {len(variants)} variants "
         f"({', '.join(n for n, _ in variants)}), device {jax.devices()[0]}")
     dataset = load_dataset(args.dataset, base, data_dir=args.data_dir,
                            progress=not args.no_progress)
     data = dataset_fingerprint(dataset)
     args.out.mkdir(parents=True, exist_ok=True)
-    header = {"task": args.task, "steps": base.steps, "common": common,
+    header = {"task": args.task, "steps": base.train.steps, "common": common,
               "device": str(jax.devices()[0]), "dataset_size": int(dataset.size)}
     results = []
     for name, overrides in variants:

@@ -1,5 +1,5 @@
-"""experiments/paper_task.py (one cell end to end: paper_row.py with one method),
-paper_tables.py (its results as the paper's tables) and protocol_study.py (downstream
+"""dcsl_jax/paper/task.py (one cell end to end: row.py with one method), tables.py (its
+results as the paper's tables) and experiments/archive/protocol_study.py (downstream
 variants on one extraction) at the baselines table's --quick budget: their result files,
 the deadline cut, the method reaching the run, the table cells, skip on rerun."""
 import json
@@ -9,11 +9,12 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import baselines_table  # noqa: E402
-import paper_row  # noqa: E402
-import paper_tables  # noqa: E402
-import paper_task  # noqa: E402
+from dcsl_jax.paper import baselines as baselines_table
+from dcsl_jax.paper import row as paper_row
+from dcsl_jax.paper import tables as paper_tables
+from dcsl_jax.paper import task as paper_task
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments" / "archive"))
 import protocol_study  # noqa: E402
 
 TASK = "pointmaze-medium"
@@ -24,10 +25,10 @@ def _flags(flag: str, settings: dict) -> list[str]:
 
 
 EXTRACT = _flags("--extract-set", {k: v for k, v in baselines_table.QUICK_EXTRACT.items()
-                                   if k != "steps"} | {"batch_size": 16})
+                                   if k != "train.steps"} | {"train.batch_size": 16})
 DOWNSTREAM = _flags("--set", {k: v for k, v in baselines_table.QUICK_DOWNSTREAM.items()
                               if k != "episodes"} | {"backend": "mujoco"})
-STEPS = str(baselines_table.QUICK_EXTRACT["steps"])
+STEPS = str(baselines_table.QUICK_EXTRACT["train.steps"])
 EPISODES = str(baselines_table.QUICK_DOWNSTREAM["episodes"])
 
 
@@ -50,14 +51,14 @@ def test_paper_task_writes_one_whole_task(paper):
     assert result["timings"]["extract_program"] == ["dcsl"]   # one method: its own program
     assert result["timings"]["extract_jobs"] == 1         # no --gpu: one after another
     assert result["timings"]["total_s"] >= result["timings"]["extract_s"] > 0
-    assert result["extract_config"]["steps"] == int(STEPS)
+    assert result["extract_config"]["train"]["steps"] == int(STEPS)
     assert result["downstream_config"]["seeds"] == 2
     final = result["summary"]["final"]["success"]
     assert len(final["per_seed"]) == 2 and 0.0 <= final["mean"] <= 1.0
     assert set(result["summary"]["references"]) == {"prior", "random"}
     assert result["curves"] and result["curves"][-1]["episode"] == int(EPISODES)
     assert result["extraction"]["lengths"]["H_mean"] > 0
-    origin = result["provenance"]           # what paper_tables.py requires of a cell
+    origin = result["provenance"]           # what tables.py requires of a cell
     assert paper_tables.provenance_problem(result) is None
     assert origin["configs"] == {"extract": result["extract_config"],
                                  "downstream": result["downstream_config"]}
@@ -68,7 +69,7 @@ def test_paper_task_writes_one_whole_task(paper):
     steps = baselines_table.QUICK_DOWNSTREAM["episode_length"]
     assert usage["hold"] == 10 and len(usage["success"]) == 2
     assert [len(z) for z in usage["z"]] == [steps // 10] * 2
-    assert {len(v) for z in usage["z"] for v in z} == {result["extract_config"]["skill_dim"]}
+    assert {len(v) for z in usage["z"] for v in z} == {result["extract_config"]["model"]["skill_dim"]}
     for png in (f"{TASK}-dcsl-sac-curves.png", f"{TASK}-dcsl-lengths.png",
                 f"{TASK}-dcsl-sac-durations.png"):
         assert (out / png).stat().st_size > 5_000
@@ -86,13 +87,13 @@ def test_paper_task_runs_the_method_it_is_given(paper, tmp_path):
     argv, _, _ = paper
     assert paper_task.main([*argv, "--out", str(tmp_path), "--method", "bc"]) == 0
     result = json.loads((tmp_path / f"{TASK}-bc-sac.json").read_text())
-    assert result["method"] == "bc" and result["extract_config"]["skill_encoder"] == "none"
+    assert result["method"] == "bc" and result["extract_config"]["model"]["skill_encoder"] == "none"
     # BC's own downstream fields win over --set: evaluation only, no updates
     assert result["downstream_config"]["updates_per_episode"] == 0
 
 
 def test_skill_usage_measures_how_alike_the_episodes_choose():
-    import skill_usage
+    from dcsl_jax.paper import skill_usage
     line = [[[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]] * 3       # 3 episodes, the same choices
     pcs, explained = skill_usage.project(line)
     assert explained == pytest.approx(1.0) and skill_usage.consistency(pcs) == 0.0
@@ -150,7 +151,7 @@ def test_paper_tables_fill_the_cells_they_have_and_name_the_command_of_the_rest(
     assert "± is the sample standard deviation over seeds" in lines[2]
     missing = cells("antmaze-large", "SkiMo-CEM")[1]                   # in Table 2
     assert "not run" in missing and "| 993.5 ± 13.9 |" in missing
-    assert 'bash bench/gpu_queue.sh start "antmaze-large:dcsl,skimo:cem"' in missing
+    assert 'bash tools/gpu/gpu_queue.sh start "antmaze-large:dcsl,skimo:cem"' in missing
     assert 'start "kitchen:dcsl,dcsl-norelabel,spirl,skimo,bc:sac"' in cells("kitchen", "BC")[0]
     assert (md.parent / "figures" / "paper_antmaze-medium-curves.png").stat().st_size > 5_000
     assert (md.parent / "figures" / "paper_lengths.png").stat().st_size > 5_000

@@ -8,11 +8,11 @@ and returns the chosen z per episode. `project` fits the PCA on one method's cho
 (each method has its own skill space) and `consistency` says how alike the episodes'
 choices are at the same high-level step. `draw` makes the figure, one panel per method:
 x the first principal component, y the high-level step, one line per episode.
-experiments/paper_task.py stores `record`'s output in its result JSON ("skill_usage");
-experiments/paper_tables.py draws `paper_<task>-skill-usage.png` from those. From finished
-runs of experiments/baselines_table.py (CPU):
+dcsl_jax/paper/task.py stores `record`'s output in its result JSON ("skill_usage");
+dcsl_jax/paper/tables.py draws `paper_<task>-skill-usage.png` from those. From finished
+runs of dcsl_jax/paper/baselines.py (CPU):
 
-    python experiments/skill_usage.py --runs runs/baselines --task pointmaze-medium \
+    python -m dcsl_jax paper skill-usage --runs runs/baselines --task pointmaze-medium \
         --out docs/figures/skill_usage_pointmaze-medium_cpu.png
 """
 from __future__ import annotations
@@ -23,7 +23,6 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 # the figure's episodes: a key of their own, not the evaluation episodes' (train.py's
 # eval_seed), so the figure shows episodes the reported success rates did not use
@@ -47,9 +46,9 @@ def record(dcfg, skills, agent_state, episodes: int = 8, hold: int = 10) -> dict
     dcfg = dataclasses.replace(dcfg, backend=task_backend(dcfg.task, dcfg.backend))
     # every skill held `hold` steps: no target ends it, its cap is `hold`
     rule = skills.rule
-    held = skills.replace(execution=rule.replace(cap=jnp.full_like(rule.cap, hold),
+    held = skills.replace(execution=rule.replace(max_skill_steps=jnp.full_like(rule.max_skill_steps, hold),
                                                  target_ended=jnp.zeros_like(rule.target_ended)),
-                          cap_bound=hold)
+                          max_skill_steps_bound=hold)
     agent = AGENTS[dcfg.agent](dcfg, skills)
     envs = dcfg_envs(dcfg)
     rollout = make_rollout(envs, held, lambda a: agent.policy(a, False), dcfg.steps_per_episode,
@@ -135,23 +134,24 @@ def load_run(run: Path, extract_run: Path):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m dcsl_jax paper skill-usage",
+                                description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=Path, default=Path("runs/baselines"),
-                   help="baselines_table.py's folder: <task>-<method>-extract, <task>-<method>-sac")
+                   help="`paper baselines`' folder: <task>-<method>-extract, <task>-<method>-sac")
     p.add_argument("--task", default="pointmaze-medium")
     p.add_argument("--methods", default="spirl,skimo,dcsl")
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--hold", type=int, default=10)
     p.add_argument("--out", type=Path, required=True, help="the figure; <out>.json beside it")
     args = p.parse_args(argv)
-    from random_skills_figure import METHODS       # (label, method) of Fig. 5's panels
+    from dcsl_jax.paper.random_skills import METHODS     # (label, method) of Fig. 5's panels
     labels = {method: label for label, method in METHODS}
     from dcsl_jax.provenance import provenance
     panels, configs = [], {}
     for method in args.methods.split(","):
         run, ex = (args.runs / f"{args.task}-{method}-sac", args.runs / f"{args.task}-{method}-extract")
         if not (run / "summary.json").exists():
-            print(f"{run}: no finished downstream run (experiments/baselines_table.py makes "
+            print(f"{run}: no finished downstream run (dcsl_jax/paper/baselines.py makes "
                   "it)", file=sys.stderr)
             return 2
         usage = record(*load_run(run, ex), episodes=args.episodes, hold=args.hold)

@@ -1,12 +1,12 @@
 """The paper's Fig. 5 on our data: 50 random skills of SPiRL, SkiMo and DCSL, each executed
 from one start state, one panel per method.
 
-    python experiments/random_skills_figure.py --task pointmaze-medium \
+    python -m dcsl_jax paper random-skills --task pointmaze-medium \
         --out docs/figures/random_skills_pointmaze-medium_cpu.png            # CPU
-    python experiments/random_skills_figure.py --task antmaze-large --arena \
+    python -m dcsl_jax paper random-skills --task antmaze-large --arena \
         --out docs/figures/random_skills_antmaze-large_arena_cpu.png  # CPU ~15 min
 
-Skills come from `<runs>/<task>-<method>-extract` (experiments/baselines_table.py's
+Skills come from `<runs>/<task>-<method>-extract` (dcsl_jax/paper/baselines.py's
 extractions; a missing one is run first with that script's budget). Every method executes
 the same 50 skills z = tanh(eps), eps ~ N(0, I) (the skills' prior p(z); `--draw
 uniform`: U(-1, 1)) by its own execution rule (SPiRL / SkiMo 10 steps, DCSL until its
@@ -22,9 +22,7 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
+from dcsl_jax.xla_flags import cpu_workaround
 
 cpu_workaround()
 
@@ -132,13 +130,14 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from baselines_table import extraction_config
+    from dcsl_jax.paper.baselines import extraction_config
     from dcsl_jax.extraction.skillset import SkillSet
     from dcsl_jax.extraction.stage import extract
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m dcsl_jax paper random-skills",
+                                description=__doc__.splitlines()[0])
     p.add_argument("--task", default="pointmaze-medium")
     p.add_argument("--runs", type=Path, default=Path("runs/baselines"),
-                   help="folder of <task>-<method>-extract runs (baselines_table.py --out)")
+                   help="folder of <task>-<method>-extract runs (`paper baselines --out`)")
     p.add_argument("--out", type=Path, default=Path("docs/figures/random_skills.png"))
     p.add_argument("--skills", type=int, default=50)
     p.add_argument("--draw", choices=("normal", "uniform"), default="normal")
@@ -150,7 +149,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     env, state0, walls = start_env(args.task, args.arena)
     key = jax.random.PRNGKey(args.seed)
-    skill_dim = extraction_config(args.task, "dcsl", args.quick).skill_dim
+    skill_dim = extraction_config(args.task, "dcsl", args.quick).model.skill_dim
     z = (jnp.tanh(jax.random.normal(key, (args.skills, skill_dim))) if args.draw == "normal"
          else jax.random.uniform(key, (args.skills, skill_dim), minval=-1.0, maxval=1.0))
     from dcsl_jax.provenance import provenance
@@ -164,7 +163,7 @@ def main(argv=None) -> int:
         configs[method] = json.loads((run / "config.json").read_text())
         xy, live = execute(skills, env, state0, z, args.horizon)
         rule = (f"{args.horizon} steps" if args.horizon else
-                f"{skills.max_skill_steps} steps" if skills.cfg.execution == "fixed" else
+                f"{skills.max_skill_steps} steps" if skills.cfg.relabel.execution == "fixed" else
                 f"to its target, <= {skills.max_skill_steps}")
         xy, live = np.asarray(xy), np.asarray(live)
         stats[label] = spread(xy, live)

@@ -1,6 +1,6 @@
 """The paper's Tables 1-3 as data (dcsl.tex; D4RL data, the paper's budget): which method
 rows and tasks each table has, and the paper's number in each cell, as printed there.
-Read by paper_tables.py (the tables on our data) and make_results.py."""
+Read by tables.py (the tables on our data) and results.py."""
 from __future__ import annotations
 
 from typing import NamedTuple

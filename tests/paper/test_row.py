@@ -1,4 +1,4 @@
-"""experiments/paper_row.py: a task's methods x seeds as ONE downstream population (MJX
+"""dcsl_jax/paper/row.py: a task's methods x seeds as ONE downstream population (MJX
 pointmaze at tiny sizes). Member k of the row equals the single cell of its method and
 seed bit for bit; a row killed with SIGKILL resumes to the same end; each method gets its
 result file and its skills alone, which load anywhere.
@@ -20,17 +20,17 @@ import jax
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
-import paper_row  # noqa: E402
+from dcsl_jax import checkpoint as ckpt
+from dcsl_jax.extraction.skillset import SkillSet
+from dcsl_jax.paper import row as paper_row
 
-from dcsl_jax import checkpoint as ckpt  # noqa: E402
-from dcsl_jax.extraction.skillset import SkillSet  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
+ROW = ("-m", "dcsl_jax", "paper", "row")   # the row as `make paper` runs it
 
 TASK, METHODS = "pointmaze-medium", ("dcsl", "spirl")
-EXTRACT = {"hidden": 16, "rep_hidden": 8, "state_latent": 8, "batch_size": 8,
-           "generator_episodes": 12, "relabel_every": 10, "scan_steps": 10,
-           "checkpoint_every": 10}
+EXTRACT = {"model.hidden": 16, "model.rep_hidden": 8, "model.state_latent": 8, "train.batch_size": 8,
+           "data.generator_episodes": 12, "relabel.relabel_every": 10, "train.scan_steps": 10,
+           "train.checkpoint_every": 10}
 DOWNSTREAM = {"num_envs": 4, "eval_every": 4, "eval_episodes": 4, "episode_length": 30,
               "updates_per_episode": 1, "buffer_capacity": 256, "sac.batch_size": 8,
               "sac.critic_hidden": 16, "collect": "stream", "backend": "mjx"}
@@ -62,7 +62,7 @@ def _python(*args, **kw):
 
 
 def _row(work: Path, out: Path) -> None:
-    assert _python(ROOT / "experiments" / "paper_row.py", *_argv(work, out)).wait() == 0
+    assert _python(*ROW, *_argv(work, out)).wait() == 0
 
 
 def _population(work: Path) -> Path:
@@ -131,7 +131,7 @@ def test_a_cut_then_killed_row_resumes_to_the_same_end(row, tmp_path):
     cut, out = tmp_path / "work", tmp_path / "out"
     shutil.copytree(work / "data", cut / "data")
     shutil.copytree(work / f"{TASK}-sac" / "extract", cut / f"{TASK}-sac" / "extract")
-    argv = [ROOT / "experiments" / "paper_row.py", *_argv(cut, out), "--resume"]
+    argv = [*ROW, *_argv(cut, out), "--resume"]
     assert _python(*argv, "--deadline-s", 0).wait() == paper_row.CUT
     result = json.loads((out / f"{TASK}-dcsl-sac.json").read_text())
     assert result["complete"] is False and result["summary"] is None
@@ -159,7 +159,7 @@ def test_extractions_in_processes_of_their_own_are_the_rows(row, tmp_path):
     work, _ = row
     apart, out = tmp_path / "work", tmp_path / "out"
     shutil.copytree(work / "data", apart / "data")
-    argv = [ROOT / "experiments" / "paper_row.py", *_argv(apart, out), "--resume",
+    argv = [*ROW, *_argv(apart, out), "--resume",
             "--extract-jobs", 2, "--extract-only"]
     assert _python(*argv).wait() == 0
     assert not (apart / f"{TASK}-sac" / "downstream").exists()

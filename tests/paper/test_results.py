@@ -1,20 +1,18 @@
 """The experiment scripts' plumbing: named variants of Config overrides and the results
 tables drawn from run directories (no training here: the runs are written by hand)."""
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
-from dcsl_jax.config import parse_variants
+from dcsl_jax.overrides import parse_variants
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import make_results  # noqa: E402
+from dcsl_jax.paper import results as make_results
 
 
 def test_parse_variants_reads_names_and_typed_values():
-    got = parse_variants("paper:; norm:obs_norm=True,eps=-5.0 ;neg:negatives=episode")
-    assert got == {"paper": {}, "norm": {"obs_norm": True, "eps": -5.0},
+    got = parse_variants("paper:; norm:data.obs_norm=True,relabel.eps=-5.0 ;neg:negatives=episode")
+    assert got == {"paper": {}, "norm": {"data.obs_norm": True, "relabel.eps": -5.0},
                    "neg": {"negatives": "episode"}}
     assert list(got) == ["paper", "norm", "neg"]          # order kept: run order
 

@@ -5,7 +5,7 @@ envs, the same fixed evaluation episodes. Writes `<out>/sac_alpha_check.json`: t
 curves (alpha, KL to the prior, Q, critic loss, success, return) of every variant.
 Results are on our generated data.
 
-    nice -n 10 python experiments/sac_alpha_check.py --out /tmp/check --set eval_episodes=16 \
+    nice -n 10 python experiments/archive/sac_alpha_check.py --out /tmp/check --set eval_episodes=16 \
         --variant default: --variant reward_x30:sac.reward_scale=30.0
 
 (the run of docs/results.md, "Why SPiRL-SAC collapses on pick-place RP": 2.4 + 6 + 6.5 min
@@ -22,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
 
@@ -33,7 +33,7 @@ KEYS = ("episode", "alpha", "prior_divergence", "q", "q_target", "critic_loss",
 
 
 def _variant(text: str):
-    from dcsl_jax.config import parse_override
+    from dcsl_jax.overrides import parse_override
     name, _, rest = text.partition(":")
     return name, dict(parse_override(kv) for kv in rest.split(",") if kv)
 
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
 
     from dcsl_jax.agents.stage import downstream
     from dcsl_jax.agents.config import downstream_config
-    from dcsl_jax.config import parse_override
+    from dcsl_jax.overrides import parse_override
     from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
     from dcsl_jax.extraction.provenance import recorded_dataset, skills_record
@@ -67,8 +67,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
 
-    cfg = get_config(args.task, method=args.method, steps=args.extract_steps,
-                     **dict(args.extract_set))
+    cfg = get_config(args.task, method=args.method, **dict(args.extract_set), train=dict(steps=args.extract_steps))
     t0 = time.perf_counter()
     dataset = load_dataset(None, cfg, data_dir=args.out / "data", progress=False)
     # a finished extraction in <out>/extract is resumed (= loaded), so variants can be added

@@ -1,7 +1,7 @@
 """The paper's Tables 1-3 and Figs. 4 and 7 on our generated data, from the result files of
-experiments/paper_row.py (one `<task>-<method>-<agent>.json` per method of a row).
+dcsl_jax/paper/row.py (one `<task>-<method>-<agent>.json` per method of a row).
 
-    python experiments/paper_tables.py docs/bench_results/paper --out docs/paper_tables.md
+    python -m dcsl_jax paper tables docs/bench_results/paper --out docs/paper_tables.md
     # figures: docs/figures/paper_*.png
 
 Every cell the paper has gets a row: ours (mean ± sample std over seeds, a bootstrap 95 %
@@ -25,25 +25,24 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from baselines_table import ROWS  # noqa: E402  (label -> method, agent: the one row table)
-from make_results import plot_curves, plot_violins  # noqa: E402
-from paper_numbers import PICKPLACE, TABLES, Table  # noqa: E402
-from paper_row import ROW_METHODS  # noqa: E402  (a row's methods per agent)
-import skill_usage  # noqa: E402
-from dcsl_jax.agents.config import learner_label  # noqa: E402
-from dcsl_jax.tasks import get_task  # noqa: E402
-from dcsl_jax.stats import bootstrap_ci, seed_spread  # noqa: E402
+from dcsl_jax.paper.baselines import ROWS  # (label -> method, agent: the one row table)
+from dcsl_jax.paper.results import plot_curves, plot_violins
+from dcsl_jax.paper.numbers import PICKPLACE, TABLES, Table
+from dcsl_jax.paper.row import ROW_METHODS  # (a row's methods per agent)
+from dcsl_jax.paper import skill_usage
+from dcsl_jax.config import flat_fields
+from dcsl_jax.agents.config import learner_label
+from dcsl_jax.tasks import get_task
+from dcsl_jax.stats import bootstrap_ci, seed_spread
 
 METHOD_OF = {label: (method, agent) for label, method, agent in ROWS}
 
 
 def command(task: str, label: str) -> str:
     """The device call (carry .whl) that makes this cell: its task's row on the GPU queue
-    (bench/gpu_queue.sh; `make paper TASK=<task>` on a GPU of one's own)."""
+    (tools/gpu/gpu_queue.sh; `make paper TASK=<task>` on a GPU of one's own)."""
     _, agent = METHOD_OF[label]
-    return f'bash bench/gpu_queue.sh start "{task}:{",".join(ROW_METHODS[agent])}:{agent}"'
+    return f'bash tools/gpu/gpu_queue.sh start "{task}:{",".join(ROW_METHODS[agent])}:{agent}"'
 
 
 SUPERSEDED = "Superseded (no provenance, diverging learner)"
@@ -70,7 +69,7 @@ def provenance_problem(result: dict):
 
 
 def load_results(folder: Path) -> tuple[dict, dict]:
-    """({(task, method, agent): paper_row.py's result}, the same of the superseded cells:
+    """({(task, method, agent): row.py's result}, the same of the superseded cells:
     {key: (file name, result)}) of the result JSONs in folder. A result whose provenance
     has a problem (provenance_problem) and that ran the diverging learner is superseded
     (the cells from before both were recorded): shown apart, in the SUPERSEDED section,
@@ -137,7 +136,7 @@ def cell_row(table: Table, task: str, label: str, results: dict) -> str:
         return (f"| {task} | {label} | {why} | | | | | `{command(task, label)}` (carry .whl) "
                 f"| | {paper} |")
     f, refs, unit = measure(r, table.metric)
-    ex, dcfg = r["extract_config"], r["downstream_config"]
+    ex, dcfg = flat_fields(r["extract_config"]), r["downstream_config"]   # nested or flat
     budget = (f"{ex['steps']:,} extraction steps; {r['summary']['episodes']:,} episodes × "
               f"{dcfg['seeds']} seeds, {dcfg['num_envs']} envs; {learner_label(dcfg)}"
               + ("" if r["complete"] else " (cut at its deadline)"))
@@ -155,7 +154,7 @@ def markdown(results: dict, source: Path, superseded: dict | None = None) -> str
     head = ("| task | method | ours (generated data) | per seed | prior-drawn | random | "
             "beats both | budget | card, date | paper (D4RL data) |")
     parts = ["# The paper's Tables 1–3 on our generated data\n\n"
-             f"Written by `experiments/paper_tables.py` from `{source}/` (do not edit by "
+             f"Written by `dcsl_jax/paper/tables.py` from `{source}/` (do not edit by "
              "hand). Ours: mean ± std over seeds of the last evaluation on the "
              "fixed episodes, on our generated datasets (not D4RL); ± is the sample standard "
              "deviation over seeds (ddof 1), the 95 % CI a percentile bootstrap of the mean "
@@ -342,8 +341,9 @@ def rows() -> list[str]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("results", type=Path, nargs="?", help="folder of paper_row.py result JSONs")
+    p = argparse.ArgumentParser(prog="python -m dcsl_jax paper tables",
+                                description=__doc__.splitlines()[0])
+    p.add_argument("results", type=Path, nargs="?", help="folder of `paper row` result JSONs")
     p.add_argument("--out", type=Path, help="the tables' markdown file")
     p.add_argument("--figures", type=Path, default=None,
                    help="folder of the figures (default: figures/ beside --out)")
@@ -356,7 +356,7 @@ def main(argv=None) -> int:
     if args.results is None or args.out is None:
         p.error("give the results folder and --out")
     if not args.results.is_dir():
-        print(f"{args.results}: not a folder of paper_row.py results", file=sys.stderr)
+        print(f"error: {args.results}: not a folder of `paper row` results", file=sys.stderr)
         return 2
     try:
         results, superseded = load_results(args.results)

@@ -1,12 +1,12 @@
 """One paper row end to end, timed by phase: the generated dataset, each method's extraction,
 the downstream cells of all methods as ONE population (agents/population.py: methods x
 seeds in one vmapped program sharing one env batch program), and per method a result
-file as experiments/paper_tables.py reads it, with its skills.
+file as dcsl_jax/paper/tables.py reads it, with its skills.
 
-    python experiments/paper_row.py --task pickplace-rp --gpu --out $OUT            # the row
-    python experiments/paper_row.py --task pickplace-rp --gpu --out $OUT --resume   # cut one
-    python experiments/paper_row.py --task pointmaze-medium --methods dcsl,spirl --seeds 2 \
-        --episodes 8 --extract-steps 40 --extract-set hidden=16 --set num_envs=4 \
+    python -m dcsl_jax paper row --task pickplace-rp --gpu --out $OUT            # the row
+    python -m dcsl_jax paper row --task pickplace-rp --gpu --out $OUT --resume   # cut one
+    python -m dcsl_jax paper row --task pointmaze-medium --methods dcsl,spirl --seeds 2 \
+        --episodes 8 --extract-steps 40 --extract-set model.hidden=16 --set num_envs=4 \
         --set eval_every=4 --out /tmp/row                                         # CPU smoke
 
 Methods whose downstream settings are the same (every SAC row) share the population; a
@@ -29,7 +29,7 @@ pick-place), `<name>-curves.png`, `<task>-<method>-lengths.png`, `<name>-duratio
 and `<task>-<method>-skills.tgz` (the skills alone: `SkillSet.load` of its folder runs
 downstream anywhere). Every result file holds a "provenance" block (dcsl_jax/provenance.py:
 the commit and whether the tree was dirty, the card and library versions, both configs,
-the dataset's and the skills' fingerprints), without which paper_tables.py refuses it.
+the dataset's and the skills' fingerprints), without which tables.py refuses it.
 Results are on our generated data.
 """
 from __future__ import annotations
@@ -41,16 +41,16 @@ import json
 import os
 import shutil
 import sys
-import tarfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
+from dcsl_jax.xla_flags import cpu_workaround
 
 cpu_workaround()
+
+from dcsl_jax.paper.row_extract import (copy_archive, export_skills, extract_apart,  # noqa: E402
+                                        extract_group, extract_groups, finished_dir,
+                                        load_extraction, seed_extractions)
 
 # a row's methods per agent: Tables 1-3's SAC rows with the relabel ablation and BC's
 # evaluation; the CEM rows
@@ -94,9 +94,10 @@ def read_csv(path: Path) -> list[dict]:
         return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(f)]
 
 
-def parser(doc: str = __doc__) -> argparse.ArgumentParser:
-    from dcsl_jax.config import parse_override
-    p = argparse.ArgumentParser(description=doc.splitlines()[0])
+def parser(doc: str = __doc__, command: str = "row") -> argparse.ArgumentParser:
+    from dcsl_jax.overrides import parse_override
+    p = argparse.ArgumentParser(prog=f"python -m dcsl_jax paper {command}",
+                                description=doc.splitlines()[0])
     p.add_argument("--task", default="antmaze-medium")
     p.add_argument("--methods", default=None,
                    help="comma-separated methods of extraction/methods.py (default: the "
@@ -140,118 +141,6 @@ def parser(doc: str = __doc__) -> argparse.ArgumentParser:
     return p
 
 
-def finished_dir(work: Path, method: str):
-    """The folder of `method`'s finished extraction (summary.json written): its own run
-    work/extract/<method>, or its member folder in a shared program's run
-    work/extract/<group>/<method>; None when it has not finished."""
-    root = work / "extract"
-    for folder in [root / method, *sorted(root.glob(f"*/{method}"))]:
-        if (folder / "summary.json").exists():
-            return folder
-    return None
-
-
-def extract_groups(cfgs: dict, methods: list, share: bool = True) -> list:
-    """`methods` in groups that extract as one program: with `share`, those whose configs
-    differ only in the length rule and the seed (variants.program_differences), in
-    method order; else each alone."""
-    from dcsl_jax.extraction.dcsl.variants import program_differences
-    groups = []
-    for m in methods:
-        for group in groups if share else ():
-            if not program_differences([cfgs[group[0]], cfgs[m]]):
-                group.append(m)
-                break
-        else:
-            groups.append([m])
-    return groups
-
-
-def extract_group(cfgs: dict, group: list, work: Path, dataset, resume: bool) -> float:
-    """Run (or, with resume, continue) the extraction of `group`: one method's run in
-    work/extract/<m>, or several as one variants run in work/extract/<m1>+<m2>+...;
-    returns its seconds."""
-    from dcsl_jax.extraction.stage import extract
-    t0 = time.perf_counter()
-    run = work / "extract" / "+".join(group)
-    again = resume and (run / "config.json").exists()
-    if len(group) == 1:
-        extract(cfgs[group[0]], run, dataset=dataset, resume=again, progress=False)
-    else:
-        extract(None, run, variants={m: cfgs[m] for m in group}, dataset=dataset,
-                resume=again, progress=False)
-    return time.perf_counter() - t0
-
-
-def load_extraction(work: Path, method: str):
-    """(SkillSet, the extraction's summary) of `method`'s finished extraction."""
-    from dcsl_jax.extraction.skillset import SkillSet
-    folder = finished_dir(work, method)
-    return SkillSet.load(folder), json.loads((folder / "summary.json").read_text())
-
-
-def seed_extractions(archives: Path, task: str, cfgs: dict, work: Path) -> dict:
-    """Unpack `<archives>/<task>-<method>-skills.tgz` as method's finished extraction
-    (work/extract/<method>: config.json, the skills' checkpoint, summary.json), for each
-    method whose extraction has not finished; returns {method: archive} of those used.
-    An archive made with another config than the row's is refused before anything is
-    unpacked, since its skills would stand for a run this row does not describe."""
-    found = {m: archives / f"{task}-{m}-skills.tgz" for m in cfgs}
-    found = {m: a for m, a in found.items() if a.exists() and finished_dir(work, m) is None}
-    for m, archive in found.items():
-        with tarfile.open(archive) as tar:
-            member = tar.getmember(f"{task}-{m}-skills/config.json")
-            theirs = json.loads(tar.extractfile(member).read())
-        mine = json.loads(cfgs[m].to_json())
-        differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-        if differ:
-            raise SystemExit(f"error: {archive} was extracted with another config: "
-                             + ", ".join(f"{k}={theirs.get(k)!r} (row: {mine.get(k)!r})"
-                                         for k in differ))
-    for m, archive in found.items():
-        dest = work / "extract" / m
-        shutil.rmtree(dest, ignore_errors=True)           # a cut run of the same config
-        part = dest.with_name(dest.name + ".part")
-        shutil.rmtree(part, ignore_errors=True)
-        with tarfile.open(archive) as tar:
-            tar.extractall(part, filter="data")
-        (part / f"{task}-{m}-skills").rename(dest)
-        shutil.rmtree(part)
-    return found
-
-
-def extract_apart(args, groups: list, jobs: int) -> dict:
-    """The extractions of `groups` (extract_groups), `jobs` at once, each by this script in
-    a process of its own (--methods <its methods> --extract-only --resume, so none clears
-    the others' folders); returns {method: its process's seconds}. One extraction's
-    small programs leave a GPU idle between kernels, and processes sharing a GPU fill
-    those gaps (three cells at once ran at 1.5x the cells per hour, docs/benchmarks.md).
-    The results are those of the serial path (the same run folders and programs); the
-    row then loads them."""
-    import subprocess
-    from concurrent.futures import ThreadPoolExecutor
-    base = [sys.executable, str(Path(__file__).resolve()), "--task", args.task,
-            "--agent", args.agent, "--out", str(args.out), "--work", str(args.work),
-            "--extract-steps", str(args.extract_steps), "--extract-only", "--resume",
-            "--extract-jobs", "1",
-            *(["--separate-extractions"] if args.separate_extractions else []),
-            *[a for k, v in args.extract_set for a in ("--extract-set", f"{k}={v!r}")],
-            *(["--generator-backend", args.generator_backend] if args.generator_backend
-              else [])]
-
-    def one(group):
-        t0 = time.perf_counter()
-        rc = subprocess.run([*base, "--methods", ",".join(group)]).returncode
-        return group, rc, time.perf_counter() - t0
-
-    with ThreadPoolExecutor(jobs) as pool:
-        done = list(pool.map(one, groups))
-    failed = [f"{'+'.join(g)} (exit {rc})" for g, rc, _ in done if rc]
-    if failed:
-        raise SystemExit(f"error: extraction failed: {', '.join(failed)}")
-    return {m: seconds for group, _, seconds in done for m in group}
-
-
 def populations(task: str, methods: list, settings: dict) -> list:
     """[(DownstreamConfig, [methods])]: the methods grouped by their downstream settings
     (the row's --set, then the method's own fields, as baselines_table applies them) and,
@@ -266,7 +155,7 @@ def populations(task: str, methods: list, settings: dict) -> list:
     for m in methods:
         dcfg = downstream_config(task, {**settings, **get_method(m).downstream})
         host = task_backend(task, dcfg.backend) == "mujoco"
-        key = (dcfg, get_config(task, method=m).state_encoder
+        key = (dcfg, get_config(task, method=m).model.state_encoder
                if dcfg.agent in LATENT_AGENTS else None)
         for known, group in out:
             if known == key and not host:
@@ -275,31 +164,6 @@ def populations(task: str, methods: list, settings: dict) -> list:
         else:
             out.append((key, [m]))
     return [(dcfg, group) for (dcfg, _), group in out]
-
-
-def export_skills(skills, summary, out: Path, name: str, work: Path) -> None:
-    """`<out>/<name>-skills.tgz`: the skills alone (SkillSet.save), a few MB. Written
-    under a temporary name and renamed, so a reader (the GPU queue collects them while
-    the row runs) sees the whole archive or none."""
-    folder = work / "skills" / name
-    shutil.rmtree(folder, ignore_errors=True)
-    skills.save(folder, step=skills.cfg.steps, summary=summary)
-    final = out / f"{name}-skills.tgz"
-    part = final.with_name(final.name + ".part")
-    with tarfile.open(part, "w:gz") as tar:
-        tar.add(folder, arcname=f"{name}-skills")
-    part.replace(final)
-
-
-def copy_archive(archive: Path, out: Path) -> None:
-    """`archive` into `out` under its name (nothing to do when it lies there), written
-    under a temporary name and renamed like export_skills' archives."""
-    final = out / archive.name
-    if final.exists() and final.samefile(archive):
-        return
-    part = final.with_name(final.name + ".part")
-    shutil.copyfile(archive, part)
-    part.replace(final)
 
 
 def write_result(out: Path, name: str, result: dict) -> None:
@@ -316,7 +180,7 @@ def main(argv=None) -> int:
     from dcsl_jax.presets import get_config
     from dcsl_jax.data import load_dataset
 
-    import skill_usage
+    from dcsl_jax.paper import skill_usage
 
     code_version()       # the code as the row starts (read once per process)
     args = parser().parse_args(argv)
@@ -331,9 +195,9 @@ def main(argv=None) -> int:
     gpu = jax.devices()[0].platform == "gpu"
     backend = args.generator_backend or ("mjx" if gpu and args.task.startswith("antmaze")
                                          else None)
-    overrides = {"steps": args.extract_steps, **dict(args.extract_set)}
+    overrides = {"train.steps": args.extract_steps, **dict(args.extract_set)}
     if backend:
-        overrides["generator_backend"] = backend
+        overrides["data.generator_backend"] = backend
     cfgs = {m: get_config(args.task, method=m, **overrides) for m in methods}
     settings = {"seeds": args.seeds, "agent": args.agent, "episodes": args.episodes,
                 **(gpu_settings(args.task, args.agent) if args.gpu else {}), **dict(args.set)}

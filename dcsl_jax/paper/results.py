@@ -1,7 +1,7 @@
 """Redraw docs/results.md's tables and figures from the run directories of
-experiments/downstream_sweep.py (their summary.json and metrics.csv).
+dcsl_jax/paper/sweep.py (their summary.json and metrics.csv).
 
-    python experiments/make_results.py runs/results [--docs docs]
+    python -m dcsl_jax paper results runs/results [--docs docs]
 
 Writes <docs>/results_tables.md (included by docs/results.md), one success-curve figure
 per task under <docs>/figures/ (mean ± sample std over seeds, the references dashed) and
@@ -29,7 +29,7 @@ def load_runs(root: Path) -> list[dict]:
         with (summary_file.parent / "metrics.csv").open() as f:
             summary["rows"] = list(csv.DictReader(f))
         summary["dir"] = str(summary_file.parent)
-        # downstream_sweep.py --variants names a run <task>-<agent>-<variant>
+        # sweep.py --variants names a run <task>-<agent>-<variant>
         prefix = f"{summary['task']}-{summary['agent']}"
         summary["variant"] = summary_file.parent.name[len(prefix) + 1:] \
             if summary_file.parent.name.startswith(prefix + "-") else ""
@@ -42,7 +42,7 @@ def load_runs(root: Path) -> list[dict]:
 
 def paper_ours_sac(task: str) -> tuple[str, str]:
     """The paper's Ours-SAC success and timesteps for a task (paper_numbers.TABLES)."""
-    from paper_numbers import TABLES
+    from dcsl_jax.paper.numbers import TABLES
     return tuple(t.paper.get(task, {}).get("DCSL-SAC", "—") for t in TABLES[:2])
 
 
@@ -184,7 +184,7 @@ def figure(run: dict, path: Path) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser()
+    p = argparse.ArgumentParser(prog="python -m dcsl_jax paper results")
     p.add_argument("runs", type=Path)
     p.add_argument("--docs", type=Path, default=Path("docs"))
     args = p.parse_args(argv)

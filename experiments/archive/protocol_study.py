@@ -2,8 +2,8 @@
 downstream agent per named variant of downstream settings, all on the same fixed
 evaluation episodes, in one table beside the prior-drawn and random references.
 
-    python experiments/protocol_study.py --task pointmaze-medium --seeds 5 --episodes 1024 \
-        --extract-steps 2000 --extract-set hidden=64 --extract-set relabel_every=1000 \
+    python experiments/archive/protocol_study.py --task pointmaze-medium --seeds 5 --episodes 1024 \
+        --extract-steps 2000 --extract-set model.hidden=64 --extract-set relabel.relabel_every=1000 \
         --variants "kl_mean:;kl_sum:sac.kl_reduction='sum';kl_sum5:sac.kl_reduction='sum',sac.target_kl=5.0" \
         --out runs/protocol                                            # CPU-sized
 
@@ -28,7 +28,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
 
@@ -53,7 +53,7 @@ def main(argv=None) -> int:
 
     from dcsl_jax.agents.stage import downstream
     from dcsl_jax.agents.config import DownstreamConfig, downstream_config
-    from dcsl_jax.config import parse_override, parse_variants
+    from dcsl_jax.overrides import parse_override, parse_variants
     from dcsl_jax.extraction.provenance import recorded_dataset, skills_record
     from dcsl_jax.presets import get_config
     from dcsl_jax.provenance import code_version, provenance, skills_fingerprint
@@ -95,7 +95,7 @@ def main(argv=None) -> int:
                          f"{'reported' if before == defaults.eval_seed else 'select'} or "
                          "another --out")
     root.mkdir(parents=True, exist_ok=True)
-    cfg = get_config(args.task, steps=args.extract_steps, **dict(args.extract_set))
+    cfg = get_config(args.task, **dict(args.extract_set), train=dict(steps=args.extract_steps))
     ext = root / "extract"
     if (ext / "summary.json").exists():
         skills = SkillSet.load(ext)

@@ -1,18 +1,15 @@
-"""The curves figure (experiments/make_results.py plot_curves, which baselines_table.py and
-paper_tables.py draw with): every evaluation is drawn, a success of 0 included, and its
+"""The curves figure (dcsl_jax/paper/results.py plot_curves, which baselines.py and
+tables.py draw with): every evaluation is drawn, a success of 0 included, and its
 shaded spread is the sample std over seeds."""
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import make_results  # noqa: E402
+from dcsl_jax.paper import results as make_results
 
 
 def _json_row(episode, success):
-    """A curve row of a paper_row.py result JSON (what paper_tables.py draws): numbers."""
+    """A curve row of a row.py result JSON (what tables.py draws): numbers."""
     return {"episode": episode, "eval_success": success, "eval_success_std": 0.0}
 
 

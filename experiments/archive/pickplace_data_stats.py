@@ -1,7 +1,7 @@
 """What a generated pick-place dataset holds: success, grasps, object moves and state
 coverage, over all episodes and by quarter of the generator's quality ramp.
 
-    python experiments/pickplace_data_stats.py .data/pickplace-rp-s0.hdf5 > stats.json
+    python experiments/archive/pickplace_data_stats.py .data/pickplace-rp-s0.hdf5 > stats.json
 
 A grasp is the object lifted 2 cm above its start while within 5 cm of the hand; coverage
 counts the 2 cm voxels the hand and the object visit. Our generated data, not the

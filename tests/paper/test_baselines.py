@@ -1,15 +1,13 @@
-"""experiments/baselines_table.py and random_skills_figure.py in their --quick modes:
+"""dcsl_jax/paper/baselines.py and random_skills.py in their --quick modes:
 every row of the table, its references and extraction speed; one figure of 3 panels."""
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
-import baselines_table  # noqa: E402
-import random_skills_figure  # noqa: E402
-import skill_usage  # noqa: E402
+from dcsl_jax.paper import baselines as baselines_table
+from dcsl_jax.paper import random_skills as random_skills_figure
+from dcsl_jax.paper import skill_usage
 
 
 @pytest.fixture(scope="module")
@@ -88,4 +86,4 @@ def test_a_method_of_the_method_table_joins_the_table_as_its_own_row(quick):
         ["dcsl-eps-5"]
     extract_cfg = json.loads((out / "pointmaze-medium-dcsl-eps-5-extract" / "config.json")
                              .read_text())
-    assert extract_cfg["eps"] == 5.0 and rows[-1]["agent"] == "sac"
+    assert extract_cfg["relabel"]["eps"] == 5.0 and rows[-1]["agent"] == "sac"

@@ -10,8 +10,8 @@ For each variant, one short extraction (`extract.make_extract`, one seed), then:
   hit_rate          fraction of those windows with that error under the threshold
   bc_nll, action_mse, H_mean
 
-    python experiments/readings_probe.py --env pointmaze-medium --steps 1000 \
-        --set hidden=128 --set batch_size=128
+    python experiments/archive/readings_probe.py --env pointmaze-medium --steps 1000 \
+        --set model.hidden=128 --set train.batch_size=128
 
 Prints one row per variant (a markdown table). Numbers of short runs on our generated
 data: a direction, not a result.
@@ -35,11 +35,11 @@ from dcsl_jax.extraction.skillset import SkillSet
 
 VARIANTS = {
     "online/sum (default)": {},
-    "stop_grad/sum": {"target_encoder": "stop_grad"},
-    "ema/sum": {"target_encoder": "ema"},
-    "ema/mean": {"target_encoder": "ema", "target_reduction": "mean"},
-    "obs_norm": {"obs_norm": True},
-    "bc mse": {"bc_loss": "mse"},
+    "stop_grad/sum": {"model.target_encoder": "stop_grad"},
+    "ema/sum": {"model.target_encoder": "ema"},
+    "ema/mean": {"model.target_encoder": "ema", "loss.target_reduction": "mean"},
+    "obs_norm": {"data.obs_norm": True},
+    "bc mse": {"loss.bc_loss": "mse"},
 }
 
 
@@ -47,13 +47,13 @@ def hit_error(cfg, state, dataset, rng):
     """Raw-unit error of the predicted target state on the termination dims."""
     starts, count = start_table(valid_starts(dataset, state.lengths))
     batch = sample_batch(rng, dataset, state.lengths, starts, count,
-                         dataclasses.replace(cfg, batch_size=1024))
+                         cfg.replace(train=dict(batch_size=1024)))
     skills = SkillSet.from_state(cfg, state)
     key_states = normalize(batch.key_states, skills.obs_norm)
     z = jnp.tanh(apply(cfg, state.params, "skill_encoder", key_states)[0])
     s_hat = skills.target(batch.key_states[:, 0], z)
     err = skills.distance(s_hat, batch.target_state)
-    return float(jnp.mean(err)), float(jnp.mean(err < cfg.termination_threshold))
+    return float(jnp.mean(err)), float(jnp.mean(err < cfg.data.termination_threshold))
 
 
 def main():
@@ -72,8 +72,8 @@ def main():
         except (ValueError, SyntaxError):
             overrides[key] = raw
     every = max(args.steps // 2, 1)
-    base = dict(steps=args.steps, relabel_every=every, checkpoint_every=every,
-                scan_steps=min(100, every), **overrides)
+    base = {"train.steps": args.steps, "relabel.relabel_every": every,
+            "train.checkpoint_every": every, "train.scan_steps": min(100, every), **overrides}
     dataset = load_dataset(None, get_config(args.env, **base), progress=False)
     print("| variant | latent_norm first → last | target_prediction | reconstruction | "
           "hit_err | hit_rate | bc_nll | action_mse | H_mean |")

@@ -1,18 +1,18 @@
 """Run the seed sweeps behind docs/results.md: for each task, an extraction on our
 generated dataset, then n seeds of skill-prior SAC in one vmapped program.
 
-    python experiments/downstream_sweep.py --tasks antmaze-medium,antmaze-large \
+    python -m dcsl_jax paper sweep --tasks antmaze-medium,antmaze-large \
         --seeds 5 --out runs/results                     # the paper's budgets (GPU)
-    python experiments/downstream_sweep.py --tasks pointmaze-medium --seeds 2 \
+    python -m dcsl_jax paper sweep --tasks pointmaze-medium --seeds 2 \
         --episodes 1024 --extract-steps 2000 --set updates_per_episode=4   # CPU-sized
 
-    python experiments/downstream_sweep.py --tasks antmaze-medium,pickplace-rp --seeds 3 \
-        --variants "paper:;norm:obs_norm=True;ema:target_encoder=ema"   # extraction switches
+    python -m dcsl_jax paper sweep --tasks antmaze-medium,pickplace-rp --seeds 3 \
+        --variants "paper:;norm:data.obs_norm=True;ema:model.target_encoder=ema"   # extraction switches
 
 Each task writes <out>/<task>-<agent>/ (its extraction in ./extract); with --variants,
 one <out>/<task>-<agent>-<variant>/ per named set of extraction overrides (values parsed as
 by --set; `name:` alone is the preset). A finished run is skipped, an unfinished one
-resumed, so the script can be rerun after a cut. Then `python experiments/make_results.py
+resumed, so the script can be rerun after a cut. Then `python -m dcsl_jax paper results
 <out>` redraws the tables and figures (a variant table with the relabeled lengths).
 """
 from __future__ import annotations
@@ -22,9 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
+from dcsl_jax.xla_flags import cpu_workaround
 
 cpu_workaround()
 
@@ -32,10 +30,11 @@ cpu_workaround()
 def main(argv=None) -> int:
     from dcsl_jax.agents.stage import downstream, format_summary
     from dcsl_jax.agents.config import downstream_config
-    from dcsl_jax.config import parse_override, parse_variants
+    from dcsl_jax.overrides import parse_override, parse_variants
     from dcsl_jax.presets import get_config
 
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m dcsl_jax paper sweep",
+                                description=__doc__.splitlines()[0])
     p.add_argument("--tasks", default="antmaze-medium,antmaze-large,pickplace-me,"
                                       "pickplace-mr,pickplace-rp")
     p.add_argument("--agent", default="sac")
@@ -59,9 +58,9 @@ def main(argv=None) -> int:
         if args.episodes:
             overrides["episodes"] = args.episodes
         dcfg = downstream_config(task, overrides)
-        extract = {"generator_backend": args.generator_backend} if args.generator_backend else {}
+        extract = {"data.generator_backend": args.generator_backend} if args.generator_backend else {}
         if args.extract_steps:
-            extract["steps"] = args.extract_steps
+            extract["train.steps"] = args.extract_steps
         extract.update(dict(args.extract_set), **variant_overrides)
         run = args.out / "-".join(filter(None, (task, args.agent, variant)))
         if (run / "summary.json").exists():

@@ -15,9 +15,9 @@ of pi's greedy skill from the prior's, and pi's use of the goal dims -- the chan
 its greedy skill when only the goal is swapped for another state's, and the norm of
 its first-layer goal weights (zero at initialisation) against the state weights'.
 
-    python experiments/pickplace_probe.py execution --skills RUN --out probe.json \
+    python experiments/archive/pickplace_probe.py execution --skills RUN --out probe.json \
         [--set max_skill_steps=10] [--run DOWNSTREAM_RUN --seed 0]
-    python experiments/pickplace_probe.py policy --skills RUN --run DOWNSTREAM_RUN \
+    python experiments/archive/pickplace_probe.py policy --skills RUN --run DOWNSTREAM_RUN \
         --out policy.json
 """
 from __future__ import annotations
@@ -28,7 +28,7 @@ import sys
 import types
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
 
@@ -131,8 +131,8 @@ def policy_probe(dcfg, skills, run: Path, states, steps) -> dict:
     skills = executed_skills(dcfg, skills)
     agent = make_sac_agent(dcfg, skills)
     c = skills.cfg
-    scfg = dataclasses.replace(dcfg.sac, policy_hidden=c.hidden, policy_layers=c.mlp_layers,
-                               log_std_min=c.log_std_min, log_std_max=c.log_std_max)
+    scfg = dataclasses.replace(dcfg.sac, policy_hidden=c.model.hidden, policy_layers=c.model.mlp_layers,
+                               log_std_min=c.model.log_std_min, log_std_max=c.model.log_std_max)
     x = network_input(skills, jnp.asarray(states))
     d = skills.obs_dim
     swapped = x.at[:, d:].set(jnp.roll(x[:, d:], 1, axis=0))   # another state's goal
@@ -159,7 +159,7 @@ def policy_probe(dcfg, skills, run: Path, states, steps) -> dict:
 
 def main(argv=None) -> int:
     import numpy as np
-    from dcsl_jax.config import parse_override
+    from dcsl_jax.overrides import parse_override
     from dcsl_jax.agents.sac_agent import make_sac_agent
     from dcsl_jax.agents.train import prior_policy, executed_skills
     from dcsl_jax.extraction.skillset import SkillSet
@@ -189,7 +189,7 @@ def main(argv=None) -> int:
             who = f"seed {args.seed}'s greedy policy"
         rows, _, stats = record_skills(dcfg, skills, policy, args.episodes, args.key)
         rule = executed_skills(dcfg, skills).rule
-        cap = dcfg.max_skill_steps or int(rule.cap)
+        cap = dcfg.max_skill_steps or int(rule.max_skill_steps)
         result.update(policy=who, episode_stats=stats,
                       skills_executed=summarize_skills(rows, float(rule.threshold), cap))
     else:

@@ -1,9 +1,9 @@
-"""The table of downstream variants on one extraction (experiments/protocol_study.py
+"""The table of downstream variants on one extraction (experiments/archive/protocol_study.py
 studies, possibly several roots run side by side), with each variant's last-chunk
 temperature, KL to the prior and Q per seed, how its skills ended, and -- where
 `pickplace_probe.py policy` wrote one -- how far pi moved and whether it reads the goal.
 
-    python experiments/pickplace_variants.py runs/study_a/pickplace-rp runs/study_b/pickplace-rp \
+    python experiments/archive/pickplace_variants.py runs/study_a/pickplace-rp runs/study_b/pickplace-rp \
         --probes runs/probe --out docs/bench_results/<name>.json
 
 `--probes DIR` reads DIR/policy_<variant>.json. Writes the JSON and prints the markdown

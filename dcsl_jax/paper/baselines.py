@@ -1,13 +1,13 @@
 """The paper's comparison (Tables 1 and 2) on our data: every method on the same budget.
 
-    python experiments/baselines_table.py --out runs/baselines        # 2 mazes x 5 seeds (CPU: hours)
-    python experiments/baselines_table.py --out /tmp/bq --quick        # every row, tiny (minutes)
+    python -m dcsl_jax paper baselines --out runs/baselines        # 2 mazes x 5 seeds (CPU: hours)
+    python -m dcsl_jax paper baselines --out /tmp/bq --quick        # every row, tiny (minutes)
 
 Rows: DCSL-SAC, DCSL-CEM, SPiRL-SAC, SkiMo-SAC, SkiMo-CEM, BC, DCSL w/o relabel, each
 with its references on the same fixed evaluation episodes (skills drawn from the prior,
 uniform random skills). One extraction per (task, method), shared by its agents, into
 <out>/<task>-<method>-extract; then <out>/<task>-<method>-<agent>/ with `--seeds` downstream
-seeds in one vmapped program (the convention of experiments/downstream_sweep.py). A
+seeds in one vmapped program (the convention of dcsl_jax/paper/sweep.py). A
 finished run is skipped, an unfinished one resumed. Writes <out>/baselines_table.json and
 <out>/baselines_table.md (success, timesteps to complete, references, extraction speed)
 and the figures of `figures` (learning curves per task, relabeled lengths).
@@ -19,9 +19,7 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from dcsl_jax.xla_flags import cpu_workaround  # noqa: E402
+from dcsl_jax.xla_flags import cpu_workaround
 
 cpu_workaround()
 
@@ -38,15 +36,14 @@ ROWS = (("DCSL-SAC", "dcsl", "sac"), ("DCSL-CEM", "dcsl", "cem"),
 # 4 learned on too few seeds to rank anything), with a 128-wide critic (at the default 256
 # the protocol study's 22-update row took 66 min of the shared 2 cores, these take 8-10:
 # the table would not fit the machine's two hours).
-EXTRACT = dict(steps=3000, relabel_every=1000, hidden=64, rep_hidden=32, state_latent=32)
+EXTRACT = {"train.steps": 3000, "relabel.relabel_every": 1000, "model.hidden": 64, "model.rep_hidden": 32, "model.state_latent": 32}
 BATCH = {"skimo": 13, "bc": 64}         # others: 128
 DOWNSTREAM = {"episodes": 1024, "updates_per_episode": 22, "sac.critic_hidden": 128}
 CEM = {"cem.num_samples": 64, "cem.num_policy": 8, "cem.num_elites": 8, "cem.iterations": 3,
        "cem.horizon": 3, "model.horizon": 3}   # SkiMo's planner at CPU size (README)
 
 # --quick: every row in a few minutes (plain-MuJoCo envs, tiny nets and budgets)
-QUICK_EXTRACT = dict(steps=20, relabel_every=10, scan_steps=10, checkpoint_every=10,
-                     hidden=16, rep_hidden=8, state_latent=8, generator_episodes=12)
+QUICK_EXTRACT = {"train.steps": 20, "relabel.relabel_every": 10, "train.scan_steps": 10, "train.checkpoint_every": 10, "model.hidden": 16, "model.rep_hidden": 8, "model.state_latent": 8, "data.generator_episodes": 12}
 QUICK_BATCH = {"skimo": 2, "bc": 8}     # others: 16
 QUICK_DOWNSTREAM = {"episodes": 4, "num_envs": 2, "eval_every": 2, "eval_episodes": 2,
                     "episode_length": 40, "updates_per_episode": 1, "buffer_capacity": 256,
@@ -60,7 +57,7 @@ def extraction_config(task: str, method: str, quick: bool):
     from dcsl_jax.presets import get_config
     base, batch = (QUICK_EXTRACT, QUICK_BATCH.get(method, 16)) if quick else \
         (EXTRACT, BATCH.get(method, 128))
-    return get_config(task, method=method, batch_size=batch, **base)
+    return get_config(task, method=method, **base, train=dict(batch_size=batch))
 
 
 def downstream_settings(method: str, agent: str, seeds: int, quick: bool, backend,
@@ -138,7 +135,7 @@ def figures(results: list[dict], out: Path) -> list[Path]:
 
     import numpy as np
 
-    from make_results import plot_curves, plot_violins
+    from dcsl_jax.paper.results import plot_curves, plot_violins
     paths, tasks = [], list(dict.fromkeys(r["task"] for r in results))
     for task in tasks:
         rows = [r for r in results if r["task"] == task]
@@ -192,7 +189,8 @@ def markdown(results: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m dcsl_jax paper baselines",
+                                description=__doc__.splitlines()[0])
     p.add_argument("--tasks", default="pointmaze-medium,pointmaze-large")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--out", type=Path, default=Path("runs/baselines"))

@@ -1,16 +1,15 @@
-"""The paper's comparisons in docs/paper_tables.md (experiments/paper_tables.py
+"""The paper's comparisons in docs/paper_tables.md (dcsl_jax/paper/tables.py
 comparison): per-seed differences of two methods' cells with a bootstrap CI of their mean,
 and a claim only where that CI excludes 0."""
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
-import paper_tables  # noqa: E402
-from paper_numbers import TABLES  # noqa: E402
+from dcsl_jax.paper import tables as paper_tables
+from dcsl_jax.paper.numbers import TABLES
+
+ROOT = Path(__file__).resolve().parents[2]
 
 PAPER = ROOT / "docs" / "bench_results" / "paper"
 TIMESTEPS = next(t for t in TABLES if t.metric == "timesteps" and "pickplace-rp" in t.tasks)

@@ -7,7 +7,6 @@ import os
 import re
 import shlex
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -17,12 +16,12 @@ from dcsl_jax.data.d4rl import write_d4rl
 from dcsl_jax.extraction.methods import METHODS
 from tests.helpers import random_arrays
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "experiments"))
-import baselines_table  # noqa: E402
+from dcsl_jax.paper import baselines as baselines_table
 
-# the budget of baselines_table.py --quick: seconds per command
-SHRINK_EXTRACT = {k: v for k, v in baselines_table.QUICK_EXTRACT.items() if k != "steps"}
+ROOT = Path(__file__).resolve().parents[2]
+
+# the budget of `paper baselines --quick`: seconds per command
+SHRINK_EXTRACT = {k: v for k, v in baselines_table.QUICK_EXTRACT.items() if k != "train.steps"}
 
 
 def readme_commands() -> list[str]:
