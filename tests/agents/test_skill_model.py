@@ -6,13 +6,16 @@ import numpy as np
 import pytest
 
 from dcsl_jax.agents import cem
-from dcsl_jax.agents.skill_model import (SkillModelConfig, distill, distill_loss, ema_update,
-                                         init_skill_model, model_loss, planning_fns, update)
+from dcsl_jax.agents.skill_model.losses import distill_loss, model_loss
+from dcsl_jax.agents.skill_model.networks import SkillModelConfig, planning_fns
+from dcsl_jax.agents.skill_model.train import distill, init_skill_model, update
 from dcsl_jax.config import Config
 from dcsl_jax.extraction.dcsl.model import apply, init_params
+from dcsl_jax.nets import ema_update
 
-ECFG = Config(obs_dim=4, action_dim=2, skill_dim=2, hidden=16, mlp_layers=3, state_latent=8,
-              rep_hidden=8, state_encoder="mlp", skill_encoder="mlp")
+ECFG = Config().replace(data=dict(obs_dim=4, action_dim=2),
+                        model=dict(skill_dim=2, hidden=16, mlp_layers=3, state_latent=8,
+                                   rep_hidden=8, state_encoder="mlp", skill_encoder="mlp"))
 B, K, D, Z = 8, 3, 4, 2
 MCFG = SkillModelConfig(horizon=K, heads_hidden=16, heads_layers=3, distill_steps=50)
 EXT = init_params(jax.random.PRNGKey(42), ECFG)
@@ -51,7 +54,7 @@ def _set_const(params, path, bias):
 
 
 def _constant_model(model, e, t, r0, q):
-    last = f"dense_{ECFG.mlp_layers - 1}"
+    last = f"dense_{ECFG.model.mlp_layers - 1}"
     model = _set_const(model, ("latent", "params", "state_encoder_mlp", last), e)
     model = _set_const(model, ("latent", "params", "target_predictor_mlp", last), t)
     model = _set_const(model, ("reward", "params", "head_0", "out"), r0)
@@ -60,7 +63,7 @@ def _constant_model(model, e, t, r0, q):
     return model
 
 
-@pytest.mark.parametrize("discount", ["skill", "duration"])
+@pytest.mark.parametrize("discount", ["per_skill", "duration"])
 def test_model_loss_at_hand_set_constants(discount):
     mcfg = SkillModelConfig(**{**MCFG.__dict__, "discount": discount})
     state = init_skill_model(jax.random.PRNGKey(0), mcfg, ECFG, EXT, D, Z)
@@ -74,7 +77,7 @@ def test_model_loss_at_hand_set_constants(discount):
 
     r, term = np.asarray(batch["reward"], np.float64), np.asarray(batch["terminal"])
     m, dur = np.asarray(batch["mask"]), np.asarray(batch["duration"])
-    disc = 0.99 if discount == "skill" else 0.99 ** dur
+    disc = 0.99 if discount == "per_skill" else 0.99 ** dur
     y = r + (1 - term) * disc * min(qbar)
     rho = 0.5 ** np.arange(K)
     cons = np.mean((t - ebar) ** 2)
@@ -87,9 +90,12 @@ def test_model_loss_at_hand_set_constants(discount):
 
 
 def test_ema_moves_by_exactly_one_minus_tau():
+    """nets.ema_update (the skill model's and the extraction's EMA target) at known values:
+    blended where due, unchanged where not."""
     a = {"w": jnp.array([0.0, 1.0, -2.0])}
     b = {"w": jnp.array([1.0, 1.0, 2.0])}
     np.testing.assert_allclose(ema_update(a, b, 0.99)["w"], [0.01, 1.0, -1.96], rtol=1e-6)
+    np.testing.assert_array_equal(ema_update(a, b, 0.99, due=jnp.bool_(False))["w"], a["w"])
     # inside update: untouched after the 1st update, blended after the 2nd (every 2)
     state = _init(jax.random.PRNGKey(0))
     s1, _ = STEP(state, _batch(), jax.random.PRNGKey(1))
@@ -119,7 +125,7 @@ def test_update_jit_vmap_over_seeds_equals_single_runs():
                      jax.tree.map(lambda x: x[i], (states.actor, states.model, states.log_alpha)),
                      (singles[i].actor, singles[i].model, singles[i].log_alpha))
     assert not np.allclose(vinfo["model_loss"][0], vinfo["model_loss"][1])   # seeds differ
-    assert float(states.log_alpha[0]) != 0.0      # log(alpha_init = 1) moved from the start
+    assert float(states.log_alpha[0]) != 0.0      # log(init_alpha = 1) moved from the start
 
 
 def test_loss_decreases_on_a_fixed_batch():

@@ -1,0 +1,1 @@
+"""SkiMo's skill model: networks (and planning pieces), losses, training step."""
