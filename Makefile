@@ -2,13 +2,16 @@
 #   make extract [ENV=pointmaze-medium] [METHOD=dcsl|spirl|skimo|bc|dcsl-norelabel|...]
 #                [STEPS=..] [RUN=dir] [SEED=0] [DATASET=file] [DATA=dir]
 #                [RELABEL_EVERY=..] [N=generated episodes] [BACKEND=mujoco|mjx] [RESUME=1]
+#                (RELABEL_EVERY, N, BACKEND: --set relabel.relabel_every, data.generator_episodes,
+#                 data.generator_backend)
 #                [SEEDS=n] (seeds SEED..SEED+n-1 in one vmapped program; RUN/seed_<s>/ each)
 #                [DEVICES=all|N] (split the SEEDS over that many local GPUs; SEEDS a multiple)
 #   make downstream [ENV=pointmaze-medium] [METHOD=..] [AGENT=sac|cem] [SEEDS=1] [EPISODES=..]
 #                [EXTRACT_RUN=dir] [EXTRACT_STEP=N | ALLOW_PARTIAL=1] (an unfinished EXTRACT_RUN)
 #                [EXTRACT_STEPS=..] [RUN=dir] [NUM_ENVS=..] [BACKEND=mjx|mujoco] [RESUME=1]
 #                [SET="key=value ..."] (downstream settings, e.g. SET="updates_per_episode=4")
-#                [EXTRACT_SET="key=value ..."] (settings of that extraction, e.g. "hidden=64")
+#                [EXTRACT_SET="group.key=value ..."] (settings of that extraction, e.g.
+#                "model.hidden=64"; the extraction's fields are named by their group)
 #                [DEVICES=all|N] (split the SEEDS over that many local GPUs; SEEDS a multiple)
 #                (runs the extraction first, into RUN/extract, when EXTRACT_RUN is not given)
 #   make data    [ENV=pointmaze-medium] [N=episodes] [DATA=dir] [BACKEND=mujoco|mjx]
@@ -54,8 +57,8 @@ extract: setup
 	  $(call opt,--steps,$(STEPS)) \
 	  $(call opt,--seeds,$(SEEDS)) $(call opt,--devices,$(DEVICES)) \
 	  $(call opt,--run,$(RUN)) $(call opt,--dataset,$(DATASET)) $(call opt,--data-dir,$(DATA)) \
-	  $(if $(RELABEL_EVERY),--set relabel_every=$(RELABEL_EVERY)) $(if $(N),--set generator_episodes=$(N)) \
-	  $(if $(BACKEND),--set generator_backend=$(BACKEND)) \
+	  $(if $(RELABEL_EVERY),--set relabel.relabel_every=$(RELABEL_EVERY)) $(if $(N),--set data.generator_episodes=$(N)) \
+	  $(if $(BACKEND),--set data.generator_backend=$(BACKEND)) \
 	  $(if $(RESUME),--resume)
 
 downstream: setup
@@ -75,12 +78,12 @@ data: setup
 
 paper: setup
 	@test -n "$(TASK)" || { echo "make paper: give TASK=<task> or TASK=all"; exit 2; }
-	set -e; rows="$(if $(filter all,$(TASK)),$$($(PY) experiments/paper_tables.py --rows),$(TASK):$(or $(AGENT),sac))"; \
+	set -e; rows="$(if $(filter all,$(TASK)),$$($(PY) -m dcsl_jax paper tables --rows),$(TASK):$(or $(AGENT),sac))"; \
 	for row in $$rows; do \
-	  $(PY) experiments/paper_row.py --task $${row%%:*} --agent $${row##*:} --gpu --resume \
+	  $(PY) -m dcsl_jax paper row --task $${row%%:*} --agent $${row##*:} --gpu --resume \
 	    --out $(PAPER_OUT) --work $(PAPER_WORK); \
 	done
-	$(PY) experiments/paper_tables.py $(PAPER_OUT) --out docs/paper_tables.md
+	$(PY) -m dcsl_jax paper tables $(PAPER_OUT) --out docs/paper_tables.md
 
 bench-cpu: setup
 	$(PY) bench/relabel_speed.py --quick

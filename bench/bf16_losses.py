@@ -1,4 +1,4 @@
-"""The loss curves of float32 vs bf16 matmuls (Config.matmul_dtype, issue #14), same seed.
+"""The loss curves of float32 vs bf16 matmuls (Config.train.matmul_dtype, issue #14), same seed.
 
     python bench/bf16_losses.py [--preset pointmaze-medium] [--steps 1000] [--batch 64]
         [--chunk 50] [--dtypes float32,bfloat16]
@@ -39,11 +39,9 @@ def main():
     args = ap.parse_args()
     curves = {}
     for dtype in args.dtypes.split(","):
-        cfg = get_config(args.preset, steps=args.steps, batch_size=args.batch,
-                         scan_steps=args.chunk, relabel_every=args.steps,
-                         checkpoint_every=args.steps, use_relabel=False, matmul_dtype=dtype)
+        cfg = get_config(args.preset, relabel=dict(relabel_every=args.steps, use_relabel=False), train=dict(steps=args.steps, batch_size=args.batch, scan_steps=args.chunk, checkpoint_every=args.steps, matmul_dtype=dtype))
         dataset = load_dataset(None, cfg, progress=False)
-        state = init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset)
+        state = init_train_state(jax.random.PRNGKey(cfg.train.seed), cfg, dataset)
         curve = []
         for _ in range(args.steps // cfg.chunk_steps):
             state, metrics = train_chunk(state, dataset, cfg, jnp.int32(cfg.chunk_steps))

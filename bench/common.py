@@ -62,30 +62,30 @@ def _fmt(v) -> str:
 def synthetic(cfg, n: int, episode: int = 1000, seed: int = 0):
     rng = np.random.default_rng(seed)
     timeouts = (np.arange(n) % episode) == episode - 1
-    obs = np.cumsum(rng.normal(scale=0.05, size=(n, cfg.obs_dim)), 0).astype(np.float32)
+    obs = np.cumsum(rng.normal(scale=0.05, size=(n, cfg.data.obs_dim)), 0).astype(np.float32)
     return from_arrays(dict(observations=obs, timeouts=timeouts,
-                            actions=rng.uniform(-1, 1, (n, cfg.action_dim)).astype(np.float32)))
+                            actions=rng.uniform(-1, 1, (n, cfg.data.action_dim)).astype(np.float32)))
 
 
 # variant tokens -> Config overrides (besides unrollN = scan_unroll N)
 TOKENS = {
-    "flat": {"flat_optimizer": True},                 # flattened Adam (the default)
-    "plain": {"flat_optimizer": False},               # per-leaf Adam
-    "mlpenc": {"skill_encoder": "mlp"},
-    "fusedlstm": {"fused_lstm": True},
-    "fusedheads": {"fused_heads": True},
-    "fused": {"fused_lstm": True, "fused_heads": True},
-    "flatparams": {"flat_params": True},
-    "bf16": {"matmul_dtype": "bfloat16"},
+    "flat": {"train.flat_optimizer": True},                 # flattened Adam (the default)
+    "plain": {"train.flat_optimizer": False},               # per-leaf Adam
+    "mlpenc": {"model.skill_encoder": "mlp"},
+    "fusedlstm": {"model.fused_lstm": True},
+    "fusedheads": {"model.fused_heads": True},
+    "fused": {"model.fused_lstm": True, "model.fused_heads": True},
+    "flatparams": {"train.flat_params": True},
+    "bf16": {"train.matmul_dtype": "bfloat16"},
 }
 
 
 def variant_overrides(variant: str) -> dict:
     """Config overrides of a '-'-joined variant name, e.g. 'flat-fused-unroll4'."""
-    out = {"flat_optimizer": True}
+    out = {"train.flat_optimizer": True}
     for token in variant.split("-"):
         if token.startswith("unroll"):
-            out["scan_unroll"] = int(token[len("unroll"):])
+            out["train.scan_unroll"] = int(token[len("unroll"):])
         elif token in TOKENS:
             out.update(TOKENS[token])
         else:

@@ -33,9 +33,7 @@ def main():
     p.add_argument("--extract-steps", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
-    cfg = get_config("pointmaze-medium", steps=args.extract_steps, hidden=64, rep_hidden=32,
-                     state_latent=32, batch_size=128, scan_steps=250,
-                     checkpoint_every=args.extract_steps, seed=args.seed)
+    cfg = get_config("pointmaze-medium", model=dict(hidden=64, rep_hidden=32, state_latent=32), train=dict(steps=args.extract_steps, batch_size=128, scan_steps=250, checkpoint_every=args.extract_steps, seed=args.seed))
     dcfg = DownstreamConfig.for_task("pointmaze-medium", episodes=args.episodes, num_envs=16,
                                      eval_every=64, updates_per_episode=4, seed=args.seed)
     run = Path(tempfile.mkdtemp(prefix="dcsl_cpu_")) / "run"

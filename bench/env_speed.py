@@ -1,7 +1,7 @@
 """Env steps/s for every registered env: MJX batched (jit(vmap) in a lax.scan), plain
 MuJoCo single process, and a Gymnasium AsyncVectorEnv over all CPU cores; compile time.
 
-Usage (GPU, the lead):   source bench/gpu_env.sh && python bench/env_speed.py
+Usage (GPU, the lead):   source tools/gpu/gpu_env.sh && python bench/env_speed.py
 CPU smoke run:           python bench/env_speed.py --quick
 AntMaze wall designs:    --antmaze-variants "none;quadrant,all;quadrant,torso_ankles;full,all;quadrant,all,100,50"
   (walls,wall_colliders[,solver_iterations,ls_iterations[,max_contacts]]; empty = the MJX

@@ -67,11 +67,11 @@ def main() -> int:
     data_dir, run_dir = work / "data", args.keep or work / "run"
     cmd = [sys.executable, "-m", "dcsl_jax", "extract", "--env", args.env, "--no-progress",
            "--data-dir", str(data_dir), "--run", str(run_dir),
-           "--set", f"generator_backend={args.backend}"]
+           "--set", f"data.generator_backend={args.backend}"]
     if args.steps:
         cmd += ["--steps", str(args.steps)]
     if args.episodes:
-        cmd += ["--set", f"generator_episodes={args.episodes}"]
+        cmd += ["--set", f"data.generator_episodes={args.episodes}"]
     for item in args.set:
         cmd += ["--set", item]
     print("$", " ".join(cmd), flush=True)

@@ -158,12 +158,10 @@ def main():
     small = {}
     if args.quick:
         args.steps, args.repeats, args.n, args.seeds = 5, 1, 20_000, min(args.seeds, 2)
-        small = dict(hidden=32, rep_hidden=16, state_latent=16, batch_size=32)
+        small = {"model.hidden": 32, "model.rep_hidden": 16, "model.state_latent": 16, "train.batch_size": 32}
     rows = []
     for variant in args.variants.split(","):
-        cfg = get_config(args.preset, scan_steps=args.steps, relabel_every=args.steps,
-                         checkpoint_every=args.steps, steps=10 * args.steps,
-                         **small, **variant_overrides(variant))
+        cfg = get_config(args.preset, **small, **variant_overrides(variant), relabel=dict(relabel_every=args.steps), train=dict(scan_steps=args.steps, checkpoint_every=args.steps, steps=10 * args.steps))
         dataset = synthetic(cfg, args.n)
         seeds = max(args.seeds, 1)
         states = jax.vmap(lambda k: init_train_state(k, cfg, dataset))(
@@ -181,7 +179,7 @@ def main():
                 print({k: rows[-1][k] for k in ("variant", "component", "seeds", "us_per_step",
                                                 "kernels_per_step")}, flush=True)
     write_results("extract_profile" + (f"_{args.tag}" if args.tag else ""), rows,
-                  {"preset": args.preset, "batch": cfg.batch_size, "dataset_size": args.n,
+                  {"preset": args.preset, "batch": cfg.train.batch_size, "dataset_size": args.n,
                    "steps": args.steps, "quick": args.quick})
 
 

@@ -49,9 +49,7 @@ def main():
     rows = []
     for preset in args.presets.split(","):
         for variant in args.variants.split(","):
-            cfg = get_config(preset, scan_steps=args.chunk, relabel_every=args.chunk,
-                             checkpoint_every=args.chunk, steps=10 * args.chunk,
-                             **variant_overrides(variant))
+            cfg = get_config(preset, **variant_overrides(variant), relabel=dict(relabel_every=args.chunk), train=dict(scan_steps=args.chunk, checkpoint_every=args.chunk, steps=10 * args.chunk))
             ds = synthetic(cfg, args.n)
             state = init_train_state(jax.random.PRNGKey(0), cfg, ds)
             n = jnp.int32(cfg.chunk_steps)
@@ -60,8 +58,8 @@ def main():
             compile_s = time.perf_counter() - t0
             first, med, _ = timed(lambda s: compiled(s, ds, n), state, repeats=args.repeats)
             counts = kernel_counts(compiled.as_text())
-            rows.append({"preset": preset, "variant": variant, "batch": cfg.batch_size,
-                         "obs_dim": cfg.obs_dim, "chunk": cfg.chunk_steps,
+            rows.append({"preset": preset, "variant": variant, "batch": cfg.train.batch_size,
+                         "obs_dim": cfg.data.obs_dim, "chunk": cfg.chunk_steps,
                          "steps_per_s": cfg.chunk_steps / med,
                          "ms_per_step": 1e3 * med / cfg.chunk_steps, "compile_s": compile_s,
                          "first_call_s": first, "kernels_per_step": counts["kernels_per_step"],

@@ -46,8 +46,7 @@ from dcsl_jax.extraction.stage import make_stage, sweep_programs
 from dcsl_jax.runner import run
 
 # --quick: the tests' network sizes, so the CPU smoke compiles in seconds
-TINY_NETS = dict(hidden=32, rep_hidden=16, state_latent=16, batch_size=16, skill_dim=3,
-                 delta_max=12, relabel_chunk=4096)
+TINY_NETS = {"model.hidden": 32, "model.rep_hidden": 16, "model.state_latent": 16, "train.batch_size": 16, "model.skill_dim": 3, "relabel.delta_max": 12, "relabel.relabel_chunk": 4096}
 
 
 def measure(what: str, cfg, progs, stage, repeats: int) -> dict:
@@ -85,7 +84,7 @@ def measure(what: str, cfg, progs, stage, repeats: int) -> dict:
         t0 = time.perf_counter()
         run(stage, None, progress=False)
         t = time.perf_counter() - t0
-        return {"first_call_s": first, "call_s": t, "seed_steps_per_s": seeds * cfg.steps / t}
+        return {"first_call_s": first, "call_s": t, "seed_steps_per_s": seeds * cfg.train.steps / t}
     raise SystemExit(f"unknown --what {what!r}")
 
 
@@ -120,11 +119,9 @@ def main():
         args.preset, args.seeds, nets = "pointmaze-medium", "1,2", TINY_NETS
         args.chunk, args.steps, args.relabel_every, args.n, args.repeats = 20, 80, 40, 20_000, 2
     devices = args.devices if args.devices in (None, "all") else int(args.devices)
-    cfg = get_config(args.preset, scan_steps=args.chunk, checkpoint_every=args.steps,
-                     relabel_every=args.relabel_every, steps=args.steps,
-                     **({"batch_size": args.batch} if args.batch else {}), **nets)
+    cfg = get_config(args.preset, **{"train.batch_size": args.batch} if args.batch else {}, **nets, relabel=dict(relabel_every=args.relabel_every), train=dict(scan_steps=args.chunk, checkpoint_every=args.steps, steps=args.steps))
     dataset = synthetic(cfg, args.n)
-    if cfg.relabel_every <= cfg.chunk_steps:
+    if cfg.relabel.relabel_every <= cfg.chunk_steps:
         raise SystemExit("--relabel-every must exceed --chunk (the stage row times a chunk "
                          "without relabel)")
     whats = args.what.split(",")
@@ -158,7 +155,7 @@ def main():
     for name, value in goals.items():
         print(f"goal {name}: {value:.2f}")
     write_results("extract_sweep_speed" + (f"_{args.tag}" if args.tag else ""), rows,
-                  {"preset": args.preset, "batch": cfg.batch_size, "dataset_size": args.n,
+                  {"preset": args.preset, "batch": cfg.train.batch_size, "dataset_size": args.n,
                    "chunk": cfg.chunk_steps, "run_steps": args.steps,
                    "relabel_every": args.relabel_every, "devices": args.devices,
                    "fits": fits, "goals": goals, "quick": args.quick})

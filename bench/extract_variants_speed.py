@@ -30,8 +30,7 @@ from dcsl_jax.presets import get_config  # noqa: E402
 from dcsl_jax.runner import run  # noqa: E402
 
 # --quick: the tests' network sizes, so the CPU smoke compiles in seconds
-TINY_NETS = dict(hidden=32, rep_hidden=16, state_latent=16, batch_size=16, skill_dim=3,
-                 relabel_chunk=4096)
+TINY_NETS = {"model.hidden": 32, "model.rep_hidden": 16, "model.state_latent": 16, "train.batch_size": 16, "model.skill_dim": 3, "relabel.relabel_chunk": 4096}
 
 
 def two_runs(cfg, dataset, variants=None) -> tuple[float, float]:
@@ -56,8 +55,8 @@ def main(argv=None) -> None:
     p.add_argument("--quick", action="store_true", help="tiny nets and data (CPU smoke)")
     args = p.parse_args(argv)
     extra = dict(TINY_NETS) if args.quick else {}
-    run_cfg = dict(steps=args.steps, relabel_every=args.relabel_every,
-                   checkpoint_every=args.relabel_every, **extra)
+    run_cfg = {"train.steps": args.steps, "relabel.relabel_every": args.relabel_every,
+               "train.checkpoint_every": args.relabel_every, **extra}
     variants = {m: get_config(args.preset, method=m, **run_cfg)
                 for m in args.methods.split(",")}
     cfg = shared_config(list(variants.values()))

@@ -2,7 +2,7 @@
 core) or batched MJX (``--backend mjx``, the GPU path; the time includes the compile).
 
 Usage: python bench/generate_speed.py [--maze large] [--episodes 16] [--processes N]
-       source bench/gpu_env.sh && python bench/generate_speed.py --backend mjx --episodes 1000
+       source tools/gpu/gpu_env.sh && python bench/generate_speed.py --backend mjx --episodes 1000
 Extrapolates linearly to 1000 episodes (1M steps). Writes $OUT/generate_speed.json or
 bench/results/generate_speed.json.
 """

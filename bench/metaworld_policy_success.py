@@ -13,7 +13,7 @@ docs/envs_metaworld.md, "peg-insert in MJX"); ``--box-box mjx`` runs MJX 3.3.0's
 instead (the pre-fix baseline; the choice is process-wide, so it is one per run).
 
 Prints a table and writes JSON to ``$OUT/metaworld_policy_success.json`` (or ``--out``).
-GPU (lead):  source bench/gpu_env.sh && python bench/metaworld_policy_success.py
+GPU (lead):  source tools/gpu/gpu_env.sh && python bench/metaworld_policy_success.py
 Solver sweep (one env per call):  ... --envs pick-place-v3 --sweep --skip-cpu
 Other solver settings:            ... --variants "solver_iterations=50,ls_iterations=50"
 Throughput at a larger batch:     ... --tasks 1024 --skip-cpu   (MT1 seeds 0..20)

@@ -44,7 +44,7 @@ def main():
     lengths = initial_lengths(ds, base)
     rows = []
     for chunk in [int(c) for c in args.chunks.split(",")]:
-        cfg = get_config(args.preset, relabel_chunk=chunk)
+        cfg = get_config(args.preset, relabel=dict(relabel_chunk=chunk))
         first, med, out = timed(lambda: relabel(params, ds, lengths, cfg), repeats=5)
         rows.append({"what": f"jit relabel (chunk {chunk})", "states": args.n,
                      "seconds": med, "us_per_state": 1e6 * med / args.n, "first_call_s": first,
@@ -63,7 +63,7 @@ def main():
     rows.append({"what": "speed-up of best jit over NumPy", "states": args.n,
                  "seconds": None, "us_per_state": None,
                  "ratio": ref * args.n / best["seconds"]})
-    write_results("relabel_speed", rows, {"preset": args.preset, "delta_max": base.delta_max})
+    write_results("relabel_speed", rows, {"preset": args.preset, "delta_max": base.relabel.delta_max})
 
 
 if __name__ == "__main__":

@@ -38,8 +38,7 @@ from dcsl_jax import sharding
 
 
 # --quick: tiny networks (the tests' sizes), so the CPU smoke compiles in seconds
-TINY_NETS = dict(hidden=32, rep_hidden=16, state_latent=16, batch_size=16, skill_dim=3,
-                 delta_max=12, scan_steps=5, relabel_every=10, relabel_chunk=64)
+TINY_NETS = {"model.hidden": 32, "model.rep_hidden": 16, "model.state_latent": 16, "train.batch_size": 16, "model.skill_dim": 3, "relabel.delta_max": 12, "train.scan_steps": 5, "relabel.relabel_every": 10, "relabel.relabel_chunk": 64}
 
 
 def extract_rate(preset: str, seeds: int, mesh, steps: int, data_size: int, repeats: int,
@@ -47,7 +46,7 @@ def extract_rate(preset: str, seeds: int, mesh, steps: int, data_size: int, repe
     from common import synthetic
     from dcsl_jax.presets import get_config
     from dcsl_jax.extraction.dcsl.train import make_extract
-    cfg = get_config(preset, steps=steps, checkpoint_every=steps, **nets)
+    cfg = get_config(preset, **nets, train=dict(steps=steps, checkpoint_every=steps))
     dataset = synthetic(cfg, data_size)
     keys = jnp.stack([jax.random.PRNGKey(k) for k in range(seeds)])
     sweep = sharding.seed_vmap(lambda k, d: make_extract(cfg, d)(k), mesh, in_axes=(0, None))

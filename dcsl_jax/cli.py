@@ -1,5 +1,5 @@
-"""`python -m dcsl_jax {extract,downstream,data}`: the command line behind `make extract`,
-`make downstream` and `make data`.
+"""`python -m dcsl_jax {extract,downstream,data,paper}`: the command line behind `make extract`,
+`make downstream`, `make data` and `make paper` (`paper` is dcsl_jax/paper/cli.py's own).
 
 Errors a user can fix (bad dataset file, occupied run directory, unknown preset) are
 printed as one line `error: ...` with exit code 2; nothing is overwritten. Warnings (a
@@ -11,7 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from dcsl_jax.config import DEFAULT_PRESET, PRESETS, parse_override
+from dcsl_jax.config import DEFAULT_PRESET, PRESETS
+from dcsl_jax.overrides import parse_override
 from dcsl_jax.extraction.methods import DEFAULT_METHOD, METHODS, get_method
 from dcsl_jax.presets import get_config
 from dcsl_jax.tasks import BACKENDS
@@ -38,7 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     ex = sub.add_parser("extract", help="learn skills and relabel their lengths")
     ex.add_argument("--env", default=DEFAULT_PRESET, choices=presets, help="preset")
     _method_option(ex)
-    ex.add_argument("--steps", type=int, help="training steps (preset: 100000)")
+    ex.add_argument("--steps", type=int, help="training steps, train.steps (preset: 100000)")
     ex.add_argument("--seed", type=int, default=0, help="seed (first seed of a sweep)")
     ex.add_argument("--seeds", type=int, default=1,
                     help="seeds seed..seed+n-1 in one vmapped program sharing the dataset "
@@ -54,7 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--data-dir", type=Path, help="cache for generated datasets")
     ex.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     ex.add_argument("--set", type=parse_override, action="append", default=[], metavar="KEY=VALUE",
-                    help="override any Config field, e.g. --set eps=5.0 --set use_relabel=False")
+                    help="override any Config field by its group, e.g. --set relabel.eps=5.0 "
+                         "--set relabel.use_relabel=False --set model.hidden=64")
     ex.add_argument("--no-progress", action="store_true")
 
     dn = sub.add_parser("downstream", help="train a skill-level agent (SAC or CEM) with the "
@@ -90,7 +92,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="override a downstream setting, e.g. --set updates_per_episode=4 "
                          "--set sac.target_kl=2.0 --set cem.num_samples=256 --set model.batch_size=128")
     dn.add_argument("--extract-set", type=parse_override, action="append", default=[],
-                    metavar="KEY=VALUE", help="override an extraction Config field")
+                    metavar="KEY=VALUE", help="override an extraction Config field "
+                                              "(group.field, as extract --set)")
     dn.add_argument("--no-progress", action="store_true")
 
     da = sub.add_parser("data", help="generate (or find cached) the preset's offline dataset")
@@ -102,6 +105,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="simulator: plain MuJoCo on the CPU (default) or batched MJX "
                          "(antmaze; the GPU path, cached under its own file name)")
     da.add_argument("--no-progress", action="store_true")
+
+    sub.add_parser("paper", add_help=False, help="the paper pipeline: rows, tables, figures "
+                   "(python -m dcsl_jax paper --help)")
     return p
 
 
@@ -124,10 +130,11 @@ def _extract(args) -> int:
     from dcsl_jax.extraction.stage import extract
     overrides = dict(args.set)
     if args.steps is not None:
-        overrides["steps"] = args.steps
-    cfg = get_config(args.env, method=args.method, seed=args.seed, **overrides)
-    last = f"-{cfg.seed + args.seeds - 1}" if args.seeds > 1 else ""
-    run_dir = args.run or Path("runs") / f"{_run_name(cfg.env, args.method)}-s{cfg.seed}{last}"
+        overrides["train.steps"] = args.steps
+    cfg = get_config(args.env, method=args.method, **{**overrides, "train.seed": args.seed})
+    last = f"-{cfg.train.seed + args.seeds - 1}" if args.seeds > 1 else ""
+    name = _run_name(cfg.data.env, args.method)
+    run_dir = args.run or Path("runs") / f"{name}-s{cfg.train.seed}{last}"
     _, summary = extract(cfg, run_dir, seeds=args.seeds, devices=args.devices,
                          dataset_path=args.dataset, data_dir=args.data_dir,
                          resume=args.resume, progress=not args.no_progress)
@@ -148,8 +155,9 @@ def _downstream(args) -> int:
     dcfg = downstream_config(args.env, overrides)
     extract_overrides = dict(args.extract_set)
     if args.extract_steps is not None:
-        extract_overrides["steps"] = args.extract_steps
-    extract_cfg = get_config(args.env, method=args.method, seed=args.seed, **extract_overrides)
+        extract_overrides["train.steps"] = args.extract_steps
+    extract_cfg = get_config(args.env, method=args.method,
+                             **{**extract_overrides, "train.seed": args.seed})
     run_dir = args.run or Path("runs") / f"{_run_name(args.env, args.method)}-{dcfg.agent}"
     _, summary = downstream(dcfg, run_dir, extract_run=args.extract_run,
                             extract_step=args.extract_step, allow_partial=args.allow_partial,
@@ -163,9 +171,9 @@ def _downstream(args) -> int:
 def _data(args) -> int:
     from dcsl_jax.data.generate import ensure_dataset
     cfg = get_config(args.env)
-    if cfg.generator is None:
-        raise ValueError(f"preset {cfg.env} has no offline generator; bring your own file")
-    path = ensure_dataset(cfg.generator, args.data_dir, episodes=args.episodes,
+    if cfg.data.generator is None:
+        raise ValueError(f"preset {cfg.data.env} has no offline generator; bring your own file")
+    path = ensure_dataset(cfg.data.generator, args.data_dir, episodes=args.episodes,
                           seed=args.seed, progress=not args.no_progress, backend=args.backend)
     print(path)
     return 0
@@ -177,6 +185,10 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
 
 def main(argv=None) -> int:
     import warnings
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["paper"]:          # its own commands, each its module's arguments
+        from dcsl_jax.paper.cli import main as paper_main
+        return paper_main(argv[1:])
     args = _parser().parse_args(argv)
     from dcsl_jax.data.errors import DatasetError
     from dcsl_jax.runner import RunDirError

@@ -1,4 +1,5 @@
-"""The networks' building blocks: MLP, LSTM, diagonal-Gaussian heads, KL terms.
+"""The networks' building blocks: MLP, LSTM, diagonal-Gaussian heads, KL terms, the EMA
+blend of a target network.
 
 Each network is a pure function of its parameter dict (`mlp_forward`, `gaussian_head`,
 `lstm_last_hidden`, `stacked_mlp`, all through `matmul`). The Flax modules (`MLP`,
@@ -246,3 +247,10 @@ def gaussian_log_prob(x, mean, log_std) -> jax.Array:
     return normal(mean, log_std).log_prob(x)
 
 
+# ====================================================================== target networks
+def ema_update(target, online, tau, due=True):
+    """target <- tau * target + (1 - tau) * online where `due` (a bool, traced ok), else
+    target unchanged; `tau` is the fraction of the target kept (rolf's soft_copy_network,
+    which SkiMo's model and DCSL's EMA target encoder both blend with)."""
+    return jax.tree.map(lambda t, o: jnp.where(due, tau * t + (1.0 - tau) * o, t),
+                        target, online)

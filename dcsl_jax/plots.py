@@ -31,13 +31,13 @@ def plot_skill_lengths(lengths: np.ndarray, cfg, path: Path) -> None:
     """Histogram of the relabeled skill lengths H over valid starts (cf. the paper's Fig. 8)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
-    bins = np.arange(cfg.delta_min - 0.5, cfg.delta_max + 1.5)
+    bins = np.arange(cfg.relabel.delta_min - 0.5, cfg.relabel.delta_max + 1.5)
     ax.hist(lengths, bins=bins, color="tab:blue", edgecolor="white")
-    ax.axvline(cfg.init_length, color="tab:red", ls="--", lw=1, label=f"initial H={cfg.init_length}")
+    ax.axvline(cfg.relabel.init_length, color="tab:red", ls="--", lw=1, label=f"initial H={cfg.relabel.init_length}")
     ax.set_xlabel("skill length H_t")
     ax.set_ylabel("starts")
     mean = float(np.mean(lengths)) if len(lengths) else float("nan")
-    ax.set_title(f"{cfg.env}: relabeled skill lengths\n(mean {mean:.1f} over {len(lengths)} valid starts)",
+    ax.set_title(f"{cfg.data.env}: relabeled skill lengths\n(mean {mean:.1f} over {len(lengths)} valid starts)",
                  fontsize=9)
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
@@ -62,7 +62,7 @@ def plot_training_curves(rows: list[dict], cfg, path: Path) -> None:
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("step", fontsize=8)
         ax.tick_params(labelsize=7)
-    fig.suptitle(f"{cfg.env}: DCSL skill extraction", fontsize=10)
+    fig.suptitle(f"{cfg.data.env}: DCSL skill extraction", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -163,7 +163,7 @@ def plot_length_history(records: list[dict], cfg, path: Path) -> None:
             count = np.asarray(rec["hist"]["count"], float)
             ax.plot(rec["hist"]["H"], count / max(count.sum(), 1.0), color=color, marker=".",
                     label=f"step {rec['step']}")
-        ax.axvline(cfg.init_length, color="tab:red", ls="--", lw=1, label=f"initial H={cfg.init_length}")
+        ax.axvline(cfg.relabel.init_length, color="tab:red", ls="--", lw=1, label=f"initial H={cfg.relabel.init_length}")
         ax.set_xlabel("skill length H_t")
         ax.set_ylabel("fraction of valid starts")
         ax.set_title("length histogram after each relabel", fontsize=9)
@@ -177,8 +177,8 @@ def plot_length_history(records: list[dict], cfg, path: Path) -> None:
         lo = np.array([np.nan if v is None else v for v in last["q25"]], float)
         hi = np.array([np.nan if v is None else v for v in last["q75"]], float)
         ax.fill_between(last["alpha"], lo, hi, color=colors[-1], alpha=0.2, label="25-75 % (last)")
-        ax.axhline(cfg.eps, color="k", lw=1, label=f"eps = {cfg.eps:g}")
-        ax.axvline(cfg.delta_max, color="tab:red", ls=":", lw=1, label="delta_max")
+        ax.axhline(cfg.relabel.eps, color="k", lw=1, label=f"eps = {cfg.relabel.eps:g}")
+        ax.axvline(cfg.relabel.delta_max, color="tab:red", ls=":", lw=1, label="delta_max")
         ax.set_xscale("log")
         ax.set_xlabel("alpha (steps after s_t)")
         ax.set_ylabel("logit f(s_t, z_t, s_t+alpha)")
@@ -188,7 +188,7 @@ def plot_length_history(records: list[dict], cfg, path: Path) -> None:
         steps = [r["step"] for r in records]
         ax.plot(steps, [r["lengths"]["H_mean"] for r in records], marker="o", label="mean H")
         ax.plot(steps, [r["lengths"]["H_p50"] for r in records], marker=".", label="median H")
-        ax.set_ylim(cfg.delta_min - 1, cfg.delta_max + 1)
+        ax.set_ylim(cfg.relabel.delta_min - 1, cfg.relabel.delta_max + 1)
         ax.set_xlabel("step")
         ax.set_ylabel("H")
         twin = ax.twinx()
@@ -201,7 +201,7 @@ def plot_length_history(records: list[dict], cfg, path: Path) -> None:
         ax.legend(loc="upper left", fontsize=7)
         twin.legend(loc="upper right", fontsize=7)
         ax.set_title("lengths over relabels", fontsize=9)
-    fig.suptitle(f"{cfg.env}: skill lengths at every relabel", fontsize=10)
+    fig.suptitle(f"{cfg.data.env}: skill lengths at every relabel", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -239,13 +239,13 @@ def plot_lengths_along_trajectories(observations: np.ndarray, episode_end: np.nd
     object height (grasp / transport / release phases); otherwise H_t against time.
     Starts that cannot hold a skill (episode end) are grey."""
     plt = _pyplot()
-    view = trajectory_view(cfg.env)
+    view = trajectory_view(cfg.data.env)
     episodes = trajectory_episodes(episode_end)
     cols = 2
     rows = -(-len(episodes) // cols)
     size = (11, 4.8 * rows) if view == "maze" else (13, 3.2 * rows)
     fig, axes = plt.subplots(rows, cols, figsize=size, dpi=110, squeeze=False)
-    norm = plt.Normalize(cfg.delta_min, cfg.delta_max)
+    norm = plt.Normalize(cfg.relabel.delta_min, cfg.relabel.delta_max)
     for ax, (first, last) in zip(axes.flat, episodes):
         t = np.arange(first, last + 1)
         h, ok = lengths[t].astype(float), valid[t]
@@ -266,7 +266,7 @@ def plot_lengths_along_trajectories(observations: np.ndarray, episode_end: np.nd
             steps = t - first
             ax.step(steps, np.where(ok, h, np.nan), where="post", color="tab:blue", lw=1.2,
                     label="H_t")
-            ax.set_ylim(cfg.delta_min - 1, cfg.delta_max + 1)
+            ax.set_ylim(cfg.relabel.delta_min - 1, cfg.relabel.delta_max + 1)
             ax.set_ylabel("H_t", color="tab:blue", fontsize=8)
             ax.set_xlabel("step in episode", fontsize=8)
             if view == "manipulation":
@@ -281,7 +281,7 @@ def plot_lengths_along_trajectories(observations: np.ndarray, episode_end: np.nd
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(episodes):]:
         ax.set_axis_off()
-    fig.suptitle(f"{cfg.env}: relabeled skill lengths along trajectories", fontsize=10)
+    fig.suptitle(f"{cfg.data.env}: relabeled skill lengths along trajectories", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

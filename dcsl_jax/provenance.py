@@ -7,12 +7,12 @@
 
 The commit: `git rev-parse HEAD` and `git status --porcelain` where the tree is a git
 checkout (its root holds .git); else DCSL_COMMIT (with DCSL_DIRTY "1" / "0"), which
-bench/gpu_queue.sh and bench/gpu_study.sh set from the checkout they copy the tree from;
-else the stamp file `.provenance_commit` that `stamp()` (`make provenance`) writes in a
+tools/gpu/gpu_queue.sh and tools/gpu/gpu_study.sh set from the checkout they copy the tree
+from; else the stamp file `.provenance_commit` that `stamp()` (`make provenance`) writes in a
 checkout (git-ignored: carry it to a machine that gets the tree without .git); else
 None, with the reason. `source_fingerprint` hashes the sources themselves (the package,
-experiments/, bench/, pyproject.toml), so a dirty tree or a copy is still told apart; a
-stamp whose fingerprint is not the tree's counts as dirty and says so. The code is read
+experiments/, bench/, tools/gpu/, pyproject.toml), so a dirty tree or a copy is still told
+apart; a stamp whose fingerprint is not the tree's counts as dirty and says so. The code is read
 once per process (the code it imported), at its first call.
 
 The fingerprints are data/provenance.py's (`fingerprint`: a hash of a pytree's leaves,
@@ -37,7 +37,7 @@ from dcsl_jax.data.provenance import json_fingerprint
 REPO_ROOT = Path(__file__).resolve().parents[1]
 STAMP = ".provenance_commit"
 ENV_COMMIT, ENV_DIRTY = "DCSL_COMMIT", "DCSL_DIRTY"
-SOURCES = ("dcsl_jax/**/*.py", "experiments/*.py", "bench/*.py", "bench/*.sh", "pyproject.toml")
+SOURCES = ("dcsl_jax/**/*.py", "experiments/*.py", "bench/*.py", "tools/gpu/*.sh", "pyproject.toml")
 LIBRARIES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "numpy")
 NO_COMMIT = (f"not a git checkout (no .git), no {ENV_COMMIT} in the environment and no "
              f"{STAMP} (`make provenance` writes it in the checkout)")

@@ -4,7 +4,7 @@
 whether it runs under MJX; `envs.make_env` reads it, and every episode length lives only
 here); `TASKS` what each preset is: its env, offline generator, observation layout, the
 paper's per-environment hyperparameters (appendix C.1/C.2: batch size, skill dimension,
-termination dims and threshold) and its downstream settings (target divergence,
+termination dims and threshold) and its downstream settings (target KL,
 evaluation episodes). `config.PRESETS`, `data.generate.GENERATORS` and the downstream
 envs (`agents.env_batch.make_task_env`) derive from these two. A leaf (it imports nothing
 from the package), so every layer may read it.
@@ -62,7 +62,7 @@ class Task:
     minari_obs_keys: tuple[str, ...] = ("observation",)
     episode_length: int | None = None       # None: the env's (ENVS)
     downstream_env_kwargs: dict = field(default_factory=dict)
-    target_kl: float = 1.0                  # SPiRL's target divergence (mazes 1, kitchen 5)
+    target_kl: float = 1.0                  # SAC's target KL, SPiRL's (mazes 1, kitchen 5)
     eval_episodes: int = 32
     downstream_reward: str = "sparse: 1 at the goal"   # what the env's reward is (docs)
     # [r_min, r_max] of one low-level step's downstream reward: the learner's value bound
@@ -126,7 +126,8 @@ _PICKPLACE_RP_SAC = {"fixed_alpha": 3.0}
 # method, under sync and stream collection alike; these switches kept every seed inside it
 # (the learner study, docs/results.md). Measured on pick-place RP only; the other
 # Meta-World tasks share its reward scale. The mazes keep SPiRL's critic: with these
-# switches pointmaze's policy stayed at the prior (the README's SAC demo 98 -> 0 %).
+# switches SPiRL-SAC on pointmaze-large learned on 2 seeds of 5 instead of 5, and the
+# README's SAC demo on none of 2 (docs/results.md, the learner study).
 _META_SAC = {"critic_norm": "layer", "clip_q_target": True}
 
 _KITCHEN_MINARI_KEYS = ("observation[0:9]", "observation[18:39]", "observation[9:18]",
@@ -144,12 +145,13 @@ _POINT_GOALS = {"medium": {"start_cell": (1, 1), "goal_cell": (6, 6)},
                 "large": {"start_cell": (1, 1), "goal_cell": (7, 10)}}
 
 # SkiMo's maze settings (config/skimo_maze.yaml: warm_up_step, horizon_step, std_step,
-# min_std; target_divergence) for both maze families: its maze is SPiRL's point-mass maze,
-# and it has no AntMaze config. SPiRL's maze SAC is SACConfig's default.
+# min_std; target_divergence, our model.target_kl) for both maze families: its maze is
+# SPiRL's point-mass maze, and it has no AntMaze config. SPiRL's maze SAC is SACConfig's
+# default.
 _SKIMO_MAZE = dict(
     downstream_cem={"warmup_steps": 50_000, "horizon_steps": 1_000_000,
                     "min_std_steps": 1_000_000, "min_std_end": 0.01},
-    downstream_model={"target_divergence": 3.0})
+    downstream_model={"target_kl": 3.0})
 
 TASKS: dict[str, Task] = {
     **{f"pointmaze-{m}": Task(env=f"pointmaze-{m}", generator=_gen("pointmaze", maze=m),
@@ -165,7 +167,7 @@ TASKS: dict[str, Task] = {
     # Downstream: kitchen-mixed-v0's subtask order (D4RL KitchenBase ENFORCE_TASK_ORDER,
     # envs/kitchen.py; False: any order); SPiRL's kitchen critic (hrl/kitchen/base_conf.py
     # hl_critic_params n_layers=5: input + 5 + head = 7 Dense); SkiMo's skimo_kitchen.yaml
-    # (target_divergence 5 with fixed_alpha 0.5, min_std 0.01).
+    # (target_divergence, our model.target_kl, 5 with fixed_alpha 0.5; min_std 0.01).
     "kitchen": Task(env="kitchen", generator=_gen("kitchen"), obs_dim=30, action_dim=9,
                     obs_slice=30, batch_size=256, skill_dim=5,
                     termination_dims=tuple(range(18)), termination_threshold=0.1,
@@ -175,7 +177,7 @@ TASKS: dict[str, Task] = {
                     reward_range=(0.0, 4.0),   # at most every subtask in one step
                     downstream_sac={"critic_layers": 7},
                     downstream_cem={"min_std_end": 0.01},
-                    downstream_model={"target_divergence": 5.0, "fixed_alpha": 0.5},
+                    downstream_model={"target_kl": 5.0, "fixed_alpha": 0.5},
                     num_subtasks=4),
     **{f"{short}-{q}": Task(env=short, generator=_gen("metaworld", task=task, quality=q),
                             downstream_sac={**_META_SAC, **(_PICKPLACE_RP_SAC if (short, q)
@@ -186,9 +188,10 @@ TASKS: dict[str, Task] = {
 }
 DEFAULT_TASK = "pointmaze-medium"
 
-# Config fields each task sets (config.PRESETS derives from these).
-PRESET_FIELDS = ("obs_dim", "action_dim", "obs_slice", "batch_size", "skill_dim",
-                 "termination_dims", "termination_threshold", "minari_obs_keys")
+# Config fields each task sets, as "group.field" (config.PRESETS derives from these).
+PRESET_FIELDS = ("data.obs_dim", "data.action_dim", "data.obs_slice", "train.batch_size",
+                 "model.skill_dim", "data.termination_dims", "data.termination_threshold",
+                 "data.minari_obs_keys")
 
 
 def get_task(name: str) -> Task:
@@ -199,11 +202,15 @@ def get_task(name: str) -> Task:
 
 
 def preset_fields(name: str) -> dict[str, Any]:
-    """The Config fields of task `name` (what `presets.get_config(name)` starts from)."""
+    """The Config fields of task `name` as {group: {field: value}} (what
+    `presets.get_config(name)` starts from)."""
     task = get_task(name)
-    fields = {k: getattr(task, k) for k in PRESET_FIELDS}
-    fields["generator"] = name if task.generator is not None else None
-    return {"env": name, **fields}
+    fields: dict[str, dict] = {"data": {"env": name}}
+    for path in PRESET_FIELDS:
+        group, leaf = path.split(".")
+        fields.setdefault(group, {})[leaf] = getattr(task, leaf)
+    fields["data"]["generator"] = name if task.generator is not None else None
+    return fields
 
 
 def generators() -> dict[str, tuple[str, str, dict]]:

@@ -42,11 +42,11 @@ def params(cfg):
 # them alone at the end while the other idled). Longest first, the short files fill in.
 LONGEST_FIRST = (
     "tests/agents/test_downstream_learning.py",
-    "tests/test_paper_row.py",
+    "tests/paper/test_row.py",
     "tests/agents/test_downstream.py",
     "tests/agents/test_cem_agent.py",
-    "tests/extraction/test_baseline_experiments.py",
-    "tests/extraction/test_baselines_readme.py",
+    "tests/paper/test_baselines.py",
+    "tests/paper/test_baselines_readme.py",
     "tests/extraction/test_sweep.py",
     "tests/test_sharding.py",
     "tests/agents/test_host_envs.py",
@@ -54,7 +54,7 @@ LONGEST_FIRST = (
     "tests/envs/test_mjx_fixes.py",
     "tests/envs/test_antmaze.py",
     "tests/extraction/test_extract.py",
-    "tests/test_task_scripts.py",
+    "tests/paper/test_task_scripts.py",
     "tests/extraction/test_variants.py",
     "tests/extraction/test_baseline_training.py",
     "tests/test_checkpoint_portable.py",

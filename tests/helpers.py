@@ -4,9 +4,7 @@ import numpy as np
 
 from dcsl_jax.presets import get_config
 
-TINY = dict(hidden=32, rep_hidden=16, state_latent=16, batch_size=16, init_length=6,
-            delta_min=4, delta_max=12, skill_dim=3, scan_steps=5, relabel_every=10,
-            checkpoint_every=10, steps=20, relabel_chunk=64)
+TINY = {"model.hidden": 32, "model.rep_hidden": 16, "model.state_latent": 16, "train.batch_size": 16, "relabel.init_length": 6, "relabel.delta_min": 4, "relabel.delta_max": 12, "model.skill_dim": 3, "train.scan_steps": 5, "relabel.relabel_every": 10, "train.checkpoint_every": 10, "train.steps": 20, "relabel.relabel_chunk": 64}
 
 # a downstream run in seconds: 8 episodes of 30 steps on 4 envs, tiny SAC
 TINY_DOWNSTREAM = dict(episodes=8, num_envs=4, eval_every=4, eval_episodes=4,

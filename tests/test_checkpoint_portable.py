@@ -25,7 +25,7 @@ from dcsl_jax.config import Config
 from dcsl_jax.extraction.skillset import DOWNSTREAM_NETS, SkillSet
 
 ROOT = Path(__file__).resolve().parents[1]
-ARCHIVE = ROOT / "docs/bench_results/paper/skills/pickplace-rp-dcsl-skills.tgz"
+ARCHIVE = ROOT / "artifacts/skills/pickplace-rp-dcsl-skills.tgz"
 STEP = 3
 
 # shared by the subprocess and this module: a pytree as {"a/b/c": numpy array}
@@ -84,7 +84,7 @@ write("tree", %(step)d, tree, json.dumps({"kind": "tree"}))
 # Its structure, shapes and dtypes are init_train_state's; its values are random, so no
 # two leaves are alike (a real init has zero biases and Adam moments), and no flax init
 # runs (~6 s of compiling here)
-cfg = tiny_config(obs_norm=True)
+cfg = tiny_config(data=dict(obs_norm=True))
 data = from_arrays(random_arrays())
 keys = jax.random.split(jax.random.PRNGKey(0), 2)
 abstract = jax.eval_shape(jax.vmap(lambda k: init_train_state(k, cfg, data)), keys)
@@ -171,7 +171,7 @@ def test_restore_reads_a_two_device_checkpoint_into_the_callers_target(saved):
     from dcsl_jax.extraction.dcsl.train import TrainState, init_train_state
     from tests.helpers import random_arrays, tiny_config
 
-    cfg = tiny_config(obs_norm=True)
+    cfg = tiny_config(data=dict(obs_norm=True))
     data = from_arrays(random_arrays())
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     init = lambda: jax.vmap(lambda k: init_train_state(k, cfg, data))(keys)  # noqa: E731
@@ -202,7 +202,7 @@ def test_a_seed_of_a_two_device_sweep_loads_as_skills(saved):
     expected = _expected(saved, "sweep")
     for seed in (0, 1):
         skills = SkillSet.load(saved / "sweep", seed=seed)
-        assert skills.cfg.seed == seed
+        assert skills.cfg.train.seed == seed
         got = flat(skills.params)
         for k, v in got.items():
             np.testing.assert_array_equal(v, expected[f"params/{k}"][seed], err_msg=k)
@@ -233,7 +233,7 @@ def test_the_gpu_archive_loads_and_runs_on_the_cpu(gpu_skills):
 
     skills = SkillSet.load(gpu_skills)
     cfg = skills.cfg
-    assert (cfg.env, cfg.method, cfg.obs_dim, cfg.action_dim, cfg.skill_dim) == \
+    assert (cfg.data.env, cfg.method, cfg.data.obs_dim, cfg.data.action_dim, cfg.model.skill_dim) == \
         ("pickplace-rp", "dcsl", 18, 4, 2)
     assert skills.obs_shift is None      # extracted without obs_norm
     assert _on_this_host(skills.params)
@@ -249,19 +249,19 @@ def test_the_gpu_archive_loads_and_runs_on_the_cpu(gpu_skills):
     assert any(np.abs(np.asarray(x)).max() > 0 for x in leaves)   # trained, not zeros
 
     # the forward passes skill execution makes, on a dummy batch of observations
-    obs = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (5, cfg.obs_dim)), jnp.float32)
+    obs = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (5, cfg.data.obs_dim)), jnp.float32)
     mean, log_std = skills.prior(obs)
     z = jnp.tanh(mean)
     action = skills.act(obs, z)
     target = skills.target(obs, z)
     reached = skills.reached(target, obs)
-    assert mean.shape == log_std.shape == (5, cfg.skill_dim)
-    assert action.shape == (5, cfg.action_dim) and target.shape == (5, cfg.obs_dim)
+    assert mean.shape == log_std.shape == (5, cfg.model.skill_dim)
+    assert action.shape == (5, cfg.data.action_dim) and target.shape == (5, cfg.data.obs_dim)
     assert reached.shape == (5,) and reached.dtype == jnp.bool_
     for x in (mean, log_std, action, target):
         assert np.isfinite(np.asarray(x)).all()
     assert np.abs(np.asarray(action)).max() <= 1.0
-    assert cfg.log_std_min <= float(log_std.min()) and float(log_std.max()) <= cfg.log_std_max
+    assert cfg.model.log_std_min <= float(log_std.min()) and float(log_std.max()) <= cfg.model.log_std_max
 
 
 # ------------------------------------------------------------------ several processes

@@ -35,13 +35,13 @@ def test_extract_cli_end_to_end(tmp_path):
     data = write_d4rl(tmp_path / "mine.hdf5", random_arrays(0, n=400, episode_lengths=[200, 200]), {})
     run = tmp_path / "run"
     out = _cli("extract", "--dataset", str(data), "--run", str(run), "--steps", "10",
-               "--no-progress", *_tiny_sets(steps=10))
+               "--no-progress", *_tiny_sets(**{"train.steps": 10}))
     assert out.returncode == 0, out.stderr
     assert "skill length H" in out.stdout
     for name in ("config.json", "metrics.csv", "skill_lengths.png", "summary.txt"):
         assert (run / name).exists(), name
     again = _cli("extract", "--dataset", str(data), "--run", str(run), "--steps", "10",
-                 "--no-progress", *_tiny_sets(steps=10))
+                 "--no-progress", *_tiny_sets(**{"train.steps": 10}))
     assert again.returncode == 2 and "already holds a run" in again.stderr
 
 
@@ -74,21 +74,21 @@ def test_wrong_dims_for_preset_is_rejected(tmp_path):
 def test_presets_follow_the_paper_table():
     for name in PRESETS:
         cfg = get_config(name)
-        assert (cfg.steps, cfg.init_length, cfg.relabel_every, cfg.eps, cfg.delta_min,
-                cfg.delta_max) == (100_000, 10, 20_000, 0.0, 4, 30)
-        assert (cfg.lambda_bc, cfg.lambda_sp, cfg.lambda_cl, cfg.lambda_re, cfg.lambda_st) == (2, 1, 1, 1, 2)
-        assert cfg.lr == 3e-4
-    assert get_config("antmaze-large").skill_dim == 5 and get_config("kitchen").skill_dim == 5
-    assert get_config("pickplace-rp").skill_dim == 2 and get_config("pickplace-me").batch_size == 128
-    assert get_config("antmaze-medium").termination_threshold == 0.5
-    assert get_config("kitchen").termination_threshold == 0.1 and get_config("kitchen").obs_slice == 30
-    assert get_config("pickplace-mr").termination_dims == (0, 1, 2, 3)
+        assert (cfg.train.steps, cfg.relabel.init_length, cfg.relabel.relabel_every, cfg.relabel.eps, cfg.relabel.delta_min,
+                cfg.relabel.delta_max) == (100_000, 10, 20_000, 0.0, 4, 30)
+        assert (cfg.loss.lambda_bc, cfg.loss.lambda_sp, cfg.loss.lambda_cl, cfg.loss.lambda_re, cfg.loss.lambda_st) == (2, 1, 1, 1, 2)
+        assert cfg.train.lr == 3e-4
+    assert get_config("antmaze-large").model.skill_dim == 5 and get_config("kitchen").model.skill_dim == 5
+    assert get_config("pickplace-rp").model.skill_dim == 2 and get_config("pickplace-me").train.batch_size == 128
+    assert get_config("antmaze-medium").data.termination_threshold == 0.5
+    assert get_config("kitchen").data.termination_threshold == 0.1 and get_config("kitchen").data.obs_slice == 30
+    assert get_config("pickplace-mr").data.termination_dims == (0, 1, 2, 3)
 
 
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="delta_min"):
-        get_config(delta_min=12, init_length=10)
-    with pytest.raises(ValueError, match="unknown Config fields"):
+        get_config(relabel=dict(delta_min=12, init_length=10))
+    with pytest.raises(ValueError, match="unknown Config field"):
         get_config(bogus=1)
     with pytest.raises(ValueError, match="unknown preset"):
         get_config("antmaze-huge")
@@ -108,7 +108,7 @@ def test_downstream_bad_input_is_one_error_line_and_leaves_no_run(tmp_path):
     data = write_d4rl(tmp_path / "mine.hdf5", random_arrays(0, n=400, episode_lengths=[200, 200]), {})
     skills = tmp_path / "skills"
     out = _cli("extract", "--dataset", str(data), "--run", str(skills), "--steps", "10",
-               "--no-progress", *_tiny_sets(steps=10))
+               "--no-progress", *_tiny_sets(**{"train.steps": 10}))
     assert out.returncode == 0, out.stderr
     for args, message in (
             (["--env", "antmaze-medium"], "do not fit task antmaze-medium"),

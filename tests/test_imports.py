@@ -1,6 +1,8 @@
 """The import graph: no circle in the package, bench/ or experiments/, counting imports
-placed inside functions too, and no private name imported across modules."""
+placed inside functions too, no private name imported across modules, and the layers:
+the paper pipeline (dcsl_jax/paper) on top, the Config class at the bottom."""
 import ast
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -97,11 +99,45 @@ def test_no_private_name_is_imported_from_another_module():
 
 def test_config_reads_no_method_table():
     """The Config class sits at the bottom of the house: config.py imports only the task
-    table; the method table is read where configs are made (presets.get_config), and the
+    table and the override parsing (a leaf); the method table is read where configs are made (presets.get_config), and the
     Config's default method is that table's default."""
     from dcsl_jax.config import Config
     from dcsl_jax.extraction.methods import DEFAULT_METHOD
     modules = _modules("dcsl_jax", True)
     deps = {dep for dep, _ in _imports(ROOT / "dcsl_jax/config.py", modules)}
-    assert deps == {"dcsl_jax.tasks"}
+    assert deps == {"dcsl_jax.tasks", "dcsl_jax.overrides"}
     assert Config().method == DEFAULT_METHOD
+
+
+def test_the_paper_package_sits_on_top():
+    """dcsl_jax/paper imports the package below it (agents/, extraction/, ...); of the
+    package below, only cli.py imports it (to hand it the `paper` command line)."""
+    modules = _modules("dcsl_jax", True)
+    paper = {name for name in modules if name.startswith("dcsl_jax.paper")}
+    importers = {name for name, path in modules.items() if name not in paper
+                 and any(dep in paper for dep, _ in _imports(path, modules))}
+    assert importers == {"dcsl_jax.cli"}
+    below = {dep for name in paper for dep, _ in _imports(modules[name], modules)} - paper
+    assert {"dcsl_jax.agents.stage", "dcsl_jax.extraction.stage"} <= below
+    assert "dcsl_jax.cli" not in below
+
+
+def test_every_import_of_the_package_names_a_module_that_exists():
+    """A module of the package (or of a library) for every import in it, those inside
+    functions included: no leftover of a script folder's imports by stem."""
+    modules = _modules("dcsl_jax", True)
+    unknown = []
+    for path in modules.values():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                names = [node.module]
+            else:
+                continue
+            for name in names:
+                known = name in modules if name.startswith("dcsl_jax") else \
+                    importlib.util.find_spec(name.split(".")[0]) is not None
+                if not known:
+                    unknown.append(f"{path.relative_to(ROOT)}: {name}")
+    assert unknown == []

@@ -1,7 +1,7 @@
 """Result files can be traced to the code and inputs that made them (dcsl_jax/provenance.py):
 a run's summary.json holds the commit, whether the tree was dirty, the machine, the configs
 and the dataset's and skills' fingerprints; a copy of the tree without .git takes its
-commit from DCSL_COMMIT or the stamp file, or says why it has none; paper_tables.py refuses
+commit from DCSL_COMMIT or the stamp file, or says why it has none; dcsl_jax/paper/tables.py refuses
 a cell without provenance, and shows the committed cells from before it apart. The
 studies that pick settings evaluate on `select_seed`."""
 import dataclasses
@@ -24,9 +24,11 @@ from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import TINY_DOWNSTREAM, tiny_config
 from tests.reliability.common import RUN
 
+from dcsl_jax.paper import tables as paper_tables
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
-import paper_tables  # noqa: E402
+sys.path.insert(0, str(ROOT / "experiments" / "archive"))
 
 PAPER = ROOT / "docs" / "bench_results" / "paper"
 
@@ -98,7 +100,7 @@ def test_the_skills_fingerprint_is_stable_and_changes_with_any_leaf_or_the_confi
         changed[k].flat[0] += 1e-6
         other = SkillSet(params=jax.tree_util.tree_unflatten(tree, changed), cfg=cfg)
         assert (prov.skills_fingerprint(skills_record(other)) != fp) == read[k]
-    other_cfg = dataclasses.replace(cfg, seed=cfg.seed + 1)
+    other_cfg = cfg.replace(train=dict(seed=cfg.train.seed + 1))
     assert prov.skills_fingerprint(skills_record(SkillSet(params=params, cfg=other_cfg))) != fp
     population = prov.skills_fingerprint({"a": skills_record(skills)})
     assert population == {"a": fp}

@@ -158,7 +158,7 @@ def test_clipped_target_stays_in_q_bounds_from_a_critic_far_outside():
     applied to the bootstrapped value Q' - alpha KL only, not to y (r + gamma * hi > hi
     for r = 4)."""
     scfg = dataclasses.replace(SCFG, fixed_alpha=0.01, clip_q_target=True)
-    bounds = sac.value_bounds(scfg, (-1.0, 1.0), cap=1)
+    bounds = sac.value_bounds(scfg, (-1.0, 1.0), max_skill_steps=1)
     assert bounds[1] == pytest.approx(1 / (1 - scfg.gamma))
     scfg = dataclasses.replace(scfg, q_bounds=bounds)
     lo, hi = bounds

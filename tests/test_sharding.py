@@ -54,7 +54,7 @@ from dcsl_jax.runner import run
 from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import tiny_config
 
-cfg = tiny_config(delta_max=12)
+cfg = tiny_config(relabel=dict(delta_max=12))
 skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
 KW = dict(episodes=4, num_envs=2, eval_every=2, eval_episodes=2, episode_length=20,
           updates_per_episode=1, buffer_capacity=64, sac=dict(batch_size=4, critic_hidden=16))
@@ -121,7 +121,7 @@ out["ref_final"] = ref_states[1]
 from dcsl_jax.extraction.dcsl.train import make_extract, sweep_extract
 from dcsl_jax.data.dataset import from_arrays
 from tests.helpers import random_arrays
-ecfg = tiny_config(steps=10)
+ecfg = tiny_config(train=dict(steps=10))
 dataset = from_arrays(random_arrays())
 ekeys = jnp.stack([jax.random.PRNGKey(k) for k in range(4)])
 est, emet = sweep_extract(ecfg, dataset, ekeys, sharding.seed_mesh(4))

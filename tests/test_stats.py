@@ -2,15 +2,11 @@
 std, the bootstrap CI of the mean over seeds, and the paper tables reading both afresh
 from the per-seed values of results written before either."""
 import itertools
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dcsl_jax.stats import bootstrap_ci, sample_std, seed_spread, spread
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 
 def test_sample_std_is_ddof_one_and_zero_for_one_seed():
@@ -56,7 +52,7 @@ def test_seed_spread_recomputes_an_old_results_population_std_and_adds_the_ci():
 def test_paper_table_cell_shows_the_sample_std_and_ci_of_an_old_result():
     """A result JSON written with the population std and no ci95: the cell reads both
     afresh from the per-seed values."""
-    import paper_tables
+    from dcsl_jax.paper import tables as paper_tables
     table = paper_tables.TABLES[0]
     task, label = table.tasks[0], "DCSL-SAC"
     method, agent = paper_tables.METHOD_OF[label]

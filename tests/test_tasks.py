@@ -20,8 +20,9 @@ def test_presets_generators_and_envs_derive_from_the_table():
     for name, task in tasks.TASKS.items():
         cfg = get_config(name)
         assert task.env in tasks.ENVS, name
-        for field in tasks.PRESET_FIELDS:
-            assert getattr(cfg, field) == getattr(task, field), (name, field)
+        for path in tasks.PRESET_FIELDS:
+            group, field = path.split(".")
+            assert getattr(getattr(cfg, group), field) == getattr(task, field), (name, path)
 
 
 @pytest.mark.parametrize("env", sorted(tasks.ENVS))
@@ -60,6 +61,6 @@ def test_one_spelling_of_the_backends():
     from dcsl_jax.envs import backends
     assert backends.BACKENDS is generate.BACKENDS is tasks.BACKENDS == ("mujoco", "mjx")
     with pytest.raises(ValueError, match="generator_backend"):
-        get_config("antmaze-large", generator_backend="gpu")
+        get_config("antmaze-large", data=dict(generator_backend="gpu"))
     with pytest.raises(ValueError, match="unknown task"):
         tasks.get_task("antmaze-huge")

@@ -1,6 +1,6 @@
 """The model-based downstream agent: SkiMo's CEM planning over DCSL skills, as an `Agent`.
 
-Pieces: skill_model.py learns E, T (from the extraction), R, twin Q and pi(z|h) from
+Pieces: skill_model/ learns E, T (from the extraction), R, twin Q and pi(z|h) from
 windows of consecutive skills (seq_replay.py); cem.py plans skill sequences with them.
 This file wires them into an Agent (`AGENTS["cem"]`, agents/config.py): how it acts is
 `make_policy`'s docstring, when it learns (SkiMo's warm-up, distillation, burst) and how
@@ -14,15 +14,17 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dcsl_jax.agents import seq_replay, skill_model
+from dcsl_jax.agents import seq_replay
 from dcsl_jax.agents.cem import min_std_schedule, plan, plan_where, planning_horizon
 from dcsl_jax.agents.agent import Agent
+from dcsl_jax.agents.skill_model import networks as model_nets
+from dcsl_jax.agents.skill_model import train as model_train
 from dcsl_jax.data.normalize import normalize
 from dcsl_jax.extraction.skillset import SkillSet
 
 
 class CEMAgentState(struct.PyTreeNode):
-    model: skill_model.SkillModelState
+    model: model_train.SkillModelState
     episodes: jax.Array     # i32 episodes collected before the last update
     env_steps: jax.Array    # i32 env steps (stored skills' durations) likewise
 
@@ -51,7 +53,7 @@ def make_policy(dcfg, skills: SkillSet):
 
       * h = E(s) with the model's (fine-tuned) encoder, on the model's input scale (the
         extraction's observation normalisation, as SkillSet applies it); the planner's
-        state is [h, g] with the task's goal g (skill_model.planning_fns), so R and Q
+        state is [h, g] with the task's goal g (skill_model.networks.planning_fns), so R and Q
         score a plan for the episode's goal.
       * Only envs whose skill just ended (`need`) get a skill. Default: the needing envs
         are gathered M at a time (`cem.plan_where`, jnp.nonzero(size=M), M =
@@ -84,7 +86,7 @@ def make_policy(dcfg, skills: SkillSet):
     warmup = warmup_episodes(dcfg)
 
     def policy(state: CEMAgentState, explore: bool):
-        enc, score_fn, policy_fn = skill_model.planning_fns(mcfg, state.model, ccfg.horizon,
+        enc, score_fn, policy_fn = model_nets.planning_fns(mcfg, state.model, ccfg.horizon,
                                                             ccfg.score)
         horizon = planning_horizon(ccfg, state.env_steps)
         min_std = min_std_schedule(ccfg, state.env_steps)
@@ -95,7 +97,7 @@ def make_policy(dcfg, skills: SkillSet):
             h = enc(*model_input(skills, obs))
             k_prior, k_plan = jax.random.split(rng)
             mean, log_std = skills.prior(obs[..., :skills.obs_dim])
-            z_prior = (skill_model.sample_skill(mean, log_std, k_prior) if explore
+            z_prior = (model_nets.sample_skill(mean, log_std, k_prior) if explore
                        else jnp.tanh(mean))
             keys = jax.random.split(k_plan, num_envs)
             request = need & ~warm
@@ -142,7 +144,7 @@ def make_cem_agent(dcfg, skills: SkillSet) -> Agent:
         rollout's num_envs, what that rollout's policy saw) are past the warm-up; before
         that it only copies the counts.
       * its first learning call, before anything else: `distill_steps` actor-only
-        distillation steps on the buffer (skill_model.distill; SkiMo's pi is the prior's
+        distillation steps on the buffer (skill_model.train.distill; SkiMo's pi is the prior's
         copy from the start, so these stand in for its pretraining and come out of no
         update budget), then `warmup_burst` extra updates (SkiMo's burst after the
         warm-up), then the call's own update.
@@ -160,7 +162,7 @@ def make_cem_agent(dcfg, skills: SkillSet) -> Agent:
     prior_fn = frozen.model_prior
 
     def init(rng):
-        model = skill_model.init_skill_model(rng, mcfg, ecfg, skills.latent_params(),
+        model = model_train.init_skill_model(rng, mcfg, ecfg, skills.latent_params(),
                                              skills.obs_dim,
                                              skills.skill_dim, len(dcfg.goal_dims))
         zero = jnp.zeros((), jnp.int32)
@@ -173,14 +175,14 @@ def make_cem_agent(dcfg, skills: SkillSet) -> Agent:
 
     def one_update(model, buffer, key):
         k_batch, k_update = jax.random.split(key)
-        return skill_model.update(mcfg, model, batch_fn(buffer, k_batch), prior_fn, k_update)
+        return model_train.update(mcfg, model, batch_fn(buffer, k_batch), prior_fn, k_update)
 
     def update(state: CEMAgentState, buffer: seq_replay.SeqBuffer, rng):
         learning = buffer.episodes - dcfg.num_envs >= warmup
         first = learning & (state.model.step == 0)
         k_distill, k_burst, k_update = jax.random.split(rng, 3)
         n_distill = jnp.where(first, mcfg.distill_steps, 0)
-        model, _ = skill_model.distill(mcfg, state.model, lambda k: batch_fn(buffer, k),
+        model, _ = model_train.distill(mcfg, state.model, lambda k: batch_fn(buffer, k),
                                        prior_fn, k_distill, n_distill)
         n_burst = jnp.where(first, burst, 0)
         model = jax.lax.fori_loop(

@@ -13,8 +13,8 @@ from dcsl_jax.agents.cem import CEMConfig
 from dcsl_jax.agents.cem_agent import make_cem_agent
 from dcsl_jax.agents.sac import SACConfig
 from dcsl_jax.agents.sac_agent import make_sac_agent
-from dcsl_jax.agents.skill_model import SkillModelConfig
-from dcsl_jax.config import check_types
+from dcsl_jax.agents.skill_model.networks import SkillModelConfig
+from dcsl_jax.overrides import check_types
 from dcsl_jax.sharding import check_devices
 from dcsl_jax.tasks import get_task
 
@@ -55,8 +55,9 @@ class DownstreamConfig:
     # learner_study.py, protocol_study.py run with eval_seed = select_seed), so that no
     # choice reads the episodes the reported tables use (eval_seed); a run never reads it
     select_seed: int = 777
-    max_skill_steps: Optional[int] = None  # None: the skills' own caps (delta_max 30; H
-                                           # for fixed-length skills); an int: every skill's
+    max_skill_steps: Optional[int] = None  # None: the skills' own (delta_max 30 for target-
+                                           # ended skills, H for fixed-length ones); an int:
+                                           # every skill's
     # None: the skills' own target threshold (the task's, appendix C.1: pick-place 0.02 on
     # hand xyz + gripper); a float: every target-ended skill's (agents/train.py
     # executed_skills; fixed-length skills have no target)
@@ -123,7 +124,7 @@ class DownstreamConfig:
         """The task's downstream settings, from the task table: the SAC and skill-model
         batch = the preset's batch (table C.2's "Batch Size (Downstream learning)" row,
         equal to its extraction row: 256 AntMaze / Kitchen, 128 pick-place), SAC's target
-        divergence (`Task.target_kl`, SPiRL: 1 mazes, 5 kitchen), and the task's reference
+        KL (`Task.target_kl`, SPiRL: 1 mazes, 5 kitchen), and the task's reference
         settings of each agent (`Task.downstream_sac` / `downstream_cem` /
         `downstream_model`: SPiRL's kitchen critic, SkiMo's maze / kitchen values); the
         sub-configs' own defaults (SkiMo's config/algo/skimo.yaml, SPiRL's maze) fill
@@ -154,7 +155,8 @@ class DownstreamConfig:
 
     @classmethod
     def from_json(cls, text: str) -> "DownstreamConfig":
-        raw = json.loads(text)
+        """A config.json, also one written before a rename (`upgrade_config`)."""
+        raw = upgrade_config(json.loads(text))
         for name, sub in SUB_CONFIGS.items():
             fields = {f.name for f in dataclasses.fields(sub)}
             raw[name] = sub(**{k: v for k, v in raw.get(name, {}).items() if k in fields})
@@ -163,6 +165,42 @@ class DownstreamConfig:
 
 
 SUB_CONFIGS = {"sac": SACConfig, "cem": CEMConfig, "model": SkillModelConfig}
+
+# Settings given a new name (docs/glossary.md): `--set` refuses the old one naming the new,
+# and a config.json written before the rename loads with its value under the new name.
+RENAMED = {"model.alpha_init": "model.init_alpha",              # SACConfig's name
+           "model.target_divergence": "model.target_kl",        # SACConfig's name
+           "model.tau": "model.target_ema_tau",                 # the extraction Config's
+           "model.target_update_every": "model.target_ema_every"}
+# values given a new name: (setting, old value) -> new value
+RENAMED_VALUES = {("model.discount", "skill"): "per_skill"}     # SACConfig.discount's
+
+
+def upgrade_config(raw: dict) -> dict:
+    """A DownstreamConfig's JSON dict (a config.json, a result file's stored config) with
+    the settings and values named before a rename (RENAMED, RENAMED_VALUES) under their
+    current names; a value stored under both names keeps the current one. `raw` is left
+    unchanged."""
+    out = {k: dict(v) if k in SUB_CONFIGS and isinstance(v, dict) else v
+           for k, v in raw.items()}
+    for old, new in RENAMED.items():
+        (sub, field), (new_sub, new_field) = old.split("."), new.split(".")
+        if field in out.get(sub, {}):
+            out[new_sub].setdefault(new_field, out[sub].pop(field))
+    for (key, old_value), new_value in RENAMED_VALUES.items():
+        sub, field = key.split(".")
+        if out.get(sub, {}).get(field) == old_value:
+            out[sub][field] = new_value
+    return out
+
+
+def check_renamed(overrides: dict) -> None:
+    """Raise ValueError, one line naming the new name, for a setting or value renamed."""
+    for key, value in overrides.items():
+        if key in RENAMED:
+            raise ValueError(f"{key!r} is now {RENAMED[key]!r}")
+        if isinstance(value, str) and (key, value) in RENAMED_VALUES:
+            raise ValueError(f"{key}={value!r} is now {key}={RENAMED_VALUES[key, value]!r}")
 
 
 def learner_label(dcfg) -> str:
@@ -187,6 +225,7 @@ def downstream_config(task: str, overrides: dict):
     `model.<field>` for the SAC, CEM planner and skill-model settings)."""
     top = {f.name for f in dataclasses.fields(DownstreamConfig)} - set(SUB_CONFIGS)
     sub_fields = {name: {f.name for f in dataclasses.fields(c)} for name, c in SUB_CONFIGS.items()}
+    check_renamed(overrides)
     flat, subs = {}, {name: {} for name in SUB_CONFIGS}
     for key, value in overrides.items():
         prefix, _, field = key.partition(".")
@@ -202,4 +241,5 @@ def downstream_config(task: str, overrides: dict):
     return DownstreamConfig.for_task(task, **subs, **flat)
 
 
-__all__ = ["DownstreamConfig", "SUB_CONFIGS", "AGENTS", "LATENT_AGENTS", "learner_label"]
+__all__ = ["DownstreamConfig", "SUB_CONFIGS", "AGENTS", "LATENT_AGENTS", "learner_label",
+           "RENAMED", "RENAMED_VALUES", "upgrade_config", "check_renamed"]

@@ -2,7 +2,7 @@
 
 The high-level policy pi(z|s) is a tanh-Gaussian over skills, initialised as a copy of the
 frozen skill prior p(z|s) and regularised toward it (alpha * KL(pi || p), alpha tuned toward
-a target divergence) instead of toward maximum entropy. Every setting the DCSL paper leaves
+a target KL, `target_kl`) instead of toward maximum entropy. Every setting the DCSL paper leaves
 open is read from clvrai/spirl and named where it is used (SACConfig, the functions below);
 the equations and readings in one place: docs/agents.md. Nothing here is jitted: call
 `update` inside your own jit / lax.scan with `scfg` and `prior_fn` as Python-level
@@ -48,8 +48,8 @@ class SACConfig:
     critic_hidden: int = 256       # hrl/{maze,kitchen} hl_critic_params nz_mid
     critic_layers: int = 4         # Dense layers; maze n_layers=2 -> 4, kitchen n_layers=5 -> 7
     critic_activation: str = "leaky_relu"   # spirl/modules/layers.py Block: LeakyReLU(0.2)
-    policy_hidden: int = 256       # must equal the prior head's architecture (Config.hidden,
-    policy_layers: int = 4         #   Config.mlp_layers, Config.log_std_min/max)
+    policy_hidden: int = 256       # must equal the prior head's architecture (Config.model.hidden,
+    policy_layers: int = 4         #   Config.model.mlp_layers, Config.model.log_std_min/max)
     log_std_min: float = -5.0
     log_std_max: float = 2.0
     adam_b1: float = 0.9           # agent.py adam_beta, betas=(adam_beta, 0.999)
@@ -61,10 +61,14 @@ class SACConfig:
                                    # clip_q_target clips to +-1/(1-gamma), a bound only for
                                    # rewards in [-1, 1] per skill; ours is the task's)
     # the interval every return lies in (value_bounds): set by the agent from the task's
-    # reward range, the skills' cap and the temperature's ceiling; None: unknown
+    # reward range, the skills' max_skill_steps and the temperature's ceiling; None: unknown
     q_bounds: tuple[float, float] | None = None
     critic_norm: str = "none"      # "none": SPiRL's critic | "layer": LayerNorm after every
                                    # hidden Dense (RLPD, Ball et al. 2023)
+    explore_beta: float | None = None  # ours: optimistic exploration (agents/optimism.py,
+                                       # OAC's beta_UB); None: pi's own samples
+    explore_shift_kl: float = 1.0      # its step's KL to pi (OAC's delta; 1 nat is ours:
+                                       # OAC's 23.5 moves a 5-dim skill past tanh's range)
 
     def __post_init__(self):
         if self.discount not in ("per_skill", "duration"):
@@ -75,6 +79,8 @@ class SACConfig:
             raise ValueError("kl_reduction must be 'mean' or 'sum'")
         if self.critic_norm not in ("none", "layer"):
             raise ValueError("critic_norm must be 'none' or 'layer'")
+        if self.explore_shift_kl <= 0:
+            raise ValueError("explore_shift_kl must be > 0")
         for name in ("alpha_min", "alpha_max", "fixed_alpha"):
             if getattr(self, name) is not None and getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0 (or None)")
@@ -223,7 +229,7 @@ def prior_divergence(scfg: SACConfig, mean, log_std, p_mean, p_log_std):
     before; its default Monte-Carlo branch uses MultivariateGaussian.log_prob, summed over
     dims, spirl/modules/variational_inference.py; SkiMo's `mc_kl`, skimo_agent.py, is the
     full KL too). `kl_reduction="mean"` (the default) divides it by the skill dim, so
-    a target divergence is Z times looser than the references' reading of the same
+    a target KL is Z times looser than the references' reading of the same
     number; the evidence for keeping it and the paper-task measurement that decides it
     are in docs/agents.md ("The KL's reduction"). Clamped at `max_divergence` = 100
     (prior_policies.py PriorAugmentedPolicy `max_divergence_range`)."""
@@ -244,7 +250,7 @@ def alpha_value(scfg: SACConfig, log_alpha):
     `alpha_max` bounds it: log_alpha itself is clipped at log(alpha_max) after each
     temperature step (`update`), so the bound holds no wind-up and alpha comes back down
     at the first step the KL is under its target. `fixed_alpha` takes the controller out
-    (as SkiMo's `fixed_alpha`, skill_model.py)."""
+    (as SkiMo's `fixed_alpha`, skill_model/networks.py)."""
     if scfg.fixed_alpha is not None:
         return jnp.asarray(scfg.fixed_alpha, jnp.float32)
     alpha = jnp.exp(log_alpha)
@@ -282,30 +288,31 @@ def critic_target(scfg: SACConfig, state: SACState, batch: SkillTransition, prio
     return jax.lax.stop_gradient(y)
 
 
-def value_bounds(scfg: SACConfig, reward_range, cap: int) -> tuple[float, float]:
+def value_bounds(scfg: SACConfig, reward_range, max_skill_steps: int) -> tuple[float, float]:
     """The interval [lo, hi] every soft return lies in, so every exact Q and target does.
 
-    A skill of at most `cap` low-level steps earns R in [cap * r_min, cap * r_max]
-    (reward_scale applied; r_min is taken <= 0 and r_max >= 0, so a skill shorter than the
-    cap stays inside); its successor is discounted by g = gamma ("per_skill") or by
-    gamma**d >= gamma**cap ("duration", where d / (1 - gamma**d) grows with d, so skills of
-    the full cap earn the most). The KL term -alpha * KL(pi || p) of each later skill
+    A skill of at most n = `max_skill_steps` low-level steps earns R in [n * r_min,
+    n * r_max] (reward_scale applied; r_min is taken <= 0 and r_max >= 0, so a shorter
+    skill stays inside); its successor is discounted by g = gamma ("per_skill") or by
+    gamma**d >= gamma**n ("duration", where d / (1 - gamma**d) grows with d, so skills of
+    the full n steps earn the most). The KL term -alpha * KL(pi || p) of each later skill
     lies in [-alpha_top * max_divergence, 0] with alpha_top the temperature's ceiling
     (fixed_alpha, else alpha_max; unbounded without one: lo = -inf); there is one per
     skill, so under "duration" the most of them come with 1-step skills, discounted by
     gamma each. So
-        hi = cap * r_max / (1 - g),
-        lo = cap * r_min / (1 - g) - gamma * alpha_top * max_div / (1 - gamma).
+        hi = n * r_max / (1 - g),
+        lo = n * r_min / (1 - g) - gamma * alpha_top * max_div / (1 - gamma).
     A truncated episode (the time limit) bootstraps past its end, which the bound allows."""
     r_lo = min(float(reward_range[0]), 0.0) * scfg.reward_scale
     r_hi = max(float(reward_range[1]), 0.0) * scfg.reward_scale
-    g = scfg.gamma if scfg.discount == "per_skill" else scfg.gamma ** cap
+    n = max_skill_steps
+    g = scfg.gamma if scfg.discount == "per_skill" else scfg.gamma ** n
     alpha_top = scfg.fixed_alpha if scfg.fixed_alpha is not None else scfg.alpha_max
-    hi = cap * r_hi / (1.0 - g)
+    hi = n * r_hi / (1.0 - g)
     if alpha_top is None:
         return (-float("inf"), hi)
     g_kl = scfg.gamma     # one KL term per skill: the most of them where skills last 1 step
-    return (cap * r_lo / (1.0 - g) - g_kl * alpha_top * scfg.max_divergence / (1.0 - g_kl),
+    return (n * r_lo / (1.0 - g) - g_kl * alpha_top * scfg.max_divergence / (1.0 - g_kl),
             hi)
 
 

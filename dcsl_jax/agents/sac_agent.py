@@ -6,7 +6,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from dcsl_jax.agents import replay, sac
+from dcsl_jax.agents import optimism, replay, sac
 from dcsl_jax.agents.agent import Agent
 from dcsl_jax.agents.skill_env import discounted_return, first_skill, stateless
 from dcsl_jax.data.normalize import normalize
@@ -31,8 +31,8 @@ def make_sac_agent(dcfg, skills: SkillSet) -> Agent:
     of the prior (plus zero weights on the goal dims), and the value bounds are the task's
     reward range over the longest skill executed (sac_bounds)."""
     c = skills.cfg
-    scfg = dataclasses.replace(dcfg.sac, policy_hidden=c.hidden, policy_layers=c.mlp_layers,
-                               log_std_min=c.log_std_min, log_std_max=c.log_std_max)
+    scfg = dataclasses.replace(dcfg.sac, policy_hidden=c.model.hidden, policy_layers=c.model.mlp_layers,
+                               log_std_min=c.model.log_std_min, log_std_max=c.model.log_std_max)
     scfg = dataclasses.replace(scfg, q_bounds=sac_bounds(dcfg, skills))
     goal_dim, obs_dim = len(dcfg.goal_dims), skills.obs_dim
     frozen = skills.replace(params=jax.lax.stop_gradient(skills.params))
@@ -40,6 +40,9 @@ def make_sac_agent(dcfg, skills: SkillSet) -> Agent:
     view = lambda obs: network_input(skills, obs)
 
     def policy(state, explore):
+        if explore and scfg.explore_beta is not None:
+            return stateless(lambda obs, rng: optimism.optimistic_skill(
+                scfg, state.policy_params, state.q_params, view(obs), rng))
         if explore:
             return stateless(lambda obs, rng: sac.sample_skill(scfg, state.policy_params,
                                                                view(obs), rng))
@@ -78,10 +81,10 @@ def make_sac_agent(dcfg, skills: SkillSet) -> Agent:
 
 
 def sac_bounds(dcfg, skills: SkillSet) -> tuple[float, float]:
-    """sac.value_bounds of dcfg's SAC on its task, for skills of at most the executed cap
-    (dcfg.max_skill_steps, else the skills' longest)."""
-    cap = dcfg.max_skill_steps or skills.max_skill_steps
-    return sac.value_bounds(dcfg.sac, get_task(dcfg.task).reward_range, cap)
+    """sac.value_bounds of dcfg's SAC on its task, for skills of at most the executed
+    max_skill_steps (dcfg.max_skill_steps, else the skills' longest)."""
+    steps = dcfg.max_skill_steps or skills.max_skill_steps
+    return sac.value_bounds(dcfg.sac, get_task(dcfg.task).reward_range, steps)
 
 
 __all__ = ["make_sac_agent", "network_input", "sac_bounds"]

@@ -1,6 +1,6 @@
 """Device replay of whole episodes of consecutive skills, for the model-based agent.
 
-SkiMo's model learns from rows of K CONSECUTIVE skill transitions (skill_model.py), so the
+SkiMo's model learns from rows of K CONSECUTIVE skill transitions (skill_model/), so the
 buffer keeps episodes, not loose transitions (SkiMo / rolf's ReplayBufferEpisode): a ring
 of episode rows [C, S, ...] (`SeqBuffer`), filled by `add` from a rollout's StepOut and
 sampled as windows of K skills (`sample`), with static shapes throughout (jit / vmap /
@@ -26,7 +26,7 @@ class SeqBuffer(flax.struct.PyTreeNode):
     size: jax.Array         # i32 filled slots (<= C)
     episodes: jax.Array     # i32 episodes ever added
     env_steps: jax.Array    # i32 summed durations of the stored skills, ever added
-    dropped: jax.Array      # i32 skills past the cap S, not stored
+    dropped: jax.Array      # i32 skills past the S stored per episode, not stored
 
 
 def init_buffer(capacity: int, max_skills: int, obs_dim: int, skill_dim: int) -> SeqBuffer:
@@ -46,9 +46,9 @@ def compact(transitions: SkillTransition, valid: jax.Array, max_skills: int):
 
     Each env's valid transitions, in time order, become one episode row of at most S
     skills (cumsum rank along time, scatter with `mode="drop"`): row e = env e's k-th
-    valid skill at position k. S is a static cap (`max_skills`); skills past it are
-    DROPPED and counted (S = episode length // 2 never overflows unless skills end after
-    1 step: docs/agents.md)."""
+    valid skill at position k. S is static (`max_skills`, the most skills stored per
+    episode); skills past it are DROPPED and counted (S = episode length // 2 never
+    overflows unless skills end after 1 step: docs/agents.md)."""
     valid = valid.astype(bool)
     num_envs = valid.shape[1]
     rank = jnp.cumsum(valid.astype(jnp.int32), 0) - 1                # [T, E]
@@ -97,7 +97,7 @@ def sample(buffer: SeqBuffer, rng: jax.Array, batch_size: int, num_skills: int) 
     an episode, then a start in it), the start uniformly among that episode's skills.
     Window step k is masked (mask 0, all fields zeroed) where it runs past the episode's
     last skill or follows a terminal skill in the window. The result is
-    skill_model.update's batch: obs [B, K+1, D] (obs_0 = the first skill's start,
+    skill_model.train.update's batch: obs [B, K+1, D] (obs_0 = the first skill's start,
     obs_{k+1} = skill k's end), z [B, K, Z], reward / terminal / duration / mask [B, K].
     """
     capacity, max_skills = buffer.count.shape[0], buffer.data.reward.shape[1]

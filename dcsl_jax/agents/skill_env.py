@@ -2,9 +2,9 @@
 
 The high-level action is a skill z; the frozen decoder pi(a | s, z) acts from the state s0
 where z was chosen until the predicted target s_hat = O(T(E(s0), z)) is reached on the
-preset's termination dims, its cap of low-level steps has passed, or the episode
-ends. Per low-level step every env carries its skill's state and `jnp.where` writes the
-skill transition of the envs whose skill ended (never a per-env `lax.cond`). One rollout
+preset's termination dims, its `max_skill_steps` low-level steps have passed, or the
+episode ends. Per low-level step every env carries its skill's state and `jnp.where`
+writes the skill transition of the envs whose skill ended (never a per-env `lax.cond`). One rollout
 body serves both env batches through their `scan` and `piece` (agents/env_batch.py): a
 `lax.scan` for MJX, the same two jitted half-steps around host env steps for plain MuJoCo.
 """
@@ -41,8 +41,10 @@ class SkillTransition(struct.PyTreeNode):
     duration: jax.Array   # [...] low-level steps the skill ran (>= 1)
 
 
-# why a skill ended: its predicted target was reached, it ran its cap of steps, or the
-# episode ended (checked in this order of precedence: episode end, target, cap)
+# why a skill ended: its predicted target was reached, it ran its max_skill_steps, or the
+# episode ended (checked in this order of precedence: episode end, target, cap). "cap" is
+# the max_skill_steps reason's name in the metrics (ended_cap, eval_ended_cap), which
+# committed results and scripts read
 END_REASONS = ("target", "cap", "episode_end")
 
 
@@ -132,25 +134,24 @@ def step_results(state) -> dict:
     return out
 
 
-def skill_cap(skills: SkillSet, max_skill_steps: Optional[int]):
-    """The cap on a skill's low-level steps: `max_skill_steps` where given (one cap for
-    every member), else the skills' own (`SkillSet.rule.cap`: data, per member of a
-    stack)."""
-    return skills.rule.cap if max_skill_steps is None else max_skill_steps
+def max_skill_steps_of(skills: SkillSet, max_skill_steps: Optional[int]):
+    """The most low-level steps a skill runs: `max_skill_steps` where given (one for every
+    member), else the skills' own (`SkillSet.rule.max_skill_steps`: data, per member of a stack)."""
+    return skills.rule.max_skill_steps if max_skill_steps is None else max_skill_steps
 
 
 def advance(skills: SkillSet, max_skill_steps: Optional[int], carry: SkillCarry, env_obs,
             reward, done, truncated, success, completed=None) -> tuple[SkillCarry, StepOut]:
     """The half of a step after the env (its [E] results): where each skill ended, its
-    transition, and the episode bookkeeping. A skill ends at its target, its cap
-    (`skill_cap`) or the episode's end."""
+    transition, and the episode bookkeeping. A skill ends at its target, after its
+    max_skill_steps (`max_skill_steps_of`) or at the episode's end."""
     reward = jnp.asarray(reward, jnp.float32)
     done = jnp.asarray(done) > 0
     truncated = jnp.asarray(truncated) > 0
     next_obs, next_view = high_level_obs(skills, env_obs, carry.goal_dims)
     ret = carry.ret + reward
     reached = skills.reached(carry.target, next_obs)
-    ended = reached | (carry.steps >= skill_cap(skills, max_skill_steps)) | done
+    ended = reached | (carry.steps >= max_skill_steps_of(skills, max_skill_steps)) | done
     transition = SkillTransition(obs=carry.s0, z=carry.z, reward=ret, next_obs=next_view,
                                  terminal=(done & ~truncated).astype(jnp.float32),
                                  duration=carry.steps.astype(jnp.float32))
@@ -227,7 +228,7 @@ def rollout(envs: EnvBatch, skills: SkillSet, policy: Policy, keys, rng, num_ste
 
 def episode_stats(carry: SkillCarry, num_steps: int) -> dict:
     """Per-env episode results [E]: success (reached at any step), timesteps to complete
-    (failures count the episode cap, as the paper's tables), return, skills used, and
+    (failures count the episode's length, as the paper's tables), return, skills used, and
     the subtask fraction where the env reports subtasks."""
     success = carry.success_step >= 0
     stats = {"success": success.astype(jnp.float32),
@@ -274,7 +275,8 @@ def discounted_return(out: StepOut, gamma: float, per_skill: bool) -> jax.Array:
 
 def duration_histogram(out: StepOut, max_steps: int) -> jax.Array:
     """[len(END_REASONS), max_steps + 1] i32 counts of the ended skills by reason and
-    duration (a duration past max_steps, e.g. a larger cap, is counted in the last bin)."""
+    duration (a duration past max_steps, e.g. under a larger max_skill_steps, is counted
+    in the last bin)."""
     duration = jnp.clip(out.transition.duration.astype(jnp.int32), 0, max_steps)
     flat = (out.reason * (max_steps + 1) + duration).reshape(-1)
     counts = jnp.zeros(len(END_REASONS) * (max_steps + 1), jnp.int32)
@@ -283,7 +285,8 @@ def duration_histogram(out: StepOut, max_steps: int) -> jax.Array:
 
 
 __all__ = ["Policy", "stateless", "SkillTransition", "StepOut", "SkillCarry",
-           "END_REASONS", "high_level_obs", "skill_cap", "initial_carry", "skill_end_stats",
+           "END_REASONS", "high_level_obs", "max_skill_steps_of", "initial_carry",
+           "skill_end_stats",
            "duration_histogram", "first_skill", "discounted_return", "choose", "step_results", "advance", "scan_steps",
            "make_rollout", "rollout",
            "episode_stats"]

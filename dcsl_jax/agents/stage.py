@@ -18,7 +18,7 @@ import numpy as np
 
 from dcsl_jax import provenance, sharding, tasks
 from dcsl_jax.agents import health
-from dcsl_jax.agents.config import LATENT_AGENTS, DownstreamConfig
+from dcsl_jax.agents.config import LATENT_AGENTS, DownstreamConfig, upgrade_config
 from dcsl_jax.agents.env_batch import task_backend
 from dcsl_jax.agents.skill_env import END_REASONS
 from dcsl_jax.agents.population import make_population, metrics_row
@@ -149,7 +149,7 @@ def summarize(dcfg: DownstreamConfig, rows: list, refs: dict, first_chunk_s, run
     per_seed = lambda key: ([float(last[f"{key}/s{k}"]) for k in range(dcfg.seeds)]
                             if dcfg.seeds > 1 else [float(last.get(key, np.nan))])
     # a member whose update turned non-finite (halted) counts as a failure: success and
-    # subtasks 0, the episode cap's timesteps; `flagged` names it with its episode
+    # subtasks 0, the episode length's timesteps; `flagged` names it with its episode
     halted = per_seed("halted") if {"halted", "halted/s0"} & set(last) else [-1.0] * dcfg.seeds
     flagged = {k: int(h) for k, h in enumerate(halted) if h >= 0}
     failed = {"success": 0.0, "subtasks": 0.0, "timesteps": float(dcfg.steps_per_episode)}
@@ -266,9 +266,10 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills=None,
 def with_skills_record(stage: Stage, record: dict) -> Stage:
     """The stage with the skills' record under "extraction" in its config.json, which a
     resume compares (but for where the extraction run lies, and `select_seed`, which no
-    run reads: a run saved before that field resumes)."""
+    run reads: a run saved before that field resumes; settings renamed since are read
+    under their new names, config.upgrade_config)."""
     def read_config(text):
-        raw = json.loads(text)
+        raw = upgrade_config(json.loads(text))
         raw.pop("select_seed", None)
         if "extraction" in raw:
             raw["extraction"] = record_identity(raw["extraction"])
@@ -304,14 +305,14 @@ def check_skills(skills: SkillSet, dcfg) -> None:
     updates, which could not change what it does (its method row: --method bc)."""
     task = dcfg.task
     want, have = get_config(task), skills.cfg
-    if have.skill_encoder == "none" and dcfg.updates_per_episode > 0:
+    if have.model.skill_encoder == "none" and dcfg.updates_per_episode > 0:
         raise ValueError("the skills are a flat policy (skill_encoder 'none', BC): no skill "
                          "choice changes what it does, so there is nothing to train; run it "
                          "with --method bc (evaluation only)")
-    fields = ("obs_dim", "action_dim", "termination_dims")
-    if any(getattr(want, f) != getattr(have, f) for f in fields):
-        show = lambda c: ", ".join(f"{f} {getattr(c, f)}" for f in fields)
-        raise ValueError(f"the skills (extracted for {have.env}: {show(have)}) do not fit "
+    fields = ("obs_dim", "action_dim", "termination_dims")    # of Config.data
+    if any(getattr(want.data, f) != getattr(have.data, f) for f in fields):
+        show = lambda c: ", ".join(f"{f} {getattr(c.data, f)}" for f in fields)
+        raise ValueError(f"the skills (extracted for {have.data.env}: {show(have)}) do not fit "
                          f"task {task} ({show(want)}); extract skills on {task}'s data")
 
 
@@ -331,7 +332,7 @@ def _skills(dcfg, run_dir, extract_run, extract_step, allow_partial, extract_cfg
     again = target is not None and (target / "config.json").exists()
     state, _ = extract(cfg, target, resume=again, progress=progress, **data)
     skills = SkillSet.from_state(cfg, state)
-    return skills, skills_record(skills, target, cfg.steps if target else None)
+    return skills, skills_record(skills, target, cfg.train.steps if target else None)
 
 
 __all__ = ["make_stage", "downstream", "with_skills_record", "provenance_inputs", "summarize",

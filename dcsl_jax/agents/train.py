@@ -5,7 +5,7 @@ random-skill references.
 Evaluation: every `eval_every` episodes (a runner chunk) the greedy policy runs
 `eval_episodes` episodes whose resets come from a FIXED key (`eval_seed`), the same for
 every seed, every evaluation and the references; reported: success rate, timesteps to
-complete (failures count the episode cap, as the paper's tables), return. References on
+complete (failures count the episode's length, as the paper's tables), return. References on
 those same episodes: skills drawn from the learned prior p(z|s), and uniform random
 skills z ~ U(-1, 1)^Z.
 """
@@ -37,7 +37,7 @@ class DownstreamState(struct.PyTreeNode):
     rng: jax.Array
     episodes: jax.Array      # i32 episodes rolled out
     updates: jax.Array       # i32 gradient updates done
-    # i32 [len(END_REASONS), cap + 1]: the training skills by why they ended
+    # i32 [len(END_REASONS), max_skill_steps + 1]: the training skills by why they ended
     # and their duration (skill_env.duration_histogram), over the whole run
     skill_hist: jax.Array
     counted: jax.Array       # i32 episodes the runner's schedule has counted (<= episodes)
@@ -64,10 +64,10 @@ def random_policy(skills: SkillSet) -> Policy:
 
 def executed_skills(dcfg: DownstreamConfig, skills: SkillSet) -> SkillSet:
     """The skills as `dcfg` executes them: with `dcfg.termination_threshold` set, every
-    member's target threshold replaced by it (the cap's override, `max_skill_steps`, is
-    applied by skill_env.skill_cap); else `skills` unchanged. Applied where make_train and
-    make_evaluate take the skills, so training, evaluation and both references run the
-    same rule. Idempotent."""
+    member's target threshold replaced by it (the override of the skills' own
+    max_skill_steps, `dcfg.max_skill_steps`, is applied by skill_env.max_skill_steps_of);
+    else `skills` unchanged. Applied where make_train and make_evaluate take the skills,
+    so training, evaluation and both references run the same rule. Idempotent."""
     if dcfg.termination_threshold is None:
         return skills
     rule = skills.rule

@@ -17,16 +17,16 @@ from dcsl_jax.data.loader import load_arrays
 def generator_settings(cfg) -> dict:
     """What makes the preset's generated dataset: the generator, its episodes, seed and
     simulator (the record a run keeps of generated data)."""
-    return {"name": cfg.generator, "episodes": cfg.generator_episodes, "seed": 0,
-            "backend": cfg.generator_backend}
+    return {"name": cfg.data.generator, "episodes": cfg.data.generator_episodes, "seed": 0,
+            "backend": cfg.data.generator_backend}
 
 
 def resolve_dataset_path(path, cfg, data_dir=None, progress: bool = True) -> Path:
     """The user's file, or the preset generator's cached file (generated if missing)."""
     if path is not None:
         return Path(path)
-    if cfg.generator is None:
-        raise DatasetError(f"{cfg.env}: no offline generator for this preset; pass a "
+    if cfg.data.generator is None:
+        raise DatasetError(f"{cfg.data.env}: no offline generator for this preset; pass a "
                            "D4RL .hdf5 file or Minari dataset folder with --dataset")
     g = generator_settings(cfg)
     return ensure_dataset(g["name"], data_dir, episodes=g["episodes"], seed=g["seed"],
@@ -37,7 +37,7 @@ def load_dataset(path=None, cfg=None, data_dir=None, progress: bool = True) -> D
     """Read, validate and put a dataset on device.
 
     With a preset ``cfg`` the data must fit it: observation/action dims (after
-    ``cfg.obs_slice``), its Minari observation keys, episodes of at least δmin+1 steps.
+    ``cfg.data.obs_slice``), its Minari observation keys, episodes of at least δmin+1 steps.
     Without one (``cfg=None``) a named file is read as it is: dims are inferred from the
     file (no dim check, no obs_slice, Minari's default observation keys, episodes shorter
     than 5 steps dropped, i.e. the default δmin=4); pass the preset you will train with to
@@ -46,11 +46,11 @@ def load_dataset(path=None, cfg=None, data_dir=None, progress: bool = True) -> D
     """
     if cfg is None and path is not None:
         return from_arrays(load_arrays(Path(path)))
-    cfg = cfg or Config(**PRESETS[DEFAULT_PRESET])   # the preset's data fields
+    cfg = cfg or Config.from_fields(PRESETS[DEFAULT_PRESET])   # the preset's data fields
     file = resolve_dataset_path(path, cfg, data_dir, progress)
-    arrays = load_arrays(file, obs_dim=cfg.obs_dim, action_dim=cfg.action_dim,
-                         obs_slice=cfg.obs_slice, obs_keys=cfg.minari_obs_keys,
-                         min_episode_length=cfg.delta_min + 1)
+    arrays = load_arrays(file, obs_dim=cfg.data.obs_dim, action_dim=cfg.data.action_dim,
+                         obs_slice=cfg.data.obs_slice, obs_keys=cfg.data.minari_obs_keys,
+                         min_episode_length=cfg.relabel.delta_min + 1)
     return from_arrays(arrays)
 
 

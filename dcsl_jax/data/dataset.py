@@ -76,8 +76,8 @@ def initial_lengths(dataset: Dataset, cfg, delta_min=None) -> jax.Array:
     traced value where one program serves several length rules).
     """
     left = steps_left(dataset)
-    lo = cfg.delta_min if delta_min is None else delta_min
-    return jnp.clip(jnp.minimum(cfg.init_length, left), lo).astype(jnp.int32)
+    lo = cfg.relabel.delta_min if delta_min is None else delta_min
+    return jnp.clip(jnp.minimum(cfg.relabel.init_length, left), lo).astype(jnp.int32)
 
 
 def valid_starts(dataset: Dataset, lengths: jax.Array) -> jax.Array:
@@ -97,10 +97,10 @@ def start_table(valid: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def sample_starts(dataset: Dataset, lengths: jax.Array, cfg) -> tuple[jax.Array, jax.Array]:
     """The start table training samples from: starts whose skill fits its episode, or with
-    cfg.skill_sequence = L > 1 (SkiMo's rows of L consecutive skills; fixed lengths H)
+    cfg.loss.skill_sequence = L > 1 (SkiMo's rows of L consecutive skills; fixed lengths H)
     starts t with t + L H <= episode_end[t], so every skill of the row and its target lie
     in t's episode."""
-    span = lengths if cfg.skill_sequence == 1 else lengths * cfg.skill_sequence
+    span = lengths if cfg.loss.skill_sequence == 1 else lengths * cfg.loss.skill_sequence
     return start_table(valid_starts(dataset, span))
 
 
@@ -145,7 +145,7 @@ class SkillBatch:
     window_mask: jax.Array    # [B, W] f32: 1 for offsets < H_t
     target_state: jax.Array   # [B, D] s_{t+H_t}
     positive_state: jax.Array  # [B, D] s_{t+b}: the last intermediate key state
-    # same-episode negatives (cfg.episode_negatives = M > 0; None when off)
+    # same-episode negatives (cfg.loss.episode_negatives = M > 0; None when off)
     negative_index: Optional[jax.Array] = None   # [B, M] i32 t + H_t - 1 + k
     negative_states: Optional[jax.Array] = None  # [B, M, D]
     negative_mask: Optional[jax.Array] = None    # [B, M] f32: 1 where inside t's episode
@@ -153,21 +153,21 @@ class SkillBatch:
 
 def sample_batch(rng: jax.Array, dataset: Dataset, lengths: jax.Array,
                  starts: jax.Array, num_starts: jax.Array, cfg) -> SkillBatch:
-    """Sample `cfg.batch_size` skill windows uniformly from the valid starts. With
-    cfg.skill_sequence = L > 1, `cfg.batch_size` rows of L consecutive skills (start t,
+    """Sample `cfg.train.batch_size` skill windows uniformly from the valid starts. With
+    cfg.loss.skill_sequence = L > 1, `cfg.train.batch_size` rows of L consecutive skills (start t,
     t + H, ..., t + (L-1) H, H = the fixed length; `starts` from `sample_starts`) as
     B * L windows, row-major: window b * L + l is skill l of row b."""
     rng_idx, rng_key = jax.random.split(rng)
-    pick = jax.random.randint(rng_idx, (cfg.batch_size,), 0, jnp.maximum(num_starts, 1))
+    pick = jax.random.randint(rng_idx, (cfg.train.batch_size,), 0, jnp.maximum(num_starts, 1))
     index = starts[pick]
-    if cfg.skill_sequence > 1:
-        steps = jnp.arange(cfg.skill_sequence, dtype=index.dtype) * cfg.init_length
+    if cfg.loss.skill_sequence > 1:
+        steps = jnp.arange(cfg.loss.skill_sequence, dtype=index.dtype) * cfg.relabel.init_length
         index = (index[:, None] + steps[None, :]).reshape(-1)
     length = lengths[index]
     offsets = jax.vmap(random_key_offsets, in_axes=(0, 0, None, None))(
-        jax.random.split(rng_key, index.shape[0]), length, cfg.num_key_states, cfg.delta_max)
-    batch = gather_windows(dataset, index, length, offsets, cfg.delta_max)
-    if cfg.episode_negatives > 0:
+        jax.random.split(rng_key, index.shape[0]), length, cfg.model.num_key_states, cfg.relabel.delta_max)
+    batch = gather_windows(dataset, index, length, offsets, cfg.relabel.delta_max)
+    if cfg.loss.episode_negatives > 0:
         # its own stream (fold_in), so the windows drawn are those of the switch off
         neg_index, neg_mask = episode_negative_index(jax.random.fold_in(rng, 1), dataset,
                                                      index, length, cfg)
@@ -180,8 +180,8 @@ def episode_negative_index(rng: jax.Array, dataset: Dataset, index: jax.Array,
                            length: jax.Array, cfg) -> tuple[jax.Array, jax.Array]:
     """Same-episode negatives of windows (index, length): indices [B, M] and mask [B, M].
 
-    Negative m of window t is s_{t+H_t-1+k}, k ~ U{1..cfg.episode_negative_gap} i.i.d.
-    (M = cfg.episode_negatives, with replacement): a state of t's own episode that lies
+    Negative m of window t is s_{t+H_t-1+k}, k ~ U{1..cfg.loss.episode_negative_gap} i.i.d.
+    (M = cfg.loss.episode_negatives, with replacement): a state of t's own episode that lies
     past the window s_t..s_{t+H_t-1}, so k = 1 is s_{t+H_t} (the target state). The paper
     (eq. 3) draws negatives from "states of other skill trajectories" and its Figure 2
     marks them on the skill's own trajectory; these are such states right after the
@@ -190,8 +190,8 @@ def episode_negative_index(rng: jax.Array, dataset: Dataset, index: jax.Array,
     episode ends first (t + H_t - 1 + k > episode_end[t]) the negative is masked (index
     clipped to the episode end, mask 0); a window ending at its episode's end has none.
     """
-    k = jax.random.randint(rng, (index.shape[0], cfg.episode_negatives), 1,
-                           cfg.episode_negative_gap + 1)
+    k = jax.random.randint(rng, (index.shape[0], cfg.loss.episode_negatives), 1,
+                           cfg.loss.episode_negative_gap + 1)
     want = index[:, None] + length[:, None] - 1 + k
     end = dataset.episode_end[index][:, None]
     return jnp.minimum(want, end).astype(jnp.int32), (want <= end).astype(jnp.float32)

@@ -1,4 +1,4 @@
-"""Observation normalisation from the dataset (opt-in: `Config.obs_norm`, default off).
+"""Observation normalisation from the dataset (opt-in: `Config.data.obs_norm`, default off).
 
 The paper mentions no normalisation. Raw AntMaze states mix x, y positions that reach ~36
 with joint angles and velocities of order 1, so the summed reconstruction error of
@@ -8,7 +8,7 @@ DCSL reuses, normalises maze states before every network (clvrai/skimo skimo_age
 turns its running normaliser off). A fixed per-env constant does not carry to our other
 tasks, so we take the statistics from the dataset instead:
 
-    mean = mean_t s_t          std = max(sqrt(mean_t (s_t - mean)^2), cfg.obs_norm_min_std)
+    mean = mean_t s_t          std = max(sqrt(mean_t (s_t - mean)^2), cfg.data.obs_norm_min_std)
 
 per dimension over ALL N states of the dataset (population std, two-pass, float32 on the
 device: jittable and vmappable, so `make_extract` computes them inside its pure train).
@@ -66,8 +66,8 @@ def model_view(dataset: Dataset, norm: Optional[ObsNorm]) -> Dataset:
 
 
 def dataset_obs_norm(dataset: Dataset, cfg) -> Optional[ObsNorm]:
-    """The run's normalisation: stats of `dataset` when cfg.obs_norm, else None."""
-    return obs_norm_stats(dataset.observations, cfg.obs_norm_min_std) if cfg.obs_norm else None
+    """The run's normalisation: stats of `dataset` when cfg.data.obs_norm, else None."""
+    return obs_norm_stats(dataset.observations, cfg.data.obs_norm_min_std) if cfg.data.obs_norm else None
 
 
 __all__ = ["ObsNorm", "obs_norm_stats", "normalize", "denormalize", "model_view",

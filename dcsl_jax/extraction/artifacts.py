@@ -40,8 +40,8 @@ def sweep_summary(cfg, per_seed: list, num_devices: int, run_dir) -> dict:
     """The sweep's summary: every number of the per-seed summaries as mean / sample std /
     per-seed list (stats.spread)."""
     first = per_seed[0]
-    return {"env": cfg.env, "seeds": len(per_seed),
-            "seed_list": [cfg.seed + k for k in range(len(per_seed))],
+    return {"env": cfg.data.env, "seeds": len(per_seed),
+            "seed_list": [cfg.train.seed + k for k in range(len(per_seed))],
             "devices": num_devices, "steps": first["steps"],
             "dataset_size": first["dataset_size"],
             "final": {k: spread([s["final"][k] for s in per_seed]) for k in first["final"]},
@@ -59,7 +59,7 @@ def _summarize(cfg, state, dataset, rows, compile_s, run_dir) -> dict:
              jax.device_get(lengths_summary(state.lengths, dataset, cfg)).items()}
     last = rows[-1] if rows else {}
     timed = [float(r["steps_per_s"]) for r in rows[1:]] or [float(last.get("steps_per_s", 0))]
-    return {"env": cfg.env, "steps": int(state.step), "dataset_size": int(dataset.size),
+    return {"env": cfg.data.env, "steps": int(state.step), "dataset_size": int(dataset.size),
             "final": {k: float(last[k]) for k in ("loss_total", "loss_embedding",
                       "loss_contrastive", "loss_target", "bc_nll", "nce",
                       "contrastive_acc") if k in last},

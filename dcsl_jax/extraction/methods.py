@@ -20,9 +20,9 @@ H = 10   # the paper: "the predefined skill length for the baseline methods and 
 class Method:
     """One method. `length`: "relabel" (DCSL's H_t, relabeled every T_relabel) or "fixed"
     (every skill H steps long: no relabel, delta_min = init_length = H, so every window
-    and every valid start is exactly H). `execution` (Config.execution, read by SkillSet):
+    and every valid start is exactly H). `execution` (Config.relabel.execution, read by SkillSet):
     "target" (until O(T(E(s0), z)) is reached, or delta_max steps) or "fixed" (exactly H
-    low-level steps, or to the episode's end). `fields`: Config fields for every task;
+    low-level steps, or to the episode's end). `fields`: Config fields ("group.field") for every task;
     `by_family`: fields where the references' maze and kitchen configs differ (`family`);
     `downstream`: DownstreamConfig fields the method fixes."""
     model: str                      # which skill model: dcsl | spirl | skimo | bc
@@ -34,7 +34,7 @@ class Method:
     downstream: dict = field(default_factory=dict)
 
 
-_OFF_TARGET = dict(lambda_re=0.0, lambda_st=0.0)   # no E / O / T loss (untrained, unused)
+_OFF_TARGET = {"loss.lambda_re": 0.0, "loss.lambda_st": 0.0}   # no E / O / T loss (untrained, unused)
 
 # SPiRL's closed-loop skill VAE (clvrai/spirl spirl/models/closed_loop_spirl_mdl.py
 # ClSPiRLMdl, on spirl/models/skill_prior_mdl.py SkillPriorMdl):
@@ -49,9 +49,10 @@ _OFF_TARGET = dict(lambda_re=0.0, lambda_st=0.0)   # no E / O / T loss (untraine
 #   learned prior p(z | s_0): nll_prior_train=True: NLL of the detached posterior sample,
 #     log-prob summed over dims, clamped to [-20, 10], weight 1 -> prior_loss="nll"
 #   spirl/train.py: batch_size 128, lr 1e-3, optimizer "radam"
-_SPIRL = dict(skill_encoder="actions", bc_loss="mse", lambda_bc=0.5, kl_reduction="mean",
-              prior_loss="nll", lambda_sp=1.0, use_contrastive=False, **_OFF_TARGET,
-              batch_size=128, lr=1e-3, optimizer="radam", delta_max=H)
+_SPIRL = {"model.skill_encoder": "actions", "loss.bc_loss": "mse", "loss.lambda_bc": 0.5,
+          "loss.kl_reduction": "mean", "loss.prior_loss": "nll", "loss.lambda_sp": 1.0,
+          "loss.use_contrastive": False, **_OFF_TARGET, "train.batch_size": 128,
+          "train.lr": 1e-3, "train.optimizer": "radam", "relabel.delta_max": H}
 
 # SkiMo's joint skill + skill-dynamics pre-training (clvrai/skimo skimo_agent.py
 # SkiMoAgent._pretrain; config/algo/skimo.yaml, config/skimo_{maze,kitchen}.yaml; rolf =
@@ -69,19 +70,22 @@ _SPIRL = dict(skill_encoder="actions", bc_loss="mse", lambda_bc=0.5, kl_reductio
 #     Config defaults of target_ema_*); reconstruction scalars.hl_model 1 / 10 of a
 #     Gaussian NLL over the n_skill + 1 boundary states, read with unit std: 0.5 / 10
 #   E: rolf Encoder, an MLP -> state_encoder="mlp"; joint_lr 1e-3, grad_clip 100
-_SKIMO = dict(bc_loss="mse", lambda_bc=2.0, beta=1e-4, lambda_sp=1.0, use_contrastive=False,
-              skill_sequence=10, target_rho=0.5, target_encoder="ema",
-              target_reduction="mean", lambda_st=0.2, lambda_re=0.05, state_encoder="mlp",
-              batch_size=512, lr=1e-3, grad_clip=100.0, delta_max=H)
+_SKIMO = {"loss.bc_loss": "mse", "loss.lambda_bc": 2.0, "loss.beta": 1e-4,
+          "loss.lambda_sp": 1.0, "loss.use_contrastive": False, "loss.skill_sequence": 10,
+          "loss.target_rho": 0.5, "model.target_encoder": "ema",
+          "loss.target_reduction": "mean", "loss.lambda_st": 0.2, "loss.lambda_re": 0.05,
+          "model.state_encoder": "mlp", "train.batch_size": 512, "train.lr": 1e-3,
+          "train.grad_clip": 100.0, "relabel.delta_max": H}
 
 # BC (the paper's Pomerleau 1988 baseline): pi(a | s) regressed on every (s_t, a_t) pair,
 # no skill: skill_encoder="none" (the decoder sees s only, z is ignored). Windows of 2
 # pairs (the shortest the sampler draws), so every pair of an episode but its last
 # weighs the same. Downstream: the greedy flat policy on the fixed evaluation episodes;
 # the row fixes one chunk of 16 episodes without updates before that evaluation.
-_BC = dict(skill_encoder="none", bc_loss="mse", lambda_bc=1.0, beta=0.0, lambda_sp=0.0,
-           use_contrastive=False, **_OFF_TARGET, num_key_states=2, init_length=2,
-           delta_min=2, delta_max=2)
+_BC = {"model.skill_encoder": "none", "loss.bc_loss": "mse", "loss.lambda_bc": 1.0,
+       "loss.beta": 0.0, "loss.lambda_sp": 0.0, "loss.use_contrastive": False, **_OFF_TARGET,
+       "model.num_key_states": 2, "relabel.init_length": 2, "relabel.delta_min": 2,
+       "relabel.delta_max": 2}
 _BC_DOWNSTREAM = dict(updates_per_episode=0, episodes=16, num_envs=16, eval_every=16)
 
 METHODS: dict[str, Method] = {
@@ -90,18 +94,18 @@ METHODS: dict[str, Method] = {
     "dcsl-norelabel": Method("dcsl", "fixed", "target", "DCSL w/o relabeling: H = 10"),
     "dcsl-nosim": Method("dcsl", "fixed", "target",
                          "DCSL w/o similarity: no L_contrastive, so no relabeling (H = 10)",
-                         fields=dict(use_contrastive=False)),
+                         fields={"loss.use_contrastive": False}),
     "dcsl-k10": Method("dcsl", "relabel", "target", "10 key states, delta_min = 10",
-                       fields=dict(num_key_states=10, delta_min=10)),
+                       fields={"model.num_key_states": 10, "relabel.delta_min": 10}),
     **{f"dcsl-eps-{'m' if eps < 0 else ''}{abs(eps)}": Method(   # dcsl-eps-m30: eps = -30
         "dcsl", "relabel", "target", f"relabeling threshold eps = {eps}",
-        fields=dict(eps=float(eps))) for eps in (-30, -5, 0, 5, 30)},
+        fields={"relabel.eps": float(eps)}) for eps in (-30, -5, 0, 5, 30)},
     "spirl": Method("spirl", "fixed", "fixed", "SPiRL, closed-loop skill decoder (H = 10)",
-                    fields=_SPIRL, by_family={"maze": dict(beta=1e-2),
-                                              "kitchen": dict(beta=5e-4)}),
+                    fields=_SPIRL, by_family={"maze": {"loss.beta": 1e-2},
+                                              "kitchen": {"loss.beta": 5e-4}}),
     "skimo": Method("skimo", "fixed", "fixed", "SkiMo: skills + skill dynamics (H = 10)",
-                    fields=_SKIMO, by_family={"maze": dict(skill_encoder="actions_mlp"),
-                                              "kitchen": dict(skill_encoder="actions")}),
+                    fields=_SKIMO, by_family={"maze": {"model.skill_encoder": "actions_mlp"},
+                                              "kitchen": {"model.skill_encoder": "actions"}}),
     "bc": Method("bc", "fixed", "fixed", "behaviour cloning: a flat policy pi(a | s)",
                  fields=_BC, downstream=_BC_DOWNSTREAM),
 }
@@ -124,11 +128,13 @@ def get_method(name: str) -> Method:
 
 
 def method_fields(name: str, task: str) -> dict:
-    """The Config fields of method `name` on `task` (what get_config applies over the
-    task's preset): the length rule, the execution rule, the row's fields, its family's."""
+    """The Config fields of method `name` on `task`, dotted ("relabel.delta_min"; what
+    get_config applies over the task's preset): the length rule, the execution rule, the
+    row's fields, its family's."""
     m = get_method(name)
-    rule = {"use_relabel": False, "init_length": H, "delta_min": H} if m.length == "fixed" else {}
-    return {**rule, "execution": m.execution, **m.fields,
+    rule = ({"relabel.use_relabel": False, "relabel.init_length": H, "relabel.delta_min": H}
+            if m.length == "fixed" else {})
+    return {**rule, "relabel.execution": m.execution, **m.fields,
             **m.by_family.get(family(task), {}), "method": name}
 
 

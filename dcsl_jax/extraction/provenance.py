@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import NamedTuple, Optional
 
-from dcsl_jax.config import Config
+from dcsl_jax.config import GROUP_OF, Config
 from dcsl_jax.data.provenance import fingerprint, json_fingerprint
 from dcsl_jax.extraction.skillset import SkillSet, member_of, variant_names
 from dcsl_jax.runner import RunDirError
@@ -40,7 +40,7 @@ def read_extraction(run) -> Extraction:
     root, seed, member = run, None, None
     if member_of(run) is not None:
         root, member = run.parent, run
-        seed = Config.from_json((run / "config.json").read_text()).seed
+        seed = Config.from_json((run / "config.json").read_text()).train.seed
     raw = json.loads((root / "config.json").read_text())
     if raw.get("seeds", 1) > 1 and seed is None:
         raise ValueError(f"{run} is a sweep of {raw['seeds']} seeds: name one seed's folder, "
@@ -50,7 +50,7 @@ def read_extraction(run) -> Extraction:
                          f"folder, {run}/<{'|'.join(variant_names(raw))}>")
     cfg = Config.from_json(json.dumps(raw))
     steps = ckpt.saved_steps(root / "checkpoints")
-    finished = bool(steps) and steps[-1] == cfg.steps and (root / "summary.json").exists()
+    finished = bool(steps) and steps[-1] == cfg.train.steps and (root / "summary.json").exists()
     return Extraction(root, seed, cfg, steps, finished, member)
 
 
@@ -68,7 +68,7 @@ def load_skills(run, step: Optional[int] = None, allow_partial: bool = False):
     if step is None and not (ex.finished or allow_partial):
         missing = "" if (ex.root / "summary.json").exists() else ", no summary.json"
         raise ValueError(f"{run}: the extraction is unfinished (newest checkpoint: step "
-                         f"{ex.steps[-1]} of {ex.cfg.steps}{missing}); finish it with "
+                         f"{ex.steps[-1]} of {ex.cfg.train.steps}{missing}); finish it with "
                          "extract --resume, or pass --extract-step N (saved: "
                          f"{saved}) or --allow-partial to use it as it is")
     step = ex.steps[-1] if step is None else step
@@ -87,9 +87,16 @@ def skills_record(skills: SkillSet, run=None, step: Optional[int] = None) -> dic
     over in memory (run None). The config fingerprint is of the skills' Config (a sweep
     member's own seed; the dataset is in the run's own config.json)."""
     return {"run": str(Path(run).resolve()) if run is not None else None, "step": step,
-            "method": skills.cfg.method, "seed": skills.cfg.seed, "decoder": skills.decoder,
-            "config_fingerprint": json_fingerprint(json.loads(skills.cfg.to_json())),
+            "method": skills.cfg.method, "seed": skills.cfg.train.seed, "decoder": skills.decoder,
+            "config_fingerprint": config_fingerprint(skills.cfg),
             "params_fingerprint": skills_fingerprint(skills)}
+
+
+def config_fingerprint(cfg: Config) -> str:
+    """The fingerprint of a Config: of its flat form (`Config.flat_json`, {leaf field:
+    value}), so it is the same for a config before and after the fields were grouped,
+    and skills archives made then are still told to be the same config."""
+    return json_fingerprint(json.loads(cfg.flat_json()))
 
 
 def skills_fingerprint(skills: SkillSet) -> str:
@@ -131,8 +138,9 @@ def check_reusable(run, cfg: Config, dataset_path=None) -> None:
     when it has the settings asked for now, and the dataset file named (or the
     generated data when none is): else RunDirError saying what differs."""
     text = (Path(run) / "config.json").read_text()
-    saved, now = json.loads(Config.from_json(text).to_json()), json.loads(cfg.to_json())
-    differs = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+    saved, now = Config.from_json(text).leaves(), cfg.leaves()
+    differs = sorted(f"{GROUP_OF[k]}.{k}" if k in GROUP_OF else k
+                     for k in set(saved) | set(now) if saved.get(k) != now.get(k))
     data = json.loads(text).get("dataset") or {}
     want = str(Path(dataset_path).resolve()) if dataset_path is not None else None
     if data and (data.get("path") != want if want else data.get("source") != "generated"):
@@ -144,4 +152,4 @@ def check_reusable(run, cfg: Config, dataset_path=None) -> None:
 
 
 __all__ = ["Extraction", "read_extraction", "load_skills", "skills_record",
-           "skills_fingerprint", "recorded_dataset", "record_identity", "check_reusable"]
+           "config_fingerprint", "skills_fingerprint", "recorded_dataset", "record_identity", "check_reusable"]

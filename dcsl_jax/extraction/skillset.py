@@ -3,7 +3,7 @@
 `SkillSet` holds the extraction's parameters and answers what skill execution needs (paper
 section 4.3, appendix B.2): the prior p(z | s), the closed-loop decoder's action, the
 predicted target state O(T(E(s0), z)) and whether it is reached. How a method executes
-its skills -- the cap on a skill's steps, fixed-length or target-ended, the termination
+its skills -- the limit on a skill's steps (max_skill_steps), fixed-length or target-ended, the termination
 dims and threshold -- is data (`Execution`), so skill sets of several methods stack into
 one population (`stack`) that a row's program vmaps over. The agents reach the skills
 only through it. Built from an extraction run directory (`SkillSet.load`, Orbax, no
@@ -12,7 +12,6 @@ paper leaves open is in the method that makes it.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 from typing import Optional, Sequence
@@ -29,25 +28,26 @@ from dcsl_jax.extraction.dcsl.model import apply
 
 class Execution(struct.PyTreeNode):
     """How a method's skills execute, as data (scalars, or [members] in a stack):
-    `cap` i32 the most low-level steps a skill runs (delta_max; H for fixed-length
-    skills), `target_ended` bool whether a skill ends where its predicted target is
-    reached (DCSL) or only at the cap (SPiRL, SkiMo, BC), `termination_mask` f32 [D] 1 on
+    `max_skill_steps` i32 the most low-level steps a skill runs (delta_max; H for
+    fixed-length skills), `target_ended` bool whether a skill ends where its predicted
+    target is reached (DCSL) or only at max_skill_steps (SPiRL, SkiMo, BC), `termination_mask` f32 [D] 1 on
     the termination dims, `threshold` f32 the distance on them that counts as reached."""
-    cap: jax.Array
+    max_skill_steps: jax.Array
     target_ended: jax.Array
     termination_mask: jax.Array
     threshold: jax.Array
 
     @classmethod
-    def of(cls, cfg: Config, cap: Optional[int] = None) -> "Execution":
-        """The execution rule a Config names (`cap`: another cap than its own)."""
-        mask = np.zeros(cfg.obs_dim, np.float32)
-        mask[list(cfg.termination_dims)] = 1.0
-        own = cfg.init_length if cfg.execution == "fixed" else cfg.delta_max
-        return cls(cap=jnp.int32(own if cap is None else cap),
-                   target_ended=jnp.asarray(cfg.execution != "fixed"),
+    def of(cls, cfg: Config, max_skill_steps: Optional[int] = None) -> "Execution":
+        """The execution rule a Config names (`max_skill_steps`: another limit than its
+        own)."""
+        mask = np.zeros(cfg.data.obs_dim, np.float32)
+        mask[list(cfg.data.termination_dims)] = 1.0
+        own = cfg.relabel.init_length if cfg.relabel.execution == "fixed" else cfg.relabel.delta_max
+        return cls(max_skill_steps=jnp.int32(own if max_skill_steps is None else max_skill_steps),
+                   target_ended=jnp.asarray(cfg.relabel.execution != "fixed"),
                    termination_mask=jnp.asarray(mask),
-                   threshold=jnp.float32(cfg.termination_threshold))
+                   threshold=jnp.float32(cfg.data.termination_threshold))
 
 
 # the networks skill execution and the agents read (the rest -- q, phi, psi -- stay
@@ -61,10 +61,10 @@ TARGET_NETS = ("state_encoder_cell", "state_encoder_mlp", "obs_decoder_mlp",
 class SkillSet(struct.PyTreeNode):
     """The extraction's params, its Config (static) and the decoder mode. `obs_shift` /
     `obs_scale` (None = identity) map raw states to the model's inputs: the extraction's
-    dataset mean / floored std when it ran with cfg.obs_norm (data/normalize.py; the
+    dataset mean / floored std when it ran with cfg.data.obs_norm (data/normalize.py; the
     TrainState's `obs_norm`, saved in the checkpoint as {"mean", "std"}), else None.
-    `execution` (None: the one cfg names) is how the skills run; `cap_bound` (static,
-    None: the execution's own cap) the largest cap of a stack, which sizes the duration
+    `execution` (None: the one cfg names) is how the skills run; `max_skill_steps_bound` (static,
+    None: the execution's own) the largest max_skill_steps of a stack, which sizes the duration
     histograms."""
     params: dict
     obs_shift: Optional[jax.Array] = None
@@ -72,7 +72,7 @@ class SkillSet(struct.PyTreeNode):
     execution: Optional[Execution] = None
     cfg: Config = struct.field(pytree_node=False, default=None)
     decoder: str = struct.field(pytree_node=False, default="mean")
-    cap_bound: Optional[int] = struct.field(pytree_node=False, default=None)
+    max_skill_steps_bound: Optional[int] = struct.field(pytree_node=False, default=None)
 
     # ---- construction
     @classmethod
@@ -89,8 +89,8 @@ class SkillSet(struct.PyTreeNode):
         """From an extraction run directory (its config.json and latest checkpoint).
 
         A seed sweep (`extract --seeds n`: config.json has "seeds", the checkpoint a
-        leading seed axis) needs `seed=` (one of the sweep's seeds, cfg.seed ..
-        cfg.seed + n - 1), or is named by one seed's folder `<run>/seed_<s>`; a single
+        leading seed axis) needs `seed=` (one of the sweep's seeds, cfg.train.seed ..
+        cfg.train.seed + n - 1), or is named by one seed's folder `<run>/seed_<s>`; a single
         run takes `seed=` only as its own seed. A variants run (`extract(variants=...)`:
         config.json has "variants") is named by one member's folder `<run>/<name>`."""
         from dcsl_jax import checkpoint as ckpt   # here: importing Orbax costs ~2 s
@@ -105,16 +105,16 @@ class SkillSet(struct.PyTreeNode):
                              f"member's folder, {run_dir}/<{'|'.join(variant_names(raw))}>")
         parent = member_of(run_dir)    # <run>/seed_<s> of a sweep, <run>/<name> of variants
         if parent is not None:
-            if seed is not None and seed != cfg.seed:
-                raise ValueError(f"{run_dir} holds seed {cfg.seed}, not seed {seed}")
+            if seed is not None and seed != cfg.train.seed:
+                raise ValueError(f"{run_dir} holds seed {cfg.train.seed}, not seed {seed}")
             if "seeds" in parent:
-                return cls.load(run_dir.parent, step, decoder, seed=cfg.seed)
+                return cls.load(run_dir.parent, step, decoder, seed=cfg.train.seed)
             index = variant_names(parent).index(run_dir.name)
             saved = ckpt.load_tree(run_dir.parent / "checkpoints", step)
             return cls._from_saved(jax.tree_util.tree_map(lambda x: np.asarray(x)[index],
                                                           saved), cfg, decoder)
         seeds = raw.get("seeds", 1)
-        first = cfg.seed
+        first = cfg.train.seed
         if seeds > 1 and seed is None:
             raise ValueError(f"{run_dir} is a sweep of {seeds} seeds ({first}..{first + seeds - 1}): "
                              f"pass seed=<s> or load {run_dir}/seed_<s>")
@@ -123,7 +123,7 @@ class SkillSet(struct.PyTreeNode):
         saved = ckpt.load_tree(run_dir / "checkpoints", step)
         if seeds > 1:   # every leaf of a sweep's state has the seed axis first
             saved = jax.tree_util.tree_map(lambda x: np.asarray(x)[seed - first], saved)
-            cfg = dataclasses.replace(cfg, seed=seed)
+            cfg = cfg.replace(train=dict(seed=seed))
         return cls._from_saved(saved, cfg, decoder)
 
     @classmethod
@@ -165,11 +165,11 @@ class SkillSet(struct.PyTreeNode):
     # ---- sizes
     @property
     def obs_dim(self) -> int:
-        return self.cfg.obs_dim
+        return self.cfg.data.obs_dim
 
     @property
     def skill_dim(self) -> int:
-        return self.cfg.skill_dim
+        return self.cfg.model.skill_dim
 
     # ---- execution
     @property
@@ -181,24 +181,25 @@ class SkillSet(struct.PyTreeNode):
     def max_skill_steps(self) -> int:
         """The most low-level steps any skill of this set runs (static): delta_max (the
         paper: "a certain number of timesteps"); for fixed-length skills
-        (cfg.execution="fixed": SPiRL, SkiMo, BC) their length H = init_length, which
-        `reached` never cuts short; a stack's largest cap."""
-        if self.cap_bound is not None:
-            return self.cap_bound
-        return self.cfg.init_length if self.cfg.execution == "fixed" else self.cfg.delta_max
+        (cfg.relabel.execution="fixed": SPiRL, SkiMo, BC) their length H = init_length, which
+        `reached` never cuts short; a stack's largest."""
+        if self.max_skill_steps_bound is not None:
+            return self.max_skill_steps_bound
+        return self.cfg.relabel.init_length if self.cfg.relabel.execution == "fixed" else self.cfg.relabel.delta_max
 
-    def with_cap(self, cap: int) -> "SkillSet":
-        """The same skills capped at `cap` low-level steps (every member of a stack)."""
+    def with_max_skill_steps(self, steps: int) -> "SkillSet":
+        """The same skills limited to `steps` low-level steps (every member of a stack)."""
         rule = self.rule
-        return self.replace(execution=rule.replace(cap=jnp.full_like(rule.cap, cap)),
-                            cap_bound=int(cap))
+        return self.replace(execution=rule.replace(
+            max_skill_steps=jnp.full_like(rule.max_skill_steps, steps)),
+            max_skill_steps_bound=int(steps))
 
     # ---- observation layout
     def observe(self, env_obs: jax.Array) -> jax.Array:
         """The skills' view of an env observation: its first obs_dim dims (the preset's
         obs_slice: pick-place keeps 18 of metaworld's 39 dims, kitchen 30), the layout
         they were trained on."""
-        return env_obs[..., : self.cfg.obs_dim]
+        return env_obs[..., : self.cfg.data.obs_dim]
 
     @property
     def obs_norm(self) -> Optional[ObsNorm]:
@@ -270,7 +271,7 @@ class SkillSet(struct.PyTreeNode):
         ||s_hat[dims] - s[dims]||_2 < threshold on the preset's termination dims
         (antmaze 11 named dims / 0.5, kitchen obs[:18] / 0.1, pick-place hand xyz +
         gripper / 0.02; tasks.py). Fixed-length skills (target_ended False) never reach
-        a target: they end at their cap, or with the episode."""
+        a target: they end at max_skill_steps, or with the episode."""
         rule = self.rule
         return rule.target_ended & (self.distance(s_hat, obs) < rule.threshold)
 
@@ -279,15 +280,15 @@ class SkillSet(struct.PyTreeNode):
         (DOWNSTREAM_NETS) and the execution as data: what a population stacks."""
         nets = {k: v for k, v in self.params["params"].items() if k in DOWNSTREAM_NETS}
         return self.replace(params={"params": nets}, execution=self.rule,
-                            cap_bound=self.max_skill_steps)
+                            max_skill_steps_bound=self.max_skill_steps)
 
 
 # Config fields a stack's members must share: the networks downstream reads are built
 # from them (the prior, the decoder, SAC's pi as the prior's copy), and the inputs' view
 # and scale. The termination dims and threshold are execution data: they may differ.
-STACK_FIELDS = ("obs_dim", "action_dim", "skill_dim", "hidden", "mlp_layers", "log_std_min",
-                "log_std_max", "fused_lstm", "fused_heads", "matmul_dtype", "obs_norm",
-                "obs_slice")
+STACK_FIELDS = ("data.obs_dim", "data.action_dim", "model.skill_dim", "model.hidden",
+                "model.mlp_layers", "model.log_std_min", "model.log_std_max", "model.fused_lstm",
+                "model.fused_heads", "train.matmul_dtype", "data.obs_norm", "data.obs_slice")
 
 
 def stack(members: Sequence[SkillSet], latent: bool = False) -> SkillSet:
@@ -301,18 +302,19 @@ def stack(members: Sequence[SkillSet], latent: bool = False) -> SkillSet:
     (`skill_target`), so it carries the zeros of that Config's instead, whatever its own
     E's architecture (SkiMo's MLP beside DCSL's LSTM cell). With `latent` (an agent that
     fine-tunes E and T: CEM) every member keeps its own, and members whose E or T differ
-    in architecture are refused. `cap_bound` is the largest cap. Stacking copies of one
+    in architecture are refused. `max_skill_steps_bound` is the largest limit. Stacking copies of one
     skill set changes nothing of what it computes."""
     views = [m.downstream_view() for m in members]
     first = views[0]
+    field = lambda cfg, path: cfg.leaves()[path.split(".")[1]]
     for m in views[1:]:
         for f in STACK_FIELDS:
-            if getattr(m.cfg, f) != getattr(first.cfg, f):
-                raise ValueError(f"skill sets differ in {f} ({getattr(first.cfg, f)} vs "
-                                 f"{getattr(m.cfg, f)}): a stack holds one task's skills")
+            if field(m.cfg, f) != field(first.cfg, f):
+                raise ValueError(f"skill sets differ in {f} ({field(first.cfg, f)} vs "
+                                 f"{field(m.cfg, f)}): a stack holds one task's skills")
         if m.decoder != first.decoder or (m.obs_shift is None) != (first.obs_shift is None):
             raise ValueError("skill sets differ in their decoder mode or normalisation")
-        if (m.cfg.skill_encoder == "none") != (first.cfg.skill_encoder == "none"):
+        if (m.cfg.model.skill_encoder == "none") != (first.cfg.model.skill_encoder == "none"):
             raise ValueError("a flat policy (BC: the decoder ignores z) does not stack with "
                              "skills")
     ended = [m for m in views if bool(m.rule.target_ended)]
@@ -322,9 +324,10 @@ def stack(members: Sequence[SkillSet], latent: bool = False) -> SkillSet:
     if latent:
         for m in views[1:]:
             for f in ("state_encoder", "state_latent"):
-                if getattr(m.cfg, f) != getattr(first.cfg, f):
-                    raise ValueError(f"skill sets differ in {f} ({getattr(first.cfg, f)} vs "
-                                     f"{getattr(m.cfg, f)}): an agent that fine-tunes E and T "
+                mine, theirs = getattr(first.cfg.model, f), getattr(m.cfg.model, f)
+                if theirs != mine:
+                    raise ValueError(f"skill sets differ in model.{f} ({mine} vs "
+                                     f"{theirs}): an agent that fine-tunes E and T "
                                      "runs them in populations of their own")
 
     def aligned(m):
@@ -334,11 +337,11 @@ def stack(members: Sequence[SkillSet], latent: bool = False) -> SkillSet:
                 nets.pop(k, None)
             nets.update({k: jax.tree_util.tree_map(jnp.zeros_like, own[k])
                          for k in TARGET_NETS if k in own})
-        return m.replace(params={"params": nets}, cfg=template.cfg, cap_bound=None)
+        return m.replace(params={"params": nets}, cfg=template.cfg, max_skill_steps_bound=None)
 
     bound = max(m.max_skill_steps for m in views)
     out = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[aligned(m) for m in views])
-    return out.replace(cap_bound=bound)
+    return out.replace(max_skill_steps_bound=bound)
 
 
 def encode(cfg: Config, latent_params: dict, model_obs):
@@ -375,11 +378,11 @@ def variant_names(raw: dict) -> list:
 
 
 def _check_decoder(decoder: str, cfg: Config) -> str:
-    """With cfg.bc_loss="mse" the decoder's log-std gets no gradient (only its mean is
+    """With cfg.loss.bc_loss="mse" the decoder's log-std gets no gradient (only its mean is
     trained), so `decoder="sample"` is refused for such skills."""
     if decoder not in ("mean", "sample"):
         raise ValueError(f"decoder must be 'mean' or 'sample', got {decoder!r}")
-    if decoder == "sample" and cfg.bc_loss == "mse":
+    if decoder == "sample" and cfg.loss.bc_loss == "mse":
         raise ValueError("decoder='sample' needs a trained decoder std; these skills were "
                          "extracted with bc_loss='mse' (only the mean is trained): use "
                          "decoder='mean'")

@@ -41,8 +41,8 @@ SHARED_COLUMNS = ("step", "steps_per_s", "wall_s")   # metrics.csv columns witho
 
 
 def seed_config(cfg: Config, k: int) -> Config:
-    """The Config of seed k of a sweep that starts at cfg.seed (its single-seed run)."""
-    return dataclasses.replace(cfg, seed=cfg.seed + k)
+    """The Config of seed k of a sweep that starts at cfg.train.seed (its single-seed run)."""
+    return cfg.replace(train=dict(seed=cfg.train.seed + k))
 
 
 class Members(NamedTuple):
@@ -55,7 +55,7 @@ class Members(NamedTuple):
 
 def stage_members(cfg: Config, seeds: int = 1, variants: Optional[dict] = None) -> Members:
     """The Stage's members: `variants` ({name: Config}, one program: variants.py), else
-    `seeds` seeds from cfg.seed on. Raises when the variants cannot share a program or
+    `seeds` seeds from cfg.train.seed on. Raises when the variants cannot share a program or
     are given with seeds > 1 (a variant's seed is its Config's)."""
     if variants:
         if seeds != 1:
@@ -69,7 +69,7 @@ def stage_members(cfg: Config, seeds: int = 1, variants: Optional[dict] = None) 
     if seeds == 1:
         return Members((cfg,), (), False)
     return Members(tuple(seed_config(cfg, k) for k in range(seeds)),
-                   tuple(f"seed_{cfg.seed + k}" for k in range(seeds)), False)
+                   tuple(f"seed_{cfg.train.seed + k}" for k in range(seeds)), False)
 
 
 def run_json(cfg: Config, data: dict, seeds: int = 1, devices=None,
@@ -82,7 +82,7 @@ def run_json(cfg: Config, data: dict, seeds: int = 1, devices=None,
     run's as the shared program's."""
     extra = {"seeds": seeds, "devices": devices} if seeds > 1 else {}
     if members is not None and members.variants:
-        extra = {"variants": [{"name": n, **{k: getattr(m, k) for k in MEMBER_FIELDS}}
+        extra = {"variants": [{"name": n, **{k: m.leaves()[k] for k in MEMBER_FIELDS}}
                               for n, m in zip(members.names, members.cfgs)],
                  "devices": devices}
     return json.dumps({**json.loads(cfg.to_json()), **extra, "dataset": data},
@@ -96,7 +96,9 @@ def stage_files(cfg: Config, seeds: int, variants: Optional[dict] = None) -> tup
 
 
 def read_run_config(text: str) -> dict:
-    """A saved config.json as the current Config writes it, for the resume check: fields the
+    """A saved config.json as the current Config's flat {field: value} (Config.leaves: the
+    names the runner's `may_change` and its message use), for the resume check, whether
+    the file is nested or flat (written before the groups): fields the
     file lacks take their defaults (every switch's default is the behaviour without it),
     renamed ones are mapped (Config.from_json), a sweep's `seeds` / `devices` kept, and of
     the dataset record what identifies the data (`dataset_identity`: not its path). So a
@@ -105,7 +107,7 @@ def read_run_config(text: str) -> dict:
     raw = json.loads(text)
     data = {"dataset": dataset_identity(raw["dataset"])} if "dataset" in raw else {}
     return {**{k: raw[k] for k in ("seeds", "devices", "variants") if k in raw}, **data,
-            **json.loads(Config.from_json(text).to_json())}
+            **json.loads(Config.from_json(text).flat_json())}
 
 
 def sweep_mesh(seeds: int, devices=None):
@@ -139,7 +141,7 @@ def sweep_programs(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
     `lengths_summary` with the static `step_config(cfg)` -- as they are for one seed, and
     for n members the same three functions vmapped over a leading member axis
     (sharding.seed_vmap: one `jit(vmap(...))`, on a mesh `shard_map`ped), member k keyed
-    `PRNGKey(its seed)` (a sweep's seed k: cfg.seed + k) with its length rule as data
+    `PRNGKey(its seed)` (a sweep's seed k: cfg.train.seed + k) with its length rule as data
     (relabel.LengthRule: what variants differ in), the dataset shared (an argument, not a
     program constant). With `variants` cfg is their shared_config. Raises on an uneven
     split of the members over `devices`."""
@@ -148,7 +150,7 @@ def sweep_programs(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
     step_cfg = step_config(cfg)   # the programs' static cfg: no host-only field (config.py)
     chunk = lambda state, d, n: train_chunk(state, d, step_cfg, n)
     if len(members) == 1:
-        init = lambda: init_train_state(jax.random.PRNGKey(cfg.seed), cfg, dataset)
+        init = lambda: init_train_state(jax.random.PRNGKey(cfg.train.seed), cfg, dataset)
         return SweepPrograms(1, None, dataset, init, None, chunk,
                              lambda state, d: relabel_state(state, d, step_cfg),
                              lambda lengths, d: lengths_summary(lengths, d, step_cfg))
@@ -200,14 +202,14 @@ def relabel_records(state, before, dataset: Dataset, probes, logs: list,
                     members: Members) -> dict:
     """After a relabel (`before` -> state.lengths): relabel.relabel_stats of every member
     whose rule relabels, on its fixed probe, on the states the model sees (normalised when
-    cfg.obs_norm), recorded in that member's log (relabel_log.RelabelLog); returns the
+    cfg.data.obs_norm), recorded in that member's log (relabel_log.RelabelLog); returns the
     metrics.csv scalars (member_row)."""
     step = int(np.asarray(state.step).reshape(-1)[0])
     count = len(members.cfgs)
     scalars = []
     for cfg, one, old, probe, log in zip(members.cfgs, split_members(state, count),
                                          split_members(before, count), probes, logs):
-        if not cfg.use_relabel:
+        if not cfg.relabel.use_relabel:
             scalars.append(None)
             continue
         view = model_view(dataset, one.obs_norm)
@@ -220,13 +222,13 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
                programs: Optional[SweepPrograms] = None, run_dir=None,
                data_record: Optional[dict] = None, variants: Optional[dict] = None) -> Stage:
     """Skill extraction as a runner Stage: chunks of cfg.chunk_steps updates, a relabel
-    after every chunk that ends on a multiple of cfg.relabel_every, its statistics
+    after every chunk that ends on a multiple of cfg.relabel.relabel_every, its statistics
     (relabel.relabel_stats on a fixed probe of starts) in relabels.jsonl of every member's
     run directory (`run_dir`, `run_dir/seed_<s>` or `run_dir/<variant>`; kept in memory
     without a run_dir).
 
     seeds = 1: the state is one TrainState (a single run's files and numbers). seeds = n:
-    seed k (k = 0..n-1) is the single-seed run with `seed = cfg.seed + k`; the state is a
+    seed k (k = 0..n-1) is the single-seed run with `seed = cfg.train.seed + k`; the state is a
     TrainState with a leading seed axis, advanced by one `jit(vmap(chunk))` over the one
     dataset on the device (each seed its own params, Adam state, lengths, PRNG stream;
     the relabel and the length summary vmapped the same way); metrics rows carry
@@ -263,10 +265,10 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
         if run_dir is not None else [None] * size
     logs = [RelabelLog(d / "relabels.jsonl" if d is not None else None) for d in dirs]
     probes = [make_probe(dataset, m) for m in members.cfgs]
-    relabels = any(m.use_relabel for m in members.cfgs)
+    relabels = any(m.relabel.use_relabel for m in members.cfgs)
 
     def lengths_row(state, step):
-        changed = step // cfg.relabel_every * cfg.relabel_every if relabels else 0
+        changed = step // cfg.relabel.relabel_every * cfg.relabel.relabel_every if relabels else 0
         if cache.get("at") != changed:
             cache.update(at=changed, row=stacked_row(progs.stats(state.lengths, data), members))
         return cache["row"]
@@ -277,7 +279,7 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
         state, metrics = progs.chunk(state, data, jnp.int32(n))
         step = count(state)
         row = stacked_row(metrics, members)
-        if relabels and step % cfg.relabel_every == 0:
+        if relabels and step % cfg.relabel.relabel_every == 0:
             before = state.lengths
             state = progs.relabel(state, data)
             row.update(relabel_records(state, before, data, probes, logs, members))
@@ -318,11 +320,11 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
     config_json = run_json(cfg, record, seeds, devices, members)
     first = f"{members.names[0]}{SEP}" if members.variants else ""
     label = (f" x{size} variants" if members.variants else f" x{size} seeds") if size > 1 else ""
-    return Stage(name=f"extract {cfg.env}{label}",
+    return Stage(name=f"extract {cfg.data.env}{label}",
                  config_json=config_json, inputs=inputs(json.loads(config_json)),
-                 total=cfg.steps, chunk=cfg.chunk_steps, init=progs.init, advance=advance,
-                 count=count, finish=finish, checkpoint_every=cfg.checkpoint_every,
-                 keep_checkpoints=cfg.keep_checkpoints, unit="step", target=progs.target,
+                 total=cfg.train.steps, chunk=cfg.chunk_steps, init=progs.init, advance=advance,
+                 count=count, finish=finish, checkpoint_every=cfg.train.checkpoint_every,
+                 keep_checkpoints=cfg.train.keep_checkpoints, unit="step", target=progs.target,
                  may_change=("steps", "devices") if size > 1 else ("steps",),
                  read_config=read_run_config, recorded=("dataset",),
                  run_files=stage_files(cfg, seeds, variants),
@@ -332,7 +334,7 @@ def make_stage(cfg: Config, dataset: Dataset, seeds: int = 1, devices=None,
 
 def variants_summary(cfg: Config, members: Members, per_member: list, run_dir) -> dict:
     """A variants run's summary: each member's (as its own run's), by name."""
-    return {"env": cfg.env, "variants": dict(zip(members.names, per_member)),
+    return {"env": cfg.data.env, "variants": dict(zip(members.names, per_member)),
             "steps": per_member[0]["steps"], "device": per_member[0]["device"],
             "run_dir": str(run_dir) if run_dir else None}
 
@@ -342,10 +344,10 @@ def extract(cfg: Optional[Config], run_dir=None, *, seeds: int = 1, devices=None
             resume: bool = False, progress: bool = True,
             on_chunk: Optional[Callable[[int, TrainState], None]] = None,
             variants: Optional[dict] = None):
-    """Run skill extraction for cfg.steps updates; returns (final TrainState, summary dict).
+    """Run skill extraction for cfg.train.steps updates; returns (final TrainState, summary dict).
 
     The host side is the shared runner (dcsl_jax/runner.py). With `run_dir`, writes
-    config.json, metrics.csv, Orbax checkpoints (async, keep last cfg.keep_checkpoints),
+    config.json, metrics.csv, Orbax checkpoints (async, keep last cfg.train.keep_checkpoints),
     skill_lengths.png/.npy, training_curves.png, summary.txt/.json; config.json records
     the dataset (data/provenance.py: its file or generator, and a content fingerprint).
     A fresh run needs an absent or empty run_dir. `resume=True` continues from the
@@ -354,7 +356,7 @@ def extract(cfg: Optional[Config], run_dir=None, *, seeds: int = 1, devices=None
     `on_chunk(step, state)` is called after every chunk (tests use it to interrupt a
     run).
 
-    `seeds` > 1: a sweep of seeds cfg.seed .. cfg.seed + seeds - 1 in one vmapped program
+    `seeds` > 1: a sweep of seeds cfg.train.seed .. cfg.train.seed + seeds - 1 in one vmapped program
     (make_stage); the state has a leading seed axis; run_dir holds the sweep's
     config.json, metrics.csv (per-seed columns), checkpoints and summary, and
     `seed_<s>/` every seed's own config.json, metrics.csv, skill_lengths.png/.npy,

@@ -14,7 +14,7 @@ from dcsl_jax.agents.cem import CEMConfig
 from dcsl_jax.agents.config import AGENTS, DownstreamConfig
 from dcsl_jax.agents.train import dcfg_envs, make_train
 from dcsl_jax.agents.skill_env import SkillTransition, StepOut
-from dcsl_jax.agents.skill_model import SkillModelConfig
+from dcsl_jax.agents.skill_model.networks import SkillModelConfig
 from dcsl_jax.envs import Env, EpisodeWrapper, State, SuccessTermination
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.extraction.skillset import SkillSet
@@ -138,7 +138,7 @@ def test_planning_only_the_needing_envs_equals_planning_all():
     e = 7
     obs = jax.random.normal(jax.random.PRNGKey(1), (e, 4))
     need = jnp.array([1, 0, 1, 1, 0, 0, 1], bool)
-    prev = 0.3 * jnp.ones((e, 3, CFG.skill_dim))
+    prev = 0.3 * jnp.ones((e, 3, CFG.model.skill_dim))
     rng = jax.random.PRNGKey(2)
     out, policies = {}, {}
     for plan_all in (False, True):
@@ -165,7 +165,7 @@ def test_warmup_acts_with_the_prior():
     state = agent.init(jax.random.PRNGKey(0))       # episodes 0 < warmup_episodes 4
     obs = jax.random.normal(jax.random.PRNGKey(1), (5, 4))
     need, rng = jnp.ones(5, bool), jax.random.PRNGKey(2)
-    prev = jnp.zeros((5, 3, CFG.skill_dim))
+    prev = jnp.zeros((5, 3, CFG.model.skill_dim))
     z, _ = jax.jit(lambda s: agent.policy(s, True)(obs, need, rng, prev))(state)
     mean, log_std = SKILLS.prior(obs)
     eps = jax.random.normal(jax.random.split(rng)[0], mean.shape)
@@ -178,7 +178,7 @@ def _rollout_out(key, num_envs=4, steps=6):
     k = jax.random.split(key, 4)
     shape = (steps, num_envs)
     t = SkillTransition(obs=jax.random.normal(k[0], shape + (4,)),
-                        z=jax.random.uniform(k[1], shape + (CFG.skill_dim,), minval=-0.9,
+                        z=jax.random.uniform(k[1], shape + (CFG.model.skill_dim,), minval=-0.9,
                                              maxval=0.9),
                         reward=jax.random.uniform(k[2], shape),
                         next_obs=jax.random.normal(k[3], shape + (4,)),
@@ -237,7 +237,7 @@ def test_the_plan_sees_the_episodes_goal():
     obs = jax.random.normal(jax.random.PRNGKey(1), (e, d + 3))
     moved = obs.at[:, d:].add(jnp.array([0.3, -0.2, 0.1]))
     need, rng = jnp.ones(e, bool), jax.random.PRNGKey(2)
-    prev = jnp.zeros((e, 3, CFG.skill_dim))
+    prev = jnp.zeros((e, 3, CFG.model.skill_dim))
     act = jax.jit(lambda s, o: agent.policy(s, True)(o, need, rng, prev))
     state = agent.init(jax.random.PRNGKey(0)).replace(episodes=jnp.int32(100),
                                                       env_steps=jnp.int32(150))

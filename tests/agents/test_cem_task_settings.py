@@ -1,5 +1,5 @@
 """The downstream agents' per-task settings reach DownstreamConfig.for_task from the task
-table: the model batch of table C.2, SkiMo's maze / kitchen values (target divergence, fixed
+table: the model batch of table C.2, SkiMo's maze / kitchen values (target KL, fixed
 alpha, warm-up, schedules), SPiRL's kitchen critic depth; explicit settings win."""
 import jax
 import jax.numpy as jnp
@@ -21,15 +21,15 @@ def test_model_batch_is_table_c2s_downstream_batch(task, batch):
     assert d.model.batch_size == batch == d.sac.batch_size
 
 
-def test_skimo_target_divergence_and_alpha_per_task():
+def test_skimo_target_kl_and_alpha_per_task():
     for name in MAZES:                        # skimo_maze.yaml: target_divergence 3
         m = DownstreamConfig.for_task(name).model
-        assert (m.target_divergence, m.fixed_alpha) == (3.0, None), name
+        assert (m.target_kl, m.fixed_alpha) == (3.0, None), name
     k = DownstreamConfig.for_task("kitchen").model      # skimo_kitchen.yaml
-    assert (k.target_divergence, k.fixed_alpha) == (5.0, 0.5)
+    assert (k.target_kl, k.fixed_alpha) == (5.0, 0.5)
     for name in PICKPLACE:                    # no SkiMo config: skimo.yaml's
         m = DownstreamConfig.for_task(name).model
-        assert (m.target_divergence, m.fixed_alpha) == (1.0, None), name
+        assert (m.target_kl, m.fixed_alpha) == (1.0, None), name
 
 
 def test_skimo_warmup_and_schedules_per_task():
@@ -67,5 +67,5 @@ def test_explicit_settings_win_and_round_trip():
                                   cem={"min_std_end": 0.2},
                                   model={"batch_size": 8, "fixed_alpha": None})
     assert (d.sac.critic_layers, d.cem.min_std_end, d.model.batch_size,
-            d.model.fixed_alpha, d.model.target_divergence) == (3, 0.2, 8, None, 5.0)
+            d.model.fixed_alpha, d.model.target_kl) == (3, 0.2, 8, None, 5.0)
     assert DownstreamConfig.from_json(d.to_json()) == d

@@ -34,7 +34,7 @@ def _tiny(**overrides):
 
 @pytest.fixture(scope="module")
 def random_skills():
-    cfg = tiny_config(delta_max=12)
+    cfg = tiny_config(relabel=dict(delta_max=12))
     return SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
 
 
@@ -90,7 +90,7 @@ def test_kill_and_resume_ends_equal_to_an_uninterrupted_run(tmp_path, random_ski
     another): killed after the first chunk and resumed, a 2-seed run ends bit-equal to the
     uninterrupted one, and on the host its seed 1 is the single-seed run with seed + 1. Streaming
     collection (the envs' states carried across a kill) is killed and resumed as a
-    population in tests/test_paper_row.py, the same Stage. The three runs share one Stage
+    population in tests/paper/test_row.py, the same Stage. The three runs share one Stage
     (built once, so its chunk is traced once), as a process that resumes builds its own:
     the runner's restore, not the Stage's identity, is what is tested."""
     dcfg = _tiny(episodes=8, seeds=2, backend=backend, collect=collect, stream_steps=10)
@@ -144,7 +144,7 @@ def test_termination_threshold_override_reaches_training_evaluation_and_referenc
     assert executed_skills(dcfg, random_skills) is random_skills
     wide = _tiny(termination_threshold=1e6)
     assert float(executed_skills(wide, random_skills).rule.threshold) == 1e6
-    assert float(random_skills.rule.threshold) == pytest.approx(random_skills.cfg.termination_threshold)
+    assert float(random_skills.rule.threshold) == pytest.approx(random_skills.cfg.data.termination_threshold)
     envs = dcfg_envs(dcfg)
     own, every = references(dcfg, random_skills, envs), references(wide, random_skills, envs)
     for name in ("prior", "random"):
@@ -168,8 +168,8 @@ def test_downstream_cli_end_to_end(tmp_path):
             "--no-progress", "--set", "eval_every=2", "--set", "episode_length=20",
             "--set", "eval_episodes=2", "--set", "sac.batch_size=4",
             "--set", "buffer_capacity=256",
-            "--extract-set", "generator_episodes=6",
-            *[a.replace("--set", "--extract-set") for a in _tiny_sets(steps=10)]]
+            "--extract-set", "data.generator_episodes=6",
+            *[a.replace("--set", "--extract-set") for a in _tiny_sets(**{"train.steps": 10})]]
     out = _cli(*args, "--set", "seeds=2")
     assert out.returncode == 0, out.stderr[-2000:]
     assert "beats both references" in out.stdout
@@ -208,11 +208,8 @@ def test_evaluation_reads_q_against_the_discounted_return_on_terminating_tasks(r
 def test_a_halted_seed_counts_as_a_failure_with_a_mark():
     """Seed 1 went non-finite at episode 800 and was still evaluated at 0.9: the summary
     counts it as 0 % at the episode cap, names it, and the paper tables mark it."""
-    import sys
-    from pathlib import Path
     from dcsl_jax.agents.stage import format_summary, summarize
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
-    import paper_tables
+    from dcsl_jax.paper import tables as paper_tables
     dcfg = DownstreamConfig.for_task("pointmaze-medium", seeds=2)
     row = {"episode": 1600, "halted/s0": -1.0, "halted/s1": 800.0,
            **{f"eval_{k}/s{i}": v for i, vals in enumerate(

@@ -24,8 +24,7 @@ def _leaves_close(a, b, **tol):
 @pytest.fixture(scope="module")
 def pointmaze_skills(tmp_path_factory):
     """Skills from a short extraction on the generated pointmaze-medium data."""
-    cfg = get_config("pointmaze-medium", steps=2000, hidden=64, rep_hidden=32,
-                     state_latent=32, batch_size=128, scan_steps=250, checkpoint_every=2000)
+    cfg = get_config("pointmaze-medium", model=dict(hidden=64, rep_hidden=32, state_latent=32), train=dict(steps=2000, batch_size=128, scan_steps=250, checkpoint_every=2000))
     run = tmp_path_factory.mktemp("extract")
     with optimized():   # run-bound: 2000 steps
         state, _ = extract(cfg, run, progress=False)
@@ -38,7 +37,7 @@ def test_skillset_loads_from_an_extraction_run(pointmaze_skills):
     assert loaded.cfg == cfg
     _leaves_close(loaded.params, state.params, rtol=0, atol=0)
     obs = jnp.ones((3, 4))
-    z = jnp.zeros((3, cfg.skill_dim))
+    z = jnp.zeros((3, cfg.model.skill_dim))
     np.testing.assert_array_equal(loaded.target(obs, z), SkillSet.from_state(cfg, state).target(obs, z))
     with pytest.raises(FileNotFoundError, match="not an extraction run"):
         SkillSet.load(run / "nowhere")

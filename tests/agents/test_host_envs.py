@@ -27,14 +27,14 @@ KITCHEN_DS = dict(episodes=2, num_envs=2, eval_every=2, eval_episodes=2, episode
 
 @pytest.fixture(scope="module")
 def point_skills():
-    cfg = tiny_config(delta_max=12)
+    cfg = tiny_config(relabel=dict(delta_max=12))
     return SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
 
 
 @pytest.fixture(scope="module")
 def kitchen_skills():
     """Random-init skills at the kitchen preset's dims (obs 30, action 9, skill 5)."""
-    tiny = {k: v for k, v in TINY.items() if k != "skill_dim"}
+    tiny = {k: v for k, v in TINY.items() if k != "model.skill_dim"}
     cfg = get_config("kitchen", **tiny)
     return SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
 
@@ -117,15 +117,15 @@ def test_kitchen_downstream_cli(tmp_path):
     loop (2 env worker processes)."""
     run = tmp_path / "run"
     sets = []
-    for k, v in {**TINY, "steps": 10}.items():
-        if k != "skill_dim":                  # the kitchen preset's 5
+    for k, v in {**TINY, "train.steps": 10}.items():
+        if k != "model.skill_dim":            # the kitchen preset's 5
             sets += ["--extract-set", f"{k}={v!r}"]
     out = _cli("downstream", "--env", "kitchen", "--run", str(run), "--episodes", "2",
                "--num-envs", "2", "--env-workers", "2", "--extract-steps", "10",
                "--data-dir", str(tmp_path / "data"), "--no-progress",
                "--set", "eval_every=2", "--set", "episode_length=20",
                "--set", "eval_episodes=2", "--set", "sac.batch_size=4",
-               "--set", "buffer_capacity=256", "--extract-set", "generator_episodes=6", *sets)
+               "--set", "buffer_capacity=256", "--extract-set", "data.generator_episodes=6", *sets)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "subtasks" in out.stdout and "kitchen" in out.stdout
     summary = json.loads((run / "summary.json").read_text())

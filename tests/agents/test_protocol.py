@@ -77,14 +77,14 @@ def test_no_task_pays_more_for_hovering_near_the_goal_than_for_reaching_it():
 @pytest.fixture(scope="module")
 def pick_skills():
     """Random-init skills at the pick-place preset's dims (18-dim view, skill dim 2)."""
-    cfg = get_config("pickplace-rp", **{k: v for k, v in TINY.items() if k != "skill_dim"})
+    cfg = get_config("pickplace-rp", **{k: v for k, v in TINY.items() if k != "model.skill_dim"})
     return SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
 
 
 def _pi_equals_prior(agent, skills, obs):
     state = agent.init(jax.random.PRNGKey(1))
-    scfg = dataclasses.replace(TINY_SAC, policy_hidden=skills.cfg.hidden,
-                               policy_layers=skills.cfg.mlp_layers)
+    scfg = dataclasses.replace(TINY_SAC, policy_hidden=skills.cfg.model.hidden,
+                               policy_layers=skills.cfg.model.mlp_layers)
     mean, log_std = sac.policy_dist(scfg, state.policy_params, network_input(skills, obs))
     p_mean, p_log_std = skills.prior(obs[..., :skills.obs_dim])
     np.testing.assert_allclose(mean, p_mean, rtol=1e-5, atol=1e-6)
@@ -138,7 +138,7 @@ def test_high_level_view_appends_only_the_goal_dims(pick_skills):
 
 def test_pi_equals_the_prior_at_init_with_obs_norm():
     """Skills extracted with obs_norm: the prior normalises its input, so pi must too."""
-    cfg = tiny_config(obs_norm=True)
+    cfg = tiny_config(data=dict(obs_norm=True))
     norm = ObsNorm(mean=jnp.array([1.0, -2.0, 0.5, 3.0]), std=jnp.array([2.0, 0.5, 1.0, 4.0]))
     skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), obs_shift=norm.mean,
                       obs_scale=norm.std, cfg=cfg)

@@ -76,11 +76,11 @@ def test_closed_form_kl_matches_monte_carlo_of_the_tanh_distributions():
 # --- init --------------------------------------------------------------------------------
 
 def test_policy_equals_prior_at_init(cfg, params):
-    scfg = dataclasses.replace(SCFG, policy_hidden=cfg.hidden, policy_layers=cfg.mlp_layers,
-                               log_std_min=cfg.log_std_min, log_std_max=cfg.log_std_max)
+    scfg = dataclasses.replace(SCFG, policy_hidden=cfg.model.hidden, policy_layers=cfg.model.mlp_layers,
+                               log_std_min=cfg.model.log_std_min, log_std_max=cfg.model.log_std_max)
     head = params["params"]["skill_prior_head"]
-    state = sac.init_sac(jax.random.PRNGKey(0), scfg, head, cfg.obs_dim, cfg.skill_dim)
-    obs = jax.random.normal(jax.random.PRNGKey(1), (32, cfg.obs_dim))
+    state = sac.init_sac(jax.random.PRNGKey(0), scfg, head, cfg.data.obs_dim, cfg.model.skill_dim)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (32, cfg.data.obs_dim))
     got = sac.policy_dist(scfg, state.policy_params, obs)
     want = apply(cfg, params, "skill_prior", obs)
     for g, w in zip(got, want):
@@ -92,7 +92,7 @@ def test_policy_equals_prior_at_init(cfg, params):
     np.testing.assert_array_equal(kl, 0.0)
     with pytest.raises(ValueError):
         sac.init_sac(jax.random.PRNGKey(0), dataclasses.replace(scfg, policy_layers=3), head,
-                     cfg.obs_dim, cfg.skill_dim)
+                     cfg.data.obs_dim, cfg.model.skill_dim)
 
 
 # --- critic target -----------------------------------------------------------------------

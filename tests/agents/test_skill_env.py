@@ -144,15 +144,15 @@ def test_summed_reward_equals_the_low_level_rewards():
 
 
 def test_mjx_and_plain_mujoco_give_the_same_skill_transitions():
-    cfg = tiny_config(delta_max=12)
+    cfg = tiny_config(relabel=dict(delta_max=12))
     skills = SkillSet(params=init_params(jax.random.PRNGKey(0), cfg), cfg=cfg)
     policy = se.stateless(lambda obs, rng: jax.random.uniform(
-        rng, (obs.shape[0], cfg.skill_dim), minval=-1, maxval=1))
+        rng, (obs.shape[0], cfg.model.skill_dim), minval=-1, maxval=1))
     keys = jax.random.split(jax.random.PRNGKey(1), 3)
     outs = {}
     for backend in ("mjx", "mujoco"):
         envs = task_envs("pointmaze-medium", backend, None)
-        run = lambda k, r: se.rollout(envs, skills, policy, k, r, 40, cfg.delta_max)
+        run = lambda k, r: se.rollout(envs, skills, policy, k, r, 40, cfg.relabel.delta_max)
         outs[backend] = (jax.jit(run) if backend == "mjx" else run)(keys, jax.random.PRNGKey(2))
     (_, mjx_out), (_, c_out) = outs["mjx"], outs["mujoco"]
     np.testing.assert_array_equal(np.asarray(mjx_out.valid), np.asarray(c_out.valid))

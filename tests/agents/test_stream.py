@@ -16,7 +16,7 @@ from dcsl_jax.extraction.skillset import SkillSet
 from tests.agents.test_cem_agent import toy_env
 from tests.helpers import TINY_DOWNSTREAM, tiny_config
 
-CFG = tiny_config(delta_max=8)
+CFG = tiny_config(relabel=dict(delta_max=8))
 SKILLS = SkillSet(params=init_params(jax.random.PRNGKey(0), CFG), cfg=CFG)
 
 

@@ -18,9 +18,9 @@ def test_initial_lengths_fit_their_episode(dataset, cfg):
     lengths = np.asarray(initial_lengths(dataset, cfg))
     left = np.asarray(steps_left(dataset))
     valid = np.asarray(valid_starts(dataset, jnp.asarray(lengths)))
-    assert np.all(lengths[left >= cfg.init_length] == cfg.init_length)
-    assert np.all(valid == (left >= cfg.delta_min))
-    assert np.all((lengths >= cfg.delta_min) & (lengths <= cfg.init_length))
+    assert np.all(lengths[left >= cfg.relabel.init_length] == cfg.relabel.init_length)
+    assert np.all(valid == (left >= cfg.relabel.delta_min))
+    assert np.all((lengths >= cfg.relabel.delta_min) & (lengths <= cfg.relabel.init_length))
 
 
 @pytest.mark.parametrize("k", [4, 10])
@@ -74,7 +74,7 @@ def _batch(dataset, cfg, seed=0):
 
 def test_episode_negatives_lie_in_the_episode_past_the_window(dataset, arrays):
     from tests.helpers import tiny_config
-    cfg = tiny_config(episode_negatives=8, episode_negative_gap=40, batch_size=64)
+    cfg = tiny_config(loss=dict(episode_negatives=8, episode_negative_gap=40), train=dict(batch_size=64))
     b = _batch(dataset, cfg)
     idx, h = np.asarray(b.index)[:, None], np.asarray(b.length)[:, None]
     neg, mask = np.asarray(b.negative_index), np.asarray(b.negative_mask)
@@ -93,7 +93,7 @@ def test_episode_negatives_are_masked_without_room(dataset):
     """A window ending one step before its episode's end has room for k = 1 only."""
     from dcsl_jax.data.dataset import episode_negative_index
     from tests.helpers import tiny_config
-    cfg = tiny_config(episode_negatives=64, episode_negative_gap=5)
+    cfg = tiny_config(loss=dict(episode_negatives=64, episode_negative_gap=5))
     end = int(np.asarray(dataset.episode_end)[0])
     index, length = jnp.array([end - 6, 0]), jnp.array([6, 6])
     neg, mask = map(np.asarray, episode_negative_index(jax.random.PRNGKey(0), dataset,
@@ -104,7 +104,7 @@ def test_episode_negatives_are_masked_without_room(dataset):
 
 def test_episode_negatives_off_adds_nothing_and_keep_the_windows(dataset, cfg):
     from tests.helpers import tiny_config
-    off, on = _batch(dataset, cfg), _batch(dataset, tiny_config(episode_negatives=4))
+    off, on = _batch(dataset, cfg), _batch(dataset, tiny_config(loss=dict(episode_negatives=4)))
     assert off.negative_index is None and off.negative_states is None
     for name in ("index", "length", "key_offsets", "positive_state", "target_state"):
         np.testing.assert_array_equal(np.asarray(getattr(off, name)), np.asarray(getattr(on, name)))

@@ -337,7 +337,7 @@ def test_mjx_moves_the_hole_block_with_the_mocap_box():
     move a mocap body's child bodies, so they are flattened into the box body). Without
     this the scripted policy fails every MJX peg-insert task (the hole stays at the default
     pose); the closed loop itself -- one CPU compile of peg-insert's box-box collisions,
-    ~5 min -- is measured on the GPU (`bash bench/gpu_bench.sh mwsuccess`: 39 / 50 tasks
+    ~5 min -- is measured on the GPU (`bash tools/gpu/gpu_bench.sh mwsuccess`: 39 / 50 tasks
     succeed in MJX, docs/benchmarks.md), not in the suite."""
     import mujoco
     from mujoco import mjx

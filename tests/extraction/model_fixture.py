@@ -16,10 +16,10 @@ from tests.extraction.method_configs import method_config
 
 FIXTURE = Path(__file__).with_name("model_fixture.npz")
 # small enough for a fixture of a few tens of kB, every depth as the presets have it
-SIZES = dict(hidden=8, rep_hidden=4, rep_dim=4, state_latent=4, skill_dim=2)
+SIZES = {"model.hidden": 8, "model.rep_hidden": 4, "model.rep_dim": 4, "model.state_latent": 4, "model.skill_dim": 2}
 # name -> (method row, overrides): every skill encoder, both state encoders
 CONFIGS = {"dcsl": ("dcsl", {}),
-           "mlp": ("dcsl", dict(skill_encoder="mlp", state_encoder="mlp")),
+           "mlp": ("dcsl", {"model.skill_encoder": "mlp", "model.state_encoder": "mlp"}),
            "spirl": ("spirl", {}),
            "skimo": ("skimo", {}),
            "bc": ("bc", {})}
@@ -39,7 +39,7 @@ def fixture_inputs(cfg, seed=0) -> dict:
     window, E over a stack of states)."""
     rng = np.random.default_rng(seed)
     normal = lambda *shape: rng.normal(size=shape).astype(np.float32)
-    b, d, z_dim, h_dim = BATCH, cfg.obs_dim, cfg.skill_dim, cfg.state_latent
+    b, d, z_dim, h_dim = BATCH, cfg.data.obs_dim, cfg.model.skill_dim, cfg.model.state_latent
     obs, nxt, h = normal(b, d), normal(b, d), normal(b, h_dim)
     z = np.tanh(normal(b, z_dim))
     return {"skill_encoder": (normal(b, *encoder_input_shape(cfg)),),
@@ -53,7 +53,7 @@ def fixture_inputs(cfg, seed=0) -> dict:
 def method_calls(cfg, inputs) -> dict:
     """The methods the config has (BC has no skill encoder) with their arguments."""
     return {m: inputs[m] for m in METHODS
-            if not (m == "skill_encoder" and cfg.skill_encoder == "none")}
+            if not (m == "skill_encoder" and cfg.model.skill_encoder == "none")}
 
 
 def outputs_and_grads(cfg, params, inputs):

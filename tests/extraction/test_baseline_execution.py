@@ -35,7 +35,7 @@ def _durations(skills, steps, goal_cell=(6, 6), n=3):
 def test_fixed_skills_never_reach_a_target_and_stop_after_h_steps():
     for method in ("spirl", "skimo", "bc"):
         skills = _skills(method)
-        h = skills.cfg.init_length
+        h = skills.cfg.relabel.init_length
         assert skills.max_skill_steps == h
         # whatever the predicted target, fixed skills do not end on it
         obs = jnp.zeros((4, 4))
@@ -62,8 +62,8 @@ def test_a_fixed_skill_is_cut_only_by_the_episode_end():
 
 
 def test_dcsl_skills_end_at_their_target_or_the_cap():
-    skills = _skills("dcsl", termination_threshold=10.0)   # every target counts as reached
-    assert skills.max_skill_steps == skills.cfg.delta_max
+    skills = _skills("dcsl", data=dict(termination_threshold=10.0))   # every target counts as reached
+    assert skills.max_skill_steps == skills.cfg.relabel.delta_max
     rows, _, _ = _durations(skills, 20)
     for durations in rows:
         np.testing.assert_array_equal(durations, 1)

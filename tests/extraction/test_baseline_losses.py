@@ -42,41 +42,41 @@ def test_every_method_builds_a_valid_config_for_every_task():
     for name in METHODS:
         for task in TASKS:
             cfg = get_config(task, method=name)
-            assert cfg.method == name and cfg.execution == METHODS[name].execution
-            assert cfg.use_relabel == (METHODS[name].length == "relabel")
+            assert cfg.method == name and cfg.relabel.execution == METHODS[name].execution
+            assert cfg.relabel.use_relabel == (METHODS[name].length == "relabel")
 
 
 def test_the_table_carries_the_references_values():
     """Each value against the reference file cited in extraction/methods.py."""
     maze, kitchen = get_config("antmaze-large", method="spirl"), get_config("kitchen", method="spirl")
-    assert (maze.beta, kitchen.beta) == (1e-2, 5e-4)        # hierarchical_cl kl_div_weight
-    assert maze.init_length == maze.delta_min == 10 and maze.execution == "fixed"
-    assert (maze.skill_encoder, maze.prior_loss, maze.kl_reduction) == ("actions", "nll", "mean")
-    assert (maze.lr, maze.batch_size, maze.optimizer) == (1e-3, 128, "radam")   # spirl/train.py
+    assert (maze.loss.beta, kitchen.loss.beta) == (1e-2, 5e-4)        # hierarchical_cl kl_div_weight
+    assert maze.relabel.init_length == maze.relabel.delta_min == 10 and maze.relabel.execution == "fixed"
+    assert (maze.model.skill_encoder, maze.loss.prior_loss, maze.loss.kl_reduction) == ("actions", "nll", "mean")
+    assert (maze.train.lr, maze.train.batch_size, maze.train.optimizer) == (1e-3, 128, "radam")   # spirl/train.py
     sk = get_config("pointmaze-large", method="skimo")
-    assert (sk.skill_sequence, sk.target_rho, sk.lambda_bc, sk.beta) == (10, 0.5, 2.0, 1e-4)
-    assert (sk.lambda_st, sk.lambda_re) == pytest.approx((2.0 / 10, 0.5 / 10))
-    assert (sk.target_encoder, sk.target_ema_tau, sk.target_ema_every) == ("ema", 0.99, 2)
-    assert (sk.lr, sk.grad_clip, sk.batch_size) == (1e-3, 100.0, 512)
-    assert sk.skill_encoder == "actions_mlp"                              # skimo_maze lstm: false
-    assert get_config("kitchen", method="skimo").skill_encoder == "actions"   # lstm: true
+    assert (sk.loss.skill_sequence, sk.loss.target_rho, sk.loss.lambda_bc, sk.loss.beta) == (10, 0.5, 2.0, 1e-4)
+    assert (sk.loss.lambda_st, sk.loss.lambda_re) == pytest.approx((2.0 / 10, 0.5 / 10))
+    assert (sk.model.target_encoder, sk.model.target_ema_tau, sk.model.target_ema_every) == ("ema", 0.99, 2)
+    assert (sk.train.lr, sk.train.grad_clip, sk.train.batch_size) == (1e-3, 100.0, 512)
+    assert sk.model.skill_encoder == "actions_mlp"                              # skimo_maze lstm: false
+    assert get_config("kitchen", method="skimo").model.skill_encoder == "actions"   # lstm: true
     assert family("pickplace-rp") == "kitchen" and family("antmaze-medium") == "maze"
-    assert get_config("pointmaze-medium", method="dcsl-eps-m30").eps == -30.0
+    assert get_config("pointmaze-medium", method="dcsl-eps-m30").relabel.eps == -30.0
     k10 = get_config("kitchen", method="dcsl-k10")
-    assert (k10.num_key_states, k10.delta_min, k10.use_relabel) == (10, 10, True)
+    assert (k10.model.num_key_states, k10.relabel.delta_min, k10.relabel.use_relabel) == (10, 10, True)
     nosim = get_config("kitchen", method="dcsl-nosim")
-    assert not nosim.use_contrastive and not nosim.use_relabel and nosim.delta_min == 10
+    assert not nosim.loss.use_contrastive and not nosim.relabel.use_relabel and nosim.relabel.delta_min == 10
     assert get_config("kitchen") == get_config("kitchen", method="dcsl")
-    assert method_fields("dcsl", "kitchen") == {"execution": "target", "method": "dcsl"}
+    assert method_fields("dcsl", "kitchen") == {"relabel.execution": "target", "method": "dcsl"}
 
 
 def test_action_encoders_and_skill_rows_refuse_variable_lengths():
     with pytest.raises(ValueError, match="fixed-length"):
-        method_config("spirl", use_relabel=True)
+        method_config("spirl", relabel=dict(use_relabel=True))
     with pytest.raises(ValueError, match="fixed-length"):
-        method_config("skimo", delta_min=4)
+        method_config("skimo", relabel=dict(delta_min=4))
     with pytest.raises(ValueError, match="use_contrastive=False"):
-        method_config("bc", use_contrastive=True)
+        method_config("bc", loss=dict(use_contrastive=True))
 
 
 # ------------------------------------------------------------------------- SPiRL
@@ -90,7 +90,7 @@ def test_spirl_encodes_the_action_sequence_with_its_states(spirl, dataset):
     """q reads (a_t, s_t), t = 0..H-1 of the window, actions first."""
     cfg, params, batch = spirl
     x = losses.encoder_inputs(batch, cfg)
-    assert x.shape == (cfg.batch_size, 10, cfg.action_dim + cfg.obs_dim)
+    assert x.shape == (cfg.train.batch_size, 10, cfg.data.action_dim + cfg.data.obs_dim)
     t = np.asarray(batch.index)[:, None] + np.arange(10)
     np.testing.assert_array_equal(x[..., :2], np.asarray(dataset.actions)[t])
     np.testing.assert_array_equal(x[..., 2:], np.asarray(dataset.observations)[t])
@@ -117,7 +117,7 @@ def test_spirl_embedding_terms_equal_numpy(spirl):
     assert float(m["bc"]) == pytest.approx(mse, rel=1e-5)
     assert float(m["kl_q_prior"]) == pytest.approx(kl, rel=1e-5)
     assert float(m["kl_skill_prior"]) == pytest.approx(nll, rel=1e-5)
-    assert float(loss) == pytest.approx(0.5 * mse + cfg.beta * kl + nll, rel=1e-5)
+    assert float(loss) == pytest.approx(0.5 * mse + cfg.loss.beta * kl + nll, rel=1e-5)
     np.testing.assert_allclose(skill.z, np.tanh(_np(skill.pre_tanh)), rtol=1e-6, atol=1e-7)
 
 
@@ -127,7 +127,7 @@ def test_spirl_prior_nll_is_clamped_and_does_not_train_q(spirl):
     far = skill._replace(pre_tanh=skill.pre_tanh + 100.0)      # log p << -20: clamped
     _, prior = losses.kl_terms(params, batch, far, cfg)
     assert float(prior) == pytest.approx(20.0)
-    only_prior = method_config("spirl", lambda_bc=0.0, beta=0.0)
+    only_prior = method_config("spirl", loss=dict(lambda_bc=0.0, beta=0.0))
     g = jax.grad(lambda p: losses.total_loss(p, batch, jax.random.PRNGKey(0), only_prior)[0])(
         params)["params"]
     norm = lambda tree: float(sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(tree)))
@@ -142,8 +142,8 @@ def test_kl_reduction_mean_is_the_sum_over_the_skill_dims(spirl):
     cfg, params, batch = spirl
     skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), cfg)
     mean_kl, _ = losses.kl_terms(params, batch, skill, cfg)
-    sum_kl, _ = losses.kl_terms(params, batch, skill, method_config("spirl", kl_reduction="sum"))
-    assert float(sum_kl) == pytest.approx(cfg.skill_dim * float(mean_kl), rel=1e-5)
+    sum_kl, _ = losses.kl_terms(params, batch, skill, method_config("spirl", loss=dict(kl_reduction="sum")))
+    assert float(sum_kl) == pytest.approx(cfg.model.skill_dim * float(mean_kl), rel=1e-5)
 
 
 # ------------------------------------------------------------------------- SkiMo
@@ -157,14 +157,14 @@ def skimo(dataset):
 
 def test_skimo_rows_are_consecutive_skills_of_one_episode(skimo, dataset):
     cfg, _, _, batch = skimo
-    L, H = cfg.skill_sequence, cfg.init_length
+    L, H = cfg.loss.skill_sequence, cfg.relabel.init_length
     index = np.asarray(batch.index).reshape(-1, L)
-    assert index.shape == (cfg.batch_size, L)
+    assert index.shape == (cfg.train.batch_size, L)
     np.testing.assert_array_equal(index - index[:, :1], np.tile(np.arange(L) * H, (len(index), 1)))
     end = np.asarray(dataset.episode_end)
     assert (index[:, 0] + L * H <= end[index[:, 0]]).all()       # the whole row fits
-    starts = np.asarray(batch.key_states[:, 0]).reshape(cfg.batch_size, L, -1)
-    targets = np.asarray(batch.target_state).reshape(cfg.batch_size, L, -1)
+    starts = np.asarray(batch.key_states[:, 0]).reshape(cfg.train.batch_size, L, -1)
+    targets = np.asarray(batch.target_state).reshape(cfg.train.batch_size, L, -1)
     np.testing.assert_array_equal(targets[:, :-1], starts[:, 1:])   # s_{t+(l+1)H}
     # SkiMo's maze q: the H actions flattened and s_0
     x = losses.encoder_inputs(batch, cfg)
@@ -176,7 +176,7 @@ def test_skimo_consistency_and_reconstruction_equal_numpy(skimo):
     cfg, params, target, batch = skimo
     skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), cfg)
     loss, m = losses.target_terms(params, batch, skill, cfg, target_params=target)
-    L, B = cfg.skill_sequence, cfg.batch_size
+    L, B = cfg.loss.skill_sequence, cfg.train.batch_size
     s = _np(batch.key_states[:, 0]).reshape(B, L, -1)
     bounds = np.concatenate([s, _np(batch.target_state).reshape(B, L, -1)[:, -1:]], 1)
     E = lambda p, x: _np(apply(cfg, p, "state_encoder", jnp.asarray(x, jnp.float32)))
@@ -205,8 +205,7 @@ def test_skimo_target_is_the_ema_encoder_without_gradient(skimo):
 
 def test_skimo_single_skill_rows_are_dcsls_target_loss(dataset):
     """skill_sequence = 1 leaves L_target as DCSL's (one T step to E'(s_{t+H}))."""
-    cfg = method_config("skimo", skill_sequence=1, batch_size=16, target_encoder="online",
-                        target_reduction="sum", lambda_re=1.0, lambda_st=2.0)
+    cfg = method_config("skimo", model=dict(target_encoder="online"), loss=dict(skill_sequence=1, target_reduction="sum", lambda_re=1.0, lambda_st=2.0), train=dict(batch_size=16))
     params = init_params(jax.random.PRNGKey(1), cfg)
     batch = _batch(dataset, cfg)
     skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), cfg)
@@ -229,11 +228,11 @@ def test_bc_is_a_regression_of_the_action_on_the_state_alone(dataset):
     assert batch.window_obs.shape[1] == 2
     total, m = losses.total_loss(params, batch, jax.random.PRNGKey(0), cfg)
     a_mean, _ = apply(cfg, params, "skill_decoder", batch.window_obs,
-                      jnp.zeros(batch.window_obs.shape[:2] + (cfg.skill_dim,)))
+                      jnp.zeros(batch.window_obs.shape[:2] + (cfg.model.skill_dim,)))
     mse = np.mean((_np(a_mean) - _np(batch.window_actions)) ** 2)
     assert float(total) == pytest.approx(mse, rel=1e-5)
     assert float(m["kl_q_prior"]) == 0.0
-    z = jax.random.uniform(jax.random.PRNGKey(2), (5, cfg.skill_dim), minval=-1, maxval=1)
-    obs = jnp.broadcast_to(batch.window_obs[0, :1], (5, cfg.obs_dim))
+    z = jax.random.uniform(jax.random.PRNGKey(2), (5, cfg.model.skill_dim), minval=-1, maxval=1)
+    obs = jnp.broadcast_to(batch.window_obs[0, :1], (5, cfg.data.obs_dim))
     out, _ = apply(cfg, params, "skill_decoder", obs, z)
     np.testing.assert_array_equal(out, jnp.broadcast_to(out[:1], out.shape))   # z ignored

@@ -13,7 +13,7 @@ from dcsl_jax.extraction.skillset import SkillSet
 from dcsl_jax.extraction.stage import extract
 from tests.extraction.method_configs import method_config
 
-RUN = dict(steps=20, scan_steps=10, relabel_every=10, checkpoint_every=10)
+RUN = {"train.steps": 20, "train.scan_steps": 10, "relabel.relabel_every": 10, "train.checkpoint_every": 10}
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +39,7 @@ def blocks():
 
 @pytest.mark.parametrize("method", ["spirl", "skimo", "bc"])
 def test_each_method_learns_its_reconstruction(method, blocks):
-    cfg = method_config(method, scan_steps=100, steps=300, relabel_every=300,
-                        checkpoint_every=300, lr=1e-3)
+    cfg = method_config(method, relabel=dict(relabel_every=300), train=dict(scan_steps=100, steps=300, checkpoint_every=300, lr=1e-3))
     state = init_train_state(jax.random.PRNGKey(0), cfg, blocks)
     state, first = train_chunk(state, blocks, cfg, jnp.int32(100))
     for _ in range(2):
@@ -60,7 +59,7 @@ def sweeps(tmp_path_factory, dataset):
     for method in ("spirl", "skimo", "bc"):
         cfg = method_config(method, **RUN)
         sweep, _ = extract(cfg, tmp / method, seeds=2, dataset=dataset, progress=False)
-        single = [extract(dataclasses.replace(cfg, seed=k), None, dataset=dataset,
+        single = [extract(cfg.replace(train=dict(seed=k)), None, dataset=dataset,
                           progress=False)[0] for k in (0, 1)]
         out[method] = dict(cfg=cfg, sweep=sweep, single=single, run=tmp / method)
     return out
@@ -83,8 +82,8 @@ def test_seed_k_of_a_method_sweep_equals_its_single_run(method, sweeps):
 def test_a_method_run_loads_as_skills_with_its_execution_rule(method, sweeps):
     run = sweeps[method]
     skills = SkillSet.load(run["run"], seed=1)
-    assert skills.cfg.method == method and skills.cfg.execution == "fixed"
-    assert skills.max_skill_steps == run["cfg"].init_length
+    assert skills.cfg.method == method and skills.cfg.relabel.execution == "fixed"
+    assert skills.max_skill_steps == run["cfg"].relabel.init_length
     for a, b in zip(jax.tree_util.tree_leaves(skills.params),
                     jax.tree_util.tree_leaves(run["sweep"].params)):   # seed 1 of the sweep
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[1])

@@ -63,7 +63,7 @@ def test_contrastive_negatives_are_other_windows(params, batch, cfg):
 
 @pytest.mark.parametrize("bc_loss", ["nll", "mse"])
 def test_bc_ignores_steps_past_the_skill_length(params, batch, bc_loss):
-    cfg = tiny_config(bc_loss=bc_loss)
+    cfg = tiny_config(loss=dict(bc_loss=bc_loss))
     rng = jax.random.PRNGKey(5)
     loss, _ = losses.embedding_loss(params, batch, rng, cfg)
     past = batch.window_mask == 0
@@ -84,7 +84,7 @@ def test_target_loss_matches_hand_computation(params, batch, cfg):
     recon = np.mean(np.sum(np.square(s_t - apply(cfg, params, "obs_decoder", h_t)), -1))
     pred = np.mean(np.sum(np.square(apply(cfg, params, "target_predictor", h_t, skill.z) - h_T), -1))
     assert float(m["reconstruction"]) == pytest.approx(recon, rel=1e-5)
-    assert float(loss) == pytest.approx(cfg.lambda_re * recon + cfg.lambda_st * pred, rel=1e-5)
+    assert float(loss) == pytest.approx(cfg.loss.lambda_re * recon + cfg.loss.lambda_st * pred, rel=1e-5)
 
 
 def test_total_is_the_sum_of_the_terms(params, batch, cfg):
@@ -99,7 +99,7 @@ def test_total_is_the_sum_of_the_terms(params, batch, cfg):
 
 def test_skill_prior_term_does_not_train_the_encoder(params, batch):
     """KL(sg(q) || p): with every other weight 0, q's parameters get no gradient."""
-    only_prior = tiny_config(lambda_bc=0.0, beta=0.0, lambda_cl=0.0, lambda_re=0.0, lambda_st=0.0)
+    only_prior = tiny_config(loss=dict(lambda_bc=0.0, beta=0.0, lambda_cl=0.0, lambda_re=0.0, lambda_st=0.0))
     grads = jax.grad(lambda p: losses.total_loss(p, batch, jax.random.PRNGKey(0), only_prior)[0])(params)
     g = grads["params"]
     norm = lambda tree: float(sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(tree)))
@@ -108,7 +108,7 @@ def test_skill_prior_term_does_not_train_the_encoder(params, batch):
 
 
 def test_contrastive_switch_removes_the_term(params, batch):
-    off = tiny_config(use_contrastive=False, use_relabel=False)
+    off = tiny_config(loss=dict(use_contrastive=False), relabel=dict(use_relabel=False))
     _, m = losses.total_loss(params, batch, jax.random.PRNGKey(0), off)
     assert float(m["loss_contrastive"]) == 0.0 and float(m["nce"]) > 0.0
 
@@ -116,12 +116,12 @@ def test_contrastive_switch_removes_the_term(params, batch):
 def test_without_contrastive_relabeling_is_refused():
     """'w/o sim' would relabel with a random f: the Config says to turn relabel off."""
     with pytest.raises(ValueError, match="use_relabel=False"):
-        tiny_config(use_contrastive=False)
-    assert not tiny_config(use_contrastive=False, use_relabel=False).use_contrastive
+        tiny_config(loss=dict(use_contrastive=False))
+    assert not tiny_config(loss=dict(use_contrastive=False), relabel=dict(use_relabel=False)).loss.use_contrastive
 
 
 def test_key_state_bc_scope_uses_only_key_actions(params, batch):
-    cfg_keys = tiny_config(bc_scope="key_states")
+    cfg_keys = tiny_config(loss=dict(bc_scope="key_states"))
     rng = jax.random.PRNGKey(2)
     loss, _ = losses.embedding_loss(params, batch, rng, cfg_keys)
     junk = batch.replace(window_actions=batch.window_actions + 5.0)
@@ -130,7 +130,7 @@ def test_key_state_bc_scope_uses_only_key_actions(params, batch):
 
 def test_predicted_target_state_has_the_observation_shape(params, batch, cfg):
     from dcsl_jax.extraction.dcsl.model import predicted_target_state
-    z = jnp.zeros((batch.key_states.shape[0], cfg.skill_dim))
+    z = jnp.zeros((batch.key_states.shape[0], cfg.model.skill_dim))
     pred = predicted_target_state(cfg, params, batch.key_states[:, 0], z)
     assert pred.shape == batch.key_states[:, 0].shape and bool(jnp.all(jnp.isfinite(pred)))
 
@@ -150,12 +150,12 @@ def test_default_bc_is_the_gaussian_nll_bit_for_bit(params, batch, cfg):
     nll = losses.masked_mean(-gaussian_log_prob(batch.window_actions, mean, log_std),
                              batch.window_mask)
     assert np.asarray(m["bc"]) == np.asarray(nll) == np.asarray(m["bc_nll"])
-    expected = cfg.lambda_bc * nll + cfg.beta * m["kl_q_prior"] + cfg.lambda_sp * m["kl_skill_prior"]
+    expected = cfg.loss.lambda_bc * nll + cfg.loss.beta * m["kl_q_prior"] + cfg.loss.lambda_sp * m["kl_skill_prior"]
     assert np.asarray(loss) == np.asarray(expected)
 
 
 def test_bc_mse_is_the_masked_mean_squared_error_of_the_decoder_mean(params, batch):
-    cfg = tiny_config(bc_loss="mse")
+    cfg = tiny_config(loss=dict(bc_loss="mse"))
     skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), cfg)
     loss, m = losses.embedding_terms(params, batch, skill, cfg)
     z = jnp.broadcast_to(skill.z[:, None, :], batch.window_obs.shape[:2] + skill.z.shape[-1:])
@@ -163,13 +163,13 @@ def test_bc_mse_is_the_masked_mean_squared_error_of_the_decoder_mean(params, bat
     sq = np.mean(np.square(np.asarray(mean, np.float64) - np.asarray(batch.window_actions)), -1)
     expected = _masked_np(sq, batch.window_mask)
     assert float(m["bc"]) == pytest.approx(expected, rel=1e-5)
-    assert float(loss) == pytest.approx(cfg.lambda_bc * expected + cfg.beta * float(m["kl_q_prior"])
-                                        + cfg.lambda_sp * float(m["kl_skill_prior"]), rel=1e-5)
+    assert float(loss) == pytest.approx(cfg.loss.lambda_bc * expected + cfg.loss.beta * float(m["kl_q_prior"])
+                                        + cfg.loss.lambda_sp * float(m["kl_skill_prior"]), rel=1e-5)
     # the decoder's log-std gets no gradient from the MSE
-    only_bc = tiny_config(bc_loss="mse", beta=0.0, lambda_sp=0.0)
+    only_bc = tiny_config(loss=dict(bc_loss="mse", beta=0.0, lambda_sp=0.0))
     g = jax.grad(lambda p: losses.embedding_terms(p, batch, skill, only_bc)[0])(params)
-    out = g["params"]["skill_decoder_head"]["mlp"][f"dense_{cfg.mlp_layers - 1}"]
-    a = cfg.action_dim            # the head's last layer: [mean (a) | log_std (a)]
+    out = g["params"]["skill_decoder_head"]["mlp"][f"dense_{cfg.model.mlp_layers - 1}"]
+    a = cfg.data.action_dim            # the head's last layer: [mean (a) | log_std (a)]
     assert float(jnp.abs(out["kernel"][:, a:]).max()) == 0.0
     assert float(jnp.abs(out["bias"][a:]).max()) == 0.0
     assert float(jnp.abs(out["kernel"][:, :a]).max()) > 0.0
@@ -183,7 +183,7 @@ def _today_target_terms(params, batch, skill, cfg):
     recon = jnp.mean(jnp.sum((s_t - apply(cfg, params, "obs_decoder", h_t)) ** 2, -1))
     pred = apply(cfg, params, "target_predictor", h_t, skill.z)
     target = jnp.mean(jnp.sum((pred - h_target) ** 2, -1))
-    return cfg.lambda_re * recon + cfg.lambda_st * target
+    return cfg.loss.lambda_re * recon + cfg.loss.lambda_st * target
 
 
 def test_default_target_terms_are_todays_bit_for_bit(params, batch, cfg):
@@ -199,7 +199,7 @@ def test_default_target_terms_are_todays_bit_for_bit(params, batch, cfg):
 
 
 def test_mean_reduction_averages_the_latent_error(params, batch):
-    summed, mean = tiny_config(), tiny_config(target_reduction="mean")
+    summed, mean = tiny_config(), tiny_config(loss=dict(target_reduction="mean"))
     skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), summed)
     _, m_sum = losses.target_terms(params, batch, skill, summed)
     loss, m_mean = losses.target_terms(params, batch, skill, mean)
@@ -209,17 +209,17 @@ def test_mean_reduction_averages_the_latent_error(params, batch):
     expected = np.mean(np.mean(np.square(pred - h_T), -1))
     assert float(m_mean["target_prediction"]) == pytest.approx(expected, rel=1e-5)
     assert float(m_mean["target_prediction"]) == pytest.approx(
-        float(m_sum["target_prediction"]) / summed.state_latent, rel=1e-5)
-    assert float(loss) == pytest.approx(mean.lambda_re * float(m_mean["reconstruction"])
-                                        + mean.lambda_st * expected, rel=1e-5)
+        float(m_sum["target_prediction"]) / summed.model.state_latent, rel=1e-5)
+    assert float(loss) == pytest.approx(mean.loss.lambda_re * float(m_mean["reconstruction"])
+                                        + mean.loss.lambda_st * expected, rel=1e-5)
 
 
 def test_stop_grad_and_ema_targets_send_no_gradient_into_e_through_the_target(params, batch):
     """online = stop_grad + the through-target path; ema (with E's own values) = stop_grad;
     nothing reaches the EMA params."""
-    only_st = dict(lambda_re=0.0)
-    online, sg = tiny_config(**only_st), tiny_config(target_encoder="stop_grad", **only_st)
-    ema = tiny_config(target_encoder="ema", **only_st)
+    only_st = {"loss.lambda_re": 0.0}
+    online, sg = tiny_config(**only_st), tiny_config(**only_st, model=dict(target_encoder="stop_grad"))
+    ema = tiny_config(**only_st, model=dict(target_encoder="ema"))
     skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), online)
     target = losses.state_encoder_params(params)
     grad = lambda c, **kw: jax.grad(lambda p: losses.target_terms(p, batch, skill, c, **kw)[0])(params)
@@ -229,7 +229,7 @@ def test_stop_grad_and_ema_targets_send_no_gradient_into_e_through_the_target(pa
         h_t = apply(online, params, "state_encoder", batch.key_states[:, 0])
         pred = jax.lax.stop_gradient(apply(online, params, "target_predictor", h_t, skill.z))
         h_T = apply(online, p, "state_encoder", batch.target_state)
-        return online.lambda_st * jnp.mean(jnp.sum((pred - h_T) ** 2, -1))
+        return online.loss.lambda_st * jnp.mean(jnp.sum((pred - h_T) ** 2, -1))
     g_path = jax.grad(through_target)(params)
     enc = lambda g: g["params"]["state_encoder_cell"]
     for on, s, path in zip(*(jax.tree_util.tree_leaves(enc(g)) for g in (g_on, g_sg, g_path))):
@@ -250,7 +250,7 @@ def test_stop_grad_and_ema_targets_send_no_gradient_into_e_through_the_target(pa
 
 def test_ema_target_reads_the_target_params_not_e(params, batch):
     """With EMA params different from E, the target is E_ema(s_{t+H}), E(s_t) stays online."""
-    ema = tiny_config(target_encoder="ema")
+    ema = tiny_config(model=dict(target_encoder="ema"))
     skill = losses.encode_skill(params, batch, jax.random.PRNGKey(0), ema)
     other = losses.state_encoder_params(jax.tree_util.tree_map(lambda x: x * 0.5, params))
     _, m = losses.target_terms(params, batch, skill, ema, target_params=other)
@@ -278,8 +278,7 @@ def _np_nce(L, E=None, M=None):
 @pytest.mark.parametrize("similarity,tau,m", [("dot", 1.0, 4), ("dot", 2.5, 0),
                                               ("dot", 0.5, 6), ("cosine", 0.2, 4)])
 def test_nce_with_temperature_and_episode_negatives_equals_numpy(dataset, params, similarity, tau, m):
-    cfg = tiny_config(similarity=similarity, nce_temperature=tau, episode_negatives=m,
-                      episode_negative_gap=40)
+    cfg = tiny_config(loss=dict(similarity=similarity, nce_temperature=tau, episode_negatives=m, episode_negative_gap=40))
     lengths = initial_lengths(dataset, cfg)
     starts, count = start_table(valid_starts(dataset, lengths))
     batch = sample_batch(jax.random.PRNGKey(4), dataset, lengths, starts, count, cfg)
@@ -320,11 +319,11 @@ def _todays_contrastive(params, batch, skill, cfg):
     eye = jnp.eye(b, dtype=bool)
     positive = -jax.nn.log_sigmoid(jnp.diagonal(logits))
     negative = -jnp.sum(jnp.where(eye, 0.0, jax.nn.log_sigmoid(-logits)), -1) / (b - 1)
-    return cfg.lambda_cl * jnp.mean(positive + negative)
+    return cfg.loss.lambda_cl * jnp.mean(positive + negative)
 
 
 def test_switches_off_are_bit_equal_to_todays_loss(params, batch, cfg):
-    assert (cfg.episode_negatives, cfg.nce_temperature, cfg.similarity) == (0, 1.0, "dot")
+    assert (cfg.loss.episode_negatives, cfg.loss.nce_temperature, cfg.loss.similarity) == (0, 1.0, "dot")
     rng = jax.random.PRNGKey(0)
 
     today = lambda p: _todays_contrastive(p, batch, losses.encode_skill(p, batch, rng, cfg), cfg)

@@ -73,4 +73,4 @@ def test_a_vmapped_init_is_each_keys_init():
 
 def test_an_unknown_method_is_refused(cfg):
     with pytest.raises(ValueError, match="unknown model method 'decoder'"):
-        apply(cfg, {"params": {}}, "decoder", jnp.zeros((1, cfg.obs_dim)))
+        apply(cfg, {"params": {}}, "decoder", jnp.zeros((1, cfg.data.obs_dim)))

@@ -17,13 +17,13 @@ from tests.helpers import random_arrays, tiny_config
 def _random_lengths(seed, dataset, cfg):
     rng = np.random.default_rng(seed)
     left = np.asarray(steps_left(dataset))
-    h = rng.integers(cfg.delta_min, cfg.delta_max + 1, size=dataset.size)
-    return jnp.asarray(np.where(left >= cfg.delta_min, np.minimum(h, left), cfg.delta_min), jnp.int32)
+    h = rng.integers(cfg.relabel.delta_min, cfg.relabel.delta_max + 1, size=dataset.size)
+    return jnp.asarray(np.where(left >= cfg.relabel.delta_min, np.minimum(h, left), cfg.relabel.delta_min), jnp.int32)
 
 
 @pytest.mark.parametrize("seed,eps_quantile,switches", [
     (0, 0.3, {}), (1, 0.5, {}), (2, 0.8, {}),
-    (3, 0.5, {"similarity": "cosine", "nce_temperature": 0.25})])
+    (3, 0.5, {"loss.similarity": "cosine", "loss.nce_temperature": 0.25})])
 def test_relabel_equals_numpy_reference(seed, eps_quantile, switches):
     arrays = random_arrays(seed, n=240, episode_lengths=[37, 103, 100])
     ds = from_arrays(arrays)
@@ -31,10 +31,10 @@ def test_relabel_equals_numpy_reference(seed, eps_quantile, switches):
     params = init_params(jax.random.PRNGKey(seed), base)
     # choose eps inside the logit range so that runs have varied lengths
     from dcsl_jax.extraction.dcsl.losses import phi_logit_rep, psi_logit_rep
-    z = jnp.zeros((ds.size, base.skill_dim))
+    z = jnp.zeros((ds.size, base.model.skill_dim))
     sims = np.sum(np.asarray(phi_logit_rep(params, ds.observations, z, base))
                   * np.asarray(psi_logit_rep(params, ds.observations, base)), -1)
-    cfg = tiny_config(eps=float(np.quantile(sims, eps_quantile)), **switches)
+    cfg = tiny_config(**switches, relabel=dict(eps=float(np.quantile(sims, eps_quantile))))
     lengths = _random_lengths(seed, ds, cfg)
     got = np.asarray(relabel(params, ds, lengths, cfg))
     want = relabel_reference(params, arrays["observations"], arrays["timeouts"], np.asarray(lengths), cfg)
@@ -53,31 +53,31 @@ def test_relabel_vmaps_over_params(dataset, cfg):
 
 
 def test_relabel_chunking_does_not_change_the_result(dataset, params):
-    small, large = tiny_config(relabel_chunk=7), tiny_config(relabel_chunk=4096)
+    small, large = tiny_config(relabel=dict(relabel_chunk=7)), tiny_config(relabel=dict(relabel_chunk=4096))
     lengths = initial_lengths(dataset, small)
     np.testing.assert_array_equal(relabel(params, dataset, lengths, small),
                                   relabel(params, dataset, lengths, large))
 
 
 def _fits(dataset, cfg):
-    return np.asarray(steps_left(dataset)) >= cfg.delta_min
+    return np.asarray(steps_left(dataset)) >= cfg.relabel.delta_min
 
 
 def test_eps_plus_inf_gives_delta_min(dataset, params):
-    cfg = tiny_config(eps=float("inf"))
+    cfg = tiny_config(relabel=dict(eps=float("inf")))
     h = np.asarray(relabel(params, dataset, initial_lengths(dataset, cfg), cfg))
-    assert np.all(h[_fits(dataset, cfg)] == cfg.delta_min)
+    assert np.all(h[_fits(dataset, cfg)] == cfg.relabel.delta_min)
 
 
 def test_eps_minus_inf_gives_the_longest_that_fits(dataset, params):
-    cfg = tiny_config(eps=float("-inf"))
+    cfg = tiny_config(relabel=dict(eps=float("-inf")))
     h = np.asarray(relabel(params, dataset, initial_lengths(dataset, cfg), cfg))
     left = np.asarray(steps_left(dataset))
     fits = _fits(dataset, cfg)
-    np.testing.assert_array_equal(h[fits], np.minimum(cfg.delta_max, left[fits]))
+    np.testing.assert_array_equal(h[fits], np.minimum(cfg.relabel.delta_max, left[fits]))
 
 
-PROPERTY_CFG = tiny_config(eps=0.0)
+PROPERTY_CFG = tiny_config(relabel=dict(eps=0.0))
 PROPERTY_PARAMS = init_params(jax.random.PRNGKey(7), PROPERTY_CFG)
 
 
@@ -99,12 +99,12 @@ def test_relabel_invariants(seed, cuts, scale):
     h = np.asarray(relabel(PROPERTY_PARAMS, ds, lengths, PROPERTY_CFG))
     fits = _fits(ds, PROPERTY_CFG)
     t = np.arange(n)
-    assert np.all((h >= PROPERTY_CFG.delta_min) & (h <= PROPERTY_CFG.delta_max))
+    assert np.all((h >= PROPERTY_CFG.relabel.delta_min) & (h <= PROPERTY_CFG.relabel.delta_max))
     assert np.all(t[fits] + h[fits] <= np.asarray(ds.episode_end)[fits])
 
 
 # ---------------------------------------------------------------- relabel statistics (issue #14)
-STATS_CFG = tiny_config(relabel_probe=96, relabel_probe_horizon=40, episode_negative_gap=9)
+STATS_CFG = tiny_config(loss=dict(episode_negative_gap=9), relabel=dict(relabel_probe=96, relabel_probe_horizon=40))
 
 
 @pytest.fixture(scope="module")
@@ -116,7 +116,7 @@ def stats_case(dataset, params):
     probe = make_probe(dataset, cfg)
     # eps at the median logit so that some alphas fail and some pass
     f, _, _ = probe_logits(params, dataset, lengths, probe, cfg)
-    cfg = dataclasses.replace(cfg, eps=float(np.median(np.asarray(f))))
+    cfg = cfg.replace(relabel=dict(eps=float(np.median(np.asarray(f)))))
     new = relabel(params, dataset, lengths, cfg)
     return cfg, lengths, new, probe, relabel_stats(params, dataset, lengths, new, probe, cfg)
 
@@ -127,10 +127,10 @@ def test_relabel_stats_histogram_counts_the_valid_starts(dataset, stats_case):
     valid = h <= np.asarray(steps_left(dataset))
     counts = np.asarray(stats["hist"])
     assert counts.sum() == valid.sum() == float(stats["valid_starts"])
-    want, _ = np.histogram(h[valid], bins=np.arange(cfg.delta_min, cfg.delta_max + 2))
+    want, _ = np.histogram(h[valid], bins=np.arange(cfg.relabel.delta_min, cfg.relabel.delta_max + 2))
     np.testing.assert_array_equal(counts, want)
-    assert float(stats["frac_at_max"]) == pytest.approx(np.mean(h[valid] == cfg.delta_max))
-    assert float(stats["frac_at_min"]) == pytest.approx(np.mean(h[valid] == cfg.delta_min))
+    assert float(stats["frac_at_max"]) == pytest.approx(np.mean(h[valid] == cfg.relabel.delta_max))
+    assert float(stats["frac_at_min"]) == pytest.approx(np.mean(h[valid] == cfg.relabel.delta_min))
     assert float(stats["H_p50"]) == np.quantile(h[valid], 0.5, method="lower")
 
 
@@ -143,14 +143,14 @@ def test_relabel_stats_f_quantiles_match_numpy(dataset, params, stats_case):
     obs, n = np.asarray(dataset.observations), dataset.size
     left = np.asarray(steps_left(dataset))
     t, r = np.asarray(probe.starts), np.asarray(probe.randoms)
-    assert r.shape == (cfg.relabel_probe, PROBE_RANDOM) and np.all(left[t] >= cfg.delta_min)
+    assert r.shape == (cfg.relabel.relabel_probe, PROBE_RANDOM) and np.all(left[t] >= cfg.relabel.delta_min)
     h = np.asarray(lengths)[t]
-    offsets = np.stack([np.asarray(even_key_offsets(jnp.int32(x), cfg.num_key_states)) for x in h])
+    offsets = np.stack([np.asarray(even_key_offsets(jnp.int32(x), cfg.model.num_key_states)) for x in h])
     mean, _ = apply(cfg, params, "skill_encoder", jnp.asarray(obs[t[:, None] + offsets]))
     z = np.tanh(np.asarray(mean))
     phi = np.asarray(apply(cfg, params, "skill_state_rep", jnp.asarray(obs[t]), jnp.asarray(z)), np.float64)
     psi = np.asarray(apply(cfg, params, "state_rep", dataset.observations), np.float64)
-    A = cfg.relabel_probe_horizon
+    A = cfg.relabel.relabel_probe_horizon
     alpha = np.arange(1, A + 1)
     f = np.einsum("pr,par->pa", phi, psi[np.minimum(t[:, None] + alpha, n - 1)])
     in_ep = alpha[None] <= left[t][:, None]
@@ -159,11 +159,11 @@ def test_relabel_stats_f_quantiles_match_numpy(dataset, params, stats_case):
     b = offsets[:, -2]
     want = {"f_pos_b": lower(f[np.arange(len(t)), b - 1]),
             "f_pos_window": lower(f[in_ep & (alpha < H)]),
-            "f_neg_episode": lower(f[in_ep & (alpha >= H) & (alpha <= H - 1 + cfg.episode_negative_gap)]),
+            "f_neg_episode": lower(f[in_ep & (alpha >= H) & (alpha <= H - 1 + cfg.loss.episode_negative_gap)]),
             "f_neg_random": lower(np.einsum("pr,pkr->pk", phi, psi[r]))}
     for key, value in want.items():
         np.testing.assert_allclose(np.asarray(stats[key]), value, rtol=1e-4, atol=1e-5, err_msg=key)
-    fails = (f <= cfg.eps) & in_ep
+    fails = (f <= cfg.relabel.eps) & in_ep
     has = fails.any(1)
     assert 0 < has.sum() < len(t) or has.all()
     np.testing.assert_array_equal(np.asarray(stats["first_fail"]), lower((np.argmax(fails, 1) + 1)[has]))
@@ -181,8 +181,8 @@ def test_relabel_cuts_where_the_probe_first_fails(dataset, params, stats_case):
     cfg, lengths, new, probe, _ = stats_case
     f, in_ep, _ = map(np.asarray, probe_logits(params, dataset, lengths, probe, cfg))
     t = np.asarray(probe.starts)
-    stop = ~((f > cfg.eps) & in_ep)[:, : cfg.delta_max - 1]
-    first = np.where(stop.any(1), np.argmax(stop, 1) + 1, cfg.delta_max)
-    want = np.minimum(np.clip(first, cfg.delta_min, cfg.delta_max), np.asarray(steps_left(dataset))[t])
+    stop = ~((f > cfg.relabel.eps) & in_ep)[:, : cfg.relabel.delta_max - 1]
+    first = np.where(stop.any(1), np.argmax(stop, 1) + 1, cfg.relabel.delta_max)
+    want = np.minimum(np.clip(first, cfg.relabel.delta_min, cfg.relabel.delta_max), np.asarray(steps_left(dataset))[t])
     np.testing.assert_array_equal(np.asarray(new)[t], want)
     assert len(np.unique(want)) > 2

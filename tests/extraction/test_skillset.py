@@ -15,7 +15,7 @@ from dcsl_jax.extraction.dcsl.model import apply, predicted_target_state
 from dcsl_jax.extraction.skillset import SkillSet
 from tests.helpers import random_arrays, tiny_config
 
-NORM = dict(obs_norm=True, steps=5, scan_steps=5, relabel_every=5, checkpoint_every=5)
+NORM = {"data.obs_norm": True, "train.steps": 5, "train.scan_steps": 5, "relabel.relabel_every": 5, "train.checkpoint_every": 5}
 
 
 @pytest.fixture(scope="module")
@@ -39,11 +39,11 @@ def test_obs_norm_statistics_equal_numpys_with_the_floor():
 
 def test_extraction_sees_normalised_states_in_the_losses_and_in_relabel(far_dataset):
     """A normalised run = a plain run on the pre-normalised dataset (same params)."""
-    cfg = tiny_config(obs_norm=True)
+    cfg = tiny_config(data=dict(obs_norm=True))
     state = init_train_state(jax.random.PRNGKey(0), cfg, far_dataset)
     plain, view = state.replace(obs_norm=None), model_view(far_dataset, state.obs_norm)
     assert float(jnp.abs(jnp.mean(view.observations, 0)).max()) < 1e-4
-    plain_cfg = dataclasses.replace(cfg, obs_norm=False)     # the plain run's own Config
+    plain_cfg = cfg.replace(data=dict(obs_norm=False))     # the plain run's own Config
     a, _ = train_step(state, far_dataset, cfg)
     b, _ = train_step(plain, view, plain_cfg)
     for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
@@ -53,12 +53,12 @@ def test_extraction_sees_normalised_states_in_the_losses_and_in_relabel(far_data
 
 
 def test_a_normalised_skillset_maps_targets_back_to_raw_units(far_dataset):
-    cfg = tiny_config(obs_norm=True)
+    cfg = tiny_config(data=dict(obs_norm=True))
     state = init_train_state(jax.random.PRNGKey(0), cfg, far_dataset)
     skills = SkillSet.from_state(cfg, state)
     norm = state.obs_norm
     obs = far_dataset.observations[:7]
-    z = jnp.tanh(jax.random.normal(jax.random.PRNGKey(1), (7, cfg.skill_dim)))
+    z = jnp.tanh(jax.random.normal(jax.random.PRNGKey(1), (7, cfg.model.skill_dim)))
     model_obs = (obs - norm.mean) / norm.std
     expected = predicted_target_state(cfg, state.params, model_obs, z) * norm.std + norm.mean
     np.testing.assert_allclose(skills.target(obs, z), expected, rtol=1e-5, atol=1e-5)
@@ -69,9 +69,9 @@ def test_a_normalised_skillset_maps_targets_back_to_raw_units(far_dataset):
                                raw.target(model_obs, z) * norm.std + norm.mean, rtol=1e-5)
     # the threshold is in raw units: a state 0.5 x threshold away on a termination dim
     s_hat = skills.target(obs, z)
-    dim = cfg.termination_dims[0]
-    assert bool(jnp.all(skills.reached(s_hat, s_hat.at[:, dim].add(0.5 * cfg.termination_threshold))))
-    assert not bool(jnp.any(skills.reached(s_hat, s_hat.at[:, dim].add(2 * cfg.termination_threshold))))
+    dim = cfg.data.termination_dims[0]
+    assert bool(jnp.all(skills.reached(s_hat, s_hat.at[:, dim].add(0.5 * cfg.data.termination_threshold))))
+    assert not bool(jnp.any(skills.reached(s_hat, s_hat.at[:, dim].add(2 * cfg.data.termination_threshold))))
 
 
 def test_obs_norm_round_trips_through_a_run_directory(tmp_path, far_dataset):
@@ -81,16 +81,16 @@ def test_obs_norm_round_trips_through_a_run_directory(tmp_path, far_dataset):
     np.testing.assert_array_equal(loaded.obs_shift, state.obs_norm.mean)
     np.testing.assert_array_equal(loaded.obs_scale, state.obs_norm.std)
     obs = far_dataset.observations[:5]
-    z = jnp.zeros((5, cfg.skill_dim))
+    z = jnp.zeros((5, cfg.model.skill_dim))
     np.testing.assert_array_equal(loaded.target(obs, z),
                                   SkillSet.from_state(cfg, state).target(obs, z))
-    extract(tiny_config(**{**NORM, "obs_norm": False}), tmp_path / "raw", dataset=far_dataset,
+    extract(tiny_config(**{**NORM, "data.obs_norm": False}), tmp_path / "raw", dataset=far_dataset,
             progress=False)
     assert SkillSet.load(tmp_path / "raw").obs_shift is None
 
 
 def test_mse_skills_refuse_the_sampling_decoder(far_dataset):
-    cfg = tiny_config(bc_loss="mse")
+    cfg = tiny_config(loss=dict(bc_loss="mse"))
     state = init_train_state(jax.random.PRNGKey(0), cfg, far_dataset)
     with pytest.raises(ValueError, match="bc_loss='mse'"):
         SkillSet.from_state(cfg, state, decoder="sample")
@@ -110,9 +110,9 @@ def test_a_stack_of_methods_carries_each_ones_execution_and_networks():
     from dcsl_jax.extraction.skillset import member, stack
     dcsl, spirl = _method_skills("dcsl"), _method_skills("spirl", seed=1)
     both = stack([dcsl, spirl])
-    np.testing.assert_array_equal(both.rule.cap, [dcsl.cfg.delta_max, 10])
+    np.testing.assert_array_equal(both.rule.max_skill_steps, [dcsl.cfg.relabel.delta_max, 10])
     np.testing.assert_array_equal(both.rule.target_ended, [True, False])
-    assert both.max_skill_steps == dcsl.cfg.delta_max and both.cfg == dcsl.cfg
+    assert both.max_skill_steps == dcsl.cfg.relabel.delta_max and both.cfg == dcsl.cfg
     obs = jnp.linspace(-1.0, 1.0, 12).reshape(3, 4)
     z = jnp.full((3, dcsl.skill_dim), 0.3)
     for k, own in enumerate((dcsl, spirl)):
@@ -122,14 +122,14 @@ def test_a_stack_of_methods_carries_each_ones_execution_and_networks():
         np.testing.assert_array_equal(one.reached(obs, obs), own.reached(obs, obs))
     np.testing.assert_array_equal(member(both, 0).skill_target(obs, z), dcsl.target(obs, z))
     assert not np.asarray(member(both, 1).skill_target(obs, z)).any()   # SPiRL has no target
-    assert member(both, 1).with_cap(7).max_skill_steps == 7
+    assert member(both, 1).with_max_skill_steps(7).max_skill_steps == 7
 
 
 def test_a_stack_refuses_skills_of_another_task_or_a_flat_policy():
     from dcsl_jax.extraction.skillset import stack
     dcsl = _method_skills("dcsl")
     with pytest.raises(ValueError, match="hidden"):
-        stack([dcsl, _method_skills("dcsl", hidden=8)])
+        stack([dcsl, _method_skills("dcsl", model=dict(hidden=8))])
     with pytest.raises(ValueError, match="flat policy"):
         stack([dcsl, _method_skills("bc")])
     with pytest.raises(ValueError, match="state_encoder"):        # CEM keeps each E

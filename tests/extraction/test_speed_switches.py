@@ -21,8 +21,8 @@ from tests.helpers import tiny_config
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 from hlo import kernel_counts  # noqa: E402
 
-SAME_MATH = [dict(fused_lstm=True), dict(fused_heads=True),
-             dict(fused_lstm=True, fused_heads=True)]
+SAME_MATH = [{"model.fused_lstm": True}, {"model.fused_heads": True},
+             {"model.fused_lstm": True, "model.fused_heads": True}]
 tree_leaves = jax.tree_util.tree_leaves
 
 
@@ -46,7 +46,7 @@ def test_same_math_switches_equal_the_default_method_by_method(name):
     inputs = fx.fixture_inputs(base)
     want = fx.outputs_and_grads(base, params, inputs)
     for switches in SAME_MATH:
-        _close(want, fx.outputs_and_grads(dataclasses.replace(base, **switches), params,
+        _close(want, fx.outputs_and_grads(base.replace(switches), params,
                                           inputs))
 
 
@@ -60,15 +60,15 @@ def _loss_and_grads(params, batch, cfg):
 def test_losses_metrics_and_gradients_equal_the_default(params, batch, cfg, switches):
     (want_loss, want_metrics), want_grads = _loss_and_grads(params, batch, cfg)
     (got_loss, got_metrics), got_grads = _loss_and_grads(
-        params, batch, dataclasses.replace(cfg, **switches))
+        params, batch, cfg.replace(switches))
     np.testing.assert_allclose(got_loss, want_loss, rtol=1e-6)
     assert set(got_metrics) == set(want_metrics)
     _close(want_metrics, {k: got_metrics[k] for k in want_metrics})
     _close(want_grads, got_grads, rtol=1e-4, atol=1e-6)    # the same parameter tree
 
 
-READINGS = dict(target_encoder="ema", target_ema_every=1, target_reduction="mean",
-                obs_norm=True, bc_loss="mse")
+READINGS = {"model.target_encoder": "ema", "model.target_ema_every": 1,
+            "loss.target_reduction": "mean", "data.obs_norm": True, "loss.bc_loss": "mse"}
 
 
 @pytest.mark.parametrize("readings", [{}, READINGS], ids=["default", "ema-norm-mse"])
@@ -77,8 +77,8 @@ def test_a_train_chunk_with_every_same_math_switch_gives_the_same_params(dataset
     """fused_lstm + fused_heads + flat_params (the chunk carries one flat vector): the same
     params, Adam state, EMA target and metrics -- also with the readings switches on (the
     EMA blends the unravelled params); and the fused program has fewer matmuls."""
-    cfg = dataclasses.replace(cfg, **readings)
-    fast = dataclasses.replace(cfg, fused_lstm=True, fused_heads=True, flat_params=True)
+    cfg = cfg.replace(readings)
+    fast = cfg.replace(model=dict(fused_lstm=True, fused_heads=True), train=dict(flat_params=True))
     state = init_train_state(jax.random.PRNGKey(0), cfg, dataset)
     n = jnp.int32(cfg.chunk_steps)
     out, counts = [], []
@@ -100,7 +100,7 @@ def test_a_train_chunk_with_every_same_math_switch_gives_the_same_params(dataset
 def test_bfloat16_matmuls_run_and_stay_close(params, batch, cfg):
     (want, _), g_want = _loss_and_grads(params, batch, cfg)
     (got, metrics), g_got = _loss_and_grads(
-        params, batch, dataclasses.replace(cfg, matmul_dtype="bfloat16"))
+        params, batch, cfg.replace(train=dict(matmul_dtype="bfloat16")))
     assert got.dtype == jnp.float32 and got != want           # it does change the numbers
     np.testing.assert_allclose(got, want, rtol=2e-2)
     assert all(np.isfinite(float(v)) for v in metrics.values())
@@ -125,6 +125,6 @@ def test_kernel_counts_of_a_known_program():
 
 def test_config_checks_the_switches():
     with pytest.raises(ValueError, match="matmul_dtype"):
-        tiny_config(matmul_dtype="float16")
+        tiny_config(train=dict(matmul_dtype="float16"))
     with pytest.raises(ValueError, match="flat_params"):
-        tiny_config(flat_params=True, flat_optimizer=False)
+        tiny_config(train=dict(flat_params=True, flat_optimizer=False))

@@ -23,7 +23,7 @@ from tests.helpers import TINY, random_arrays, tiny_config
 from tests.xla_cache import SUBPROCESS_ENV
 
 ROOT = Path(__file__).resolve().parents[2]
-RUN_CFG = dict(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)   # relabels at 10, 20
+RUN_CFG = {"train.steps": 20, "train.scan_steps": 5, "relabel.relabel_every": 10, "train.checkpoint_every": 10}   # relabels at 10, 20
 LOSSES = ("loss_total", "bc_nll", "nce", "loss_target", "grad_norm")
 H_COLUMNS = ("H_mean", "H_p5", "H_p50", "H_p95", "H_min", "H_max", "valid_starts")
 
@@ -51,7 +51,7 @@ def runs(tmp_path_factory, dataset):
     seen = []
     single = [extract(cfg, tmp / "single0", dataset=dataset, progress=False,
                       on_chunk=lambda step, s: seen.append(np.asarray(s.lengths)))[0],
-              extract(dataclasses.replace(cfg, seed=1), None, dataset=dataset,
+              extract(cfg.replace(train=dict(seed=1)), None, dataset=dataset,
                       progress=False)[0]]
 
     def kill_at_15(step, state):
@@ -69,9 +69,9 @@ def runs(tmp_path_factory, dataset):
 @pytest.fixture(scope="module")
 def obs_norm_runs(dataset):
     """A 2-seed sweep and its two single runs with obs_norm on (no run directories)."""
-    cfg = tiny_config(**RUN_CFG, obs_norm=True)
+    cfg = tiny_config(**RUN_CFG, data=dict(obs_norm=True))
     sweep, _ = extract(cfg, None, seeds=2, dataset=dataset, progress=False)
-    single = [extract(dataclasses.replace(cfg, seed=k), None, dataset=dataset,
+    single = [extract(cfg.replace(train=dict(seed=k)), None, dataset=dataset,
                       progress=False)[0] for k in (0, 1)]
     return dict(sweep=sweep, single=single)
 
@@ -99,7 +99,7 @@ def test_seed_k_of_a_sweep_equals_the_single_seed_run(which, request):
 def test_sweep_run_directory_and_per_seed_artifacts(runs):
     run, cfg = runs["tmp"] / "sweep", runs["cfg"]
     saved = json.loads((run / "config.json").read_text())
-    assert saved["seeds"] == 2 and saved["devices"] is None and saved["seed"] == 0
+    assert saved["seeds"] == 2 and saved["devices"] is None and saved["train"]["seed"] == 0
     assert sorted(os.listdir(run / "checkpoints")) == ["10", "20"]
     rows = _rows(run / "metrics.csv")
     assert [r["step"] for r in rows] == ["5", "10", "15", "20"]
@@ -112,7 +112,7 @@ def test_sweep_run_directory_and_per_seed_artifacts(runs):
                      "training_curves.png", "summary.txt", "summary.json"):
             assert (seed_dir / name).stat().st_size > 0, (k, name)
         assert json.loads((seed_dir / "config.json").read_text()) == json.loads(
-            dataclasses.replace(cfg, seed=k).to_json())
+            cfg.replace(train=dict(seed=k)).to_json())
         np.testing.assert_array_equal(np.load(seed_dir / "skill_lengths.npy"),
                                       np.asarray(runs["sweep"].lengths)[k])
         own = _rows(seed_dir / "metrics.csv")
@@ -145,7 +145,7 @@ def test_skillset_loads_one_seed_of_a_sweep(runs):
     run, sweep = runs["tmp"] / "sweep", runs["sweep"]
     by_arg, by_dir = SkillSet.load(run, seed=1), SkillSet.load(run / "seed_1")
     for skills in (by_arg, by_dir):
-        assert skills.cfg.seed == 1
+        assert skills.cfg.train.seed == 1
         for a, b in zip(_leaves(skills.params), _leaves(sweep.params)):
             np.testing.assert_array_equal(a, b[1])
     with pytest.raises(ValueError, match="sweep of 2 seeds"):
@@ -164,7 +164,7 @@ def test_downstream_takes_one_seed_of_a_finished_sweep(runs):
     from dcsl_jax.extraction.provenance import load_skills, skills_fingerprint
     run = runs["tmp"] / "sweep"
     skills, record = load_skills(run / "seed_1")
-    assert (record["seed"], record["step"], skills.cfg.seed) == (1, 20, 1)
+    assert (record["seed"], record["step"], skills.cfg.train.seed) == (1, 20, 1)
     assert record["params_fingerprint"] == skills_fingerprint(SkillSet.load(run, seed=1))
     assert record["method"] == "dcsl" and load_skills(run / "seed_0")[1]["seed"] == 0
     with pytest.raises(ValueError, match="sweep of 2 seeds: name one seed's folder"):
@@ -248,7 +248,7 @@ jax.config.update("jax_disable_most_optimizations", True)   # compile time: tiny
 from dcsl_jax.data.dataset import from_arrays
 from dcsl_jax.extraction.stage import extract
 from tests.helpers import random_arrays, tiny_config
-cfg = tiny_config(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)
+cfg = tiny_config(relabel=dict(relabel_every=10), train=dict(steps=20, scan_steps=5, checkpoint_every=10))
 dataset = from_arrays(random_arrays())
 seen = {}
 def kill(step, state):

@@ -15,8 +15,8 @@ from dcsl_jax.presets import get_config
 from tests.helpers import TINY, leaves_equal
 
 # TINY without its length fields: each method sets them (w/o relabel: H = delta_min = 10)
-SMALL = {k: v for k, v in TINY.items() if k not in ("init_length", "delta_min")}
-RUN = dict(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)  # relabels 10, 20
+SMALL = {k: v for k, v in TINY.items() if k not in ("relabel.init_length", "relabel.delta_min")}
+RUN = {"train.steps": 20, "train.scan_steps": 5, "relabel.relabel_every": 10, "train.checkpoint_every": 10}  # relabels 10, 20
 
 
 def _cfg(method, **kw):
@@ -25,7 +25,7 @@ def _cfg(method, **kw):
 
 # relabel on / off (other delta_min and initial lengths), another eps with another seed
 VARIANTS = {"dcsl": _cfg("dcsl"), "dcsl-norelabel": _cfg("dcsl-norelabel"),
-            "dcsl-eps-5": _cfg("dcsl-eps-5", seed=1)}
+            "dcsl-eps-5": _cfg("dcsl-eps-5", train=dict(seed=1))}
 
 
 class Killed(Exception):
@@ -68,7 +68,7 @@ def test_member_k_is_its_single_run(runs):
         _close(mine.params, one.params)
         logs = [(tmp / d / "relabels.jsonl").read_text().splitlines()
                 for d in (f"v/{name}", name)]
-        assert len(logs[0]) == len(logs[1]) == (2 if VARIANTS[name].use_relabel else 0)
+        assert len(logs[0]) == len(logs[1]) == (2 if VARIANTS[name].relabel.use_relabel else 0)
         assert [json.loads(r)["lengths"] for r in logs[0]] == \
             [json.loads(r)["lengths"] for r in logs[1]]
     lengths = [np.asarray(runs["single"][n].lengths) for n in VARIANTS]
@@ -99,7 +99,7 @@ def test_each_member_folder_loads_as_its_skills(runs):
         np.testing.assert_allclose(mine, SkillSet.load(tmp / name).prior(obs)[0],
                                    rtol=1e-5, atol=1e-5)
         loaded, record = load_skills(tmp / "v" / name)
-        assert (record["method"], record["seed"]) == (name, cfg.seed)
+        assert (record["method"], record["seed"]) == (name, cfg.train.seed)
         np.testing.assert_array_equal(loaded.prior(obs)[0], mine)
         assert read_extraction(tmp / "v" / name).finished
     with pytest.raises(ValueError, match="holds 3 variants: load one member's folder"):

@@ -6,7 +6,7 @@ from dcsl_jax import cli
 from dcsl_jax.data.d4rl import write_d4rl
 from tests.helpers import TINY, random_arrays
 
-RUN = dict(steps=20, scan_steps=5, relabel_every=10, checkpoint_every=10)   # saves 10, 20
+RUN = {"train.steps": 20, "train.scan_steps": 5, "relabel.relabel_every": 10, "train.checkpoint_every": 10}   # saves 10, 20
 
 
 def main(capsys, *argv):

@@ -22,7 +22,7 @@ def test_relabel_refuses_inputs_that_do_not_fit(state, dataset, cfg):
     cases = [
         ((state.params, dataset, state.lengths[:-8], cfg), r"^lengths has shape \(292,\), expected \(300,\)"),
         ((state.params, dataset, state.lengths.astype(jnp.float32), cfg), "^lengths has dtype float32"),
-        ((state.params, dataset, state.lengths, tiny_config(hidden=64)), r"^params\[.*has shape"),
+        ((state.params, dataset, state.lengths, tiny_config(model=dict(hidden=64))), r"^params\[.*has shape"),
         ((state.params, dataset, state.lengths, get_config("antmaze-large")),
          r"^dataset.observations has shape \(300, 4\); cfg \(antmaze-large"),
         ((state.params["params"], dataset, state.lengths, cfg), "^params are not the parameters"),
@@ -34,11 +34,11 @@ def test_relabel_refuses_inputs_that_do_not_fit(state, dataset, cfg):
 
 def test_train_step_refuses_a_config_of_another_preset(state, dataset, cfg):
     with pytest.raises(ValueError, match=r"^state.params\[.*has shape .*tiny|^state.params"):
-        train_step(state, dataset, tiny_config(hidden=64))
+        train_step(state, dataset, tiny_config(model=dict(hidden=64)))
     with pytest.raises(ValueError, match=r"^dataset.observations .*antmaze-large"):
         train_step(state, dataset, get_config("antmaze-large"))
     with pytest.raises(ValueError, match="^state has no target_params"):
-        train_step(state, dataset, tiny_config(target_encoder="ema"))
+        train_step(state, dataset, tiny_config(model=dict(target_encoder="ema")))
     with pytest.raises(ValueError, match=r"^state.lengths has shape"):
         train_step(state.replace(lengths=state.lengths[:10]), dataset, cfg)
 

@@ -45,9 +45,10 @@ def test_a_bad_dataset_is_one_error_line(tmp_path, capsys, case):
 
 
 SETTINGS = {
-    "unknown field": (["--set", "bogus=1"], "unknown Config fields"),
-    "wrong type": (["--set", "lr=fast"], "lr"),
-    "bad value": (["--set", "delta_min=12"], "delta_min"),
+    "flat name": (["--set", "hidden=64"], "'hidden' is now 'model.hidden'"),
+    "unknown field": (["--set", "bogus=1"], "unknown Config field"),
+    "wrong type": (["--set", "train.lr=fast"], "lr"),
+    "bad value": (["--set", "relabel.delta_min=12"], "delta_min"),
     "no key=value": (["--set", "lr"], "key=value"),
 }
 
@@ -68,6 +69,8 @@ DOWNSTREAM = {
     "no envs": (["--num-envs", "0"], "num_envs must be > 0"),
     "no evaluations": (["--set", "eval_every=0"], "eval_every must be > 0"),
     "unknown setting": (["--set", "nonsense=1"], "unknown downstream setting"),
+    "renamed setting": (["--set", "model.alpha_init=2"],
+                        "error: 'model.alpha_init' is now 'model.init_alpha'"),
     "wrong type": (["--set", "sac.target_kl=abc"], "sac.target_kl='abc': expected float"),
     "extract step without a run": (["--extract-step", "10"], "--extract-run"),
 }

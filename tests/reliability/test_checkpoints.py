@@ -84,7 +84,7 @@ def test_no_readable_checkpoint_is_one_error_and_changes_nothing(tmp_path):
 
 
 # ----------------------------------------------------------------- the extraction CLI
-KILL_STEPS = ["--steps", "60", *tiny_sets(steps=60, relabel_every=30)]
+KILL_STEPS = ["--steps", "60", *tiny_sets(**{"train.steps": 60, "relabel.relabel_every": 30})]
 
 
 @pytest.fixture(scope="module")

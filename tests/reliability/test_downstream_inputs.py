@@ -29,7 +29,7 @@ def extractions(tmp_path_factory, dataset):
     tmp = tmp_path_factory.mktemp("extractions")
     cfg = tiny_config(**RUN)
     extract(cfg, tmp / "done", dataset=dataset, progress=False)
-    extract(tiny_config(**RUN, seed=1), tmp / "other", dataset=dataset, progress=False)
+    extract(tiny_config(**RUN, train=dict(seed=1)), tmp / "other", dataset=dataset, progress=False)
 
     def stop(step, state):
         if step == 10:
@@ -78,7 +78,7 @@ def test_its_own_finished_extraction_is_reused_only_as_it_was_asked_for(extracti
     """`<run>/extract` finished with other settings, or on other data than asked for
     (here: arrays in memory, asked: the generated dataset), is refused."""
     shutil.copytree(extractions / "done", tmp_path / "run" / "extract")
-    for cfg, words in ((tiny_config(**RUN, lr=1e-3), "differs in lr"),
+    for cfg, words in ((tiny_config(**RUN, train=dict(lr=1e-3)), "differs in train.lr"),
                        (tiny_config(**RUN), "differs in dataset")):
         with pytest.raises(RunDirError, match=words):
             downstream(_dcfg(), tmp_path / "run", extract_cfg=cfg, progress=False)

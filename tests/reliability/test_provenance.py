@@ -14,7 +14,7 @@ from dcsl_jax.runner import RunDirError, Stage, run
 from tests.helpers import random_arrays, tiny_config
 from tests.reliability.common import RUN, data_file, main, one_line, snapshot, tiny_sets
 
-ARGS = ["extract", "--no-progress", "--steps", "10", *tiny_sets(steps=10)]
+ARGS = ["extract", "--no-progress", "--steps", "10", *tiny_sets(**{"train.steps": 10})]
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +54,7 @@ def test_the_same_data_elsewhere_resumes_and_a_lower_budget_is_refused(finished,
                         "--resume", "--steps", "20")
     assert code == 0, err
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert saved["steps"] == 20 and saved["dataset"]["path"] == str(moved.resolve())
+    assert saved["train"]["steps"] == 20 and saved["dataset"]["path"] == str(moved.resolve())
     before = snapshot(tmp_path / "run")
     code, _, err = main(capsys, *ARGS, "--dataset", moved, "--run", tmp_path / "run",
                         "--resume", "--steps", "10")
@@ -63,7 +63,7 @@ def test_the_same_data_elsewhere_resumes_and_a_lower_budget_is_refused(finished,
 
 
 def test_arrays_handed_over_in_memory_are_fingerprinted_too(tmp_path, dataset):
-    cfg = tiny_config(**{**RUN, "steps": 10})
+    cfg = tiny_config(**{**RUN, "train.steps": 10})
     extract(cfg, tmp_path / "run", dataset=dataset, progress=False)
     assert json.loads((tmp_path / "run" / "config.json").read_text())["dataset"]["source"] \
         == "memory"

@@ -33,21 +33,21 @@ def _kind(what: str, x, kind, name: str) -> None:
 
 
 def _preset(cfg) -> str:
-    return f"cfg ({cfg.env}, method {cfg.method})"
+    return f"cfg ({cfg.data.env}, method {cfg.method})"
 
 
 def check_dataset(dataset, cfg, name: str = "dataset") -> None:
-    """observations [N, cfg.obs_dim] float, actions [N, cfg.action_dim] float,
+    """observations [N, cfg.data.obs_dim] float, actions [N, cfg.data.action_dim] float,
     episode_end [N] int."""
     obs, act, end = dataset.observations, dataset.actions, dataset.episode_end
-    if obs.ndim != 2 or obs.shape[1] != cfg.obs_dim:
+    if obs.ndim != 2 or obs.shape[1] != cfg.data.obs_dim:
         raise ValueError(f"{name}.observations has shape {tuple(obs.shape)}; "
-                         f"{_preset(cfg)} expects [N, {cfg.obs_dim}]")
+                         f"{_preset(cfg)} expects [N, {cfg.data.obs_dim}]")
     n = obs.shape[0]
-    if act.ndim != 2 or act.shape[1] != cfg.action_dim:
+    if act.ndim != 2 or act.shape[1] != cfg.data.action_dim:
         raise ValueError(f"{name}.actions has shape {tuple(act.shape)}; {_preset(cfg)} "
-                         f"expects [{n}, {cfg.action_dim}]")
-    _shape(f"{name}.actions", act, (n, cfg.action_dim))     # one row per observation
+                         f"expects [{n}, {cfg.data.action_dim}]")
+    _shape(f"{name}.actions", act, (n, cfg.data.action_dim))     # one row per observation
     _shape(f"{name}.episode_end", end, (n,))
     _kind(f"{name}.observations", obs, jnp.floating, "a float type")
     _kind(f"{name}.actions", act, jnp.floating, "a float type")
@@ -89,9 +89,9 @@ def check_state(state, dataset, cfg, name: str = "state") -> None:
     exactly when their switch is on."""
     check_params(state.params, cfg, f"{name}.params")
     check_lengths(state.lengths, dataset, f"{name}.lengths")
-    for part, on, switch in (("target_params", cfg.target_encoder == "ema",
+    for part, on, switch in (("target_params", cfg.model.target_encoder == "ema",
                               "target_encoder='ema'"),
-                             ("obs_norm", cfg.obs_norm, "obs_norm=True")):
+                             ("obs_norm", cfg.data.obs_norm, "obs_norm=True")):
         if (getattr(state, part) is not None) != bool(on):
             has = "has" if getattr(state, part) is not None else "has no"
             raise ValueError(f"{name} {has} {part}, but {_preset(cfg)} has "

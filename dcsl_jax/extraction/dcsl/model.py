@@ -4,13 +4,13 @@ Names follow the paper (section 4.1, appendix C.1; appendix C.1's sizes from cfg
 are tanh-squashed Gaussians and every head returns the pre-tanh (mean, log_std):
 
   skill_encoder    q(z | key states)    LSTM over the K key states, then a 4-layer MLP
-                                        Gaussian head (cfg.skill_encoder; the baselines:
+                                        Gaussian head (cfg.model.skill_encoder; the baselines:
                                         q(z | a_0..a_{H-1}, s_0..) or none for BC)
   skill_decoder    pi(a | s, z)         4-layer MLP, hidden 256, ELU; Gaussian (BC: pi(a|s))
   skill_prior      p(z | s_t)           4-layer MLP Gaussian head (pre-tanh)
   skill_state_rep  phi(s, z) -> R^16    2-layer MLP, hidden 128, ReLU
   state_rep        psi(s') -> R^16      2-layer MLP, hidden 128, ReLU
-  state_encoder    E(s) -> R^128        one LSTM cell step (cfg.state_encoder)
+  state_encoder    E(s) -> R^128        one LSTM cell step (cfg.model.state_encoder)
   obs_decoder      O(h) -> s            4-layer MLP
   target_predictor T(h, z) -> h'        4-layer MLP
 
@@ -50,16 +50,16 @@ def _layers(params, name):
 
 
 def _mlp(cfg, params, name, x, activation="elu"):
-    return nets.mlp_forward(_layers(params, name), x, activation, cfg.matmul_dtype)
+    return nets.mlp_forward(_layers(params, name), x, activation, cfg.train.matmul_dtype)
 
 
 def _head(cfg, params, name, x):
-    return nets.gaussian_head(params["params"][name], x, cfg.log_std_min, cfg.log_std_max,
-                              cfg.matmul_dtype)
+    return nets.gaussian_head(params["params"][name], x, cfg.model.log_std_min, cfg.model.log_std_max,
+                              cfg.train.matmul_dtype)
 
 
 def _lstm(cfg, cell, seq):
-    return nets.lstm_last_hidden(cell, seq, cfg.matmul_dtype, hoist=cfg.fused_lstm)
+    return nets.lstm_last_hidden(cell, seq, cfg.train.matmul_dtype, hoist=cfg.model.fused_lstm)
 
 
 # ---------------------------------------------------------------- the sub-networks
@@ -75,8 +75,8 @@ def skill_features(cfg, params, inputs):
     appendix's MLP as the Gaussian head; "mlp": the MLP head on the concatenated key
     states. The baselines': an LSTM over the (a_t, s_t) pairs ("actions") or
     `flat_features` ("actions_mlp")."""
-    if cfg.skill_encoder in LSTM_ENCODERS:
-        cell = params["params"][LSTM_ENCODERS[cfg.skill_encoder]]["cell"]
+    if cfg.model.skill_encoder in LSTM_ENCODERS:
+        cell = params["params"][LSTM_ENCODERS[cfg.model.skill_encoder]]["cell"]
         return _lstm(cfg, cell, inputs)
     return flat_features(cfg, inputs)
 
@@ -100,7 +100,7 @@ def state_rep(cfg, params, obs):
 def state_encoder(cfg, params, obs):
     """E is "an LSTM with hidden 128" applied to ONE state: read as one LSTM cell step
     from a zero carry ("lstm_cell"), or an MLP ("mlp")."""
-    if cfg.state_encoder == "lstm_cell":
+    if cfg.model.state_encoder == "lstm_cell":
         return _lstm(cfg, params["params"]["state_encoder_cell"], obs[..., None, :])
     return _mlp(cfg, params, "state_encoder_mlp", obs)
 
@@ -120,22 +120,22 @@ def similarity(cfg, params, obs, z, next_obs):
 
 def target_heads(cfg, params, latent, z):
     """(O(h), T(h, z)): the two sub-networks L_target applies to h_t, in one call so that
-    cfg.fused_heads can run them as one stacked MLP."""
-    if not cfg.fused_heads:
+    cfg.model.fused_heads can run them as one stacked MLP."""
+    if not cfg.model.fused_heads:
         return obs_decoder(cfg, params, latent), target_predictor(cfg, params, latent, z)
     return tuple(nets.stacked_mlp([(_layers(params, "obs_decoder_mlp"), latent),
                                    (_layers(params, "target_predictor_mlp"), _cat(latent, z))],
-                                  "elu", cfg.matmul_dtype))
+                                  "elu", cfg.train.matmul_dtype))
 
 
 def contrastive_reps(cfg, params, obs, z, next_obs):
     """(phi(s, z), psi(s')) for inputs of the same batch shape, in one call so that
-    cfg.fused_heads can run them as one stacked MLP."""
-    if not cfg.fused_heads:
+    cfg.model.fused_heads can run them as one stacked MLP."""
+    if not cfg.model.fused_heads:
         return skill_state_rep(cfg, params, obs, z), state_rep(cfg, params, next_obs)
     return tuple(nets.stacked_mlp([(_layers(params, "skill_state_rep_mlp"), _cat(obs, z)),
                                    (_layers(params, "state_rep_mlp"), next_obs)],
-                                  "relu", cfg.matmul_dtype))
+                                  "relu", cfg.train.matmul_dtype))
 
 
 METHODS = {f.__name__: f for f in (
@@ -159,9 +159,9 @@ def predicted_target_state(cfg, params, obs, z):
 # ---------------------------------------------------------------- inputs
 def encoder_input_shape(cfg) -> tuple[int, int]:
     """(steps, dims) of q's input: the K key states, or the H (a_t, s_t) pairs."""
-    if cfg.skill_encoder in ACTION_ENCODERS:
-        return cfg.init_length, cfg.action_dim + cfg.obs_dim
-    return cfg.num_key_states, cfg.obs_dim
+    if cfg.model.skill_encoder in ACTION_ENCODERS:
+        return cfg.relabel.init_length, cfg.data.action_dim + cfg.data.obs_dim
+    return cfg.model.num_key_states, cfg.data.obs_dim
 
 
 def flat_features(cfg, inputs):
@@ -170,16 +170,16 @@ def flat_features(cfg, inputs):
     flattened, ll_embed[:, :-1:H]])`), the H actions flattened and the first state s_0
     (SkiMo's low-level encoder E_ll is one linear layer before q's MLP, which q's first
     Dense absorbs, so q reads s_0 itself)."""
-    if cfg.skill_encoder == "actions_mlp":
-        a = inputs[..., : cfg.action_dim]
+    if cfg.model.skill_encoder == "actions_mlp":
+        a = inputs[..., : cfg.data.action_dim]
         return jnp.concatenate([a.reshape(a.shape[:-2] + (-1,)),
-                                inputs[..., 0, cfg.action_dim:]], -1)
+                                inputs[..., 0, cfg.data.action_dim:]], -1)
     return inputs.reshape(inputs.shape[:-2] + (-1,))
 
 
 def decoder_input(cfg, obs, z):
     """pi's input: (s, z); BC (skill_encoder="none") sees s alone, so it ignores z."""
-    return obs if cfg.skill_encoder == "none" else jnp.concatenate([obs, z], -1)
+    return obs if cfg.model.skill_encoder == "none" else jnp.concatenate([obs, z], -1)
 
 
 # ---------------------------------------------------------------- parameters
@@ -191,28 +191,28 @@ class _ParameterTree(nn.Module):
     @nn.compact
     def __call__(self):
         c = self.cfg
-        obs, z, h = (jnp.zeros((1, n)) for n in (c.obs_dim, c.skill_dim, c.state_latent))
+        obs, z, h = (jnp.zeros((1, n)) for n in (c.data.obs_dim, c.model.skill_dim, c.model.state_latent))
         head = lambda name, x, out: nets.GaussianHead(
-            c.hidden, c.mlp_layers, out, c.log_std_min, c.log_std_max, name=name)(x)
-        mlp = lambda name, x, out: nets.MLP(c.hidden, c.mlp_layers, out, "elu", name=name)(x)
-        rep = lambda name, x: nets.MLP(c.rep_hidden, c.rep_layers, c.rep_dim, "relu",
+            c.model.hidden, c.model.mlp_layers, out, c.model.log_std_min, c.model.log_std_max, name=name)(x)
+        mlp = lambda name, x, out: nets.MLP(c.model.hidden, c.model.mlp_layers, out, "elu", name=name)(x)
+        rep = lambda name, x: nets.MLP(c.model.rep_hidden, c.model.rep_layers, c.model.rep_dim, "relu",
                                        name=name)(x)
         inputs = jnp.zeros((1,) + encoder_input_shape(c))
-        if c.skill_encoder in LSTM_ENCODERS:
-            features = nets.LSTMEncoder(c.hidden, name=LSTM_ENCODERS[c.skill_encoder])(inputs)
-            head("skill_encoder_head", features, c.skill_dim)
-        elif c.skill_encoder != "none":
-            head("skill_encoder_head", flat_features(c, inputs), c.skill_dim)
-        head("skill_decoder_head", decoder_input(c, obs, z), c.action_dim)
-        head("skill_prior_head", obs, c.skill_dim)
+        if c.model.skill_encoder in LSTM_ENCODERS:
+            features = nets.LSTMEncoder(c.model.hidden, name=LSTM_ENCODERS[c.model.skill_encoder])(inputs)
+            head("skill_encoder_head", features, c.model.skill_dim)
+        elif c.model.skill_encoder != "none":
+            head("skill_encoder_head", flat_features(c, inputs), c.model.skill_dim)
+        head("skill_decoder_head", decoder_input(c, obs, z), c.data.action_dim)
+        head("skill_prior_head", obs, c.model.skill_dim)
         rep("skill_state_rep_mlp", _cat(obs, z))
         rep("state_rep_mlp", obs)
-        if c.state_encoder == "lstm_cell":
-            nets.LSTMCellParams(c.state_latent, name="state_encoder_cell")(c.obs_dim)
+        if c.model.state_encoder == "lstm_cell":
+            nets.LSTMCellParams(c.model.state_latent, name="state_encoder_cell")(c.data.obs_dim)
         else:
-            mlp("state_encoder_mlp", obs, c.state_latent)
-        mlp("obs_decoder_mlp", h, c.obs_dim)
-        mlp("target_predictor_mlp", _cat(h, z), c.state_latent)
+            mlp("state_encoder_mlp", obs, c.model.state_latent)
+        mlp("obs_decoder_mlp", h, c.data.obs_dim)
+        mlp("target_predictor_mlp", _cat(h, z), c.model.state_latent)
 
 
 def init_params(rng: jax.Array, cfg) -> dict:

@@ -50,12 +50,12 @@ class NumpyModel:
 
     def skill(self, key_states):
         c = self.cfg
-        if c.skill_encoder == "lstm":
-            features = _lstm_last_hidden(self.p["key_state_lstm"]["cell"], key_states, c.hidden)
+        if c.model.skill_encoder == "lstm":
+            features = _lstm_last_hidden(self.p["key_state_lstm"]["cell"], key_states, c.model.hidden)
         else:
             features = np.reshape(key_states, -1)
         out = _mlp(self.p["skill_encoder_head"]["mlp"], features, "elu")
-        return np.tanh(out[: c.skill_dim])
+        return np.tanh(out[: c.model.skill_dim])
 
     def phi(self, s, z):
         return _mlp(self.p["skill_state_rep_mlp"], np.concatenate([s, z]), "relu")
@@ -64,11 +64,11 @@ class NumpyModel:
         return _mlp(self.p["state_rep_mlp"], s, "relu")
 
     def similarity(self, s, z, s_next):
-        """The NCE logit: <phi, psi> / tau, with unit phi, psi for cfg.similarity="cosine"."""
+        """The NCE logit: <phi, psi> / tau, with unit phi, psi for cfg.loss.similarity="cosine"."""
         phi, psi = self.phi(s, z), self.psi(s_next)
-        if self.cfg.similarity == "cosine":
+        if self.cfg.loss.similarity == "cosine":
             phi, psi = phi / np.linalg.norm(phi), psi / np.linalg.norm(psi)
-        return float(phi @ psi) / self.cfg.nce_temperature
+        return float(phi @ psi) / self.cfg.loss.nce_temperature
 
 
 def episode_bounds(timeouts):
@@ -100,17 +100,17 @@ def relabel_reference(params, observations, timeouts, lengths, cfg, starts=None)
             episode_of[t] = last
     for t in (range(len(obs)) if starts is None else starts):
         left = episode_of[t] - t
-        if left < cfg.delta_min:
-            out[t] = cfg.delta_min
+        if left < cfg.relabel.delta_min:
+            out[t] = cfg.relabel.delta_min
             continue
         h = min(int(lengths[t]), left + 1)
-        k = cfg.num_key_states
+        k = cfg.model.num_key_states
         offsets = [int(np.round(i * (h - 1) / (k - 1))) for i in range(k)]
         z = model.skill(obs[[t + o for o in offsets]])
         passed = 0
-        for alpha in range(1, cfg.delta_max):
-            if alpha > left or model.similarity(obs[t], z, obs[t + alpha]) <= cfg.eps:
+        for alpha in range(1, cfg.relabel.delta_max):
+            if alpha > left or model.similarity(obs[t], z, obs[t + alpha]) <= cfg.relabel.eps:
                 break
             passed += 1
-        out[t] = min(max(1 + passed, cfg.delta_min), cfg.delta_max, left)
+        out[t] = min(max(1 + passed, cfg.relabel.delta_min), cfg.relabel.delta_max, left)
     return out

@@ -36,8 +36,8 @@ class LengthRule(NamedTuple):
 
 def length_rule(cfg) -> LengthRule:
     """cfg's length rule (constants under jit: the same program as reading cfg)."""
-    return LengthRule(jnp.asarray(cfg.use_relabel), jnp.asarray(cfg.eps, jnp.float32),
-                      jnp.asarray(cfg.delta_min, jnp.int32))
+    return LengthRule(jnp.asarray(cfg.relabel.use_relabel), jnp.asarray(cfg.relabel.eps, jnp.float32),
+                      jnp.asarray(cfg.relabel.delta_min, jnp.int32))
 
 
 def _chunked(fn, n: int, chunk: int):
@@ -50,7 +50,7 @@ def _chunked(fn, n: int, chunk: int):
 
 def state_reps(params, observations: jax.Array, cfg) -> jax.Array:
     """psi(s) for every state as the logits use it (losses.psi_logit_rep): [N, rep_dim]."""
-    chunk = min(cfg.relabel_chunk, observations.shape[0])
+    chunk = min(cfg.relabel.relabel_chunk, observations.shape[0])
     return _chunked(lambda i: psi_logit_rep(params, observations[i], cfg),
                     observations.shape[0], chunk)
 
@@ -65,7 +65,7 @@ def relabel_skill(params, dataset: Dataset, lengths: jax.Array, left: jax.Array,
     """
     n = dataset.size
     h = jnp.minimum(lengths[index], left[index] + 1)   # keep the window inside the episode
-    offsets = jax.vmap(even_key_offsets, in_axes=(0, None))(h, cfg.num_key_states)
+    offsets = jax.vmap(even_key_offsets, in_axes=(0, None))(h, cfg.model.num_key_states)
     key_states = dataset.observations[jnp.minimum(index[:, None] + offsets, n - 1)]
     mean, _ = apply(cfg, params, "skill_encoder", key_states)
     return jnp.tanh(mean)
@@ -80,16 +80,16 @@ def similarity_run_lengths(params, dataset: Dataset, lengths: jax.Array, left: j
     Algorithm 2's "H' = alpha + 1" after the break, one more than the equation gives.
     "f" is the NCE logit the loss trains (losses.phi_logit_rep / psi_logit_rep), so eps is
     a threshold on its log-odds. Only alpha <= delta_max - 1 can matter (H' <= delta_max),
-    and alpha never leaves the episode. `eps`: the threshold (default cfg.eps).
+    and alpha never leaves the episode. `eps`: the threshold (default cfg.relabel.eps).
     """
     n = dataset.size
     z = relabel_skill(params, dataset, lengths, left, index, cfg)
     phi = phi_logit_rep(params, dataset.observations[index], z, cfg)              # [C, R]
-    alpha = jnp.arange(1, cfg.delta_max, dtype=jnp.int32)                        # [W-1]
+    alpha = jnp.arange(1, cfg.relabel.delta_max, dtype=jnp.int32)                        # [W-1]
     future = jnp.minimum(index[:, None] + alpha[None, :], n - 1)
     sims = jnp.einsum("cr,cwr->cw", phi, psi[future])
     in_episode = alpha[None, :] <= left[index][:, None]
-    above = (sims > (cfg.eps if eps is None else eps)) & in_episode
+    above = (sims > (cfg.relabel.eps if eps is None else eps)) & in_episode
     return jnp.sum(jnp.cumprod(above.astype(jnp.int32), axis=1), axis=1)
 
 
@@ -97,8 +97,8 @@ def clip_lengths(run: jax.Array, left: jax.Array, cfg, delta_min=None) -> jax.Ar
     """H' = 1 + run, clipped to [delta_min, delta_max] and to the steps left in the episode.
     Starts with fewer than delta_min states left cannot hold a skill: they are set to
     delta_min and stay invalid (data.dataset.valid_starts). `delta_min` default cfg's."""
-    lo = cfg.delta_min if delta_min is None else delta_min
-    h = jnp.clip(1 + run, lo, cfg.delta_max)
+    lo = cfg.relabel.delta_min if delta_min is None else delta_min
+    h = jnp.clip(1 + run, lo, cfg.relabel.delta_max)
     return jnp.where(left >= lo, jnp.minimum(h, left), lo).astype(jnp.int32)
 
 
@@ -109,7 +109,7 @@ def relabel(params, dataset: Dataset, lengths: jax.Array, cfg,
 
     Every start is relabeled (Algorithm 2 samples N_sample states; all is the limit).
     psi(s) is computed once per state ([N, 16]); each start then gathers the delta_max - 1
-    following psi rows. Chunks of cfg.relabel_chunk starts run under lax.map, so memory is
+    following psi rows. Chunks of cfg.relabel.relabel_chunk starts run under lax.map, so memory is
     O(chunk * delta_max * 16) beyond the dataset. Pure and jit-compiled with `cfg` static.
     To relabel many seeds at once:
     `jax.vmap(lambda p: relabel(p, dataset, lengths, cfg))(stacked_params)`.
@@ -124,7 +124,7 @@ def relabel(params, dataset: Dataset, lengths: jax.Array, cfg,
     rule = length_rule(cfg) if rule is None else rule
     psi = state_reps(params, dataset.observations, cfg)
     left = steps_left(dataset)
-    chunk = min(cfg.relabel_chunk, dataset.size)
+    chunk = min(cfg.relabel.relabel_chunk, dataset.size)
     run = _chunked(
         lambda idx: similarity_run_lengths(params, dataset, lengths, left, psi, idx, cfg,
                                            rule.eps),
@@ -152,8 +152,8 @@ def length_stats(lengths: jax.Array, valid: jax.Array, cfg=None, delta_min=None)
     out = {"H_mean": jnp.sum(h * w) / count, "H_p5": p5, "H_p50": p50,
            "H_p95": p95, "H_min": lo, "H_max": hi, "valid_starts": jnp.sum(w)}
     if cfg is not None:
-        out["frac_at_max"] = jnp.sum(w * (lengths == cfg.delta_max)) / count
-        lo = cfg.delta_min if delta_min is None else delta_min
+        out["frac_at_max"] = jnp.sum(w * (lengths == cfg.relabel.delta_max)) / count
+        lo = cfg.relabel.delta_min if delta_min is None else delta_min
         out["frac_at_min"] = jnp.sum(w * (lengths == lo)) / count
     return out
 
@@ -170,27 +170,27 @@ class Probe(NamedTuple):
 
 
 def make_probe(dataset: Dataset, cfg) -> Probe:
-    """cfg.relabel_probe starts (uniform with replacement over the starts that can hold a
+    """cfg.relabel.relabel_probe starts (uniform with replacement over the starts that can hold a
     skill, i.e. valid under every relabel) and PROBE_RANDOM uniform states for each, from
     the fixed seed PROBE_SEED (NumPy, on the host: nothing to compile): every relabel, and
     every variant of a study on the same data, looks at the same starts."""
     rng = np.random.default_rng(PROBE_SEED)
     end = np.asarray(dataset.episode_end)
-    (table,) = np.nonzero(end - np.arange(len(end)) >= cfg.delta_min)
+    (table,) = np.nonzero(end - np.arange(len(end)) >= cfg.relabel.delta_min)
     table = table if len(table) else np.zeros(1, np.int64)
-    starts = table[rng.integers(0, len(table), cfg.relabel_probe)]
-    randoms = rng.integers(0, len(end), (cfg.relabel_probe, PROBE_RANDOM))
+    starts = table[rng.integers(0, len(table), cfg.relabel.relabel_probe)]
+    randoms = rng.integers(0, len(end), (cfg.relabel.relabel_probe, PROBE_RANDOM))
     return Probe(jnp.asarray(starts, jnp.int32), jnp.asarray(randoms, jnp.int32))
 
 
 def probe_logits(params, dataset: Dataset, lengths: jax.Array, probe: Probe, cfg):
     """What relabel sees on the probe, with z_t from `lengths` (the lengths relabel used):
-    f [P, A] at alpha = 1..A (A = cfg.relabel_probe_horizon), in_episode [P, A], and
+    f [P, A] at alpha = 1..A (A = cfg.relabel.relabel_probe_horizon), in_episode [P, A], and
     f_random [P, PROBE_RANDOM] against uniform dataset states."""
     n, left, idx = dataset.size, steps_left(dataset), probe.starts
     z = relabel_skill(params, dataset, lengths, left, idx, cfg)
     phi = phi_logit_rep(params, dataset.observations[idx], z, cfg)
-    alpha = jnp.arange(1, cfg.relabel_probe_horizon + 1, dtype=jnp.int32)
+    alpha = jnp.arange(1, cfg.relabel.relabel_probe_horizon + 1, dtype=jnp.int32)
     future = dataset.observations[jnp.minimum(idx[:, None] + alpha[None, :], n - 1)]
     f = jnp.einsum("pr,par->pa", phi, psi_logit_rep(params, future, cfg))
     f_random = jnp.einsum("pr,pkr->pk", phi,
@@ -217,24 +217,24 @@ def relabel_stats(params, dataset: Dataset, lengths: jax.Array, new_lengths: jax
     quantiles of f at each alpha over the probe starts whose episode reaches it.
     """
     valid = new_lengths <= steps_left(dataset)
-    counts = jnp.zeros(cfg.delta_max + 1, jnp.float32).at[new_lengths].add(
-        valid.astype(jnp.float32))[cfg.delta_min:]
+    counts = jnp.zeros(cfg.relabel.delta_max + 1, jnp.float32).at[new_lengths].add(
+        valid.astype(jnp.float32))[cfg.relabel.delta_min:]
     f, in_ep, f_random = probe_logits(params, dataset, lengths, probe, cfg)
     h = lengths[probe.starts][:, None]
-    alpha = jnp.arange(1, cfg.relabel_probe_horizon + 1)[None, :]
-    offsets = jax.vmap(even_key_offsets, in_axes=(0, None))(h[:, 0], cfg.num_key_states)
+    alpha = jnp.arange(1, cfg.relabel.relabel_probe_horizon + 1)[None, :]
+    offsets = jax.vmap(even_key_offsets, in_axes=(0, None))(h[:, 0], cfg.model.num_key_states)
     b = offsets[:, -2]
     f_b = jnp.take_along_axis(f, jnp.clip(b - 1, 0, f.shape[1] - 1)[:, None], 1)[:, 0]
-    fails = (f <= cfg.eps) & in_ep
+    fails = (f <= cfg.relabel.eps) & in_ep
     has_fail = jnp.any(fails, -1)
     first = jnp.argmax(fails, -1) + 1
     q = lambda x, m: masked_quantiles(x, m, QUANTILES)
     profile = jax.vmap(lambda col, m: masked_quantiles(col, m, (0.25, 0.5, 0.75)),
                        in_axes=1, out_axes=1)(f, in_ep)
     return {**length_stats(new_lengths, valid, cfg), "hist": counts,
-            "f_pos_b": q(f_b, b <= cfg.relabel_probe_horizon),
+            "f_pos_b": q(f_b, b <= cfg.relabel.relabel_probe_horizon),
             "f_pos_window": q(f, in_ep & (alpha < h)),
-            "f_neg_episode": q(f, in_ep & (alpha >= h) & (alpha <= h - 1 + cfg.episode_negative_gap)),
+            "f_neg_episode": q(f, in_ep & (alpha >= h) & (alpha <= h - 1 + cfg.loss.episode_negative_gap)),
             "f_neg_random": q(f_random, jnp.ones_like(f_random, bool)),
             "first_fail": q(first, has_fail), "frac_fail": jnp.mean(has_fail),
             "f_profile": profile}

@@ -44,8 +44,8 @@ def to_record(step: int, stats: dict, cfg) -> dict:
     lengths = {k: float(s[k]) for k in ("H_mean", "H_p5", "H_p50", "H_p95", "H_min", "H_max",
                                         "valid_starts", "frac_at_max", "frac_at_min")}
     profile = np.asarray(s["f_profile"])
-    return {"step": int(step), "eps": float(cfg.eps), "lengths": lengths,
-            "hist": {"H": list(range(cfg.delta_min, cfg.delta_max + 1)),
+    return {"step": int(step), "eps": float(cfg.relabel.eps), "lengths": lengths,
+            "hist": {"H": list(range(cfg.relabel.delta_min, cfg.relabel.delta_max + 1)),
                      "count": [int(c) for c in np.asarray(s["hist"])]},
             "f": {"quantiles": list(QUANTILES), **{k: _floats(s[f"f_{k}"]) for k in F_KEYS}},
             "first_fail": {"quantiles": list(QUANTILES), "alpha": _floats(s["first_fail"]),

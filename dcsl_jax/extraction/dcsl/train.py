@@ -26,6 +26,7 @@ from dcsl_jax.extraction.dcsl.checks import check_dataset, check_state
 from dcsl_jax.extraction.dcsl.losses import state_encoder_params, total_loss
 from dcsl_jax.extraction.dcsl.model import init_params
 from dcsl_jax.extraction.dcsl.relabel import LengthRule, length_rule, length_stats, relabel
+from dcsl_jax.nets import ema_update
 from dcsl_jax.runner import chunk_plan
 
 
@@ -34,9 +35,9 @@ class TrainState(struct.PyTreeNode):
 
     The two optional parts are None (absent from the pytree and from the checkpoint)
     unless their switch is on:
-      target_params  cfg.target_encoder="ema": the EMA copy of the state encoder E's
+      target_params  cfg.model.target_encoder="ema": the EMA copy of the state encoder E's
                      variables (`losses.state_encoder_params` shape), L_target's target
-      obs_norm       cfg.obs_norm: the dataset's per-dim mean / std (data/normalize.py);
+      obs_norm       cfg.data.obs_norm: the dataset's per-dim mean / std (data/normalize.py);
                      saved as {"mean", "std"}, read by SkillSet
     """
     params: dict
@@ -49,26 +50,26 @@ class TrainState(struct.PyTreeNode):
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
-    """Adam(lr) as in the paper; with cfg.flat_optimizer the ~60 parameter leaves are
+    """Adam(lr) as in the paper; with cfg.train.flat_optimizer the ~60 parameter leaves are
     updated as one flat vector (same arithmetic, far fewer GPU kernel launches). The
-    baselines' settings: cfg.optimizer="radam" (SPiRL's default optimizer, spirl/train.py;
-    optax's RAdam, betas 0.9 / 0.999 as there) and cfg.grad_clip (a global-norm clip
+    baselines' settings: cfg.train.optimizer="radam" (SPiRL's default optimizer, spirl/train.py;
+    optax's RAdam, betas 0.9 / 0.999 as there) and cfg.train.grad_clip (a global-norm clip
     before the update: SkiMo's AdamAMP grad_clip, config/algo/skimo.yaml)."""
-    opt = optax.adam(cfg.lr) if cfg.optimizer == "adam" else optax.radam(cfg.lr)
-    if cfg.grad_clip is not None:
-        opt = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), opt)
-    return optax.flatten(opt) if cfg.flat_optimizer else opt
+    opt = optax.adam(cfg.train.lr) if cfg.train.optimizer == "adam" else optax.radam(cfg.train.lr)
+    if cfg.train.grad_clip is not None:
+        opt = optax.chain(optax.clip_by_global_norm(cfg.train.grad_clip), opt)
+    return optax.flatten(opt) if cfg.train.flat_optimizer else opt
 
 
 def init_train_state(rng: jax.Array, cfg: Config, dataset: Dataset,
                      rule: Optional[LengthRule] = None) -> TrainState:
-    """Fresh parameters, Adam state, initial lengths H_t = cfg.init_length (where it fits;
+    """Fresh parameters, Adam state, initial lengths H_t = cfg.relabel.init_length (where it fits;
     floor: `rule`'s delta_min, default cfg's)."""
     check_dataset(dataset, cfg)
     rng_params, rng = jax.random.split(rng)
     params = init_params(rng_params, cfg)
     # The EMA target starts as a copy of E (SkiMo: copy_network(model_target, model)).
-    target = state_encoder_params(params) if cfg.target_encoder == "ema" else None
+    target = state_encoder_params(params) if cfg.model.target_encoder == "ema" else None
     return TrainState(params=params, opt_state=make_optimizer(cfg).init(params),
                       lengths=initial_lengths(dataset, cfg,
                                               None if rule is None else rule.delta_min),
@@ -76,22 +77,10 @@ def init_train_state(rng: jax.Array, cfg: Config, dataset: Dataset,
                       rng=rng, target_params=target, obs_norm=dataset_obs_norm(dataset, cfg))
 
 
-def ema_update(target: dict, params: dict, step: jax.Array, cfg: Config) -> dict:
-    """After update number `step` (1-based): target <- tau target + (1 - tau) E when
-    step % cfg.target_ema_every == 0, else unchanged. SkiMo's schedule and blend
-    (skimo_agent.py: `_update_iter += 1; if _update_iter % target_update_freq == 0:
-    soft_copy_network(target, model, tau)`; rolf/utils/pytorch.py: target = tau target +
-    (1 - tau) source)."""
-    tau, online = cfg.target_ema_tau, state_encoder_params(params)
-    due = step % cfg.target_ema_every == 0
-    return jax.tree_util.tree_map(
-        lambda t, p: jnp.where(due, tau * t + (1.0 - tau) * p, t), target, online)
-
-
 def _update(state: TrainState, dataset: Dataset, starts, num_starts, cfg: Config,
             unravel=None):
-    """One update; `dataset` is the model's view (normalised when cfg.obs_norm). With
-    `unravel` (cfg.flat_params, inside `_train_chunk`) state.params is the flat vector that
+    """One update; `dataset` is the model's view (normalised when cfg.data.obs_norm). With
+    `unravel` (cfg.train.flat_params, inside `_train_chunk`) state.params is the flat vector that
     `unravel` maps back to the parameter tree."""
     rng, rng_batch, rng_loss = jax.random.split(state.rng, 3)
     batch = sample_batch(rng_batch, dataset, state.lengths, starts, num_starts, cfg)
@@ -102,9 +91,12 @@ def _update(state: TrainState, dataset: Dataset, starts, num_starts, cfg: Config
     params = optax.apply_updates(state.params, updates)
     metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
     step = state.step + 1
+    # SkiMo's schedule (skimo_agent.py: `_update_iter += 1; if _update_iter %
+    # target_update_freq == 0: soft_copy_network(target, model, tau)`), on E only
+    online = params if unravel is None else unravel(params)
     target = (None if state.target_params is None
-              else ema_update(state.target_params,
-                              params if unravel is None else unravel(params), step, cfg))
+              else ema_update(state.target_params, state_encoder_params(online),
+                              cfg.model.target_ema_tau, due=step % cfg.model.target_ema_every == 0))
     return state.replace(params=params, opt_state=opt_state, step=step, rng=rng,
                          target_params=target), metrics
 
@@ -124,16 +116,16 @@ def train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
     """cfg.chunk_steps updates in one lax.scan; steps >= num_active are masked out (state
     unchanged), so a run's last partial chunk compiles nothing new. Returns (state,
     metrics averaged over the active steps). The valid-start table and the model's view
-    of the dataset (normalised when cfg.obs_norm) are built once per chunk. Checked as
+    of the dataset (normalised when cfg.data.obs_norm) are built once per chunk. Checked as
     train_step."""
     check_dataset(dataset, cfg)
     check_state(state, dataset, cfg)
     starts, num_starts = sample_starts(dataset, state.lengths, cfg)
     dataset = model_view(dataset, state.obs_norm)
-    # cfg.flat_params: the scan carries the parameters as the one vector flattened Adam
+    # cfg.train.flat_params: the scan carries the parameters as the one vector flattened Adam
     # already works on (same order, same Adam state), so no per-leaf op is left in a step
     unravel = None
-    if cfg.flat_params:
+    if cfg.train.flat_params:
         flat, unravel = ravel_pytree(state.params)
         state = state.replace(params=flat)
 
@@ -144,7 +136,7 @@ def train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
         return carry, jax.tree_util.tree_map(lambda m: jnp.where(active, m, 0.0), metrics)
 
     state, metrics = jax.lax.scan(body, state, jnp.arange(cfg.chunk_steps),
-                                  unroll=cfg.scan_unroll)
+                                  unroll=cfg.train.scan_unroll)
     if unravel is not None:
         state = state.replace(params=unravel(state.params))
     count = jnp.maximum(jnp.minimum(num_active, cfg.chunk_steps), 1).astype(jnp.float32)
@@ -155,7 +147,7 @@ def train_chunk(state: TrainState, dataset: Dataset, cfg: Config, num_active):
 def relabel_state(state: TrainState, dataset: Dataset, cfg: Config,
                   rule: Optional[LengthRule] = None) -> TrainState:
     """The state with its lengths relabeled by the current similarity function, on the
-    states the losses see (normalised when cfg.obs_norm), as its length rule says (`rule`,
+    states the losses see (normalised when cfg.data.obs_norm), as its length rule says (`rule`,
     default cfg's): unchanged under a fixed-length rule (use_relabel False)."""
     rule = length_rule(cfg) if rule is None else rule
     data = model_view(dataset, state.obs_norm)
@@ -174,7 +166,7 @@ def lengths_summary(lengths, dataset: Dataset, cfg: Config,
 
 def make_extract(cfg: Config, dataset: Dataset):
     """The whole extraction as one pure function: `train(rng, rule=None) -> (TrainState,
-    metrics per chunk)`, cfg.steps updates in lax.scan chunks with the relabels of
+    metrics per chunk)`, cfg.train.steps updates in lax.scan chunks with the relabels of
     Algorithm 1; `rule` (relabel.LengthRule, default cfg's) makes the length rule data, so
     DCSL variants are `vmap(train)(keys, rules)` (variants.py).
 
@@ -182,10 +174,10 @@ def make_extract(cfg: Config, dataset: Dataset):
     device, each seed its own params, optimizer state, lengths and PRNG stream. Relabels
     fall on the same chunks for every seed, so the relabel branch is chosen by the
     (unbatched) chunk schedule, not by the (batched) step counter: under vmap it stays a
-    real branch. Equal to `extract(cfg, dataset=dataset)` with `cfg.seed` = the key's seed
+    real branch. Equal to `extract(cfg, dataset=dataset)` with `cfg.train.seed` = the key's seed
     (tested)."""
-    plan = np.array(chunk_plan(0, cfg.steps, cfg.chunk_steps, cfg.checkpoint_every), np.int32)
-    relabel_after = cfg.use_relabel & (np.cumsum(plan) % cfg.relabel_every == 0)
+    plan = np.array(chunk_plan(0, cfg.train.steps, cfg.chunk_steps, cfg.train.checkpoint_every), np.int32)
+    relabel_after = cfg.relabel.use_relabel & (np.cumsum(plan) % cfg.relabel.relabel_every == 0)
 
     def train(rng, rule=None):
         state = init_train_state(rng, cfg, dataset, rule)

@@ -21,14 +21,15 @@ from dcsl_jax.data.dataset import Dataset
 from dcsl_jax.extraction.dcsl.relabel import LengthRule, length_rule
 from dcsl_jax.extraction.dcsl.train import make_extract
 
+# leaf names (Config.leaves): relabel.use_relabel, relabel.eps, relabel.delta_min
 RULE_FIELDS = ("use_relabel", "eps", "delta_min")   # read through the LengthRule
-MEMBER_FIELDS = RULE_FIELDS + ("seed", "method")    # may differ between members
+MEMBER_FIELDS = RULE_FIELDS + ("seed", "method")    # may differ between members (+ train.seed)
 
 
 def program_differences(members: Sequence[Config]) -> list:
     """The Config fields outside MEMBER_FIELDS where a member differs from the first:
     [(field, [value per member])]; empty when one program serves them all."""
-    dicts = [json.loads(m.to_json()) for m in members]
+    dicts = [json.loads(m.flat_json()) for m in members]
     keys = sorted(set().union(*dicts) - set(MEMBER_FIELDS))
     return [(k, [d.get(k) for d in dicts]) for k in keys
             if any(d.get(k) != dicts[0].get(k) for d in dicts)]
@@ -46,7 +47,7 @@ def shared_config(members: Sequence[Config]) -> Config:
         raise ValueError("these configs cannot share one extraction program; they differ in "
                          + "; ".join(f"{k} ({', '.join(map(repr, v))})" for k, v in differ)
                          + f" (only {', '.join(MEMBER_FIELDS)} may differ)")
-    return next((m for m in members if m.use_relabel), members[0])
+    return next((m for m in members if m.relabel.use_relabel), members[0])
 
 
 def member_rules(members: Sequence[Config]) -> LengthRule:
@@ -57,7 +58,7 @@ def member_rules(members: Sequence[Config]) -> LengthRule:
 
 def member_keys(members: Sequence[Config]) -> jax.Array:
     """[M, 2]: member k keyed PRNGKey(its seed), as its single run is."""
-    return jnp.stack([jax.random.PRNGKey(m.seed) for m in members])
+    return jnp.stack([jax.random.PRNGKey(m.train.seed) for m in members])
 
 
 def sweep_variants(members: Sequence[Config], dataset: Dataset):
