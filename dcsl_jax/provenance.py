@@ -1,7 +1,7 @@
 """Where a result came from: the `provenance` block every result file records.
 
     {"code": {commit, dirty, source, source_fingerprint[, reason]},
-     "machine": {device, device_kind, platform, device_count, python, versions},
+     "machine": {device, device_kind, platform, device_count, python, versions, host_cpu},
      "configs": {"extract": ..., "downstream": ...}, "dataset_fingerprint": ...,
      "skills_fingerprint": ...[, "missing": {field: why}]}
 
@@ -27,6 +27,7 @@ import hashlib
 import importlib.metadata
 import json
 import os
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -105,9 +106,37 @@ def code_version(root: Path = REPO_ROOT) -> dict:
     return read_code(root)
 
 
+# The instruction-set extensions that change XLA:CPU's code for the same program (vector
+# width, fused multiply-add, bf16/AMX units), of those /proc/cpuinfo lists.
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16", "avx512_fp16",
+             "amx_bf16", "amx_tile", "asimd", "sve")
+
+
+def host_cpu(cpuinfo: Optional[str] = None) -> dict:
+    """{model, isa} of the host CPU: the first "model name" of /proc/cpuinfo (else
+    platform.processor()) and which of ISA_FLAGS its "flags" / "Features" line holds.
+    Recorded because XLA:CPU compiles for the host's instruction set: the same program
+    on another CPU can round differently, and an RL run, chaotic in its seeds, then
+    takes another path (docs/results.md, the eight-seed LayerNorm check)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    fields = {}
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if sep:
+            fields.setdefault(key.strip(), value.strip())
+    flags = set((fields.get("flags") or fields.get("Features") or "").split())
+    return {"model": fields.get("model name") or platform.processor() or None,
+            "isa": [f for f in ISA_FLAGS if f in flags]}
+
+
 def machine() -> dict:
     """The first device (as jax names it, and its kind), the platform and device count,
-    Python's and the libraries' versions (None: not installed)."""
+    Python's and the libraries' versions (None: not installed), and the host CPU
+    (host_cpu)."""
     import jax
     device = jax.devices()[0]
 
@@ -119,7 +148,8 @@ def machine() -> dict:
     return {"device": str(device), "device_kind": getattr(device, "device_kind", ""),
             "platform": device.platform, "device_count": jax.device_count(),
             "python": sys.version.split()[0],
-            "versions": {name: version(name) for name in LIBRARIES}}
+            "versions": {name: version(name) for name in LIBRARIES},
+            "host_cpu": host_cpu()}
 
 
 def skills_fingerprint(record: Optional[dict]):

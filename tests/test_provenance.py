@@ -238,3 +238,17 @@ def test_the_learner_label_names_the_update_ratio_and_the_temperature_rule():
     assert learner_label(spirl_critic) == "22 updates/episode, α fixed at 3"
     cem = DownstreamConfig.for_task("pointmaze-medium", agent="cem", updates_per_episode=10)
     assert learner_label(cem) == "10 updates/episode"
+
+
+def test_the_host_cpu_is_read_from_cpuinfo():
+    text = ("processor\t: 0\nmodel name\t: AMD EPYC 9B14\nflags\t\t: fpu sse4_2 avx avx2 fma "
+            "avx512f avx512_bf16\n\nprocessor\t: 1\nmodel name\t: other\nflags\t\t: fpu\n")
+    assert prov.host_cpu(text) == {"model": "AMD EPYC 9B14",
+                                   "isa": ["sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16"]}
+    arm = "processor\t: 0\nFeatures\t: fp asimd sve\n"
+    assert prov.host_cpu(arm)["isa"] == ["asimd", "sve"]
+
+
+def test_the_machine_record_names_the_host_cpu():
+    cpu = prov.machine()["host_cpu"]
+    assert set(cpu) == {"model", "isa"} and isinstance(cpu["isa"], list)

@@ -65,6 +65,9 @@ class SACConfig:
     q_bounds: tuple[float, float] | None = None
     critic_norm: str = "none"      # "none": SPiRL's critic | "layer": LayerNorm after every
                                    # hidden Dense (RLPD, Ball et al. 2023)
+    critic_head_scale: float = 1.0  # ours: the critic's last Dense initialised at this
+                                    # multiple of Xavier-normal (0: zeros, so Q = 0 and
+                                    # dQ/dz = 0 at the start; QNetwork)
     explore_beta: float | None = None  # ours: optimistic exploration (agents/optimism.py,
                                        # OAC's beta_UB); None: pi's own samples
     explore_shift_kl: float = 1.0      # its step's KL to pi (OAC's delta; 1 nat is ours:
@@ -79,6 +82,8 @@ class SACConfig:
             raise ValueError("kl_reduction must be 'mean' or 'sum'")
         if self.critic_norm not in ("none", "layer"):
             raise ValueError("critic_norm must be 'none' or 'layer'")
+        if self.critic_head_scale < 0:
+            raise ValueError("critic_head_scale must be >= 0")
         if self.explore_shift_kl <= 0:
             raise ValueError("explore_shift_kl must be > 0")
         for name in ("alpha_min", "alpha_max", "fixed_alpha"):
@@ -96,11 +101,17 @@ class QNetwork(nn.Module):
     `n_layers` counts the middle layers only (input + n_layers + head Linear layers);
     `layers` counts all Dense layers like nets.MLP: maze n_layers=2 -> 4 (the default),
     kitchen n_layers=5 -> 7. `norm` "layer": LayerNorm between every hidden Dense and its
-    activation (RLPD's critic), which bounds what the hidden features can grow to."""
+    activation (RLPD's critic), which bounds what the hidden features can grow to.
+    `head_scale`: the last Dense's Xavier-normal kernel times this (0: zeros). Why a
+    switch: LayerNorm keeps the hidden features at unit scale, so at the start the
+    normalised critic's Q has ~5x the slope in z of SPiRL's, whose features shrink layer
+    by layer (docs/results.md, "Why LayerNorm stops the mazes"); before a sparse task's
+    first success that slope is all that moves pi off the prior."""
     hidden: int
     layers: int
     activation: str = "leaky_relu"
     norm: str = "none"
+    head_scale: float = 1.0
 
     @nn.compact
     def __call__(self, obs, z):
@@ -114,7 +125,9 @@ class QNetwork(nn.Module):
             if self.norm == "layer":
                 x = nn.LayerNorm(name=f"norm_{i}")(x)
             x = act(x)
-        return dense(1, f"dense_{self.layers - 1}")(x)[..., 0]
+        xavier = nn.initializers.xavier_normal()
+        head_init = lambda key, shape, dtype=jnp.float32: self.head_scale * xavier(key, shape, dtype)
+        return nn.Dense(1, kernel_init=head_init, name=f"dense_{self.layers - 1}")(x)[..., 0]
 
 
 class SACState(flax.struct.PyTreeNode):
@@ -135,7 +148,7 @@ def _policy_net(scfg: SACConfig, skill_dim: int) -> GaussianHead:
 
 def _q_net(scfg: SACConfig) -> QNetwork:
     return QNetwork(scfg.critic_hidden, scfg.critic_layers, scfg.critic_activation,
-                    scfg.critic_norm)
+                    scfg.critic_norm, scfg.critic_head_scale)
 
 
 def _adam(scfg: SACConfig, lr: float) -> optax.GradientTransformation:

@@ -276,3 +276,29 @@ def test_bandit_moves_policy_toward_best_skill():
     state, _ = jax.jit(lambda s: jax.lax.scan(step, s, keys))(state)
     after = dist(state)
     assert after < 0.4 and after < 0.5 * before, (before, after)
+
+
+@pytest.mark.parametrize("norm", ["none", "layer"])
+def test_the_critic_head_scale_scales_q_at_init(norm):
+    """head_scale multiplies only the last Dense's init (zero bias): Q at the same key is
+    head_scale times Q at 1; at 0, Q and dQ/dz are 0 everywhere; 1 is the default."""
+    obs = jax.random.normal(jax.random.PRNGKey(0), (7, 4))
+    z = jax.random.normal(jax.random.PRNGKey(1), (7, 5))
+    q_of = lambda scale: sac.QNetwork(16, 4, norm=norm, head_scale=scale)
+    key = jax.random.PRNGKey(2)
+    p1, ph, p0 = (q_of(s).init(key, obs, z) for s in (1.0, 0.25, 0.0))
+    q1 = q_of(1.0).apply(p1, obs, z)
+    assert float(jnp.abs(q1).max()) > 1e-3
+    np.testing.assert_allclose(q_of(0.25).apply(ph, obs, z), 0.25 * q1, rtol=1e-6)
+    assert float(jnp.abs(q_of(0.0).apply(p0, obs, z)).max()) == 0.0
+    dz = jax.grad(lambda zz: q_of(0.0).apply(p0, obs, zz).sum())(z)
+    assert float(jnp.abs(dz).max()) == 0.0
+    assert sac.SACConfig().critic_head_scale == 1.0
+    assert sac._q_net(sac.SACConfig(critic_head_scale=0.0)).head_scale == 0.0
+    default = sac.QNetwork(16, 4, norm=norm).init(key, obs, z)
+    assert jax.tree_util.tree_all(jax.tree.map(lambda a, b: bool((a == b).all()), default, p1))
+
+
+def test_a_negative_critic_head_scale_is_refused():
+    with pytest.raises(ValueError, match="critic_head_scale"):
+        sac.SACConfig(critic_head_scale=-1.0)
