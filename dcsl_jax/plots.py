@@ -72,10 +72,30 @@ def _series(rows: list[dict], key: str) -> np.ndarray:
     return np.array([float(r.get(key, np.nan)) for r in rows])
 
 
+SEED_LINES_MAX = 16    # seeds drawn one by one beside the mean; more: the band alone
+
+
+def eval_series(rows: list[dict], key: str) -> tuple:
+    """(mean, low, high, per_seed) of evaluation `key` over the rows: the band is mean ±
+    std, cut to [0, 1] for success (a rate); per_seed holds each seed's curve (columns
+    `eval_<key>/s<k>`) where there are 2 to SEED_LINES_MAX seeds, else is empty. Why the
+    seeds: on sparse tasks seeds either learn or never reach the goal, and mean ± std of
+    such a split draws a band no seed is in."""
+    mean = _series(rows, f"eval_{key}")
+    std = np.nan_to_num(_series(rows, f"eval_{key}_std"))
+    low, high = mean - std, mean + std
+    if key == "success":
+        low, high = np.clip(low, 0.0, 1.0), np.clip(high, 0.0, 1.0)
+    cols = [k for k in (rows[0] if rows else {}) if k.startswith(f"eval_{key}/s")]
+    per_seed = ([_series(rows, k) for k in sorted(cols, key=lambda c: int(c.rsplit("s", 1)[1]))]
+                if 2 <= len(cols) <= SEED_LINES_MAX else [])
+    return mean, low, high, per_seed
+
+
 def plot_learning_curves(rows: list[dict], refs: dict, dcfg, path: Path,
                          bound: float | None = None) -> None:
-    """Evaluation success / timesteps / return against episodes: mean ± std over seeds,
-    with the prior-drawn and random-skill references on the same evaluation episodes;
+    """Evaluation success / timesteps / return against episodes: mean ± std over seeds
+    and each seed's own curve (eval_series), with the prior-drawn and random-skill references on the same evaluation episodes;
     below, the learner's health where the rows carry it: Q (mean and the largest |Q|,
     with the task's value `bound`), the temperature alpha and KL(pi || p), each on a log
     axis where it spans decades (scale_health_axis)."""
@@ -86,10 +106,12 @@ def plot_learning_curves(rows: list[dict], refs: dict, dcfg, path: Path,
     x = _series(rows, "episode") if rows else np.zeros(0)
     mark = "." if len(x) < 30 else None
     for ax, key in zip(grid[0], ("success", "timesteps", "return")):
-        mean = _series(rows, f"eval_{key}")
-        std = np.nan_to_num(_series(rows, f"eval_{key}_std"))
-        ax.plot(x, mean, marker=mark, label=f"{dcfg.agent} (mean)")
-        ax.fill_between(x, mean - std, mean + std, alpha=0.25)
+        mean, low, high, per_seed = eval_series(rows, key)
+        for i, seed in enumerate(per_seed):
+            ax.plot(x, seed, color="tab:blue", lw=0.6, alpha=0.4,
+                    label="each seed" if i == 0 else None)
+        ax.plot(x, mean, marker=mark, color="tab:blue", label=f"{dcfg.agent} (mean)")
+        ax.fill_between(x, low, high, color="tab:blue", alpha=0.2)
         for (name, ref), color in zip(refs.items(), ("tab:green", "tab:gray")):
             ax.axhline(ref[key], color=color, ls="--", lw=1, label=f"{name} skills")
         ax.set_title(f"eval {key}", fontsize=9)

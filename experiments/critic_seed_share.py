@@ -8,7 +8,7 @@ mazes?"), written before the runs.
         --out docs/bench_results/critic_seed_share_<task>_cpu_<date>.json
 
 Each RUN is a finished `python -m dcsl_jax downstream` folder (summary.json,
-metrics.csv); the first --arm is the baseline of the difference (first − second).
+metrics.csv); every other --arm is compared with the first (first − other).
 """
 from __future__ import annotations
 
@@ -78,9 +78,8 @@ def read_arm(run: Path) -> dict:
                        "healthy": health[k].get("healthy")} for k, s in enumerate(success)]}
 
 
-def compare(arms: dict) -> dict:
-    """The difference in the share of learning seeds, first arm minus second."""
-    (name_a, a), (name_b, b) = list(arms.items())[:2]
+def compare(name_a: str, a: dict, name_b: str, b: dict) -> dict:
+    """The difference in the share of learning seeds, arm a minus arm b."""
     la = [float(s["learns"]) for s in a["seeds"]]
     lb = [float(s["learns"]) for s in b["seeds"]]
     ci = share_difference_ci(la, lb)
@@ -102,14 +101,14 @@ def main():
         if not run or not (Path(run) / "summary.json").exists():
             sys.exit(f"error: --arm {text!r}: give NAME=RUN_DIR of a finished downstream run")
         arms[name] = read_arm(Path(run))
-    out = {"arms": arms, **({"comparison": compare(arms)} if len(arms) > 1 else {})}
+    (first, base), *others = arms.items()
+    out = {"arms": arms, "comparisons": [compare(first, base, name, arm) for name, arm in others]}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))
     for name, arm in arms.items():
         print(f"{name}: " + " ".join(f"s{s['seed']}={s['success']:.0%}"
                                       f"({s['first_success_episode'] or '-'})" for s in arm["seeds"]))
-    if "comparison" in out:
-        c = out["comparison"]
+    for c in out["comparisons"]:
         print(f"{c['difference']}: {c['learning_seeds'][0]}/{c['seeds'][0]} vs "
               f"{c['learning_seeds'][1]}/{c['seeds'][1]}, difference {c['share_difference']:+.2f}, "
               f"95 % CI [{c['ci95'][0]:+.2f}, {c['ci95'][1]:+.2f}], Fisher p {c['fisher_p']:.3f}")

@@ -55,5 +55,5 @@ def test_an_arm_reads_success_against_the_better_reference_and_the_first_success
     assert (s0["seed"], s0["learns"], s0["first_success_episode"]) == (3, True, 800)
     # 0.1 equals the better reference: not above it
     assert (s1["seed"], s1["learns"], s1["first_success_episode"]) == (4, False, None)
-    c = css.compare({"a": arm, "b": css.read_arm(_run(tmp_path / "b", [0.0, 0.0], [(0, 0), (0, 0)]))})
+    c = css.compare("a", arm, "b", css.read_arm(_run(tmp_path / "b", [0.0, 0.0], [(0, 0), (0, 0)])))
     assert c["learning_seeds"] == [1, 0] and c["share_difference"] == 0.5

@@ -80,3 +80,18 @@ def test_health_panels_use_a_log_axis_only_where_the_values_span_decades():
     assert growing.get_yscale() == "log"
     assert crossing.get_yscale() == "linear" and crossing.get_ylim()[0] < -0.7
     plt.close(fig)
+
+
+def test_eval_series_cuts_the_success_band_to_a_rate_and_keeps_each_seed():
+    """Two seeds at 0 and 1: the mean ± std band is cut to [0, 1] for success, not for
+    timesteps; each seed's curve comes in seed order (s10 after s2)."""
+    from dcsl_jax.plots import eval_series
+    rows = [{"eval_success": 0.5, "eval_success_std": 0.7, "eval_success/s0": 0.0,
+             "eval_success/s1": 1.0, "eval_timesteps": 300.0, "eval_timesteps_std": 400.0}]
+    mean, low, high, per_seed = eval_series(rows, "success")
+    assert (mean[0], low[0], high[0]) == (0.5, 0.0, 1.0)
+    assert [s[0] for s in per_seed] == [0.0, 1.0]
+    _, low, high, per_seed = eval_series(rows, "timesteps")
+    assert (low[0], high[0], per_seed) == (-100.0, 700.0, [])
+    many = [{"eval_success": 0.0, **{f"eval_success/s{k}": float(k) for k in range(11)}}]
+    assert [s[0] for s in eval_series(many, "success")[3]] == [float(k) for k in range(11)]
