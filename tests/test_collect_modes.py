@@ -68,6 +68,20 @@ def test_the_cli_prints_the_stream_refusal_as_one_error_line(capsys, tmp_path, m
     assert not run.exists()
 
 
+def test_stream_on_host_envs_is_refused_before_an_extraction_runs(monkeypatch, tmp_path):
+    """Kitchen's envs have no MJX model: downstream refuses from the task table, before it
+    reaches the extraction (`_skills` is never called) or writes a run folder."""
+    def no_extraction(*a, **k):
+        raise AssertionError("an extraction ran before the refusal")
+    monkeypatch.setattr(stage, "_skills", no_extraction)
+    for task, backend in (("kitchen", "mjx"), ("pointmaze-medium", "mujoco")):
+        dcfg = DownstreamConfig.for_task(task, backend=backend, collect="stream")
+        with pytest.raises(ValueError, match=f"not supported by {task}'s plain-MuJoCo host "
+                                             f"envs \\(.*\\); {ADVICE}$"):
+            stage.downstream(dcfg, tmp_path / "run", progress=False)
+        assert not (tmp_path / "run").exists()
+
+
 # ------------------------------------------------------------------ sync: whole iterations
 
 

@@ -23,7 +23,7 @@ from dcsl_jax.agents.env_batch import task_backend
 from dcsl_jax.agents.skill_env import END_REASONS
 from dcsl_jax.agents.population import make_population, metrics_row
 from dcsl_jax.agents.sac_agent import sac_bounds
-from dcsl_jax.agents.train import dcfg_envs, make_member
+from dcsl_jax.agents.train import check_stream_envs, dcfg_envs, make_member
 from dcsl_jax.presets import get_config
 from dcsl_jax.extraction.provenance import (check_reusable, load_skills, record_identity,
                                             recorded_dataset, skills_record)
@@ -243,6 +243,8 @@ def downstream(dcfg: DownstreamConfig, run_dir=None, *, skills=None,
         check_fresh(run_dir, RUN_FILES, keep=(EXTRACT_DIR,))
     if dcfg.devices is not None:   # a device count that cannot work fails before extraction
         sharding.check_even(dcfg.seeds, sharding.seed_mesh(dcfg.devices))
+    if env is None:                # so does streaming on host envs
+        check_stream_envs(dcfg)
     if skills is None:
         skills, record = _skills(dcfg, run_dir, extract_run, extract_step, allow_partial,
                                  extract_cfg, progress,

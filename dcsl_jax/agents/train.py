@@ -23,7 +23,7 @@ from flax import struct
 from dcsl_jax.agents import health, stream
 from dcsl_jax.agents.agent import Agent
 from dcsl_jax.agents.config import AGENTS, DownstreamConfig
-from dcsl_jax.agents.env_batch import EnvBatch, task_envs
+from dcsl_jax.agents.env_batch import EnvBatch, task_backend, task_envs
 from dcsl_jax.agents.skill_env import (END_REASONS, Policy, duration_histogram,
                                        episode_stats, make_rollout, skill_end_stats, stateless)
 from dcsl_jax.extraction.skillset import SkillSet
@@ -186,6 +186,18 @@ def check_collect(dcfg: DownstreamConfig, envs: EnvBatch, agent: Agent) -> None:
                        else f"{dcfg.task}'s envs")
     if not agent.streams:
         lacking.append(f"agent {dcfg.agent!r}")
+    _refuse_stream(lacking)
+
+
+def check_stream_envs(dcfg: DownstreamConfig) -> None:
+    """check_collect's envs half from the task table alone (the task's envs step on the
+    host where `task_backend` is plain MuJoCo), so that a run refuses before it spends an
+    extraction; the agent's half waits for make_train, which builds the agent."""
+    if dcfg.collect == "stream" and task_backend(dcfg.task, dcfg.backend) == "mujoco":
+        _refuse_stream([f"{dcfg.task}'s plain-MuJoCo host envs"])
+
+
+def _refuse_stream(lacking: list[str]) -> None:
     if lacking:
         raise ValueError(f"collect=stream is not supported by {' or '.join(lacking)} "
                          "(streaming needs MJX envs and an agent that streams, e.g. sac); "
@@ -306,7 +318,7 @@ def make_member(dcfg: DownstreamConfig, envs: EnvBatch):
     return init, chunk, reference_stats(dcfg, envs)
 
 
-__all__ = ["DownstreamState", "make_learn", "make_train", "check_collect", "make_member",
-           "make_evaluate", "executed_skills",
+__all__ = ["DownstreamState", "make_learn", "make_train", "check_collect", "check_stream_envs",
+           "make_member", "make_evaluate", "executed_skills",
            "references", "reference_stats", "REFERENCES", "prior_policy", "random_policy",
            "dcfg_envs"]
