@@ -231,8 +231,18 @@ def test_the_learner_label_names_the_update_ratio_and_the_temperature_rule():
     tuned = DownstreamConfig.for_task("pointmaze-medium")
     assert learner_label(tuned) == "22 updates/episode, α tuned to target_kl 1"
     fixed = json.loads(DownstreamConfig.for_task("pickplace-rp").to_json())
-    assert learner_label(fixed) == ("22 updates/episode, α fixed at 3, LayerNorm critic, "
-                                    "target clipped to the value bound")
+    bounded = ("22 updates/episode, α fixed at 3, LayerNorm critic, target clipped to the "
+               "value bound")
+    assert learner_label(fixed) == bounded
+    # the critic's head is named where it is not at Xavier init; a result file from before
+    # the switch ran it there
+    assert learner_label({**fixed, "sac": {**fixed["sac"], "critic_head_scale": 0.0}}) == (
+        f"{bounded}, zero critic head")
+    half = {**fixed, "sac": {**fixed["sac"], "critic_head_scale": 0.5}}
+    assert learner_label(half) == f"{bounded}, critic head at 0.5 × Xavier"
+    no_head = {**fixed, "sac": {k: v for k, v in fixed["sac"].items()
+                                if k != "critic_head_scale"}}
+    assert learner_label(no_head) == bounded
     spirl_critic = {**fixed, "sac": {**fixed["sac"], "critic_norm": "none",
                                      "clip_q_target": False}}
     assert learner_label(spirl_critic) == "22 updates/episode, α fixed at 3"

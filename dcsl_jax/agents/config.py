@@ -206,8 +206,9 @@ def check_renamed(overrides: dict) -> None:
 def learner_label(dcfg) -> str:
     """The learner a table row ran, in words: its updates per episode (the update-to-data
     ratio) and, for SAC, its temperature rule (`sac.fixed_alpha`, else tuned towards
-    `sac.target_kl`) and its critic (`sac.critic_norm`, `sac.clip_q_target`; an
-    unnormalised, unclipped critic is SPiRL's and goes unnamed). `dcfg`: a
+    `sac.target_kl`) and its critic (`sac.critic_norm`, `sac.clip_q_target`,
+    `sac.critic_head_scale`; an unnormalised, unclipped critic at Xavier init is SPiRL's
+    and goes unnamed; a result file without critic_head_scale ran it at 1). `dcfg`: a
     DownstreamConfig or its JSON dict (a result file's)."""
     raw = dataclasses.asdict(dcfg) if dataclasses.is_dataclass(dcfg) else dcfg
     label = f"{raw['updates_per_episode']} updates/episode"
@@ -218,6 +219,9 @@ def learner_label(dcfg) -> str:
              else f"α tuned to target_kl {sac.get('target_kl', SACConfig.target_kl):g}")
     critic = ["LayerNorm critic"] if sac.get("critic_norm", "none") != "none" else []
     critic += ["target clipped to the value bound"] if sac.get("clip_q_target") else []
+    head = sac.get("critic_head_scale", 1.0)
+    critic += ([] if head == 1.0 else ["zero critic head"] if head == 0.0
+               else [f"critic head at {head:g} × Xavier"])
     return ", ".join([label, alpha, *critic])
 
 def downstream_config(task: str, overrides: dict):
