@@ -37,7 +37,8 @@ RULE = ("the zero head passes for a method when (a) every zero-head member is he
 
 
 def judge(method: str, head: dict, base: dict) -> dict:
-    """RULE for one method: {"a", "b", "c", "passes", "pooled_se"}."""
+    """RULE for one method: its conditions {"a_healthy", "b_within_pooled_se",
+    "c_above_prior"}, "pooled_se" and "passes" (all three)."""
     pooled = math.hypot(head["sem_final"], base["sem_final"])
     a = all(s["healthy"] for s in head["per_seed"])
     b = head["mean_final"] >= base["mean_final"] - pooled
